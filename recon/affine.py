@@ -1,0 +1,516 @@
+"""Affine stratum from affine point correspondences [ZWH05 §4].
+
+Two groups of reconstructed points with Y_j = A X_j for an unknown 3-D affine map A are related
+in the quasi-affine frame by a 4×4 homography Ĥ_P = μ H⁻¹ A H. Its transpose has the plane at
+infinity π^qa as an eigenvector of a positive real eigenvalue (Proposition 1); which eigenvector
+is settled by Propositions 2 and 3, by the modulus constraint on the induced infinite
+homographies, or by points known to be at infinity.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from .bundle import _projection_jacobian, schur_levenberg_marquardt
+from .errors import ReconError
+from .linalg import normalizing_transform_3d, project, null_vector, orthogonal_complement, ransac_iterations, unit_rows
+from .types import AffineReconstruction, QuasiAffineReconstruction
+
+log = logging.getLogger(__name__)
+
+
+def homography3d_dlt(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """Normalised DLT for the 4×4 homography with Y ≃ H X.
+
+    Parameters
+    ----------
+    X, Y : (P, 4)
+        Homogeneous points, P >= 5, not all on one plane.
+
+    Returns
+    -------
+    H : (4, 4), unit Frobenius norm.
+    """
+    pts = np.vstack([X, Y])
+    fin = np.abs(pts[:, 3]) > 1e-9 * np.linalg.norm(pts, axis=1)
+    T = normalizing_transform_3d(pts[fin, :3] / pts[fin, 3:]) if fin.sum() >= 2 else np.eye(4)
+    Xn = unit_rows(X @ T.T)
+    Yn = unit_rows(Y @ T.T)
+    P = len(X)
+    l = np.argmax(np.abs(Yn), axis=1)
+    rows = []
+    for k in range(4):
+        use = l != k
+        if not use.any():
+            continue
+        r = np.zeros((P, 16))
+        ar = np.arange(P)
+        # Y_l (H X)_k - Y_k (H X)_l = 0
+        r[:, 4 * k : 4 * k + 4] = Yn[ar, l][:, None] * Xn
+        for ll in range(4):
+            sel = use & (l == ll)
+            r[sel, 4 * ll : 4 * ll + 4] -= Yn[sel, k][:, None] * Xn[sel]
+        rows.append(r[use])
+    Hn = null_vector(np.vstack(rows)).reshape(4, 4)
+    H = np.linalg.inv(T) @ Hn @ T
+    return H / np.linalg.norm(H)
+
+
+def _pair_cameras(H: np.ndarray, cameras: np.ndarray) -> np.ndarray:
+    """Cameras (2M, 3, 4) seeing a pair's point X directly and through H: [P_m; P_m H]."""
+    return np.concatenate([cameras, cameras @ H], axis=0)
+
+
+def triangulate_pairs(H: np.ndarray, cameras: np.ndarray, obs_x: np.ndarray, obs_y: np.ndarray) -> np.ndarray:
+    """One point X̂_p (P, 4) per pair, from its x observations and its y = H X observations."""
+    from .projective import triangulate
+
+    return triangulate(_pair_cameras(H, cameras), np.concatenate([obs_x, obs_y], axis=0))
+
+
+def pair_reprojection_errors(
+    H: np.ndarray, cameras: np.ndarray, obs_x: np.ndarray, obs_y: np.ndarray,
+    points: np.ndarray | None = None,
+) -> np.ndarray:
+    """Per-pair RMS reprojection error (P,) when Y = H X holds exactly.
+
+    Each pair is triangulated as one point seen in 2M views (its x observations through P_m, its
+    y observations through P_m H), and the error is the RMS of its reprojections: a consistent
+    score whatever the conditioning of H (unlike the transfer error, which H⁻¹ can magnify).
+
+    Parameters
+    ----------
+    H : (4, 4) with Y ≃ H X
+    cameras : (M, 3, 4)
+    obs_x, obs_y : (M, P, 2) observations of the pairs' two points, NaN where not seen
+    points : (P, 4), optional
+        The pairs' points; triangulated when not given.
+    """
+    if points is None:
+        points = triangulate_pairs(H, cameras, obs_x, obs_y)
+    obs = np.concatenate([obs_x, obs_y], axis=0)
+    err = project(_pair_cameras(H, cameras), points) - obs
+    e2 = np.sum(err**2, axis=-1)
+    seen = np.isfinite(e2)
+    return np.sqrt(np.where(seen, e2, 0.0).sum(0) / np.maximum(seen.sum(0), 1))
+
+
+def homography3d_ransac(
+    X: np.ndarray, Y: np.ndarray, cameras: np.ndarray, obs_x: np.ndarray, obs_y: np.ndarray,
+    threshold: float, rng: np.random.Generator, *, confidence: float = 0.999,
+    max_iterations: int = 1000,
+) -> tuple[np.ndarray, np.ndarray]:
+    """RANSAC over 5-pair samples scored by :func:`pair_reprojection_errors`.
+
+    Parameters
+    ----------
+    X, Y : (P, 4) the pairs' reconstructed points
+    cameras : (M, 3, 4)
+    obs_x, obs_y : (M, P, 2)
+    threshold : float, in the units of the observations
+
+    Returns
+    -------
+    H (4, 4) fitted by DLT on the inliers, inliers (P,) bool
+    """
+    P = len(X)
+    if P == 5:
+        return homography3d_dlt(X, Y), np.ones(5, bool)
+    best, best_count, needed, it = np.ones(P, bool), -1, max_iterations, 0
+    H = homography3d_dlt(X, Y)
+    while it < min(needed, max_iterations):
+        it += 1
+        sample = rng.choice(P, 5, replace=False)
+        Hs = homography3d_dlt(X[sample], Y[sample])
+        if abs(np.linalg.det(Hs / np.linalg.norm(Hs))) < 1e-12:
+            continue
+        inl = pair_reprojection_errors(Hs, cameras, obs_x, obs_y) < threshold
+        c = int(inl.sum())
+        if c > best_count:
+            best, best_count = inl, c
+            frac = c / P
+            if frac >= 1.0:
+                break
+            needed = ransac_iterations(frac, 5, confidence)
+    for _ in range(3):  # local optimisation: refit on the inliers until stable
+        if best.sum() < 5:
+            break
+        H = homography3d_dlt(X[best], Y[best])
+        inl = pair_reprojection_errors(H, cameras, obs_x, obs_y) < threshold
+        if np.array_equal(inl, best) or inl.sum() < 5:
+            break
+        best = inl
+    return H, best
+
+
+def refine_homography3d(
+    H: np.ndarray, cameras: np.ndarray, obs_x: np.ndarray, obs_y: np.ndarray,
+    *, max_iterations: int = 50,
+) -> np.ndarray:
+    """Gold-standard Ĥ_P: minimise the pairs' reprojection error over H and one point per pair.
+
+    The cameras stay fixed; H moves on the sphere (15 d.o.f.) and the pair points with it, by
+    the Schur-complement Levenberg–Marquardt of :mod:`recon.bundle`.
+
+    Parameters
+    ----------
+    H : (4, 4) initial homography
+    cameras : (M, 3, 4)
+    obs_x, obs_y : (M, P, 2)
+
+    Returns
+    -------
+    H (4, 4), unit Frobenius norm
+    """
+    M = cameras.shape[0]
+    obs = np.concatenate([obs_x, obs_y], axis=0)
+    mask = np.all(np.isfinite(obs), axis=-1)
+    obs0 = np.where(mask[..., None], obs, 0.0)
+    H0 = H / np.linalg.norm(H)
+    X0 = triangulate_pairs(H0, cameras, obs_x, obs_y)
+
+    def evaluate(Hc, X, jac):
+        cams = _pair_cameras(Hc, cameras)
+        x = np.einsum("sij,nj->sni", cams, X)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = x[..., :2] / x[..., 2:3] - obs0
+        ok = mask & np.isfinite(r).all(-1)
+        r = np.where(ok[..., None], r, 0.0)
+        if not jac:
+            return r, None, None, ok
+        Jp = _projection_jacobian(np.where(ok[..., None], x, 1.0))
+        UH = orthogonal_complement(Hc.reshape(1, 16))[0].reshape(4, 4, 15)
+        # d(P H X)/dH_rc = P[:, r] X_c, for the through-H slots only
+        dx = np.einsum("mir,nc,rck->mnik", cameras, X, UH)
+        A = np.zeros(x.shape[:2] + (2, 15))
+        A[M:] = Jp[M:] @ dx
+        Bp = orthogonal_complement(X)
+        B = Jp @ np.einsum("src,ncd->snrd", cams, Bp)
+        return r, A, B, ok
+
+    def update(Hc, X, dh, dX):
+        UH = orthogonal_complement(Hc.reshape(1, 16))[0]
+        Hn = unit_rows((Hc.reshape(16) + UH @ dh)[None])[0].reshape(4, 4)
+        Xn = unit_rows(X + np.einsum("ncd,nd->nc", orthogonal_complement(X), dX))
+        return Hn, Xn
+
+    slot_index = np.full((2 * M, 15), -1)
+    slot_index[M:] = np.arange(15)
+    res = schur_levenberg_marquardt(evaluate, update, H0, X0, slot_index, 15, max_iterations=max_iterations)
+    return res.theta
+
+
+def normalize_homography3d(H: np.ndarray, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """Ĥ_P: scale and sign of H with (Ĥ X̂_j)_4 = Ŷ_j4 = 1 for the median finite pair.
+
+    ``X``, ``Y`` (P, 4) are hat-normalised finite points (last entry 1). The sign fixed this
+    way decides which eigenvalues count as positive (DESIGN.md §7).
+    """
+    w = (X @ H.T)[:, 3] / Y[:, 3]
+    return H / np.median(w)
+
+
+def plane_induced_homographies(cameras: np.ndarray, plane: np.ndarray) -> np.ndarray:
+    """Homographies (M - 1, 3, 3) from view 0 to view i induced by a plane (4,).
+
+    ``H_i = (P_i Q)(P_0 Q)⁻¹`` with Q (4, 3) a basis of the plane's points; for the plane at
+    infinity these are the infinite homographies H^{0i}.
+    """
+    Q = orthogonal_complement(plane[None])[0]
+    base = np.linalg.inv(cameras[0] @ Q)
+    return (cameras[1:] @ Q) @ base
+
+
+def modulus_residuals(cameras: np.ndarray, plane: np.ndarray) -> np.ndarray:
+    """Modulus-constraint residual (M - 1,) of a candidate plane at infinity.
+
+    For each view i the plane-induced homography H^{0i} is conjugate to a rotation when the
+    plane is the plane at infinity and K is constant, so its three eigenvalues have one modulus;
+    the residual is (max - min) / mean of those moduli.
+    """
+    H = plane_induced_homographies(cameras, plane)
+    mod = np.abs(np.linalg.eigvals(H))
+    return (mod.max(1) - mod.min(1)) / mod.mean(1)
+
+
+def plane_at_infinity_from_homography3d(
+    H: np.ndarray,
+    cameras: np.ndarray,
+    *,
+    points_at_infinity: np.ndarray | None = None,
+    normalization: np.ndarray | None = None,
+    imag_tol: float = 1e-3,
+    near_real_tol: float = 0.25,
+    pair_tol: float = 0.25,
+    planar_tol: float = 1e-2,
+    same_plane_cos: float = 0.999,
+    distinct_plane_cos: float = 0.99,
+) -> tuple[np.ndarray, dict]:
+    """The plane at infinity (4,) as an eigenvector of Ĥ_Pᵀ, with the reasons for the choice.
+
+    Parameters
+    ----------
+    H : (4, 4)
+        Ĥ_P in the quasi-affine frame, sign-normalised (:func:`normalize_homography3d`).
+    cameras : (M, 3, 4)
+        Quasi-affine cameras, for the modulus check.
+    points_at_infinity : (K, 4), optional
+        Points known to be at infinity (vanishing points); the candidate through them wins.
+    normalization : (4, 4), optional
+        Similarity T conditioning the frame; the eigen-analysis is done on T H T⁻¹.
+    imag_tol : float
+        An eigenvalue is real when |Im λ| <= imag_tol |λ|.
+    near_real_tol : float
+        Eigenvalues with |Im λ| <= near_real_tol |λ| and Re λ > 0 are candidates too (noise turns
+        a double real root into a complex pair); the modulus constraint arbitrates.
+    pair_tol : float
+        Two eigenvalues closer than pair_tol · max|λ| are treated as one split double
+        eigenvalue (Euclidean motion; DESIGN.md Lemma).
+    planar_tol : float
+        At the chosen λ, a third (second) singular value of Ĥᵀ - λI below planar_tol times the
+        largest means a 2-D (3-D) eigenspace: planar motion (pure translation or mirror). On the
+        paper's scene, planar motion gives <= 0.004 up to 1.5 px noise and motion with a
+        translation at least 0.3 along the axis >= 0.066.
+    same_plane_cos : float
+        Candidates whose planes (in the conditioned frame) have |cos| above this are one.
+    distinct_plane_cos : float
+        Two candidates with similar modulus residuals are only ambiguous when their planes
+        differ more than this.
+
+    Returns
+    -------
+    plane (4,), diagnostics dict with ``eigenvalues``, ``candidates``, ``rule``, ``modulus_residuals``.
+
+    Raises
+    ------
+    ReconError
+        ``no_positive_real_eigenvalue``, ``planar_motion``, ``plane_at_infinity_undetermined``
+        or ``plane_at_infinity_ambiguous``.
+    """
+    T = np.eye(4) if normalization is None else normalization
+    Hn = T @ H @ np.linalg.inv(T)
+    Ht = Hn.T
+    lam = np.linalg.eigvals(Ht)
+    big = np.abs(lam).max()
+    cands = []
+
+    def candidate(value, kind, members):
+        M_ = Ht - value * np.eye(4)
+        _, s, Vt = np.linalg.svd(M_)
+        plane_n = Vt[-1]
+        plane = T.T @ plane_n  # planes map by T^T from the normalised frame back
+        plane = plane / np.linalg.norm(plane)
+        if plane[3] < 0:
+            plane = -plane
+        cands.append({
+            "eigenvalue": float(value), "kind": kind, "members": members, "plane": plane,
+            "sigma_ratio": float(s[-2] / s[0]), "residual": float(s[-1] / s[0]),
+        })
+
+    for k, l in enumerate(lam):
+        if l.real > 0 and abs(l.imag) <= near_real_tol * abs(l) and l.imag >= 0:
+            candidate(l.real, "simple" if abs(l.imag) <= imag_tol * abs(l) else "near_real", [k])
+    for k in range(4):
+        for m in range(k + 1, 4):
+            a, b = lam[k], lam[m]
+            close = abs(a - b) <= pair_tol * big
+            conj_or_real = abs(a.imag + b.imag) <= imag_tol * big
+            if close and conj_or_real and (a.real + b.real) > 0:
+                candidate(0.5 * (a.real + b.real), "double", [k, m])
+    if not cands:
+        raise ReconError(
+            "no_positive_real_eigenvalue",
+            "The 3-D homography between the two groups has no positive real eigenvalue, so no plane "
+            "at infinity fits: the correspondences are wrong or the groups are not related by an "
+            "affine map.",
+        )
+    for c in cands:
+        c["modulus_residuals"] = modulus_residuals(cameras, c["plane"])
+        c["modulus"] = float(np.max(c["modulus_residuals"]))
+        c["plane_n"] = unit_rows((np.linalg.inv(T).T @ c["plane"])[None])[0]
+    # Group candidates that are one plane (a split double root gives near-copies); keep the
+    # double-root estimate of each group, else its best-fitting member.
+    groups: list[list[dict]] = []
+    for c in sorted(cands, key=lambda c: c["modulus"]):
+        for g in groups:
+            if abs(g[0]["plane_n"] @ c["plane_n"]) > same_plane_cos:
+                g.append(c)
+                break
+        else:
+            groups.append([c])
+    reps = []
+    for g in groups:
+        doubles = [c for c in g if c["kind"] == "double"]
+        reps.append(doubles[0] if doubles else g[0])
+    mods = np.abs(lam)
+    rule = None
+    if points_at_infinity is not None and len(points_at_infinity) >= 1:
+        V = unit_rows(points_at_infinity)
+        fit = [float(np.max(np.abs(V @ c["plane"]))) for c in reps]
+        chosen = reps[int(np.argmin(fit))]
+        rule = "contains_points_at_infinity"
+    elif len(reps) == 1:
+        chosen = reps[0]
+        rule = "defective_double_eigenvalue" if chosen["kind"] == "double" else "unique_positive_real"
+    else:
+        # Proposition 2: for a similarity with s != 1 the plane's eigenvalue is the only one
+        # whose modulus differs from the other three's (cross-checked by the modulus constraint).
+        chosen = None
+        best_mod = min(c["modulus"] for c in reps)
+        for c in reps:
+            if c["kind"] != "simple":
+                continue
+            k = c["members"][0]
+            others = np.delete(mods, k)
+            spread = (others.max() - others.min()) / others.mean()
+            gap = abs(mods[k] - others.mean()) / others.mean()
+            if spread < 0.02 and gap > 10 * max(spread, 1e-3) and c["modulus"] <= 2.0 * best_mod + 1e-9:
+                chosen, rule = c, "similarity_distinct_modulus"
+                break
+        if chosen is None:
+            order = np.argsort([c["modulus"] for c in reps])
+            best, second = reps[order[0]], reps[order[1]]
+            distinct = abs(best["plane_n"] @ second["plane_n"]) < distinct_plane_cos
+            if distinct and second["modulus"] < 1.5 * best["modulus"]:
+                raise ReconError(
+                    "plane_at_infinity_ambiguous",
+                    f"{len(reps)} eigenvectors of the 3-D homography could be the plane at infinity and "
+                    "the modulus constraint does not single one out (residuals "
+                    f"{best['modulus']:.3g} and {second['modulus']:.3g}); add views or pairs, or use "
+                    "two objects related by a more general map.",
+                )
+            chosen, rule = best, "modulus_constraint"
+    # Refuse, never guess, when the chosen eigenvalue's eigenspace is more than a line.
+    sv = np.linalg.svd(Ht - chosen["eigenvalue"] * np.eye(4), compute_uv=False)
+    if points_at_infinity is None and sv[1] / sv[0] < planar_tol:
+        raise ReconError(
+            "plane_at_infinity_undetermined",
+            "The 3-D homography between the groups fixes a whole family of planes (its eigenvalue "
+            f"{chosen['eigenvalue']:.3g} has a 3-D eigenspace): the groups differ by a pure translation "
+            "or a pure mirror reflection, which leaves the plane at infinity undetermined. Use objects "
+            "related by a rotation as well.",
+        )
+    if points_at_infinity is None and sv[2] / sv[0] < planar_tol:
+        raise ReconError(
+            "planar_motion",
+            "The 3-D homography between the groups has a double eigenvalue with a two-dimensional "
+            "eigenspace: the object moved in a plane (translation orthogonal to the rotation axis), so "
+            "the plane at infinity is not determined (ZWH05 Prop. 2). Photograph a motion with a "
+            "component along the rotation axis.",
+        )
+    diag = {
+        "eigenvalues": [[float(l.real), float(l.imag)] for l in lam],
+        "candidates": [
+            {
+                "eigenvalue": c["eigenvalue"], "kind": c["kind"], "plane": c["plane"].tolist(),
+                "modulus_residual": c["modulus"], "second_singular_ratio": c["sigma_ratio"],
+                "chosen": c is chosen,
+            }
+            for c in reps
+        ],
+        "rule": rule,
+        "modulus_residuals": chosen["modulus_residuals"].tolist(),
+    }
+    return chosen["plane"], diag
+
+
+def affine_from_quasi_affine(
+    rec: QuasiAffineReconstruction,
+    observations: np.ndarray,
+    correspondences: np.ndarray,
+    *,
+    at_infinity: np.ndarray | None = None,
+    rng: np.random.Generator,
+    pair_threshold: float = 3.0,
+) -> tuple[AffineReconstruction, dict]:
+    """Affine reconstruction from affine point correspondences.
+
+    Parameters
+    ----------
+    rec : QuasiAffineReconstruction
+    observations : (M, N, 2) pixels, NaN where not seen
+    correspondences : (P, 2) int, rows (i, j) with Y_j = A X_i
+    at_infinity : (N,) bool, optional
+    rng : numpy Generator, for the RANSAC
+    pair_threshold : float
+        Inlier threshold (pixels) on each pair's reprojection RMS when Y = Ĥ X is imposed.
+
+    Returns
+    -------
+    AffineReconstruction, diagnostics dict
+    """
+    N = rec.points.shape[0]
+    inf = np.zeros(N, bool) if at_infinity is None else np.asarray(at_infinity, bool)
+    T2 = rec.normalized_from_pixel
+    s = T2[0, 0]
+    obs_n = observations * s + T2[:2, 2]
+    i, j = correspondences[:, 0], correspondences[:, 1]
+    X, Y = rec.points[i], rec.points[j]
+    cams = rec.cameras
+    thr = pair_threshold * s
+    if len(correspondences) > 5:
+        H, inl = homography3d_ransac(X, Y, cams, obs_n[:, i], obs_n[:, j], thr, rng)
+    else:
+        H, inl = homography3d_dlt(X, Y), np.ones(len(correspondences), bool)
+    if inl.sum() < 5:
+        raise ReconError(
+            "too_few_correspondences",
+            f"Only {int(inl.sum())} of {len(correspondences)} pairs agree on one 3-D homography; at "
+            "least 5 are needed. Check the pairs or add more.",
+        )
+    fin_pairs = inl & ~inf[i] & ~inf[j]
+    _check_not_coplanar(X[fin_pairs], Y[fin_pairs])
+    if inl.sum() > 5:
+        H = refine_homography3d(H, cams, obs_n[:, i[inl]], obs_n[:, j[inl]])
+    if fin_pairs.sum() == 0:
+        raise ReconError("too_few_correspondences", "No pair of finite points to fix the homography's sign.")
+    H = normalize_homography3d(H, X[fin_pairs], Y[fin_pairs])
+    fin_pts = rec.points[~inf]
+    T3 = normalizing_transform_3d(fin_pts[:, :3] / fin_pts[:, 3:])
+    plane, diag = plane_at_infinity_from_homography3d(
+        H, cams, points_at_infinity=rec.points[inf] if inf.any() else None, normalization=T3,
+    )
+    if abs(plane[3]) < 1e-9:
+        raise ReconError(
+            "plane_at_infinity_through_camera",
+            "The plane at infinity found passes through the first camera's centre: the data are inconsistent.",
+        )
+    a = plane[:3] / plane[3]
+    H_a = np.eye(4)
+    H_a[3, :3] = a
+    cams_a = cams @ np.linalg.inv(H_a)
+    X_a = rec.points @ H_a.T
+    finite = ~inf
+    X_a[finite] = X_a[finite] / X_a[finite, 3:]
+    X_a[inf, 3] = 0.0
+    X_a[inf] = unit_rows(X_a[inf]) if inf.any() else X_a[inf]
+    diag["num_inliers"] = int(inl.sum())
+    diag["num_correspondences"] = int(len(correspondences))
+    out = AffineReconstruction(
+        cameras=cams_a,
+        points=X_a,
+        normalized_from_pixel=T2,
+        affine_from_quasi_affine=H_a,
+        plane_at_infinity=plane,
+        homography=H,
+        inliers=inl,
+    )
+    return out, diag
+
+
+def _check_not_coplanar(X: np.ndarray, Y: np.ndarray) -> None:
+    """Raise ``coplanar_group`` when either group's finite points (P, 4) lie on one plane."""
+    for name, G in (("first (X)", X), ("second (Y)", Y)):
+        if len(G) < 4:
+            continue
+        P = G[:, :3] / G[:, 3:]
+        c = P - P.mean(0)
+        s = np.linalg.svd(c, compute_uv=False)
+        if s[2] < 1e-4 * s[0]:
+            raise ReconError(
+                "coplanar_group",
+                f"The {name} group's points lie on one plane, so the 3-D homography between the groups "
+                "is not determined; add pairs off that plane (another face of the object).",
+            )

@@ -1,0 +1,520 @@
+"""Sparse bundle adjustment: projective and metric, on one Schur-complement Levenberg–Marquardt.
+
+Every observation depends on a few *global* parameters (a camera, the shared intrinsics,
+the affine map between the two objects) and on one *point block*. Observations are laid out
+densely as (S, N, 2): S *slots* (a view, or a view seen through the affine map A) by N point
+blocks, with a mask for the missing ones. The normal equations are reduced to the global
+parameters by the Schur complement (H&Z §A6.3), so the cost of an iteration is linear in
+the number of points and the solve is a dense system of at most a few hundred unknowns.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from .linalg import orthogonal_complement, rotation_from_axis_angle, skew, unit_rows
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LMResult:
+    """Outcome of :func:`schur_levenberg_marquardt`.
+
+    ``initial_cost`` and ``cost`` are sums of (robustified) squared residuals;
+    ``iterations`` counts accepted and rejected steps.
+    """
+
+    theta: object
+    points: np.ndarray
+    initial_cost: float
+    cost: float
+    iterations: int
+    converged: bool
+
+
+def _robust_weights(r: np.ndarray, mask: np.ndarray, huber: float | None) -> tuple[np.ndarray, float]:
+    """Per-observation IRLS weights (S, N) and the robust cost for residuals r (S, N, 2)."""
+    e2 = np.sum(r**2, axis=-1) * mask
+    if huber is None:
+        return mask.astype(float), float(e2.sum())
+    e = np.sqrt(e2)
+    w = np.where(e <= huber, 1.0, huber / np.maximum(e, 1e-300)) * mask
+    cost = np.where(e <= huber, e2, 2.0 * huber * e - huber**2) * mask
+    return w, float(cost.sum())
+
+
+def schur_levenberg_marquardt(
+    evaluate: Callable,
+    update: Callable,
+    theta: object,
+    points: np.ndarray,
+    slot_index: np.ndarray,
+    num_params: int,
+    *,
+    max_iterations: int = 100,
+    ftol: float = 1e-10,
+    huber: float | None = None,
+) -> LMResult:
+    """Minimise a bundle-adjustment cost with the Schur complement on point blocks.
+
+    Parameters
+    ----------
+    evaluate : callable
+        ``evaluate(theta, points, jacobians) -> (r, A, B, mask)``: residuals r (S, N, 2),
+        global Jacobians A (S, N, 2, q) in each slot's *local* column order, point
+        Jacobians B (S, N, 2, d) and mask (S, N) bool. With ``jacobians=False`` A and B
+        may be None. Entries outside the mask are ignored.
+    update : callable
+        ``update(theta, points, dtheta (num_params,), dpoints (N, d)) -> (theta, points)``.
+    theta : object
+        Global parameters, opaque to this function.
+    points : (N, ...) array
+        Point blocks, opaque to this function apart from their count.
+    slot_index : (S, q) int
+        Global index of each local column of A; -1 for a column that slot does not have.
+    num_params : int
+        Number of global parameters p.
+
+    Returns
+    -------
+    LMResult
+    """
+    S, q = slot_index.shape
+    idx = np.where(slot_index < 0, num_params, slot_index)  # dummy column num_params
+    flat = idx.reshape(-1)
+    lam = 1e-3
+    r, A, B, mask = evaluate(theta, points, True)
+    w, cost = _robust_weights(r, mask, huber)
+    initial_cost = cost
+    converged = False
+    it = 0
+    while it < max_iterations:
+        it += 1
+        sw = np.sqrt(w)[..., None]
+        rw = r * sw
+        Aw = np.where(mask[..., None, None], A * sw[..., None], 0.0)
+        Bw = np.where(mask[..., None, None], B * sw[..., None], 0.0)
+        rw = np.where(mask[..., None], rw, 0.0)
+        At = np.swapaxes(Aw, -1, -2)  # (S, N, q, 2)
+        U = np.einsum("snir,snrj->sij", At, Aw)  # (S, q, q)
+        W = At @ Bw  # (S, N, q, d)
+        V = np.einsum("snri,snrj->nij", Bw, Bw)  # (N, d, d)
+        ga = np.einsum("snir,snr->si", At, rw)  # (S, q)
+        gb = np.einsum("snri,snr->ni", Bw, rw)  # (N, d)
+        N, d = gb.shape
+        Ug = np.zeros((num_params + 1, num_params + 1))
+        np.add.at(Ug, (idx[:, :, None], idx[:, None, :]), U)
+        gag = np.zeros(num_params + 1)
+        np.add.at(gag, idx, ga)
+        diagV = np.einsum("nii->ni", V)
+        scaleV = max(float(diagV.mean()), 1e-12)
+        diagU = np.diag(Ug)[:num_params]
+        scaleU = max(float(diagU.mean()), 1e-12)
+        accepted = False
+        while not accepted:
+            Vd = V + (lam * (diagV + 1e-9 * scaleV))[:, :, None] * np.eye(d)
+            try:
+                Vinv = np.linalg.inv(Vd)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            Y = W @ Vinv[None]  # (S, N, q, d)
+            Yf = np.transpose(Y, (0, 2, 1, 3)).reshape(S * q, N * d)
+            Wf = np.transpose(W, (0, 2, 1, 3)).reshape(S * q, N * d)
+            cross = Yf @ Wf.T
+            Sg = Ug.copy()
+            np.add.at(Sg, (flat[:, None], flat[None, :]), -cross)
+            t_local = np.einsum("snqd,nd->sq", Y, gb)
+            rhs = gag.copy()
+            np.add.at(rhs, idx, -t_local)
+            Sg = Sg[:num_params, :num_params]
+            Sg[np.diag_indices(num_params)] += lam * (diagU + 1e-9 * scaleU)
+            try:
+                dtheta = -np.linalg.solve(Sg, rhs[:num_params]) if num_params else np.zeros(0)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            dext = np.append(dtheta, 0.0)[idx]  # (S, q)
+            dpoints = -np.einsum("nij,nj->ni", Vinv, gb + np.einsum("snqd,sq->nd", W, dext))
+            theta_new, points_new = update(theta, points, dtheta, dpoints)
+            r_new, _, _, mask_new = evaluate(theta_new, points_new, False)
+            _, cost_new = _robust_weights(r_new, mask_new, huber)
+            if np.isfinite(cost_new) and cost_new < cost:
+                accepted = True
+                rel = (cost - cost_new) / max(cost, 1e-300)
+                theta, points = theta_new, points_new
+                cost = cost_new
+                lam = max(lam / 3.0, 1e-12)
+                if rel < ftol:
+                    converged = True
+            else:
+                lam *= 4.0
+                it += 1
+                if lam > 1e12 or it >= max_iterations:
+                    converged = lam > 1e12
+                    break
+        if converged or not accepted:
+            break
+        r, A, B, mask = evaluate(theta, points, True)
+        w, cost = _robust_weights(r, mask, huber)
+    return LMResult(theta, points, initial_cost, cost, it, converged)
+
+
+def _projection_jacobian(x: np.ndarray) -> np.ndarray:
+    """d pi(x) / d x for pi(x) = x[:2] / x[2]: x (..., 3) -> (..., 2, 3)."""
+    inv = 1.0 / x[..., 2]
+    J = np.zeros(x.shape[:-1] + (2, 3))
+    J[..., 0, 0] = inv
+    J[..., 1, 1] = inv
+    J[..., 0, 2] = -x[..., 0] * inv**2
+    J[..., 1, 2] = -x[..., 1] * inv**2
+    return J
+
+
+def projective_bundle_adjustment(
+    cameras: np.ndarray,
+    points: np.ndarray,
+    observations: np.ndarray,
+    *,
+    max_iterations: int = 100,
+    huber: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, LMResult]:
+    """Projective bundle adjustment with the gauge P_0 fixed.
+
+    Cameras and points are kept as unit vectors and moved on their spheres (11 and 3
+    local parameters), so neither has a free scale.
+
+    Parameters
+    ----------
+    cameras : (M, 3, 4)
+        Initial cameras; camera 0 is held fixed.
+    points : (N, 4)
+        Initial homogeneous points.
+    observations : (M, N, 2)
+        Image points, NaN where not seen (in the coordinates the cameras map to).
+    huber : float, optional
+        Huber threshold in the units of ``observations``.
+
+    Returns
+    -------
+    cameras (M, 3, 4), points (N, 4), LMResult
+    """
+    M = cameras.shape[0]
+    mask = np.all(np.isfinite(observations), axis=-1)
+    obs = np.where(mask[..., None], observations, 0.0)
+    scale = np.linalg.norm(cameras.reshape(M, 12), axis=1)
+    cams0 = cameras / scale[:, None, None]
+
+    def evaluate(cams, X, jac):
+        x = np.einsum("mij,nj->mni", cams, X)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = x[..., :2] / x[..., 2:3] - obs
+        ok = mask & np.isfinite(r).all(-1)
+        r = np.where(ok[..., None], r, 0.0)
+        if not jac:
+            return r, None, None, ok
+        Jp = _projection_jacobian(np.where(ok[..., None], x, 1.0))  # (M, N, 2, 3)
+        Uc = orthogonal_complement(cams.reshape(M, 12)).reshape(M, 3, 4, 11)
+        dx_dc = np.einsum("nc,mrck->mnrk", X, Uc)  # (M, N, 3, 11)
+        A = Jp @ dx_dc
+        Bp = orthogonal_complement(X)  # (N, 4, 3)
+        dx_dX = np.einsum("mrc,ncd->mnrd", cams, Bp)
+        B = Jp @ dx_dX
+        return r, A, B, ok
+
+    def update(cams, X, dtheta, dX):
+        Uc = orthogonal_complement(cams.reshape(M, 12))  # (M, 12, 11)
+        step = np.zeros((M, 11))
+        step[1:] = dtheta.reshape(M - 1, 11)
+        new = cams.reshape(M, 12) + np.einsum("mck,mk->mc", Uc, step)
+        new[0] = cams.reshape(M, 12)[0]
+        new = unit_rows(new).reshape(M, 3, 4)
+        Bp = orthogonal_complement(X)
+        Xn = unit_rows(X + np.einsum("ncd,nd->nc", Bp, dX))
+        return new, Xn
+
+    slot_index = np.full((M, 11), -1)
+    for m in range(1, M):
+        slot_index[m] = (m - 1) * 11 + np.arange(11)
+    res = schur_levenberg_marquardt(
+        evaluate, update, cams0, unit_rows(points), slot_index, 11 * (M - 1),
+        max_iterations=max_iterations, huber=huber,
+    )
+    cams = res.theta * scale[:, None, None]
+    cams[0] = cameras[0]
+    return cams, res.points, res
+
+
+INTRINSICS_PARAMS = {
+    "general": ("fu", "fv", "u0", "v0", "s"),
+    "zero_skew": ("fu", "fv", "u0", "v0"),
+    "square_pixels": ("f", "u0", "v0"),
+}
+
+
+def intrinsics_vector(K: np.ndarray, model: str) -> np.ndarray:
+    """Parameters of K (3, 3) under an intrinsics model -> (n,)."""
+    fu, s, u0, fv, v0 = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    if model == "general":
+        return np.array([fu, fv, u0, v0, s])
+    if model == "zero_skew":
+        return np.array([fu, fv, u0, v0])
+    return np.array([(fu + fv) / 2.0, u0, v0])
+
+
+def intrinsics_matrix(k: np.ndarray, model: str) -> np.ndarray:
+    """K (3, 3) from the parameters (n,) of an intrinsics model."""
+    if model == "general":
+        fu, fv, u0, v0, s = k
+    elif model == "zero_skew":
+        (fu, fv, u0, v0), s = k, 0.0
+    else:
+        (fu, u0, v0), s = k, 0.0
+        fv = fu
+    return np.array([[fu, s, u0], [0.0, fv, v0], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class MetricModel:
+    """Parameters of a metric reconstruction with one shared camera.
+
+    K (3, 3); radial (scalar k1 of x_d = x_n (1 + k1 |x_n|²) on normalised coordinates);
+    rotations (M, 3, 3) and translations (M, 3) with ``cam_from_world = [R | t]`` and
+    camera 0 = [I | 0]; affine (4, 4) or None, the map with Y = affine @ X for paired points;
+    points (N, 4) unit homogeneous.
+    """
+
+    K: np.ndarray
+    radial: float
+    rotations: np.ndarray
+    translations: np.ndarray
+    affine: np.ndarray | None
+    points: np.ndarray
+
+    def cameras(self) -> np.ndarray:
+        """Projection matrices (M, 3, 4) = K [R | t] (distortion not included)."""
+        Rt = np.concatenate([self.rotations, self.translations[:, :, None]], axis=2)
+        return self.K @ Rt
+
+
+def metric_bundle_adjustment(
+    model: MetricModel,
+    observations: np.ndarray,
+    *,
+    pairs: np.ndarray | None = None,
+    at_infinity: np.ndarray | None = None,
+    intrinsics: str = "general",
+    refine_radial: bool = False,
+    max_iterations: int = 100,
+    huber: float | None = None,
+) -> tuple[MetricModel, LMResult]:
+    """Metric bundle adjustment with one shared K and, optionally, the affine constraint.
+
+    Paired points ``pairs[k] = (i, j)`` are one point block: X_i is observed directly and
+    Y_j = A X_i through the affine map A, so A (12 parameters) is estimated with K, the
+    cameras and the points; this is the maximum-likelihood estimate under Gaussian image
+    noise when Y = A X holds exactly. Points at infinity stay on the plane at infinity.
+
+    Parameters
+    ----------
+    model : MetricModel
+        Initial values; ``model.points`` is (N, 4) with a row for every column of
+        ``observations``. Camera 0 stays [I | 0].
+    observations : (M, N, 2)
+        Pixels, NaN where not seen.
+    pairs : (P, 2) int, optional
+        Correspondences (i, j), Y_j = A X_i. Rows with i == j or a point at infinity are
+        not merged. When given, ``model.affine`` must hold the initial A.
+    at_infinity : (N,) bool, optional
+    intrinsics : {"general", "zero_skew", "square_pixels"}
+    refine_radial : bool
+        Estimate the radial coefficient k1 too.
+    huber : float, optional
+        Huber threshold in pixels.
+
+    Returns
+    -------
+    MetricModel, LMResult
+    """
+    M, N = observations.shape[:2]
+    inf = np.zeros(N, bool) if at_infinity is None else np.asarray(at_infinity, bool)
+    merged = []
+    used = set()
+    if pairs is not None and model.affine is not None:
+        for i, j in np.asarray(pairs, int):
+            if i == j or inf[i] or inf[j] or i in used or j in used:
+                continue
+            merged.append((i, j))
+            used.update((i, j))
+    merged = np.array(merged, int).reshape(-1, 2)
+    use_affine = len(merged) >= 5
+    if not use_affine:
+        merged = merged[:0]
+    # Point blocks: every column that is not a Y of a merged pair.
+    is_y = np.zeros(N, bool)
+    is_y[merged[:, 1]] = True
+    block_cols = np.flatnonzero(~is_y)
+    col_to_block = -np.ones(N, int)
+    col_to_block[block_cols] = np.arange(len(block_cols))
+    nb = len(block_cols)
+    S = 2 * M if use_affine else M
+    obs = np.full((S, nb, 2), np.nan)
+    obs[:M] = observations[:, block_cols]
+    if use_affine:
+        obs[M:, col_to_block[merged[:, 0]]] = observations[:, merged[:, 1]]
+    mask = np.all(np.isfinite(obs), axis=-1)
+    obs = np.where(mask[..., None], obs, 0.0)
+    block_inf = inf[block_cols]
+
+    names = INTRINSICS_PARAMS[intrinsics]
+    nk = len(names)
+    nr = 1 if refine_radial else 0
+    na = 12 if use_affine else 0
+    q = nk + nr + 6 + na
+    p = nk + nr + 6 * (M - 1) + na
+    slot_index = np.full((S, q), -1)
+    for s in range(S):
+        m = s % M
+        slot_index[s, : nk + nr] = np.arange(nk + nr)
+        if m > 0:
+            slot_index[s, nk + nr : nk + nr + 6] = nk + nr + 6 * (m - 1) + np.arange(6)
+        if use_affine and s >= M:
+            slot_index[s, nk + nr + 6 :] = nk + nr + 6 * (M - 1) + np.arange(12)
+
+    def local_basis(X):
+        Bp = orthogonal_complement(X)  # (nb, 4, 3)
+        if block_inf.any():
+            V = X[block_inf, :3]
+            Bi = np.zeros((len(V), 4, 3))
+            Bi[:, :3, :2] = orthogonal_complement(V)
+            Bp[block_inf] = Bi
+        return Bp
+
+    def unpack(theta):
+        k, radial, R, t, Aff = theta
+        return intrinsics_matrix(k, intrinsics), radial, R, t, Aff
+
+    def evaluate(theta, X, jac):
+        K, k1, R, t, Aff = unpack(theta)
+        views = np.arange(S) % M
+        Xs = np.broadcast_to(X, (S, nb, 4)).copy()
+        if use_affine:
+            Xs[M:] = X @ Aff.T
+        Rs, ts = R[views], t[views]
+        Y3 = np.einsum("sij,snj->sni", Rs, Xs[..., :3])
+        y = Y3 + ts[:, None, :] * Xs[..., 3:4]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            n = y[..., :2] / y[..., 2:3]
+        rho = np.sum(n**2, axis=-1, keepdims=True)
+        dist = n * (1.0 + k1 * rho)
+        Kd = K[:2, :2]
+        pix = dist @ Kd.T + K[:2, 2]
+        r = pix - obs
+        ok = mask & np.isfinite(r).all(-1) & (y[..., 2] > 0)
+        r = np.where(ok[..., None], r, 0.0)
+        if not jac:
+            return r, None, None, ok
+        ysafe = np.where(ok[..., None], y, 1.0)
+        Jn = _projection_jacobian(ysafe)  # dn/dy (S, nb, 2, 3)
+        ns = np.where(ok[..., None], n, 0.0)
+        rs = np.sum(ns**2, axis=-1)
+        Jd = (1.0 + k1 * rs)[..., None, None] * np.eye(2) + 2.0 * k1 * ns[..., :, None] * ns[..., None, :]
+        Jy = Kd @ Jd @ Jn  # dpix/dy (S, nb, 2, 3)
+        ds = np.where(ok[..., None], dist, 0.0)
+        A = np.zeros((S, nb, 2, q))
+        d1, d2 = ds[..., 0], ds[..., 1]
+        one = np.ones_like(d1)
+        if intrinsics == "general":
+            cols = [(d1, 0), (d2, 1), (one, 0), (one, 1), (d2, 0)]
+        elif intrinsics == "zero_skew":
+            cols = [(d1, 0), (d2, 1), (one, 0), (one, 1)]
+        else:
+            cols = [None, (one, 0), (one, 1)]
+            A[..., 0, 0] = d1
+            A[..., 1, 0] = d2
+        for c, entry in enumerate(cols):
+            if entry is not None:
+                A[..., entry[1], c] = entry[0]
+        if refine_radial:
+            A[..., nk] = np.einsum("ij,snj->sni", Kd, ns * rs[..., None])
+        o = nk + nr
+        A[..., o : o + 3] = Jy @ (-skew(Y3))
+        A[..., o + 3 : o + 6] = Jy * Xs[..., 3][..., None, None]
+        # Camera 0's pose columns map to no parameter (slot_index -1): their values are unused.
+        if use_affine:
+            dy_da = np.einsum("sir,nc->snirc", Rs[M:], X).reshape(M, nb, 3, 12)
+            A[M:, :, :, o + 6 :] = Jy[M:] @ dy_da
+        Bp = local_basis(X)
+        T = np.broadcast_to(np.eye(4), (S, 4, 4)).copy()
+        if use_affine:
+            T[M:] = Aff
+        RtT = np.concatenate([Rs, ts[:, :, None]], axis=2) @ T  # (S, 3, 4)
+        B = Jy @ np.einsum("src,ncd->snrd", RtT, Bp)
+        return r, A, B, ok
+
+    def update(theta, X, dtheta, dX):
+        k, k1, R, t, Aff = theta
+        k = k + dtheta[:nk]
+        if refine_radial:
+            k1 = k1 + dtheta[nk]
+        o = nk + nr
+        dc = dtheta[o : o + 6 * (M - 1)].reshape(M - 1, 6)
+        R = R.copy()
+        t = t.copy()
+        R[1:] = rotation_from_axis_angle(dc[:, :3]) @ R[1:]
+        t[1:] = t[1:] + dc[:, 3:]
+        if use_affine:
+            Aff = Aff.copy()
+            Aff[:3] += dtheta[o + 6 * (M - 1) :].reshape(3, 4)
+        Xn = unit_rows(X + np.einsum("ncd,nd->nc", local_basis(X), dX))
+        return (k, k1, R, t, Aff), Xn
+
+    X0 = unit_rows(model.points[block_cols])
+    if block_inf.any():
+        X0[block_inf, 3] = 0.0
+        X0 = unit_rows(X0)
+    theta0 = (
+        intrinsics_vector(model.K, intrinsics),
+        float(model.radial),
+        model.rotations.copy(),
+        model.translations.copy(),
+        None if not use_affine else np.asarray(model.affine, float).copy(),
+    )
+    res = schur_levenberg_marquardt(
+        evaluate, update, theta0, X0, slot_index, p, max_iterations=max_iterations, huber=huber
+    )
+    k, k1, R, t, Aff = res.theta
+    Xb = res.points
+    points = np.empty((N, 4))
+    points[block_cols] = Xb
+    if use_affine:
+        points[merged[:, 1]] = unit_rows(Xb[col_to_block[merged[:, 0]]] @ Aff.T)
+    out = MetricModel(
+        K=intrinsics_matrix(k, intrinsics),
+        radial=float(k1),
+        rotations=R,
+        translations=t,
+        affine=Aff if use_affine else model.affine,
+        points=points,
+    )
+    return out, res
+
+
+def distorted_projection(
+    K: np.ndarray, radial: float, rotations: np.ndarray, translations: np.ndarray, points: np.ndarray
+) -> np.ndarray:
+    """Pixels (M, N, 2) of points (N, 4) through K, radial k1 and poses (M, 3, 3), (M, 3).
+
+    The model of :func:`metric_bundle_adjustment`: x_n = y[:2] / y[2] with y = R X + t w,
+    x_d = x_n (1 + k1 |x_n|²), pixel = K[:2, :2] x_d + K[:2, 2].
+    """
+    y = np.einsum("mij,nj->mni", rotations, points[:, :3]) + translations[:, None, :] * points[None, :, 3:]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        n = y[..., :2] / y[..., 2:3]
+    d = n * (1.0 + radial * np.sum(n**2, axis=-1, keepdims=True))
+    return d @ K[:2, :2].T + K[:2, 2]

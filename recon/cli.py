@@ -1,0 +1,110 @@
+"""Command line: ``recon <subcommand>``; a thin layer over library calls."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+
+from .errors import ReconError
+
+log = logging.getLogger("recon")
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of numbers")
+    if not values or any(v < 0 for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r}: give one or more noise levels >= 0")
+    return values
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number")
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be at least 1")
+    return v
+
+
+def _cmd_simulate(args) -> int:
+    from . import simulate
+
+    summary = simulate.run_simulation(
+        args.noise, trials=args.trials, seed=args.seed, scenario=args.scenario,
+        refine=not args.linear, workers=args.workers, progress=not args.quiet,
+    )
+    print(simulate.format_tables(summary))
+    print(f"\n{len(args.noise) * args.trials} trials in {summary['seconds']:.1f} s")
+    if args.json:
+        _write_json_atomic(args.json, summary)
+        print(f"JSON written to {args.json}")
+    if args.plots:
+        paths = simulate.write_plots(summary, args.plots)
+        print("plots written to " + ", ".join(paths))
+    return 0
+
+
+def _write_json_atomic(path: str, data: dict) -> None:
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=2)
+    os.replace(tmp, path)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .simulate import NOISE_LEVELS, SCENARIOS
+
+    p = argparse.ArgumentParser(
+        prog="recon",
+        description="Calibrated camera and metric 3-D points from uncalibrated photographs of two "
+        "objects related by a 3-D affine map (stratified reconstruction, Zhang, Wu & Hu 2005).",
+    )
+    p.add_argument("--verbose", "-v", action="store_true", help="log what each stage does")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    s = sub.add_parser(
+        "simulate",
+        help="reproduce the paper's simulation (DESIGN.md §6)",
+        description="Reproduce the paper's simulated experiment: three views of a cube's faces and "
+        "an affinely related copy, Gaussian image noise, many trials per noise level. Prints the "
+        "parallel-line angles of the affine reconstruction, the right angles of the metric one and "
+        "the intrinsics (mean ± std).",
+    )
+    s.add_argument("--noise", type=_floats, default=list(NOISE_LEVELS),
+                   help="comma-separated noise levels in pixels (default: %(default)s)")
+    s.add_argument("--trials", type=_positive_int, default=100, help="trials per level (default: 100)")
+    s.add_argument("--seed", type=int, default=0, help="seed of every random choice (default: 0)")
+    s.add_argument("--scenario", choices=SCENARIOS, default="affine",
+                   help="how the two objects are related (default: affine)")
+    s.add_argument("--linear", action="store_true",
+                   help="the paper's linear chain only: no final metric bundle adjustment")
+    s.add_argument("--workers", type=_positive_int, default=None, help="processes (default: all cores)")
+    s.add_argument("--json", metavar="PATH", help="write the summary as JSON")
+    s.add_argument("--plots", metavar="DIR", help="write PNG plots of std against noise")
+    s.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_simulate)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except ReconError as e:
+        print(f"recon: error: {e.message} [{e.reason}]", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

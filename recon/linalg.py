@@ -1,0 +1,140 @@
+"""Homogeneous-coordinate helpers, normalisation, rotations and null spaces.
+
+Shapes follow one convention everywhere in recon: points (N, 2) / (N, 3), homogeneous
+points (N, 3) / (N, 4), cameras (M, 3, 4), transforms named ``b_from_a``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import ReconError
+
+
+def homogeneous(x: np.ndarray) -> np.ndarray:
+    """Append a 1 to every row: (N, d) -> (N, d + 1)."""
+    return np.concatenate([x, np.ones(x.shape[:-1] + (1,), dtype=float)], axis=-1)
+
+
+def dehomogeneous(x: np.ndarray) -> np.ndarray:
+    """Divide by the last entry: (N, d + 1) -> (N, d)."""
+    return x[..., :-1] / x[..., -1:]
+
+
+def unit_rows(x: np.ndarray) -> np.ndarray:
+    """Scale each row (..., d) to unit Euclidean length."""
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+def normalizing_transform_2d(points: np.ndarray) -> np.ndarray:
+    """Similarity (3, 3) taking points (N, 2) to centroid 0 and mean distance sqrt(2).
+
+    Hartley's normalisation (H&Z §4.4.4). NaN rows are ignored.
+    """
+    pts = points[np.all(np.isfinite(points), axis=1)]
+    if len(pts) < 2:
+        raise ReconError("too_few_points", "Fewer than two finite image points to normalise.")
+    c = pts.mean(axis=0)
+    d = np.linalg.norm(pts - c, axis=1).mean()
+    s = np.sqrt(2.0) / max(d, 1e-12)
+    return np.array([[s, 0.0, -s * c[0]], [0.0, s, -s * c[1]], [0.0, 0.0, 1.0]])
+
+
+def normalizing_transform_3d(points: np.ndarray) -> np.ndarray:
+    """Similarity (4, 4) taking points (N, 3) to centroid 0 and mean distance sqrt(3)."""
+    c = points.mean(axis=0)
+    d = np.linalg.norm(points - c, axis=1).mean()
+    s = np.sqrt(3.0) / max(d, 1e-12)
+    T = np.eye(4) * s
+    T[3, 3] = 1.0
+    T[:3, 3] = -s * c
+    return T
+
+
+def apply_homography(H: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Map inhomogeneous points x (N, d) by H (d + 1, d + 1) -> (N, d)."""
+    return dehomogeneous(homogeneous(x) @ H.T)
+
+
+def null_vector(A: np.ndarray) -> np.ndarray:
+    """Unit right singular vector of A (R, C) for its smallest singular value -> (C,)."""
+    return np.linalg.svd(A)[2][-1]
+
+
+def orthogonal_complement(v: np.ndarray) -> np.ndarray:
+    """Orthonormal bases of the complement of each row of v (N, d) -> (N, d, d - 1).
+
+    Column k of ``out[n]`` is orthogonal to ``v[n]``; used as a local parametrisation of
+    unit vectors (points on the sphere, projective cameras up to scale).
+    """
+    v = np.atleast_2d(v)
+    q = np.linalg.qr(v[..., :, None], mode="complete")[0]  # (N, d, d), q[:, :, 0] ∝ v
+    return q[:, :, 1:]
+
+
+def skew(w: np.ndarray) -> np.ndarray:
+    """Cross-product matrices of w (..., 3) -> (..., 3, 3), skew(w) @ x = w × x."""
+    w = np.asarray(w, dtype=float)
+    z = np.zeros(w.shape[:-1])
+    return np.stack(
+        [
+            np.stack([z, -w[..., 2], w[..., 1]], -1),
+            np.stack([w[..., 2], z, -w[..., 0]], -1),
+            np.stack([-w[..., 1], w[..., 0], z], -1),
+        ],
+        -2,
+    )
+
+
+def rotation_from_axis_angle(w: np.ndarray) -> np.ndarray:
+    """Rodrigues: rotation vectors (..., 3) -> rotation matrices (..., 3, 3)."""
+    w = np.asarray(w, dtype=float)
+    theta = np.linalg.norm(w, axis=-1)[..., None, None]
+    K = skew(w)
+    small = theta < 1e-8
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
+    return np.eye(3) + a * K + b * (K @ K)
+
+
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """Closest rotation (Frobenius) to M (..., 3, 3), with det +1."""
+    U, _, Vt = np.linalg.svd(M)
+    D = np.ones(M.shape[:-2] + (3,))
+    D[..., 2] = np.sign(np.linalg.det(U @ Vt))
+    return (U * D[..., None, :]) @ Vt
+
+
+def camera_centers(cameras: np.ndarray) -> np.ndarray:
+    """Oriented homogeneous centres (M, 4) of cameras (M, 3, 4).
+
+    ``C_i = (-1)^i det(P without column i)`` (1-based), so that P C = 0 and C[3] = det of
+    the left 3×3 block; for P = [I | 0] this is (0, 0, 0, 1). Used by the cheiral
+    inequalities (H&Z §21.7), where the sign matters.
+    """
+    out = np.empty(cameras.shape[:-2] + (4,))
+    for i in range(4):
+        cols = [c for c in range(4) if c != i]
+        out[..., i] = (-1) ** (i + 1) * np.linalg.det(cameras[..., :, cols])
+    return out
+
+
+def project(cameras: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Project homogeneous points (N, 4) with cameras (M, 3, 4) -> pixels (M, N, 2)."""
+    x = np.einsum("mij,nj->mni", cameras, points)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return x[..., :2] / x[..., 2:3]
+
+
+def reprojection_rms(cameras: np.ndarray, points: np.ndarray, observations: np.ndarray) -> float:
+    """RMS (pixels) of the 2-D reprojection error over observed entries of (M, N, 2)."""
+    err = project(cameras, points) - observations
+    seen = np.all(np.isfinite(observations), axis=-1)
+    return float(np.sqrt(np.mean(np.sum(err[seen] ** 2, axis=-1))))
+
+
+def ransac_iterations(inlier_fraction: float, sample_size: int, confidence: float) -> int:
+    """Samples needed to draw one all-inlier sample with the given confidence."""
+    p_good = min(max(inlier_fraction**sample_size, 1e-12), 1.0 - 1e-12)
+    return int(np.ceil(np.log(1.0 - confidence) / np.log(1.0 - p_good)))

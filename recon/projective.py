@@ -1,0 +1,245 @@
+"""Projective stratum: fundamental matrix, triangulation, resection, projective bundle adjustment.
+
+All functions take image points already in well-conditioned (normalised) coordinates unless
+they say otherwise; :func:`projective_reconstruction` does the normalisation itself.
+References: H&Z ch. 9–11 (two views), §7.1 (resection), §12.2 (triangulation), §18.1 (BA).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from .bundle import projective_bundle_adjustment
+from .errors import ReconError
+from .linalg import homogeneous, normalizing_transform_2d, null_vector, ransac_iterations, reprojection_rms, skew
+from .types import ProjectiveReconstruction
+
+log = logging.getLogger(__name__)
+
+
+def fundamental_from_points(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Linear 8-point fundamental matrix with rank 2 enforced (H&Z Alg. 11.1).
+
+    Parameters
+    ----------
+    x1, x2 : (N, 2)
+        Matching points, N >= 8, ideally normalised.
+
+    Returns
+    -------
+    F : (3, 3)
+        Unit Frobenius norm, rank 2, with ``x2ᵀ F x1 = 0``.
+    """
+    h1, h2 = homogeneous(x1), homogeneous(x2)
+    A = np.einsum("ni,nj->nij", h2, h1).reshape(len(x1), 9)
+    F = null_vector(A).reshape(3, 3)
+    U, s, Vt = np.linalg.svd(F)
+    F = U @ np.diag([s[0], s[1], 0.0]) @ Vt
+    return F / np.linalg.norm(F)
+
+
+def sampson_distance(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """First-order geometric error (N,) of matches x1, x2 (N, 2) under F (3, 3)."""
+    h1, h2 = homogeneous(x1), homogeneous(x2)
+    Fx1 = h1 @ F.T
+    Ftx2 = h2 @ F
+    num = np.sum(h2 * Fx1, axis=1) ** 2
+    den = Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2
+    return np.sqrt(num / np.maximum(den, 1e-300))
+
+
+def robust_fundamental(
+    x1: np.ndarray, x2: np.ndarray, threshold: float, rng: np.random.Generator, *,
+    confidence: float = 0.999, max_iterations: int = 2000,
+) -> tuple[np.ndarray, np.ndarray]:
+    """RANSAC over 8-point samples, then a linear refit on the inliers.
+
+    Parameters
+    ----------
+    x1, x2 : (N, 2)
+        Normalised matching points.
+    threshold : float
+        Inlier threshold on the Sampson distance, same units as the points.
+    rng : numpy Generator
+
+    Returns
+    -------
+    F (3, 3), inliers (N,) bool
+    """
+    n = len(x1)
+    if n < 8:
+        raise ReconError("too_few_points", f"The first two views share {n} points; at least 8 are needed.")
+    best = np.ones(n, bool)
+    best_count = -1
+    needed, it = max_iterations, 0
+    while it < min(needed, max_iterations):
+        it += 1
+        sample = rng.choice(n, 8, replace=False)
+        F = fundamental_from_points(x1[sample], x2[sample])
+        inl = sampson_distance(F, x1, x2) < threshold
+        c = int(inl.sum())
+        if c > best_count:
+            best, best_count = inl, c
+            frac = c / n
+            if frac >= 1.0:
+                break
+            needed = ransac_iterations(frac, 8, confidence)
+    if best_count < 8:
+        raise ReconError("too_few_points", "No fundamental matrix fits 8 or more of the first two views' points.")
+    F = fundamental_from_points(x1[best], x2[best])
+    inl = sampson_distance(F, x1, x2) < threshold
+    if inl.sum() >= 8:
+        F = fundamental_from_points(x1[inl], x2[inl])
+        best = inl
+    return F, best
+
+
+def cameras_from_fundamental(F: np.ndarray) -> np.ndarray:
+    """Canonical camera pair (2, 3, 4): P_0 = [I | 0], P_1 = [[e']ₓ F | e'] (H&Z Res. 9.14)."""
+    e2 = null_vector(F.T)
+    P1 = np.concatenate([skew(e2) @ F, e2[:, None]], axis=1)
+    return np.stack([np.eye(3, 4), P1])
+
+
+def triangulate(cameras: np.ndarray, observations: np.ndarray) -> np.ndarray:
+    """Linear (DLT) triangulation of every point from the views that see it.
+
+    Parameters
+    ----------
+    cameras : (M, 3, 4)
+    observations : (M, N, 2)
+        NaN where not seen; a point needs two views.
+
+    Returns
+    -------
+    points : (N, 4)
+        Unit homogeneous points.
+    """
+    seen = np.all(np.isfinite(observations), axis=-1)
+    obs = np.where(seen[..., None], observations, 0.0)
+    rows_u = obs[..., 0:1] * cameras[:, None, 2, :] - cameras[:, None, 0, :]  # (M, N, 4)
+    rows_v = obs[..., 1:2] * cameras[:, None, 2, :] - cameras[:, None, 1, :]
+    rows = np.concatenate([rows_u, rows_v], axis=0) * np.concatenate([seen, seen])[..., None]
+    A = np.transpose(rows, (1, 0, 2))  # (N, 2M, 4)
+    return np.linalg.svd(A)[2][:, -1, :]
+
+
+def resection(points: np.ndarray, image_points: np.ndarray) -> np.ndarray:
+    """Linear camera (3, 4) from homogeneous points (N, 4) and image points (N, 2), N >= 6."""
+    n = len(points)
+    A = np.zeros((2 * n, 12))
+    u, v = image_points[:, 0:1], image_points[:, 1:2]
+    A[0::2, 0:4] = points
+    A[0::2, 8:12] = -u * points
+    A[1::2, 4:8] = points
+    A[1::2, 8:12] = -v * points
+    return null_vector(A).reshape(3, 4)
+
+
+def projective_reconstruction(
+    observations: np.ndarray,
+    *,
+    rng: np.random.Generator,
+    at_infinity: np.ndarray | None = None,
+    refine: bool = True,
+    huber: float | None = None,
+    outlier_threshold: float | None = None,
+) -> ProjectiveReconstruction:
+    """Projective cameras and points from M >= 2 views with missing observations.
+
+    The points are normalised once, by one similarity shared by all views (so that a
+    constant K stays constant), the first two views' fundamental matrix is found by
+    RANSAC, further views are resected in order of overlap, points are triangulated and
+    everything is refined by a sparse projective bundle adjustment with P_0 fixed.
+
+    Parameters
+    ----------
+    observations : (M, N, 2)
+        Pixels, NaN where not seen. Every point must be seen in at least two views.
+    rng : numpy Generator
+    at_infinity : (N,) bool, optional
+        Points at infinity (vanishing points), left out of the image normalisation.
+    refine : bool
+        Run the bundle adjustment.
+    huber : float, optional
+        Huber threshold in pixels for the bundle adjustment.
+    outlier_threshold : float, optional
+        Sampson threshold (pixels) for the RANSAC; defaults to 3 px.
+
+    Returns
+    -------
+    ProjectiveReconstruction
+        Cameras map to the normalised image frame ``normalized_from_pixel``; camera 0 is
+        [I | 0] there.
+    """
+    M, N = observations.shape[:2]
+    seen = np.all(np.isfinite(observations), axis=-1)
+    finite = np.ones(N, bool) if at_infinity is None else ~np.asarray(at_infinity, bool)
+    T = normalizing_transform_2d(observations[:, finite].reshape(-1, 2))
+    s = T[0, 0]
+    obs_n = observations * s + T[:2, 2]
+    # initial pair: view 0 and the view that shares most points with it
+    shared = (seen[0][None] & seen).sum(axis=1)
+    shared[0] = -1
+    j = int(np.argmax(shared))
+    common = seen[0] & seen[j]
+    if common.sum() < 8:
+        raise ReconError(
+            "too_few_points",
+            f"View 0 shares only {int(common.sum())} points with any other view; at least 8 are needed "
+            "to start the projective reconstruction.",
+        )
+    thr = (outlier_threshold if outlier_threshold is not None else 3.0) * s
+    F, _ = robust_fundamental(obs_n[0, common], obs_n[j, common], thr, rng)
+    pair = cameras_from_fundamental(F)
+    cams = np.full((M, 3, 4), np.nan)
+    cams[0], cams[j] = pair
+    registered = np.zeros(M, bool)
+    registered[[0, j]] = True
+    X = np.full((N, 4), np.nan)
+    two = seen[0] & seen[j]
+    X[two] = triangulate(cams[[0, j]], obs_n[[0, j]][:, two])
+    while not registered.all():
+        known = np.isfinite(X[:, 0])
+        counts = np.where(registered, -1, (seen & known[None]).sum(axis=1))
+        m = int(np.argmax(counts))
+        if counts[m] < 6:
+            raise ReconError(
+                "too_few_points",
+                f"View {m} sees only {int(counts[m])} points that other views reconstruct; at least 6 "
+                "are needed to place it.",
+            )
+        sel = seen[m] & known
+        cams[m] = resection(X[sel], obs_n[m, sel])
+        registered[m] = True
+        new = ~known & ((seen & registered[:, None]).sum(axis=0) >= 2)
+        if new.any():
+            views = np.flatnonzero(registered)
+            X[new] = triangulate(cams[views], obs_n[views][:, new])
+    n_views = seen.sum(axis=0)
+    if (n_views < 2).any():
+        bad = np.flatnonzero(n_views < 2)
+        raise ReconError(
+            "too_few_views_for_point",
+            f"{len(bad)} point(s) (first: column {bad[0]}) are seen in fewer than two views; "
+            "drop them or add observations.",
+        )
+    X = triangulate(cams, obs_n)  # all views, now that all are known
+    rms_init = reprojection_rms(cams, X, obs_n) / s
+    iterations = 0
+    if refine:
+        cams, X, res = projective_bundle_adjustment(
+            cams, X, obs_n, huber=None if huber is None else huber * s
+        )
+        iterations = res.iterations
+    rms = reprojection_rms(cams, X, obs_n) / s
+    return ProjectiveReconstruction(
+        cameras=cams,
+        points=X,
+        normalized_from_pixel=T,
+        rms_initial=float(rms_init),
+        rms=float(rms),
+        iterations=iterations,
+    )

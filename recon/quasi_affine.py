@@ -1,0 +1,178 @@
+"""Quasi-affine stratum: the cheiral inequalities as a linear programme (H&Z §21.6–21.7).
+
+A projective reconstruction is quasi-affine when the plane at infinity does not cut the convex
+hull of the points (and camera centres). After fixing the signs of cameras and points so that
+every projective depth is positive, any plane v with vᵀX_j > 0 for every point and vᵀC_i of one
+sign for every camera centre may serve as the plane at infinity; the projective map whose last
+row is vᵀ takes the reconstruction to a quasi-affine one.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import linprog
+
+from .errors import ReconError
+from .linalg import camera_centers, orthogonal_complement, unit_rows
+from .types import ProjectiveReconstruction, QuasiAffineReconstruction
+
+
+def projective_depths(cameras: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Third coordinate of P_i X_j: cameras (M, 3, 4), points (N, 4) -> (M, N)."""
+    return np.einsum("mj,nj->mn", cameras[:, 2, :], points)
+
+
+def fix_signs(
+    depths: np.ndarray, seen: np.ndarray, *, iterations: int = 10
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Signs of cameras (M,) and points (N,) making the observed depths positive.
+
+    Alternating majority votes over the bipartite visibility graph, starting from camera 0
+    positive.
+
+    Parameters
+    ----------
+    depths : (M, N)
+    seen : (M, N) bool
+
+    Returns
+    -------
+    camera_signs (M,), point_signs (N,), violations (number of observed depths still <= 0)
+    """
+    sd = np.sign(depths) * seen
+    cam = np.ones(depths.shape[0])
+    for _ in range(iterations):
+        pts = np.sign(cam @ sd)
+        pts[pts == 0] = 1.0
+        new = np.sign(sd @ pts)
+        new[new == 0] = 1.0
+        new = new * new[0]
+        if np.array_equal(new, cam):
+            break
+        cam = new
+    pts = np.sign(cam @ sd)
+    pts[pts == 0] = 1.0
+    violations = int(np.sum((cam[:, None] * pts[None, :] * depths <= 0) & seen))
+    return cam, pts, violations
+
+
+def cheiral_plane(
+    points: np.ndarray, centers: np.ndarray | None
+) -> tuple[np.ndarray, float, int]:
+    """Plane v (4,) with max margin δ: vᵀX_j >= δ, and ε vᵀC_i >= δ for one sign ε.
+
+    Parameters
+    ----------
+    points : (N, 4)
+        Sign-corrected homogeneous points.
+    centers : (M, 4) or None
+        Oriented camera centres (:func:`recon.linalg.camera_centers`); None for points only.
+
+    Returns
+    -------
+    v (4,), margin δ, ε (+1 or -1; +1 when centres are None). δ <= 0 means infeasible.
+    """
+    X = unit_rows(points)
+    best = (np.zeros(4), -np.inf, 1)
+    for eps in ((1, -1) if centers is not None else (1,)):
+        rows = X if centers is None else np.vstack([X, eps * unit_rows(centers)])
+        A_ub = np.hstack([-rows, np.ones((len(rows), 1))])
+        res = linprog(
+            c=np.array([0, 0, 0, 0, -1.0]),
+            A_ub=A_ub,
+            b_ub=np.zeros(len(rows)),
+            bounds=[(-1, 1)] * 4 + [(None, 1)],
+            method="highs",
+        )
+        if res.status == 0 and -res.fun > best[1]:
+            best = (res.x[:4], -res.fun, eps)
+    return best
+
+
+def quasi_affine_from_projective(
+    rec: ProjectiveReconstruction,
+    observations: np.ndarray,
+    *,
+    at_infinity: np.ndarray | None = None,
+    include_cameras: bool = True,
+    margin_tol: float = 1e-9,
+) -> QuasiAffineReconstruction:
+    """Upgrade a projective reconstruction to a quasi-affine one.
+
+    Parameters
+    ----------
+    rec : ProjectiveReconstruction
+    observations : (M, N, 2)
+        The observations it was made from (NaN where not seen).
+    at_infinity : (N,) bool, optional
+        Points known to lie on the plane at infinity; they take no part in the inequalities.
+    include_cameras : bool
+        Keep the camera centres on the same side too (falls back to points only, with
+        ``cameras_in_hull=False``, when that is infeasible).
+
+    Returns
+    -------
+    QuasiAffineReconstruction
+        Finite points have a positive last coordinate; cameras have det of their left 3×3
+        block positive; camera 0 is [I | 0] again.
+
+    Raises
+    ------
+    ReconError
+        ``cheirality_infeasible``: no sign pattern or no plane satisfies the inequalities,
+        which means inconsistent data (outliers, points behind cameras).
+    """
+    M, N = observations.shape[:2]
+    inf = np.zeros(N, bool) if at_infinity is None else np.asarray(at_infinity, bool)
+    seen = np.all(np.isfinite(observations), axis=-1) & ~inf[None]
+    depths = projective_depths(rec.cameras, rec.points)
+    cam_s, pt_s, violations = fix_signs(depths, seen)
+    if violations:
+        raise ReconError(
+            "cheirality_infeasible",
+            f"{violations} observation(s) cannot be put in front of their camera by any choice of "
+            "signs: the tracks contain outliers or points behind a camera; clean them and retry.",
+        )
+    cams = rec.cameras * cam_s[:, None, None]
+    X = rec.points * pt_s[:, None]
+    finite = ~inf
+    centers = camera_centers(cams) if include_cameras else None
+    v, margin, eps = cheiral_plane(X[finite], centers)
+    in_hull = include_cameras
+    if margin <= margin_tol and include_cameras:
+        v, margin, eps = cheiral_plane(X[finite], None)
+        in_hull = False
+    if margin <= margin_tol:
+        raise ReconError(
+            "cheirality_infeasible",
+            "No plane leaves all reconstructed points on one side (the cheiral inequalities are "
+            "infeasible): the tracks are inconsistent; remove outliers and retry.",
+        )
+    H = np.vstack([orthogonal_complement(v[None])[0].T, v[None]])  # last row v
+    Hinv = np.linalg.inv(H)
+    cams_q = cams @ Hinv
+    X_q = X @ H.T
+    if np.sum(np.linalg.det(cams_q[:, :, :3]) < 0) > M / 2:
+        flip = np.diag([-1.0, 1, 1, 1])
+        H = flip @ H
+        cams_q = cams_q @ flip
+        X_q = X_q @ flip
+    # Back to camera 0 = [I | 0] with an affine map, which keeps the plane at infinity.
+    G = np.eye(4)
+    G[:3, :3] = cams_q[0, :, :3]
+    G[:3, 3] = cams_q[0, :, 3]
+    scale = np.cbrt(np.linalg.det(G[:3, :3]))
+    G[:3] /= scale
+    cams_q = cams_q @ np.linalg.inv(G) / scale
+    cams_q[0] = np.eye(3, 4)
+    X_q = X_q @ G.T
+    H = G @ H
+    X_q = X_q / np.where(finite, X_q[:, 3], np.linalg.norm(X_q, axis=1))[:, None]
+    return QuasiAffineReconstruction(
+        cameras=cams_q,
+        points=X_q,
+        normalized_from_pixel=rec.normalized_from_pixel,
+        quasi_affine_from_projective=H,
+        margin=float(margin),
+        cameras_in_hull=in_hull,
+    )

@@ -1,0 +1,233 @@
+"""The strata chained: projective → quasi-affine → affine → metric, with diagnostics."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from .affine import affine_from_quasi_affine
+from .bundle import MetricModel, distorted_projection, metric_bundle_adjustment
+from .errors import ReconError
+from .linalg import reprojection_rms, unit_rows
+from .metric import (
+    affine_map_from_points,
+    iac_from_infinite_homographies,
+    intrinsics_from_iac,
+    metric_from_affine,
+    nearest_positive_definite,
+)
+from .projective import projective_reconstruction
+from .quasi_affine import quasi_affine_from_projective
+from .types import MetricReconstruction, StratifiedReconstruction
+
+log = logging.getLogger(__name__)
+
+INTRINSICS_MODELS = ("general", "zero_skew", "square_pixels")
+SCALE_GAUGE = "camera 0 at the origin looking down +z, unit distance between the centres of cameras 0 and 1"
+
+
+def _validate(observations, correspondences, intrinsics, at_infinity):
+    obs = np.asarray(observations, dtype=float)
+    if obs.ndim != 3 or obs.shape[2] != 2:
+        raise ReconError("bad_shape", f"observations.shape={obs.shape} but expected (M, N, 2).")
+    M, N = obs.shape[:2]
+    if M < 2:
+        raise ReconError("too_few_views", f"observations has {M} view(s); at least 2 are needed.")
+    if np.isinf(obs).any():
+        raise ReconError("non_finite", "observations contain inf; mark unseen points with NaN only.")
+    half = np.isnan(obs).any(-1) & ~np.isnan(obs).all(-1)
+    if half.any():
+        m, n = np.argwhere(half)[0]
+        raise ReconError("non_finite", f"observations[{m}, {n}] has one NaN coordinate; use NaN for both or neither.")
+    corr = np.asarray(correspondences)
+    if corr.ndim != 2 or corr.shape[1] != 2:
+        raise ReconError("bad_shape", f"correspondences.shape={corr.shape} but expected (P, 2).")
+    if corr.size and not np.issubdtype(corr.dtype, np.integer):
+        if not np.all(np.isfinite(corr)) or not np.all(corr == np.round(corr)):
+            raise ReconError("bad_shape", "correspondences must hold integer column indices.")
+    corr = corr.astype(int)
+    if corr.size and (corr.min() < 0 or corr.max() >= N):
+        raise ReconError("bad_index", f"correspondences index columns outside 0..{N - 1}.")
+    if len(corr) < 5:
+        raise ReconError(
+            "too_few_correspondences",
+            f"{len(corr)} correspondences given; the 3-D homography needs at least 5 pairs of points "
+            "(not all coplanar).",
+        )
+    if intrinsics not in INTRINSICS_MODELS:
+        raise ReconError("bad_intrinsics_model", f"intrinsics={intrinsics!r} is not one of {INTRINSICS_MODELS}.")
+    if intrinsics == "general" and M < 3:
+        raise ReconError(
+            "too_few_views_for_intrinsics",
+            f"A general K (5 parameters) needs at least 3 views, got {M}; pass intrinsics='zero_skew' or "
+            "'square_pixels' for two views.",
+        )
+    if at_infinity is None:
+        inf = np.zeros(N, bool)
+    else:
+        inf = np.asarray(at_infinity)
+        if inf.shape != (N,):
+            raise ReconError("bad_shape", f"at_infinity.shape={inf.shape} but expected ({N},).")
+        inf = inf.astype(bool)
+    same = corr[:, 0] == corr[:, 1]
+    if (same & ~inf[corr[:, 0]]).any():
+        raise ReconError(
+            "bad_index",
+            "A correspondence pairs a finite point with itself; only points at infinity may map to themselves.",
+        )
+    return obs, corr, inf
+
+
+def stratified_reconstruction(
+    observations: np.ndarray,
+    correspondences: np.ndarray,
+    *,
+    intrinsics: str = "general",
+    at_infinity: np.ndarray | None = None,
+    refine: bool = True,
+    rng: np.random.Generator | int | None = None,
+    pair_threshold: float | None = None,
+    huber: float | None = None,
+    refine_radial: bool = False,
+) -> StratifiedReconstruction:
+    """Metric reconstruction and K from images of two objects related by a 3-D affine map.
+
+    Parameters
+    ----------
+    observations : (M, N, 2) float
+        Pixels, NaN where point n is not seen in view m. Every point needs two views.
+    correspondences : (P, 2) int
+        Rows (i, j): Y_j = A X_i for one unknown affine A; i and j index columns of
+        ``observations``. P >= 5, not all coplanar.
+    intrinsics : {"general", "zero_skew", "square_pixels"}
+        "general" (5 parameters) needs M >= 3; the constrained models work from 2 views.
+    at_infinity : (N,) bool, optional
+        Points known to be at infinity (vanishing points): they take part in the homography but
+        not in the cheiral inequalities.
+    refine : bool
+        Finish with a metric bundle adjustment of K, cameras, points and A (beyond the paper's
+        linear chain; removes its bias). Without it an indefinite conic is an error.
+    rng : Generator, int or None
+        Seeds the RANSACs.
+    pair_threshold : float, optional
+        Pixel threshold on each pair's reprojection RMS under Y = Ĥ X (RANSAC over 5-pair
+        samples); default max(3 px, 4 × the projective RMS).
+    huber : float, optional
+        Huber threshold (px) for both bundle adjustments; None for plain least squares.
+    refine_radial : bool
+        Also estimate one radial distortion coefficient in the metric adjustment.
+
+    Returns
+    -------
+    StratifiedReconstruction
+        ``K`` (3, 3), ``cameras`` (M, 3, 4) with camera 0 = K [I | 0], ``points`` (N, 4) and
+        ``diagnostics``: a JSON-ready dict with, per stratum, ``projective`` (RMS px,
+        iterations), ``quasi_affine`` (LP margin), ``affine`` (``eigenvalues``, ``candidates``,
+        ``rule`` that chose the plane, ``modulus_residuals``, inlier count), ``metric``
+        (conic singular values, whether it was positive definite, linear and refined K and
+        RMS), ``scale_gauge`` and ``timings`` (seconds per stage).
+
+    Raises
+    ------
+    ReconError
+        With ``reason`` one of ``bad_shape``, ``non_finite``, ``bad_index``, ``too_few_views``,
+        ``too_few_correspondences``, ``coplanar_group``, ``planar_motion``,
+        ``cheirality_infeasible``, ``conic_not_positive_definite``,
+        ``too_few_views_for_intrinsics``, ``plane_at_infinity_ambiguous``, ...
+    """
+    obs, corr, inf = _validate(observations, correspondences, intrinsics, at_infinity)
+    rng = np.random.default_rng(rng)
+    timings = {}
+    t = time.perf_counter()
+    proj = projective_reconstruction(obs, rng=rng, at_infinity=inf, huber=huber)
+    timings["projective"] = time.perf_counter() - t
+    t = time.perf_counter()
+    qa = quasi_affine_from_projective(proj, obs, at_infinity=inf)
+    timings["quasi_affine"] = time.perf_counter() - t
+    t = time.perf_counter()
+    if pair_threshold is None:
+        pair_threshold = max(3.0, 4.0 * proj.rms)
+    aff, aff_diag = affine_from_quasi_affine(
+        qa, obs, corr, at_infinity=inf, rng=rng, pair_threshold=pair_threshold
+    )
+    timings["affine"] = time.perf_counter() - t
+    t = time.perf_counter()
+    metric, metric_diag = _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial)
+    timings["metric"] = time.perf_counter() - t
+    diagnostics = {
+        "projective": {
+            "rms_px_initial": proj.rms_initial, "rms_px": proj.rms, "iterations": proj.iterations,
+        },
+        "quasi_affine": {"margin": qa.margin, "cameras_in_hull": qa.cameras_in_hull},
+        "affine": aff_diag | {"homography": aff.homography.tolist()},
+        "metric": metric_diag,
+        "scale_gauge": metric.scale_gauge,
+        "timings": timings,
+    }
+    return StratifiedReconstruction(
+        K=metric.K, cameras=metric.cameras, points=metric.points, diagnostics=diagnostics,
+        projective=proj, quasi_affine=qa, affine=aff, metric=metric,
+    )
+
+
+def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial):
+    T = aff.normalized_from_pixel
+    pixel_from_normalized = np.linalg.inv(T)
+    H_inf = aff.cameras[1:, :, :3]  # camera 0 is [I | 0]: these are the infinite homographies
+    omega, sv = iac_from_infinite_homographies(H_inf, intrinsics)
+    eig = np.linalg.eigvalsh(omega)
+    positive = bool(eig.min() > 0)
+    diag = {
+        "iac_singular_values": sv.tolist(),
+        "iac_eigenvalues": eig.tolist(),
+        "conic_positive_definite": positive,
+    }
+    if not positive:
+        if not refine:
+            intrinsics_from_iac(omega)  # raises conic_not_positive_definite with the reason
+        log.warning("image of the absolute conic not positive definite; refining from the nearest one")
+        omega = nearest_positive_definite(omega)
+    K_n = intrinsics_from_iac(omega)
+    R, t, X, _ = metric_from_affine(aff.cameras, aff.points, K_n, inf)
+    K = pixel_from_normalized @ K_n
+    K = K / K[2, 2]
+    cams = K @ np.concatenate([R, t[:, :, None]], axis=2)
+    diag["K_linear"] = K.tolist()
+    diag["rms_px_linear"] = reprojection_rms(cams, X, obs)
+    inl = corr[aff.inliers]
+    fin = ~inf[inl[:, 0]] & ~inf[inl[:, 1]]
+    A = affine_map_from_points(X[inl[fin, 0]], X[inl[fin, 1]]) if fin.sum() >= 4 else None
+    radial = 0.0
+    diag["refined"] = False
+    if refine:
+        model = MetricModel(K=K, radial=0.0, rotations=R, translations=t, affine=A, points=unit_rows(X))
+        out, res = metric_bundle_adjustment(
+            model, obs, pairs=inl, at_infinity=inf, intrinsics=intrinsics,
+            refine_radial=refine_radial, huber=huber,
+        )
+        K, R, t, A, radial = out.K, out.rotations, out.translations, out.affine, out.radial
+        X = out.points.copy()
+        X[~inf] = X[~inf] / X[~inf, 3:]
+        centers = -np.einsum("mji,mj->mi", R, t)
+        b = np.linalg.norm(centers[1] - centers[0])
+        t = t / b
+        X[~inf, :3] /= b
+        if A is not None:
+            A = A.copy()
+            A[:3, 3] /= b
+        cams = K @ np.concatenate([R, t[:, :, None]], axis=2)
+        diag["refined"] = True
+        diag["iterations"] = res.iterations
+    if radial != 0.0:
+        diag["rms_px"] = float(np.sqrt(np.nanmean(np.sum((distorted_projection(K, radial, R, t, X) - obs) ** 2, -1))))
+    else:
+        diag["rms_px"] = reprojection_rms(cams, X, obs)
+    diag["K"] = K.tolist()
+    diag["radial"] = float(radial)
+    metric = MetricReconstruction(
+        K=K, cameras=cams, rotations=R, translations=t, points=X, affine=A, radial=float(radial),
+        rms=diag["rms_px"], scale_gauge=SCALE_GAUGE,
+    )
+    return metric, diag

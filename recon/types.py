@@ -1,0 +1,104 @@
+"""Frozen dataclasses passed between the strata.
+
+Every stratum keeps its cameras in the *normalised* image frame (one similarity T =
+``normalized_from_pixel`` shared by all views, so a constant K stays constant); camera 0 is
+[I | 0] there through the projective, quasi-affine and affine strata. ``pixel_cameras``
+gives them in pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class _Stratum:
+    cameras: np.ndarray  # (M, 3, 4), normalised image frame
+    points: np.ndarray  # (N, 4) homogeneous
+    normalized_from_pixel: np.ndarray  # (3, 3)
+
+    def pixel_cameras(self) -> np.ndarray:
+        """Cameras (M, 3, 4) that map to pixels."""
+        return np.linalg.inv(self.normalized_from_pixel) @ self.cameras
+
+
+@dataclass(frozen=True)
+class ProjectiveReconstruction(_Stratum):
+    """Projective cameras and points; ``rms`` is the reprojection RMS in pixels."""
+
+    rms_initial: float = float("nan")
+    rms: float = float("nan")
+    iterations: int = 0
+
+
+@dataclass(frozen=True)
+class QuasiAffineReconstruction(_Stratum):
+    """Cameras and points with the plane at infinity outside the points' convex hull.
+
+    ``quasi_affine_from_projective`` (4, 4) maps the projective points to these;
+    ``margin`` is the LP's optimal margin (> 0); ``cameras_in_hull`` says whether the
+    camera centres were included in the cheiral inequalities.
+    """
+
+    quasi_affine_from_projective: np.ndarray = field(default_factory=lambda: np.eye(4))
+    margin: float = 0.0
+    cameras_in_hull: bool = True
+
+
+@dataclass(frozen=True)
+class AffineReconstruction(_Stratum):
+    """Affine cameras and points: the plane at infinity is (0, 0, 0, 1).
+
+    ``plane_at_infinity`` (4,) is the plane in the quasi-affine frame;
+    ``affine_from_quasi_affine`` (4, 4); ``homography`` (4, 4) the normalised 3-D
+    homography Ĥ_P between the groups in the quasi-affine frame; ``inliers`` (P,) bool
+    marks the correspondences it was fitted on.
+    """
+
+    affine_from_quasi_affine: np.ndarray = field(default_factory=lambda: np.eye(4))
+    plane_at_infinity: np.ndarray = field(default_factory=lambda: np.array([0, 0, 0, 1.0]))
+    homography: np.ndarray = field(default_factory=lambda: np.eye(4))
+    inliers: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+
+
+@dataclass(frozen=True)
+class MetricReconstruction:
+    """The metric result, in pixels.
+
+    K (3, 3) with K[2, 2] = 1; cameras (M, 3, 4) = K [R_i | t_i], camera 0 = K [I | 0];
+    rotations (M, 3, 3) and translations (M, 3) (``cam_from_world``); points (N, 4)
+    homogeneous, finite ones with last entry 1; affine (4, 4) the map Y = A X between the
+    groups in this frame (None if not estimated); radial the k1 of the distortion model
+    (0 unless estimated); ``scale_gauge`` says how the similarity ambiguity was fixed.
+    """
+
+    K: np.ndarray
+    cameras: np.ndarray
+    rotations: np.ndarray
+    translations: np.ndarray
+    points: np.ndarray
+    affine: np.ndarray | None
+    radial: float
+    rms: float
+    scale_gauge: str
+
+
+@dataclass(frozen=True)
+class StratifiedReconstruction:
+    """What :func:`recon.stratified_reconstruction` returns.
+
+    K (3, 3); cameras (M, 3, 4) metric, camera 0 = K [I | 0]; points (N, 4) homogeneous
+    metric points (finite ones with last entry 1); diagnostics a JSON-ready dict (see
+    :func:`recon.stratified_reconstruction`); plus each stratum's own result.
+    """
+
+    K: np.ndarray
+    cameras: np.ndarray
+    points: np.ndarray
+    diagnostics: dict
+    projective: ProjectiveReconstruction
+    quasi_affine: QuasiAffineReconstruction
+    affine: AffineReconstruction
+    metric: MetricReconstruction
