@@ -247,6 +247,7 @@ def plane_at_infinity_from_homography3d(
     planar_tol: float = 1e-2,
     same_plane_cos: float = 0.999,
     distinct_plane_cos: float = 0.99,
+    intrinsics: str = "general",
 ) -> tuple[np.ndarray, dict]:
     """The plane at infinity (4,) as an eigenvector of Ĥ_Pᵀ, with the reasons for the choice.
 
@@ -277,7 +278,8 @@ def plane_at_infinity_from_homography3d(
         Candidates whose planes (in the conditioned frame) have |cos| above this are one.
     distinct_plane_cos : float
         Two candidates with similar modulus residuals are only ambiguous when their planes
-        differ more than this.
+        differ more than this; they are then told apart by how well one image of the absolute
+        conic fits all views (under the ``intrinsics`` model, see :mod:`recon.metric`).
 
     Returns
     -------
@@ -292,7 +294,8 @@ def plane_at_infinity_from_homography3d(
     T = np.eye(4) if normalization is None else normalization
     Hn = T @ H @ np.linalg.inv(T)
     Ht = Hn.T
-    lam = np.linalg.eigvals(Ht)
+    lam, vecs = np.linalg.eig(Ht)
+    vecs = vecs / np.linalg.norm(vecs, axis=0)
     big = np.abs(lam).max()
     cands = []
 
@@ -317,7 +320,10 @@ def plane_at_infinity_from_homography3d(
             a, b = lam[k], lam[m]
             close = abs(a - b) <= pair_tol * big
             conj_or_real = abs(a.imag + b.imag) <= imag_tol * big
-            if close and conj_or_real and (a.real + b.real) > 0:
+            # A split defective root: a conjugate pair, or two reals with ~parallel eigenvectors
+            # (two distinct close eigenvalues keep distinct eigenvectors and stay apart).
+            split = abs(a.imag) > imag_tol * abs(a) or abs(np.vdot(vecs[:, k], vecs[:, m])) > 0.95
+            if close and conj_or_real and split and (a.real + b.real) > 0:
                 candidate(0.5 * (a.real + b.real), "double", [k, m])
     if not cands:
         raise ReconError(
@@ -330,8 +336,7 @@ def plane_at_infinity_from_homography3d(
         c["modulus_residuals"] = modulus_residuals(cameras, c["plane"])
         c["modulus"] = float(np.max(c["modulus_residuals"]))
         c["plane_n"] = unit_rows((np.linalg.inv(T).T @ c["plane"])[None])[0]
-    # Group candidates that are one plane (a split double root gives near-copies); keep the
-    # double-root estimate of each group, else its best-fitting member.
+    # Group candidates that are one plane (a split double root gives near-copies).
     groups: list[list[dict]] = []
     for c in sorted(cands, key=lambda c: c["modulus"]):
         for g in groups:
@@ -340,10 +345,7 @@ def plane_at_infinity_from_homography3d(
                 break
         else:
             groups.append([c])
-    reps = []
-    for g in groups:
-        doubles = [c for c in g if c["kind"] == "double"]
-        reps.append(doubles[0] if doubles else g[0])
+    reps = [g[0] for g in groups]  # each group sorted by modulus residual: its best member
     mods = np.abs(lam)
     rule = None
     if points_at_infinity is not None and len(points_at_infinity) >= 1:
@@ -372,16 +374,25 @@ def plane_at_infinity_from_homography3d(
         if chosen is None:
             order = np.argsort([c["modulus"] for c in reps])
             best, second = reps[order[0]], reps[order[1]]
+            rule = "modulus_constraint"
             distinct = abs(best["plane_n"] @ second["plane_n"]) < distinct_plane_cos
             if distinct and second["modulus"] < 1.5 * best["modulus"]:
-                raise ReconError(
-                    "plane_at_infinity_ambiguous",
-                    f"{len(reps)} eigenvectors of the 3-D homography could be the plane at infinity and "
-                    "the modulus constraint does not single one out (residuals "
-                    f"{best['modulus']:.3g} and {second['modulus']:.3g}); add views or pairs, or use "
-                    "two objects related by a more general map.",
-                )
-            chosen, rule = best, "modulus_constraint"
+                # Tie-break: one conic ω must fit every view at once, which is stronger than
+                # the per-view modulus constraint.
+                close = [c for c in reps if c["modulus"] < 1.5 * best["modulus"]]
+                for c in close:
+                    c["conic"] = _conic_score(cameras, c["plane"], intrinsics)
+                close.sort(key=lambda c: c["conic"])
+                if close[1]["conic"] < 2.0 * close[0]["conic"]:
+                    raise ReconError(
+                        "plane_at_infinity_ambiguous",
+                        f"{len(close)} eigenvectors of the 3-D homography could be the plane at infinity: "
+                        f"the modulus constraint (residuals {best['modulus']:.3g}, {second['modulus']:.3g}) "
+                        "and the fit of one absolute conic to all views do not single one out. Add views "
+                        "or pairs, or use two objects related by a more general map.",
+                    )
+                best, rule = close[0], "common_conic"
+            chosen = best
     # Refuse, never guess, when the chosen eigenvalue's eigenspace is more than a line.
     sv = np.linalg.svd(Ht - chosen["eigenvalue"] * np.eye(4), compute_uv=False)
     if points_at_infinity is None and sv[1] / sv[0] < planar_tol:
@@ -416,6 +427,15 @@ def plane_at_infinity_from_homography3d(
     return chosen["plane"], diag
 
 
+def _conic_score(cameras: np.ndarray, plane: np.ndarray, intrinsics: str) -> float:
+    """How badly one ω fits the infinite homographies of a candidate plane; +1 if not PD."""
+    from .metric import iac_from_infinite_homographies
+
+    omega, sv = iac_from_infinite_homographies(plane_induced_homographies(cameras, plane), intrinsics)
+    pd = np.linalg.eigvalsh(omega).min() > 0
+    return float(sv[-1] / sv[0]) + (0.0 if pd else 1.0)
+
+
 def affine_from_quasi_affine(
     rec: QuasiAffineReconstruction,
     observations: np.ndarray,
@@ -424,6 +444,7 @@ def affine_from_quasi_affine(
     at_infinity: np.ndarray | None = None,
     rng: np.random.Generator,
     pair_threshold: float = 3.0,
+    intrinsics: str = "general",
 ) -> tuple[AffineReconstruction, dict]:
     """Affine reconstruction from affine point correspondences.
 
@@ -436,6 +457,8 @@ def affine_from_quasi_affine(
     rng : numpy Generator, for the RANSAC
     pair_threshold : float
         Inlier threshold (pixels) on each pair's reprojection RMS when Y = Ĥ X is imposed.
+    intrinsics : str
+        The intrinsics model, for telling candidate planes apart.
 
     Returns
     -------
@@ -471,6 +494,7 @@ def affine_from_quasi_affine(
     T3 = normalizing_transform_3d(fin_pts[:, :3] / fin_pts[:, 3:])
     plane, diag = plane_at_infinity_from_homography3d(
         H, cams, points_at_infinity=rec.points[inf] if inf.any() else None, normalization=T3,
+        intrinsics=intrinsics,
     )
     if abs(plane[3]) < 1e-9:
         raise ReconError(

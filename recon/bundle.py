@@ -85,8 +85,8 @@ def schur_levenberg_marquardt(
     LMResult
     """
     S, q = slot_index.shape
-    idx = np.where(slot_index < 0, num_params, slot_index)  # dummy column num_params
-    flat = idx.reshape(-1)
+    p = num_params
+    idx = np.where(slot_index < 0, p, slot_index)  # dummy column p, dropped before the solve
     lam = 1e-3
     r, A, B, mask = evaluate(theta, points, True)
     w, cost = _robust_weights(r, mask, huber)
@@ -96,25 +96,34 @@ def schur_levenberg_marquardt(
     while it < max_iterations:
         it += 1
         sw = np.sqrt(w)[..., None]
-        rw = r * sw
+        rw = np.where(mask[..., None], r * sw, 0.0)
         Aw = np.where(mask[..., None, None], A * sw[..., None], 0.0)
         Bw = np.where(mask[..., None, None], B * sw[..., None], 0.0)
-        rw = np.where(mask[..., None], rw, 0.0)
-        At = np.swapaxes(Aw, -1, -2)  # (S, N, q, 2)
-        U = np.einsum("snir,snrj->sij", At, Aw)  # (S, q, q)
-        W = At @ Bw  # (S, N, q, d)
-        V = np.einsum("snri,snrj->nij", Bw, Bw)  # (N, d, d)
-        ga = np.einsum("snir,snr->si", At, rw)  # (S, q)
-        gb = np.einsum("snri,snr->ni", Bw, rw)  # (N, d)
-        N, d = gb.shape
-        Ug = np.zeros((num_params + 1, num_params + 1))
+        N, d = Bw.shape[1], Bw.shape[-1]
+        Af = Aw.reshape(S, N * 2, q)  # BLAS-friendly layouts of the same numbers
+        Ft = np.swapaxes(Af, 1, 2)
+        U = Ft @ Af  # (S, q, q)
+        ga = (Ft @ rw.reshape(S, N * 2, 1))[..., 0]  # (S, q)
+        Bn = np.transpose(Bw, (1, 0, 2, 3)).reshape(N, S * 2, d)
+        V = np.swapaxes(Bn, 1, 2) @ Bn  # (N, d, d)
+        gb = (np.swapaxes(Bn, 1, 2) @ np.transpose(rw, (1, 0, 2)).reshape(N, S * 2, 1))[..., 0]  # (N, d)
+        W = Aw[..., 0, :, None] * Bw[..., 0, None, :] + Aw[..., 1, :, None] * Bw[..., 1, None, :]  # (S, N, q, d)
+        # Point-to-global coupling in global coordinates: Wg[n] = sum_s G_s^T W[s, n].
+        Wg = np.zeros((N, p + 1, d))
+        for s_ in range(S):
+            Wg[:, idx[s_]] += W[s_]  # no repeated real column within a slot
+        Wg = Wg[:, :p]
+        Ug = np.zeros((p + 1, p + 1))
         np.add.at(Ug, (idx[:, :, None], idx[:, None, :]), U)
-        gag = np.zeros(num_params + 1)
+        Ug = Ug[:p, :p]
+        gag = np.zeros(p + 1)
         np.add.at(gag, idx, ga)
+        gag = gag[:p]
         diagV = np.einsum("nii->ni", V)
         scaleV = max(float(diagV.mean()), 1e-12)
-        diagU = np.diag(Ug)[:num_params]
+        diagU = np.diag(Ug).copy()
         scaleU = max(float(diagU.mean()), 1e-12)
+        Wf = np.transpose(Wg, (1, 0, 2)).reshape(p, N * d)
         accepted = False
         while not accepted:
             Vd = V + (lam * (diagV + 1e-9 * scaleV))[:, :, None] * np.eye(d)
@@ -123,27 +132,20 @@ def schur_levenberg_marquardt(
             except np.linalg.LinAlgError:
                 lam *= 10.0
                 continue
-            Y = W @ Vinv[None]  # (S, N, q, d)
-            Yf = np.transpose(Y, (0, 2, 1, 3)).reshape(S * q, N * d)
-            Wf = np.transpose(W, (0, 2, 1, 3)).reshape(S * q, N * d)
-            cross = Yf @ Wf.T
-            Sg = Ug.copy()
-            np.add.at(Sg, (flat[:, None], flat[None, :]), -cross)
-            t_local = np.einsum("snqd,nd->sq", Y, gb)
-            rhs = gag.copy()
-            np.add.at(rhs, idx, -t_local)
-            Sg = Sg[:num_params, :num_params]
-            Sg[np.diag_indices(num_params)] += lam * (diagU + 1e-9 * scaleU)
+            Yg = Wg @ Vinv  # (N, p, d)
+            Sg = Ug - np.transpose(Yg, (1, 0, 2)).reshape(p, N * d) @ Wf.T
+            Sg[np.diag_indices(p)] += lam * (diagU + 1e-9 * scaleU)
+            rhs = gag - np.transpose(Yg, (1, 0, 2)).reshape(p, N * d) @ gb.reshape(N * d)
             try:
-                dtheta = -np.linalg.solve(Sg, rhs[:num_params]) if num_params else np.zeros(0)
+                dtheta = -np.linalg.solve(Sg, rhs) if p else np.zeros(0)
             except np.linalg.LinAlgError:
                 lam *= 10.0
                 continue
-            dext = np.append(dtheta, 0.0)[idx]  # (S, q)
-            dpoints = -np.einsum("nij,nj->ni", Vinv, gb + np.einsum("snqd,sq->nd", W, dext))
+            dpoints = -(Vinv @ (gb + (dtheta @ Wf).reshape(N, d))[..., None])[..., 0]
             theta_new, points_new = update(theta, points, dtheta, dpoints)
             r_new, _, _, mask_new = evaluate(theta_new, points_new, False)
             _, cost_new = _robust_weights(r_new, mask_new, huber)
+            log.debug("LM it %d lambda %.3g cost %.6g -> %.6g", it, lam, cost, cost_new)
             if np.isfinite(cost_new) and cost_new < cost:
                 accepted = True
                 rel = (cost - cost_new) / max(cost, 1e-300)
@@ -415,7 +417,7 @@ def metric_bundle_adjustment(
         Kd = K[:2, :2]
         pix = dist @ Kd.T + K[:2, 2]
         r = pix - obs
-        ok = mask & np.isfinite(r).all(-1) & (y[..., 2] > 0)
+        ok = mask & np.isfinite(r).all(-1)  # no depth test: it would let points hide behind cameras
         r = np.where(ok[..., None], r, 0.0)
         if not jac:
             return r, None, None, ok

@@ -57,8 +57,11 @@ def apply_homography(H: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 def null_vector(A: np.ndarray) -> np.ndarray:
-    """Unit right singular vector of A (R, C) for its smallest singular value -> (C,)."""
-    return np.linalg.svd(A)[2][-1]
+    """Unit right singular vector of A (R, C) for its smallest singular value -> (C,).
+
+    For R < C this is a null vector; the full V is only formed when A is wide.
+    """
+    return np.linalg.svd(A, full_matrices=A.shape[0] < A.shape[1])[2][-1]
 
 
 def orthogonal_complement(v: np.ndarray) -> np.ndarray:

@@ -123,7 +123,7 @@ def triangulate(cameras: np.ndarray, observations: np.ndarray) -> np.ndarray:
     rows_v = obs[..., 1:2] * cameras[:, None, 2, :] - cameras[:, None, 1, :]
     rows = np.concatenate([rows_u, rows_v], axis=0) * np.concatenate([seen, seen])[..., None]
     A = np.transpose(rows, (1, 0, 2))  # (N, 2M, 4)
-    return np.linalg.svd(A)[2][:, -1, :]
+    return np.linalg.svd(A, full_matrices=False)[2][:, -1, :]
 
 
 def resection(points: np.ndarray, image_points: np.ndarray) -> np.ndarray:

@@ -449,3 +449,67 @@ def write_plots(summary: dict, directory: str) -> list[str]:
         fig.savefig(paths[-1], dpi=120)
         plt.close(fig)
     return paths
+
+
+def random_scene(
+    num_points: int = 200,
+    num_views: int = 5,
+    rng: np.random.Generator | int | None = 0,
+    *,
+    scenario: str = "affine",
+    missing: float = 0.0,
+    K: np.ndarray | None = None,
+) -> Scene:
+    """A random scene: two groups of ``num_points // 2`` points, Y = A X, seen by M cameras.
+
+    Cameras look at the origin from a ring of radius 10 (heights and roll varied); X is a
+    random cloud in a 2-unit box left of the origin, Y = A X placed right of it. ``missing``
+    is the probability that an observation is dropped (NaN); every point keeps at least two
+    views. No noise is added.
+    """
+    rng = np.random.default_rng(rng)
+    K = PAPER_K.copy() if K is None else K
+    half = num_points // 2
+    X3 = rng.uniform(-1.0, 1.0, (half, 3)) + np.array([-1.2, 0.0, 0.0])
+    B = _linear_part(scenario, rng) if scenario != "vanishing" else np.eye(3)
+    while abs(np.linalg.det(B)) < 0.2:
+        B = _linear_part(scenario, rng)
+    b = np.array([1.2, 0.0, 0.0]) - B @ X3.mean(0)
+    Y3 = X3 @ B.T + b
+    A = np.eye(4)
+    A[:3, :3], A[:3, 3] = B, b
+    pts = homogeneous(np.vstack([X3, Y3]))
+    R, t = [], []
+    for m in range(num_views):
+        # azimuth, elevation and roll all vary, so that the rotation axes differ: rotations
+        # about one axis only are a critical motion for self-calibration.
+        az = -0.6 + 1.2 * m / max(num_views - 1, 1) + rng.normal(0, 0.05)
+        el = rng.uniform(-0.5, 0.5) if m else 0.0
+        C = 10.0 * np.array([np.sin(az) * np.cos(el), np.sin(el), -np.cos(az) * np.cos(el)])
+        z = -C / np.linalg.norm(C)
+        roll = rng.uniform(-0.6, 0.6) if m else 0.0
+        up = np.array([np.sin(roll), np.cos(roll), 0.0])
+        x = np.cross(up, z)
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        Rm = np.stack([x, y, z])
+        R.append(Rm)
+        t.append(-Rm @ C)
+    R, t = np.array(R), np.array(t)
+    # world frame = camera 0
+    R0, t0 = R[0], t[0]
+    G = np.eye(4)
+    G[:3, :3], G[:3, 3] = R0, t0  # cam0_from_world
+    Ginv = np.linalg.inv(G)
+    pts = pts @ G.T
+    A = G @ A @ Ginv
+    R = R @ R0.T
+    t = t - np.einsum("mij,j->mi", R, t0)
+    cams = K @ np.concatenate([R, t[:, :, None]], axis=2)
+    obs = project(cams, pts)
+    if missing > 0:
+        drop = rng.random(obs.shape[:2]) < missing
+        drop[:2] = False  # views 0 and 1 see everything: the start pair always exists
+        obs[drop] = np.nan
+    corr = np.stack([np.arange(half), half + np.arange(half)], axis=1)
+    return Scene(K, R, t, pts, obs, corr, np.zeros(len(pts), bool), A, np.zeros((0, 25), int), scenario)

@@ -150,7 +150,8 @@ def stratified_reconstruction(
     if pair_threshold is None:
         pair_threshold = max(3.0, 4.0 * proj.rms)
     aff, aff_diag = affine_from_quasi_affine(
-        qa, obs, corr, at_infinity=inf, rng=rng, pair_threshold=pair_threshold
+        qa, obs, corr, at_infinity=inf, rng=rng, pair_threshold=pair_threshold,
+        intrinsics=intrinsics,
     )
     timings["affine"] = time.perf_counter() - t
     t = time.perf_counter()
