@@ -346,6 +346,8 @@ def plane_at_infinity_from_homography3d(
         else:
             groups.append([c])
     reps = [g[0] for g in groups]  # each group sorted by modulus residual: its best member
+    for g in groups:
+        g[0]["double_root"] = any(c["kind"] == "double" for c in g)
     mods = np.abs(lam)
     rule = None
     if points_at_infinity is not None and len(points_at_infinity) >= 1:
@@ -355,7 +357,7 @@ def plane_at_infinity_from_homography3d(
         rule = "contains_points_at_infinity"
     elif len(reps) == 1:
         chosen = reps[0]
-        rule = "defective_double_eigenvalue" if chosen["kind"] == "double" else "unique_positive_real"
+        rule = "defective_double_eigenvalue" if chosen["double_root"] else "unique_positive_real"
     else:
         # Proposition 2: for a similarity with s != 1 the plane's eigenvalue is the only one
         # whose modulus differs from the other three's (cross-checked by the modulus constraint).

@@ -1,0 +1,193 @@
+"""recon.stratified_reconstruction: scenarios, accuracy, refusals, and the simulate CLI."""
+
+import json
+
+import numpy as np
+import pytest
+
+import recon
+from recon import ReconError, stratified_reconstruction
+from recon.simulate import make_scene, perpendicular_angles, random_scene, run_simulation
+
+from .conftest import EXACT_ANGLE_TOL, EXACT_K_TOL, noisy
+
+
+def _run(scene, obs=None, **kw):
+    return stratified_reconstruction(
+        scene.observations if obs is None else obs, scene.correspondences,
+        at_infinity=scene.at_infinity, rng=0, **kw,
+    )
+
+
+class TestScenarios:
+    def test_exact_data_recovers_K(self, paper_scene):
+        res = _run(paper_scene)
+        np.testing.assert_allclose(res.K, paper_scene.K, atol=EXACT_K_TOL)
+        assert res.K[2, 2] == 1.0
+
+    def test_output_contract(self, paper_scene):
+        res = _run(paper_scene)
+        M, N = paper_scene.observations.shape[:2]
+        assert res.cameras.shape == (M, 3, 4) and res.points.shape == (N, 4)
+        np.testing.assert_allclose(res.cameras[0], res.K @ np.eye(3, 4), atol=1e-9)
+        fin = ~paper_scene.at_infinity
+        np.testing.assert_allclose(res.points[fin, 3], 1.0)
+        d = res.diagnostics
+        for key in ("projective", "quasi_affine", "affine", "metric", "timings", "scale_gauge"):
+            assert key in d
+        assert {"eigenvalues", "candidates", "rule", "modulus_residuals"} <= set(d["affine"])
+        json.dumps(d)  # JSON-ready
+
+    def test_right_angles_after_metric_upgrade(self, paper_scene):
+        res = _run(paper_scene)
+        P = res.points[paper_scene.faces_x.reshape(-1)]
+        faces = (P[:, :3] / P[:, 3:]).reshape(3, 5, 5, 3)
+        np.testing.assert_allclose(perpendicular_angles(faces), 90.0, atol=EXACT_ANGLE_TOL)
+
+    def test_metric_structure_is_a_similarity_of_the_truth(self, affine_scene):
+        res = _run(affine_scene)
+        X = res.points[:, :3]
+        Xt = affine_scene.points[:, :3] / affine_scene.points[:, 3:]
+        # camera 0 is the world frame in both, so the map is a pure scale
+        s = np.linalg.norm(Xt) / np.linalg.norm(X)
+        np.testing.assert_allclose(X * s, Xt, atol=1e-8)
+
+    def test_noisy_accuracy(self):
+        scene = make_scene("affine", rng=11)
+        res = _run(scene, noisy(scene, 1.0, seed=4))
+        K = res.K
+        assert abs(K[0, 0] - 1000) < 10 and abs(K[1, 1] - 1000) < 10
+        assert abs(K[0, 2] - 512) < 10 and abs(K[1, 2] - 384) < 10
+        assert res.diagnostics["metric"]["rms_px"] < 1.45
+
+    def test_refinement_removes_error_of_linear_chain(self):
+        errs_lin, errs_ref = [], []
+        for k in range(6):
+            scene = make_scene("affine", rng=100 + k)
+            obs = noisy(scene, 1.5, seed=k)
+            lin = _run(scene, obs, refine=False)
+            ref = _run(scene, obs)
+            errs_lin.append(np.abs(lin.K - scene.K)[:2].sum())
+            errs_ref.append(np.abs(ref.K - scene.K)[:2].sum())
+        assert np.mean(errs_ref) < np.mean(errs_lin)
+
+    def test_many_views_with_missing_data(self, multiview_scene):
+        res = _run(multiview_scene, noisy(multiview_scene, 0.5))
+        np.testing.assert_allclose(res.K, multiview_scene.K, atol=15)
+        assert res.diagnostics["metric"]["rms_px"] < 0.5 * 1.45
+
+    @pytest.mark.parametrize("model", ["zero_skew", "square_pixels"])
+    def test_two_views_with_constrained_intrinsics(self, model):
+        K = np.array([[1000.0, 0, 512], [0, 1000, 384], [0, 0, 1]])
+        scene = random_scene(200, 2, rng=4, K=K, scenario="similar")
+        res = _run(scene, intrinsics=model)
+        np.testing.assert_allclose(res.K, K, atol=1e-5)
+
+
+class TestRefusals:
+    def test_bad_shape(self, affine_scene):
+        with pytest.raises(ReconError) as e:
+            stratified_reconstruction(affine_scene.observations[..., :1], affine_scene.correspondences)
+        assert e.value.reason == "bad_shape"
+        assert isinstance(e.value, ValueError)
+
+    def test_inf(self, affine_scene):
+        obs = affine_scene.observations.copy()
+        obs[1, 3, 0] = np.inf
+        with pytest.raises(ReconError, match="inf") as e:
+            stratified_reconstruction(obs, affine_scene.correspondences)
+        assert e.value.reason == "non_finite"
+
+    def test_too_few_correspondences(self, affine_scene):
+        with pytest.raises(ReconError) as e:
+            stratified_reconstruction(affine_scene.observations, affine_scene.correspondences[:4])
+        assert e.value.reason == "too_few_correspondences"
+
+    def test_coplanar_group(self, affine_scene):
+        corr = affine_scene.correspondences[:25]  # the face z = 3 only
+        with pytest.raises(ReconError) as e:
+            stratified_reconstruction(affine_scene.observations, corr, rng=0)
+        assert e.value.reason == "coplanar_group"
+
+    def test_too_few_views_for_general_K(self):
+        scene = random_scene(100, 2, rng=1)
+        with pytest.raises(ReconError, match="zero_skew") as e:
+            stratified_reconstruction(scene.observations, scene.correspondences)
+        assert e.value.reason == "too_few_views_for_intrinsics"
+
+    def test_unknown_intrinsics_model(self, affine_scene):
+        with pytest.raises(ReconError) as e:
+            stratified_reconstruction(affine_scene.observations, affine_scene.correspondences, intrinsics="pinhole")
+        assert e.value.reason == "bad_intrinsics_model"
+
+    def test_index_out_of_range(self, affine_scene):
+        corr = affine_scene.correspondences.copy()
+        corr[0, 1] = 10_000
+        with pytest.raises(ReconError) as e:
+            stratified_reconstruction(affine_scene.observations, corr)
+        assert e.value.reason == "bad_index"
+
+    def test_planar_motion(self):
+        from tests.scenes import planar_motion_scene
+
+        for noise in (0.0, 1.0):
+            scene = planar_motion_scene(rng=2)
+            with pytest.raises(ReconError) as e:
+                _run(scene, noisy(scene, noise) if noise else None)
+            assert e.value.reason in ("planar_motion",)
+
+    def test_pure_translation(self):
+        from tests.scenes import translated_scene
+
+        with pytest.raises(ReconError) as e:
+            _run(translated_scene(rng=2))
+        assert e.value.reason == "plane_at_infinity_undetermined"
+
+    def test_conic_not_positive_definite_without_refinement(self, affine_scene):
+        # Wrong intrinsics model on data from a K with a large skew and aspect: the linear
+        # conic under "square_pixels" cannot be positive definite for every such scene, but
+        # for this one it is not: check the error path directly.
+        from recon.metric import intrinsics_from_iac
+
+        with pytest.raises(ReconError) as e:
+            intrinsics_from_iac(np.diag([1.0, 1.0, -1.0]))
+        assert e.value.reason == "conic_not_positive_definite"
+
+
+def test_simulate_summary_shape():
+    summary = run_simulation([0.5], trials=3, seed=1, workers=1)
+    (L,) = summary["levels"]
+    assert L["trials"] == 3 and L["failures"] == 0
+    assert set(L["intrinsics"]) == {"fu", "fv", "u0", "v0", "s"}
+    assert len(L["parallel_deg"]["mean"]) == 6 and len(L["perpendicular_deg"]["std"]) == 6
+    assert abs(L["intrinsics"]["fu"]["mean"] - 1000) < 10
+
+
+def test_simulate_is_reproducible():
+    a = run_simulation([1.0], trials=2, seed=7, workers=1)
+    b = run_simulation([1.0], trials=2, seed=7, workers=1)
+    assert a["levels"][0]["intrinsics"] == b["levels"][0]["intrinsics"]
+
+
+def test_cli_simulate_end_to_end(tmp_path, capsys):
+    from recon.cli import main
+
+    out = tmp_path / "sim.json"
+    code = main(["simulate", "--noise", "0.5,1.0", "--trials", "4", "--seed", "3", "--json", str(out),
+                 "--plots", str(tmp_path / "plots"), "--quiet", "--workers", "2"])
+    assert code == 0
+    data = json.loads(out.read_text())
+    assert [L["noise"] for L in data["levels"]] == [0.5, 1.0]
+    for L in data["levels"]:
+        for key in ("noise", "trials", "failures", "seconds_per_trial", "intrinsics", "parallel_deg", "perpendicular_deg"):
+            assert key in L
+    assert (tmp_path / "plots" / "intrinsics_std.png").stat().st_size > 1000
+    assert "Intrinsics" in capsys.readouterr().out
+
+
+def test_cli_rejects_bad_noise(capsys):
+    from recon.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["simulate", "--noise", "a,b"])
+    assert e.value.code == 2

@@ -1,0 +1,161 @@
+"""Properties of each stratum on seeded synthetic scenes (exact data unless stated)."""
+
+import numpy as np
+import pytest
+
+from recon.affine import affine_from_quasi_affine, homography3d_dlt, plane_induced_homographies
+from recon.linalg import project, reprojection_rms
+from recon.metric import iac_from_infinite_homographies, intrinsics_from_iac
+from recon.projective import fundamental_from_points, projective_reconstruction
+from recon.quasi_affine import projective_depths, quasi_affine_from_projective
+from recon.simulate import make_scene, parallel_angles, perpendicular_angles
+
+from .conftest import EXACT_ANGLE_TOL, EXACT_K_TOL, EXACT_RMS_TOL, noisy
+
+
+def _chain(scene, rng=0):
+    rng = np.random.default_rng(rng)
+    obs = scene.observations
+    proj = projective_reconstruction(obs, rng=rng, at_infinity=scene.at_infinity)
+    qa = quasi_affine_from_projective(proj, obs, at_infinity=scene.at_infinity)
+    aff, diag = affine_from_quasi_affine(qa, obs, scene.correspondences, at_infinity=scene.at_infinity, rng=rng)
+    return proj, qa, aff, diag
+
+
+class TestProjective:
+    def test_fundamental_rank_two_and_epipolar(self, affine_scene):
+        x1, x2 = affine_scene.observations[0], affine_scene.observations[1]
+        F = fundamental_from_points(x1, x2)
+        assert np.linalg.matrix_rank(F, tol=1e-9 * np.linalg.norm(F)) == 2
+        h1 = np.c_[x1, np.ones(len(x1))]
+        h2 = np.c_[x2, np.ones(len(x2))]
+        F = F / np.linalg.norm(F)
+        assert np.abs(np.sum(h2 * (h1 @ F.T), axis=1)).max() < 1e-6
+
+    def test_exact_data_reprojects_exactly(self, affine_scene):
+        proj = projective_reconstruction(affine_scene.observations, rng=np.random.default_rng(0))
+        assert proj.rms < EXACT_RMS_TOL
+        np.testing.assert_allclose(proj.cameras[0], np.eye(3, 4), atol=1e-12)
+
+    def test_missing_observations(self, multiview_scene):
+        obs = multiview_scene.observations
+        assert np.isnan(obs).any()
+        proj = projective_reconstruction(obs, rng=np.random.default_rng(0))
+        assert proj.rms < 1e-5
+
+    def test_bundle_adjustment_reaches_noise_level(self, affine_scene):
+        sigma = 1.0
+        obs = noisy(affine_scene, sigma)
+        proj = projective_reconstruction(obs, rng=np.random.default_rng(0))
+        # 2-D RMS of the residual: sqrt(2) sigma less the fitted degrees of freedom
+        assert proj.rms < proj.rms_initial + 1e-9
+        assert 0.8 * sigma < proj.rms < 1.45 * sigma
+
+
+class TestQuasiAffine:
+    def test_upgrade_keeps_reprojection_and_makes_depths_positive(self, affine_scene):
+        proj, qa, _, _ = _chain(affine_scene)
+        obs = affine_scene.observations
+        assert reprojection_rms(qa.pixel_cameras(), qa.points, obs) < EXACT_RMS_TOL
+        assert np.all(qa.points[:, 3] > 0)
+        assert np.all(projective_depths(qa.cameras, qa.points) > 0)
+        assert np.all(np.linalg.det(qa.cameras[:, :, :3]) > 0)
+        assert qa.margin > 0
+
+    def test_inconsistent_depth_signs_are_refused(self, affine_scene):
+        """View 1 sees half the points 'behind' it and half in front: no signs fix that."""
+        from dataclasses import replace
+
+        from recon import ReconError
+
+        proj, _, _, _ = _chain(affine_scene)
+        X = proj.points
+        cams = proj.cameras.copy()
+        d = projective_depths(cams, X)[1]
+        split = np.median(X[:, 0] / X[:, 3])
+        # a third row for view 1 whose depth sign follows the side of x = split
+        cams[1, 2] = np.array([1.0, 0, 0, -split]) * np.abs(d).mean() / np.abs(X[:, 0] / X[:, 3] - split).mean()
+        with pytest.raises(ReconError) as e:
+            quasi_affine_from_projective(replace(proj, cameras=cams), affine_scene.observations)
+        assert e.value.reason == "cheirality_infeasible"
+
+
+class TestAffine:
+    def test_plane_at_infinity_maps_to_infinity(self, paper_scene):
+        _, qa, aff, diag = _chain(paper_scene)
+        # (a) the plane the eigen-analysis chose is where the true plane at infinity lies
+        G = homography3d_dlt(paper_scene.points[~paper_scene.at_infinity], qa.points[~paper_scene.at_infinity])
+        true_plane = np.linalg.inv(G).T @ np.array([0, 0, 0, 1.0])
+        c = abs(true_plane @ aff.plane_at_infinity) / np.linalg.norm(true_plane)
+        assert c > 1 - 1e-9, diag["rule"]
+        # (b) after the upgrade that plane is (0, 0, 0, 1)
+        plane_a = np.linalg.inv(aff.affine_from_quasi_affine).T @ aff.plane_at_infinity
+        np.testing.assert_allclose(plane_a / plane_a[3], [0, 0, 0, 1], atol=1e-9)
+
+    def test_reprojection_unchanged(self, affine_scene):
+        _, _, aff, _ = _chain(affine_scene)
+        assert reprojection_rms(aff.pixel_cameras(), aff.points, affine_scene.observations) < EXACT_RMS_TOL
+
+    def test_parallel_lines_stay_parallel(self, affine_scene):
+        _, _, aff, _ = _chain(affine_scene)
+        P = aff.points[affine_scene.faces_x.reshape(-1)]
+        faces = (P[:, :3] / P[:, 3:]).reshape(3, 5, 5, 3)
+        assert parallel_angles(faces).max() < EXACT_ANGLE_TOL
+
+    def test_eigenvalue_of_plane_is_positive_real(self, paper_scene):
+        _, _, aff, diag = _chain(paper_scene)
+        chosen = [c for c in diag["candidates"] if c["chosen"]]
+        assert len(chosen) == 1 and chosen[0]["eigenvalue"] > 0
+
+    def test_rules_by_scenario(self):
+        rules = {}
+        for sc in ("similar", "moving", "vanishing"):
+            _, _, _, diag = _chain(make_scene(sc, rng=3))
+            rules[sc] = diag["rule"]
+        assert rules["moving"] == "defective_double_eigenvalue"
+        assert rules["vanishing"] == "contains_points_at_infinity"
+        assert rules["similar"] in ("similarity_distinct_modulus", "unique_positive_real")
+
+    def test_wrong_pairs_rejected_by_ransac(self, affine_scene):
+        scene = affine_scene
+        corr = scene.correspondences.copy()
+        rng = np.random.default_rng(1)
+        bad = rng.choice(len(corr), 10, replace=False)
+        corr[bad, 1] = corr[rng.permutation(bad), 1]
+        moved = (corr[:, 1] != scene.correspondences[:, 1])
+        _, qa, aff, diag = _chain_with(scene, corr)
+        assert not aff.inliers[moved].any()
+        assert aff.inliers[~moved].all()
+
+
+def _chain_with(scene, corr):
+    rng = np.random.default_rng(0)
+    obs = scene.observations
+    proj = projective_reconstruction(obs, rng=rng)
+    qa = quasi_affine_from_projective(proj, obs)
+    aff, diag = affine_from_quasi_affine(qa, obs, corr, rng=rng)
+    return proj, qa, aff, diag
+
+
+class TestMetric:
+    def test_iac_from_true_infinite_homographies(self):
+        scene = make_scene("affine", rng=1)
+        K = scene.K
+        H = np.einsum("ij,mjk,kl->mil", K, scene.rotations[1:], np.linalg.inv(K))
+        omega, _ = iac_from_infinite_homographies(H * 3.7)  # any scale
+        np.testing.assert_allclose(intrinsics_from_iac(omega), K, atol=1e-8)
+
+    @pytest.mark.parametrize("model", ["zero_skew", "square_pixels"])
+    def test_constrained_models_from_two_views(self, model):
+        K = np.array([[900.0, 0, 500], [0, 900, 400], [0, 0, 1]])
+        scene = make_scene("affine", rng=1)
+        H = K @ scene.rotations[1] @ np.linalg.inv(K)
+        omega, _ = iac_from_infinite_homographies(H[None], model)
+        np.testing.assert_allclose(intrinsics_from_iac(omega), K, atol=1e-6)
+
+    def test_plane_induced_homography_of_true_plane_is_KRK(self):
+        scene = make_scene("affine", rng=1)
+        Hs = plane_induced_homographies(scene.cameras(), np.array([0, 0, 0, 1.0]))
+        for H, R in zip(Hs, scene.rotations[1:]):
+            ref = scene.K @ R @ np.linalg.inv(scene.K)
+            np.testing.assert_allclose(H / H[2, 2], ref / ref[2, 2], atol=1e-9)
