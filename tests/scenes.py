@@ -31,7 +31,7 @@ def planar_motion_scene(rng=0):
         m = R @ X3.mean(0)
         c = c - ax * (ax @ (c - m))
         sc = _with_motion(base, R, c - m)
-        depth = np.einsum("mij,nj->mn", sc.cameras()[:, 2:3, :].repeat(1, 1)[:, 0][:, None, :], sc.points)
+        depth = np.einsum("mj,nj->mn", sc.cameras()[:, 2], sc.points)
         if (depth > 0.5).all():
             return sc
     raise RuntimeError("no planar motion found")

@@ -143,13 +143,11 @@ class TestRefusals:
             _run(translated_scene(rng=2))
         assert e.value.reason == "plane_at_infinity_undetermined"
 
-    def test_conic_not_positive_definite_without_refinement(self, affine_scene):
-        # Wrong intrinsics model on data from a K with a large skew and aspect: the linear
-        # conic under "square_pixels" cannot be positive definite for every such scene, but
-        # for this one it is not: check the error path directly.
+    def test_indefinite_conic_is_refused(self):
+        """The metric stratum refuses an indefinite image of the absolute conic, with its reason."""
         from recon.metric import intrinsics_from_iac
 
-        with pytest.raises(ReconError) as e:
+        with pytest.raises(ReconError, match="positive definite") as e:
             intrinsics_from_iac(np.diag([1.0, 1.0, -1.0]))
         assert e.value.reason == "conic_not_positive_definite"
 
