@@ -13,9 +13,11 @@ import logging
 
 import numpy as np
 
-from .bundle import _projection_jacobian, schur_levenberg_marquardt
+from .bundle import projection_jacobian, schur_levenberg_marquardt
 from .errors import ReconError
-from .linalg import normalizing_transform_3d, project, null_vector, orthogonal_complement, ransac_iterations, unit_rows
+from .metric import iac_from_infinite_homographies
+from .linalg import normalizing_transform_3d, null_vector, orthogonal_complement, project, ransac, unit_rows
+from .projective import triangulate
 from .types import AffineReconstruction, QuasiAffineReconstruction
 
 log = logging.getLogger(__name__)
@@ -65,8 +67,6 @@ def _pair_cameras(H: np.ndarray, cameras: np.ndarray) -> np.ndarray:
 
 def triangulate_pairs(H: np.ndarray, cameras: np.ndarray, obs_x: np.ndarray, obs_y: np.ndarray) -> np.ndarray:
     """One point X̂_p (P, 4) per pair, from its x observations and its y = H X observations."""
-    from .projective import triangulate
-
     return triangulate(_pair_cameras(H, cameras), np.concatenate([obs_x, obs_y], axis=0))
 
 
@@ -115,34 +115,14 @@ def homography3d_ransac(
     -------
     H (4, 4) fitted by DLT on the inliers, inliers (P,) bool
     """
-    P = len(X)
-    if P == 5:
-        return homography3d_dlt(X, Y), np.ones(5, bool)
-    best, best_count, needed, it = np.ones(P, bool), -1, max_iterations, 0
-    H = homography3d_dlt(X, Y)
-    while it < min(needed, max_iterations):
-        it += 1
-        sample = rng.choice(P, 5, replace=False)
-        Hs = homography3d_dlt(X[sample], Y[sample])
-        if abs(np.linalg.det(Hs / np.linalg.norm(Hs))) < 1e-12:
-            continue
-        inl = pair_reprojection_errors(Hs, cameras, obs_x, obs_y) < threshold
-        c = int(inl.sum())
-        if c > best_count:
-            best, best_count = inl, c
-            frac = c / P
-            if frac >= 1.0:
-                break
-            needed = ransac_iterations(frac, 5, confidence)
-    for _ in range(3):  # local optimisation: refit on the inliers until stable
-        if best.sum() < 5:
-            break
-        H = homography3d_dlt(X[best], Y[best])
-        inl = pair_reprojection_errors(H, cameras, obs_x, obs_y) < threshold
-        if np.array_equal(inl, best) or inl.sum() < 5:
-            break
-        best = inl
-    return H, best
+    def fit(sel):
+        H = homography3d_dlt(X[sel], Y[sel])
+        return None if abs(np.linalg.det(H)) < 1e-12 else H  # unit-norm H: a degenerate sample
+
+    return ransac(
+        len(X), 5, fit, lambda H: pair_reprojection_errors(H, cameras, obs_x, obs_y), threshold, rng,
+        confidence=confidence, max_iterations=max_iterations,
+    )
 
 
 def refine_homography3d(
@@ -180,7 +160,7 @@ def refine_homography3d(
         r = np.where(ok[..., None], r, 0.0)
         if not jac:
             return r, None, None, ok
-        Jp = _projection_jacobian(np.where(ok[..., None], x, 1.0))
+        Jp = projection_jacobian(np.where(ok[..., None], x, 1.0))
         UH = orthogonal_complement(Hc.reshape(1, 16))[0].reshape(4, 4, 15)
         # d(P H X)/dH_rc = P[:, r] X_c, for the through-H slots only
         dx = np.einsum("mir,nc,rck->mnik", cameras, X, UH)
@@ -431,8 +411,6 @@ def plane_at_infinity_from_homography3d(
 
 def _conic_score(cameras: np.ndarray, plane: np.ndarray, intrinsics: str) -> float:
     """How badly one ω fits the infinite homographies of a candidate plane; +1 if not PD."""
-    from .metric import iac_from_infinite_homographies
-
     omega, sv = iac_from_infinite_homographies(plane_induced_homographies(cameras, plane), intrinsics)
     pd = np.linalg.eigvalsh(omega).min() > 0
     return float(sv[-1] / sv[0]) + (0.0 if pd else 1.0)

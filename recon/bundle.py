@@ -167,7 +167,7 @@ def schur_levenberg_marquardt(
     return LMResult(theta, points, initial_cost, cost, it, converged)
 
 
-def _projection_jacobian(x: np.ndarray) -> np.ndarray:
+def projection_jacobian(x: np.ndarray) -> np.ndarray:
     """d pi(x) / d x for pi(x) = x[:2] / x[2]: x (..., 3) -> (..., 2, 3)."""
     inv = 1.0 / x[..., 2]
     J = np.zeros(x.shape[:-1] + (2, 3))
@@ -220,7 +220,7 @@ def projective_bundle_adjustment(
         r = np.where(ok[..., None], r, 0.0)
         if not jac:
             return r, None, None, ok
-        Jp = _projection_jacobian(np.where(ok[..., None], x, 1.0))  # (M, N, 2, 3)
+        Jp = projection_jacobian(np.where(ok[..., None], x, 1.0))  # (M, N, 2, 3)
         Uc = orthogonal_complement(cams.reshape(M, 12)).reshape(M, 3, 4, 11)
         dx_dc = np.einsum("nc,mrck->mnrk", X, Uc)  # (M, N, 3, 11)
         A = Jp @ dx_dc
@@ -297,11 +297,6 @@ class MetricModel:
     translations: np.ndarray
     affine: np.ndarray | None
     points: np.ndarray
-
-    def cameras(self) -> np.ndarray:
-        """Projection matrices (M, 3, 4) = K [R | t] (distortion not included)."""
-        Rt = np.concatenate([self.rotations, self.translations[:, :, None]], axis=2)
-        return self.K @ Rt
 
 
 def metric_bundle_adjustment(
@@ -422,7 +417,7 @@ def metric_bundle_adjustment(
         if not jac:
             return r, None, None, ok
         ysafe = np.where(ok[..., None], y, 1.0)
-        Jn = _projection_jacobian(ysafe)  # dn/dy (S, nb, 2, 3)
+        Jn = projection_jacobian(ysafe)  # dn/dy (S, nb, 2, 3)
         ns = np.where(ok[..., None], n, 0.0)
         rs = np.sum(ns**2, axis=-1)
         Jd = (1.0 + k1 * rs)[..., None, None] * np.eye(2) + 2.0 * k1 * ns[..., :, None] * ns[..., None, :]

@@ -130,14 +130,81 @@ def project(cameras: np.ndarray, points: np.ndarray) -> np.ndarray:
         return x[..., :2] / x[..., 2:3]
 
 
+def rms_px(predicted: np.ndarray, observations: np.ndarray) -> float:
+    """RMS of the 2-D error between (M, N, 2) arrays over the observed (finite) entries."""
+    seen = np.all(np.isfinite(observations), axis=-1)
+    return float(np.sqrt(np.mean(np.sum((predicted[seen] - observations[seen]) ** 2, axis=-1))))
+
+
 def reprojection_rms(cameras: np.ndarray, points: np.ndarray, observations: np.ndarray) -> float:
     """RMS (pixels) of the 2-D reprojection error over observed entries of (M, N, 2)."""
-    err = project(cameras, points) - observations
-    seen = np.all(np.isfinite(observations), axis=-1)
-    return float(np.sqrt(np.mean(np.sum(err[seen] ** 2, axis=-1))))
+    return rms_px(project(cameras, points), observations)
 
 
 def ransac_iterations(inlier_fraction: float, sample_size: int, confidence: float) -> int:
     """Samples needed to draw one all-inlier sample with the given confidence."""
     p_good = min(max(inlier_fraction**sample_size, 1e-12), 1.0 - 1e-12)
     return int(np.ceil(np.log(1.0 - confidence) / np.log(1.0 - p_good)))
+
+
+def ransac(
+    num: int,
+    sample_size: int,
+    fit,
+    errors,
+    threshold: float,
+    rng: np.random.Generator,
+    *,
+    confidence: float = 0.999,
+    max_iterations: int = 1000,
+    refits: int = 3,
+):
+    """RANSAC with adaptive stopping and a final refit-on-inliers loop.
+
+    Parameters
+    ----------
+    num : int
+        Number of data items.
+    sample_size : int
+        Items in a minimal sample.
+    fit : callable
+        ``fit(indices or mask) -> model``, or None when the sample is degenerate.
+    errors : callable
+        ``errors(model) -> (num,)`` residuals.
+    threshold : float
+        Inlier threshold on the residuals.
+    rng : numpy Generator
+    refits : int
+        Times the model is refitted on its inliers (stops when the inliers stop changing).
+
+    Returns
+    -------
+    model, inliers (num,) bool
+        With ``num == sample_size`` the model is fitted on everything.
+    """
+    best, best_model = np.ones(num, bool), None
+    if num > sample_size:
+        best_count, needed, it = -1, max_iterations, 0
+        while it < min(needed, max_iterations):
+            it += 1
+            model = fit(rng.choice(num, sample_size, replace=False))
+            if model is None:
+                continue
+            inl = errors(model) < threshold
+            c = int(inl.sum())
+            if c > best_count:
+                best, best_count, best_model = inl, c, model
+                if c == num:
+                    break
+                needed = ransac_iterations(c / num, sample_size, confidence)
+    model = fit(best) if best.sum() >= sample_size else None
+    model = best_model if model is None else model
+    if model is None:
+        raise ReconError("degenerate_data", "Every sample of the data is degenerate; nothing can be fitted.")
+    for _ in range(refits):
+        inl = errors(model) < threshold
+        refit = fit(inl) if inl.sum() >= sample_size and not np.array_equal(inl, best) else None
+        if refit is None:
+            break
+        best, model = inl, refit
+    return model, best

@@ -129,18 +129,44 @@ def metric_from_affine(
     R = nearest_rotation(Mi / lam[:, None, None])
     t = np.einsum("ij,mj->mi", Kinv, cams_e[:, :, 3]) / lam[:, None]
     R[0], t[0] = np.eye(3), np.zeros(3)
-    centers = -np.einsum("mji,mj->mi", R, t)
-    baseline = np.linalg.norm(centers[1] - centers[0]) if len(R) > 1 else 1.0
-    if baseline <= 1e-12:
-        raise ReconError("zero_baseline", "The first two cameras have the same centre; the scene has no depth.")
-    t = t / baseline
     X = X.copy()
     X[~inf] = X[~inf] / X[~inf, 3:]
-    X[~inf, :3] /= baseline
     if inf.any():
         X[inf, 3] = 0.0
         X[inf, :3] /= np.linalg.norm(X[inf, :3], axis=1, keepdims=True)
+    t, X, _ = fix_scale_gauge(R, t, X)
     return R, t, X, lam
+
+
+def fix_scale_gauge(
+    rotations: np.ndarray, translations: np.ndarray, points: np.ndarray, affine: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Scale a metric reconstruction to unit distance between the centres of cameras 0 and 1.
+
+    Parameters
+    ----------
+    rotations (M, 3, 3), translations (M, 3)
+        ``cam_from_world``; camera 0 at the origin.
+    points : (N, 4)
+        Finite points with last entry 1 (points at infinity, last entry 0, are unchanged).
+    affine : (4, 4), optional
+        A map between points of this frame (its translation scales too).
+
+    Returns
+    -------
+    translations (M, 3), points (N, 4), affine (4, 4) or None
+    """
+    centers = -np.einsum("mji,mj->mi", rotations, translations)
+    baseline = np.linalg.norm(centers[1] - centers[0]) if len(rotations) > 1 else 1.0
+    if baseline <= 1e-12:
+        raise ReconError("zero_baseline", "The first two cameras have the same centre; the scene has no depth.")
+    X = points.copy()
+    finite = X[:, 3] != 0
+    X[finite, :3] /= baseline
+    if affine is not None:
+        affine = affine.copy()
+        affine[:3, 3] /= baseline
+    return translations / baseline, X, affine
 
 
 def affine_map_from_points(X: np.ndarray, Y: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ import numpy as np
 
 from .bundle import projective_bundle_adjustment
 from .errors import ReconError
-from .linalg import homogeneous, normalizing_transform_2d, null_vector, ransac_iterations, reprojection_rms, skew
+from .linalg import homogeneous, normalizing_transform_2d, null_vector, ransac, reprojection_rms, skew
 from .types import ProjectiveReconstruction
 
 log = logging.getLogger(__name__)
@@ -54,7 +54,7 @@ def robust_fundamental(
     x1: np.ndarray, x2: np.ndarray, threshold: float, rng: np.random.Generator, *,
     confidence: float = 0.999, max_iterations: int = 2000,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """RANSAC over 8-point samples, then a linear refit on the inliers.
+    """RANSAC over 8-point samples on the Sampson distance, then refits on the inliers.
 
     Parameters
     ----------
@@ -71,29 +71,14 @@ def robust_fundamental(
     n = len(x1)
     if n < 8:
         raise ReconError("too_few_points", f"The first two views share {n} points; at least 8 are needed.")
-    best = np.ones(n, bool)
-    best_count = -1
-    needed, it = max_iterations, 0
-    while it < min(needed, max_iterations):
-        it += 1
-        sample = rng.choice(n, 8, replace=False)
-        F = fundamental_from_points(x1[sample], x2[sample])
-        inl = sampson_distance(F, x1, x2) < threshold
-        c = int(inl.sum())
-        if c > best_count:
-            best, best_count = inl, c
-            frac = c / n
-            if frac >= 1.0:
-                break
-            needed = ransac_iterations(frac, 8, confidence)
-    if best_count < 8:
+    F, inliers = ransac(
+        n, 8, lambda sel: fundamental_from_points(x1[sel], x2[sel]),
+        lambda F: sampson_distance(F, x1, x2), threshold, rng,
+        confidence=confidence, max_iterations=max_iterations,
+    )
+    if inliers.sum() < 8:
         raise ReconError("too_few_points", "No fundamental matrix fits 8 or more of the first two views' points.")
-    F = fundamental_from_points(x1[best], x2[best])
-    inl = sampson_distance(F, x1, x2) < threshold
-    if inl.sum() >= 8:
-        F = fundamental_from_points(x1[inl], x2[inl])
-        best = inl
-    return F, best
+    return F, inliers
 
 
 def cameras_from_fundamental(F: np.ndarray) -> np.ndarray:

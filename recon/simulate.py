@@ -16,6 +16,7 @@ import numpy as np
 from .bundle import MetricModel, metric_bundle_adjustment
 from .errors import ReconError
 from .linalg import homogeneous, project, rotation_from_axis_angle, unit_rows
+from .stratify import stratified_reconstruction
 
 PAPER_K = np.array([[1000.0, 0.1, 512.0], [0.0, 1000.0, 384.0], [0.0, 0.0, 1.0]])
 IMAGE_SIZE = (1024, 768)
@@ -233,8 +234,6 @@ class TrialResult:
 
 def run_trial(scenario: str, noise: float, seed, *, refine: bool = True) -> TrialResult:
     """Make a scene, add noise, reconstruct, and measure; seeds are fully determined by ``seed``."""
-    from .stratify import stratified_reconstruction
-
     ss = np.random.SeedSequence(seed)
     scene_rng, noise_rng, algo_rng = (np.random.default_rng(s) for s in ss.spawn(3))
     scene = make_scene(scenario, scene_rng)
@@ -374,12 +373,9 @@ def _map(tasks, workers, progress):
 
 def _single_thread():
     """Worker initialiser: one BLAS thread per process (the parallelism is over trials)."""
-    try:
-        from threadpoolctl import threadpool_limits
+    from threadpoolctl import threadpool_limits
 
-        threadpool_limits(1)
-    except ImportError:  # pragma: no cover - threadpoolctl is a scipy-stack staple but optional
-        pass
+    threadpool_limits(1)
 
 
 def format_tables(summary: dict) -> str:

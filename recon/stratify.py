@@ -10,9 +10,10 @@ import numpy as np
 from .affine import affine_from_quasi_affine
 from .bundle import MetricModel, distorted_projection, metric_bundle_adjustment
 from .errors import ReconError
-from .linalg import reprojection_rms, unit_rows
+from .linalg import reprojection_rms, rms_px, unit_rows
 from .metric import (
     affine_map_from_points,
+    fix_scale_gauge,
     iac_from_infinite_homographies,
     intrinsics_from_iac,
     metric_from_affine,
@@ -211,20 +212,11 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial)
         K, R, t, A, radial = out.K, out.rotations, out.translations, out.affine, out.radial
         X = out.points.copy()
         X[~inf] = X[~inf] / X[~inf, 3:]
-        centers = -np.einsum("mji,mj->mi", R, t)
-        b = np.linalg.norm(centers[1] - centers[0])
-        t = t / b
-        X[~inf, :3] /= b
-        if A is not None:
-            A = A.copy()
-            A[:3, 3] /= b
+        t, X, A = fix_scale_gauge(R, t, X, A)
         cams = K @ np.concatenate([R, t[:, :, None]], axis=2)
         diag["refined"] = True
         diag["iterations"] = res.iterations
-    if radial != 0.0:
-        diag["rms_px"] = float(np.sqrt(np.nanmean(np.sum((distorted_projection(K, radial, R, t, X) - obs) ** 2, -1))))
-    else:
-        diag["rms_px"] = reprojection_rms(cams, X, obs)
+    diag["rms_px"] = rms_px(distorted_projection(K, radial, R, t, X), obs)
     diag["K"] = K.tolist()
     diag["radial"] = float(radial)
     metric = MetricReconstruction(

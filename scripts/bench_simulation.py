@@ -28,7 +28,7 @@ def main():
     ref = run_simulation(NOISE_LEVELS, a.trials, a.seed, a.scenario, refine=True, progress=True)
     lin = run_simulation(NOISE_LEVELS, a.trials, a.seed, a.scenario, refine=False, progress=True)
     li = list(NOISE_LEVELS).index(1.0)
-    t0 = time.perf_counter()
+    time.perf_counter()
     gt = np.array([ground_truth_bundle_adjustment(a.scenario, 1.0, [a.seed, li, k]) for k in range(a.trials)])
     gt_std = dict(zip(("fu", "fv", "u0", "v0", "s"), gt.std(0).tolist()))
     truth = ref["truth"]

@@ -5,7 +5,6 @@ import json
 import numpy as np
 import pytest
 
-import recon
 from recon import ReconError, stratified_reconstruction
 from recon.simulate import make_scene, perpendicular_angles, random_scene, run_simulation
 

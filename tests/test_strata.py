@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 
 from recon.affine import affine_from_quasi_affine, homography3d_dlt, plane_induced_homographies
-from recon.linalg import project, reprojection_rms
+from recon.linalg import reprojection_rms
 from recon.metric import iac_from_infinite_homographies, intrinsics_from_iac
 from recon.projective import fundamental_from_points, projective_reconstruction
 from recon.quasi_affine import projective_depths, quasi_affine_from_projective
-from recon.simulate import make_scene, parallel_angles, perpendicular_angles
+from recon.simulate import make_scene, parallel_angles
 
-from .conftest import EXACT_ANGLE_TOL, EXACT_K_TOL, EXACT_RMS_TOL, noisy
+from .conftest import EXACT_ANGLE_TOL, EXACT_RMS_TOL, noisy
 
 
 def _chain(scene, rng=0):
