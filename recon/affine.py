@@ -425,6 +425,7 @@ def affine_from_quasi_affine(
     rng: np.random.Generator,
     pair_threshold: float = 3.0,
     intrinsics: str = "general",
+    max_refine_pairs: int = 2000,
 ) -> tuple[AffineReconstruction, dict]:
     """Affine reconstruction from affine point correspondences.
 
@@ -439,6 +440,8 @@ def affine_from_quasi_affine(
         Inlier threshold (pixels) on each pair's reprojection RMS when Y = Ĥ X is imposed.
     intrinsics : str
         The intrinsics model, for telling candidate planes apart.
+    max_refine_pairs : int
+        Ĥ_P is refined on at most this many inlier pairs (a seeded random subset).
 
     Returns
     -------
@@ -466,7 +469,12 @@ def affine_from_quasi_affine(
     fin_pairs = inl & ~inf[i] & ~inf[j]
     _check_not_coplanar(X[fin_pairs], Y[fin_pairs])
     if inl.sum() > 5:
-        H = refine_homography3d(H, cams, obs_n[:, i[inl]], obs_n[:, j[inl]])
+        # The plane at infinity needs a good Ĥ, not the last digit: refine on at most
+        # max_refine_pairs inliers (the metric bundle adjustment later uses every pair).
+        use = np.flatnonzero(inl)
+        if len(use) > max_refine_pairs:
+            use = np.sort(rng.choice(use, max_refine_pairs, replace=False))
+        H = refine_homography3d(H, cams, obs_n[:, i[use]], obs_n[:, j[use]])
     if fin_pairs.sum() == 0:
         raise ReconError("too_few_correspondences", "No pair of finite points to fix the homography's sign.")
     H = normalize_homography3d(H, X[fin_pairs], Y[fin_pairs])

@@ -48,6 +48,24 @@ def _robust_weights(r: np.ndarray, mask: np.ndarray, huber: float | None) -> tup
     return w, float(cost.sum())
 
 
+def _contiguous_runs(slot_index: np.ndarray) -> list[tuple[int, int, int, int]]:
+    """(slot, local start, global start, length) of each run of consecutive global columns.
+
+    Slices over these runs scatter a slot's columns into the global ones without fancy
+    indexing; columns with index -1 belong to no parameter and are skipped.
+    """
+    runs = []
+    for s, row in enumerate(slot_index):
+        start = None
+        for c in range(len(row) + 1):
+            if start is not None and (c == len(row) or row[c] != row[c - 1] + 1 or row[c] < 0):
+                runs.append((s, start, int(row[start]), c - start))
+                start = None
+            if c < len(row) and row[c] >= 0 and start is None:
+                start = c
+    return runs
+
+
 def schur_levenberg_marquardt(
     evaluate: Callable,
     update: Callable,
@@ -87,6 +105,7 @@ def schur_levenberg_marquardt(
     S, q = slot_index.shape
     p = num_params
     idx = np.where(slot_index < 0, p, slot_index)  # dummy column p, dropped before the solve
+    runs = _contiguous_runs(slot_index)
     lam = 1e-3
     r, A, B, mask = evaluate(theta, points, True)
     w, cost = _robust_weights(r, mask, huber)
@@ -95,10 +114,11 @@ def schur_levenberg_marquardt(
     it = 0
     while it < max_iterations:
         it += 1
+        # w is 0 outside the mask and evaluate() keeps A, B finite there, so a product masks.
         sw = np.sqrt(w)[..., None]
-        rw = np.where(mask[..., None], r * sw, 0.0)
-        Aw = np.where(mask[..., None, None], A * sw[..., None], 0.0)
-        Bw = np.where(mask[..., None, None], B * sw[..., None], 0.0)
+        rw = r * sw
+        Aw = A * sw[..., None]
+        Bw = B * sw[..., None]
         N, d = Bw.shape[1], Bw.shape[-1]
         Af = Aw.reshape(S, N * 2, q)  # BLAS-friendly layouts of the same numbers
         Ft = np.swapaxes(Af, 1, 2)
@@ -107,12 +127,11 @@ def schur_levenberg_marquardt(
         Bn = np.transpose(Bw, (1, 0, 2, 3)).reshape(N, S * 2, d)
         V = np.swapaxes(Bn, 1, 2) @ Bn  # (N, d, d)
         gb = (np.swapaxes(Bn, 1, 2) @ np.transpose(rw, (1, 0, 2)).reshape(N, S * 2, 1))[..., 0]  # (N, d)
-        W = Aw[..., 0, :, None] * Bw[..., 0, None, :] + Aw[..., 1, :, None] * Bw[..., 1, None, :]  # (S, N, q, d)
+        W = np.swapaxes(Aw, -1, -2) @ Bw  # (S, N, q, d)
         # Point-to-global coupling in global coordinates: Wg[n] = sum_s G_s^T W[s, n].
-        Wg = np.zeros((N, p + 1, d))
-        for s_ in range(S):
-            Wg[:, idx[s_]] += W[s_]  # no repeated real column within a slot
-        Wg = Wg[:, :p]
+        Wg = np.zeros((N, p, d))
+        for s_, local, glob, length in runs:
+            Wg[:, glob : glob + length] += W[s_, :, local : local + length]
         Ug = np.zeros((p + 1, p + 1))
         np.add.at(Ug, (idx[:, :, None], idx[:, None, :]), U)
         Ug = Ug[:p, :p]

@@ -131,6 +131,7 @@ def projective_reconstruction(
     refine: bool = True,
     huber: float | None = None,
     outlier_threshold: float | None = None,
+    max_ba_points: int = 4000,
 ) -> ProjectiveReconstruction:
     """Projective cameras and points from M >= 2 views with missing observations.
 
@@ -152,6 +153,9 @@ def projective_reconstruction(
         Huber threshold in pixels for the bundle adjustment.
     outlier_threshold : float, optional
         Sampson threshold (pixels) for the RANSAC; defaults to 3 px.
+    max_ba_points : int
+        The bundle adjustment refines the cameras on at most this many points (a seeded
+        random subset); the others are then triangulated with the refined cameras.
 
     Returns
     -------
@@ -215,9 +219,14 @@ def projective_reconstruction(
     rms_init = reprojection_rms(cams, X, obs_n) / s
     iterations = 0
     if refine:
-        cams, X, res = projective_bundle_adjustment(
-            cams, X, obs_n, huber=None if huber is None else huber * s
+        # Cameras from a bundle adjustment of a seeded subset, then every point triangulated
+        # with them: the metric bundle adjustment at the end is the estimate over all points.
+        sub = np.arange(N) if N <= max_ba_points else np.sort(rng.choice(N, max_ba_points, replace=False))
+        cams, X_sub, res = projective_bundle_adjustment(
+            cams, X[sub], obs_n[:, sub], huber=None if huber is None else huber * s
         )
+        X = triangulate(cams, obs_n)
+        X[sub] = X_sub
         iterations = res.iterations
     rms = reprojection_rms(cams, X, obs_n) / s
     return ProjectiveReconstruction(
