@@ -15,7 +15,8 @@ import numpy as np
 
 from .bundle import MetricModel, metric_bundle_adjustment
 from .errors import ReconError
-from .linalg import homogeneous, project, rotation_from_axis_angle, unit_rows
+from .homography import standard_homography
+from .linalg import apply_homography, homogeneous, project, rotation_from_axis_angle, unit_rows
 from .stratify import stratified_reconstruction
 
 PAPER_K = np.array([[1000.0, 0.1, 512.0], [0.0, 1000.0, 384.0], [0.0, 0.0, 1.0]])
@@ -509,3 +510,41 @@ def random_scene(
         obs[drop] = np.nan
     corr = np.stack([np.arange(half), half + np.arange(half)], axis=1)
     return Scene(K, R, t, pts, obs, corr, np.zeros(len(pts), bool), A, np.zeros((0, 25), int), scenario)
+
+
+def random_planes(rng: np.random.Generator, k: int) -> np.ndarray:
+    """k planes n (k, 3), nᵀx = 1, facing the reference camera at distances 4–10."""
+    normals = rng.normal(size=(k, 3)) * 0.3 + np.array([0, 0, 1.0])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    return normals / rng.uniform(4, 10, (k, 1))
+
+
+def random_motion(rng: np.random.Generator, pure_translation: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t): identity or a rotation of 0.1–0.5 rad about a random axis; t standard normal."""
+    if pure_translation:
+        return np.eye(3), rng.normal(size=3)
+    w = rng.normal(size=3)
+    w *= rng.uniform(0.1, 0.5) / np.linalg.norm(w)
+    return rotation_from_axis_angle(w), rng.normal(size=3)
+
+
+def planar_patch_scene(
+    rng: np.random.Generator, *, K: np.ndarray, k: int = 8, points: int = 12,
+    radius: float = 30.0, noise: float = 1.0,
+) -> tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
+    """Two views of k planes, each seen as a small square patch (half-size ``radius`` px).
+
+    Returns the true homographies (k of (3, 3)) and the noisy matches, one (x1, x2) pair of
+    (points, 2) arrays per plane, for :mod:`recon.homography`.
+    """
+    R, t = random_motion(rng)
+    t = t / np.linalg.norm(t)
+    true, pairs = [], []
+    for n in random_planes(rng, k):
+        H = standard_homography(K, R, t, n)
+        c = rng.uniform([150, 150], [850, 600])
+        x1 = c + rng.uniform(-radius, radius, (points, 2))
+        x2 = apply_homography(H, x1)
+        pairs.append((x1 + rng.normal(0, noise, x1.shape), x2 + rng.normal(0, noise, x2.shape)))
+        true.append(H)
+    return true, pairs

@@ -10,6 +10,7 @@ import numpy as np
 from .affine import affine_from_quasi_affine
 from .bundle import MetricModel, distorted_projection, metric_bundle_adjustment
 from .errors import ReconError
+from .homography import infinite_homography_check
 from .linalg import reprojection_rms, rms_px, unit_rows
 from .metric import (
     affine_map_from_points,
@@ -26,6 +27,8 @@ from .types import MetricReconstruction, StratifiedReconstruction
 log = logging.getLogger(__name__)
 
 INTRINSICS_MODELS = ("general", "zero_skew", "square_pixels")
+#: Relative distance of H^{0i} from the planes' homography span above which recon warns.
+PLANE_SPAN_WARNING = 0.05
 SCALE_GAUGE = "camera 0 at the origin looking down +z, unit distance between the centres of cameras 0 and 1"
 
 
@@ -92,6 +95,7 @@ def stratified_reconstruction(
     pair_threshold: float | None = None,
     huber: float | None = None,
     refine_radial: bool = False,
+    planes=None,
 ) -> StratifiedReconstruction:
     """Metric reconstruction and K from images of two objects related by a 3-D affine map.
 
@@ -119,6 +123,12 @@ def stratified_reconstruction(
         Huber threshold (px) for both bundle adjustments; None for plain least squares.
     refine_radial : bool
         Also estimate one radial distortion coefficient in the metric adjustment.
+    planes : list of int arrays, optional
+        Columns of ``observations`` known to lie on one plane each (faces of the objects). With
+        4 or more, ``diagnostics["affine"]["infinite_homography_in_plane_span"]`` gives, per
+        view i, how far the affine stratum's H^{0i} is from the span of the planes' homographies
+        (WH02 Prop. 5; 0 = in the span): an independent check that the reconstruction agrees
+        with the images' plane homographies (it cannot single out the plane at infinity).
 
     Returns
     -------
@@ -154,6 +164,17 @@ def stratified_reconstruction(
         qa, obs, corr, at_infinity=inf, rng=rng, pair_threshold=pair_threshold,
         intrinsics=intrinsics,
     )
+    if planes is not None and len(planes) >= 4:
+        T = aff.normalized_from_pixel
+        H_inf = np.linalg.inv(T) @ aff.cameras[1:, :, :3] @ T  # in pixels
+        residuals = infinite_homography_check(H_inf, obs, planes)
+        aff_diag["infinite_homography_in_plane_span"] = residuals
+        if np.nanmax(residuals) > PLANE_SPAN_WARNING:
+            log.warning(
+                "the infinite homography is %.3g away from the span of the plane homographies "
+                "(WH02 Prop. 5): the reconstruction disagrees with the images' plane homographies",
+                np.nanmax(residuals),
+            )
     timings["affine"] = time.perf_counter() - t
     t = time.perf_counter()
     metric, metric_diag = _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial)

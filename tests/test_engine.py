@@ -188,3 +188,21 @@ def test_cli_rejects_bad_noise(capsys):
     with pytest.raises(SystemExit) as e:
         main(["simulate", "--noise", "a,b"])
     assert e.value.code == 2
+
+
+def test_infinite_homography_lies_in_the_span_of_face_homographies():
+    scene = make_scene("affine", rng=5)
+    faces = list(scene.faces_x) + [scene.correspondences[f, 1] for f in scene.faces_x]
+    res = _run(scene, planes=faces)
+    resid = res.diagnostics["affine"]["infinite_homography_in_plane_span"]
+    assert len(resid) == 2 and max(resid) < 1e-6
+    noisy_res = _run(scene, noisy(scene, 1.0), planes=faces)
+    resid = noisy_res.diagnostics["affine"]["infinite_homography_in_plane_span"]
+    assert max(resid) < 0.05
+    # a homography the cameras do not support (another rotation) is well outside the span
+    from recon.homography import infinite_homography_check
+    from recon.simulate import random_rotation
+
+    K = scene.K
+    other = np.stack([K @ random_rotation(np.random.default_rng(k)) @ np.linalg.inv(K) for k in range(2)])
+    assert min(infinite_homography_check(other, scene.observations, faces)) > 1e-2

@@ -1,0 +1,201 @@
+"""WH02: Propositions 1–7 and the corollaries on seeded random scenes; joint estimation."""
+
+import numpy as np
+import pytest
+
+from recon import ReconError
+from recon import homography as hg
+from recon.linalg import apply_homography
+from recon.simulate import planar_patch_scene, random_motion, random_planes, random_rotation
+
+#: σ recovery from exact pure-translation homographies
+SIGMA_TOL = 1e-9
+
+K = np.array([[900.0, 0.5, 500.0], [0.0, 880.0, 380.0], [0.0, 0.0, 1.0]])
+
+
+def _planes(rng, k):
+    return random_planes(rng, k)
+
+
+def _motion(rng, pure_translation=False):
+    return random_motion(rng, pure_translation)
+
+
+class TestStandardHomography:
+    def test_maps_plane_points(self):
+        rng = np.random.default_rng(0)
+        n = _planes(rng, 1)[0]
+        R, t = _motion(rng)
+        H = hg.standard_homography(K, R, t, n)
+        # points on the plane nᵀx = 1
+        X = rng.normal(size=(20, 3)) + np.array([0, 0, 6.0])
+        X = X / (X @ n)[:, None]
+        x1 = (X @ K.T)[:, :2] / (X @ K.T)[:, 2:]
+        Y = X @ R.T + t
+        x2 = (Y @ K.T)[:, :2] / (Y @ K.T)[:, 2:]
+        np.testing.assert_allclose(apply_homography(H, x1), x2, atol=1e-8)
+
+    def test_sigma_from_pure_translation(self):
+        rng = np.random.default_rng(1)
+        for _ in range(20):
+            n = _planes(rng, 1)[0]
+            _, t = _motion(rng, pure_translation=True)
+            H = hg.standard_homography(K, np.eye(3), t, n)
+            sigma = rng.uniform(-5, 5)
+            s = hg.scale_from_pure_translation(sigma * H)
+            assert abs(s - sigma) < SIGMA_TOL * max(1, abs(sigma))
+            np.testing.assert_allclose(sigma * H / s, H, atol=1e-9)
+
+    def test_sigma_refuses_identity(self):
+        with pytest.raises(ReconError) as e:
+            hg.scale_from_pure_translation(2.0 * np.eye(3))
+        assert e.value.reason == "degenerate_homography"
+
+
+class TestPropositions:
+    def test_prop1_pure_translation_two_views_many_planes(self):
+        rng = np.random.default_rng(2)
+        _, t = _motion(rng, pure_translation=True)
+        Hs = [rng.uniform(0.2, 5) * hg.standard_homography(K, np.eye(3), t, n) for n in _planes(rng, 8)]
+        assert hg.numerical_rank(hg.stack(Hs)) == 4  # any scales
+
+    def test_prop2_pure_translation_one_plane_many_views(self):
+        rng = np.random.default_rng(3)
+        n = _planes(rng, 1)[0]
+        Hs = [rng.uniform(0.2, 5) * hg.standard_homography(K, np.eye(3), rng.normal(size=3), n) for _ in range(8)]
+        assert hg.numerical_rank(hg.stack(Hs)) == 4
+
+    def test_props3_4_stacked_need_standard_scales(self):
+        """9l × k (views stacked, a column per plane) and 9k × l: rank 4 for standard homographies."""
+        rng = np.random.default_rng(4)
+        planes = _planes(rng, 6)
+        ts = [rng.normal(size=3) for _ in range(5)]
+        H = np.array([[hg.standard_homography(K, np.eye(3), t, n) for n in planes] for t in ts])  # (l, k, 3, 3)
+        l, k = H.shape[:2]
+        views_stacked = H.transpose(0, 2, 3, 1).reshape(9 * l, k)
+        planes_stacked = H.transpose(1, 2, 3, 0).reshape(9 * k, l)
+        assert hg.numerical_rank(views_stacked) == 4
+        assert hg.numerical_rank(planes_stacked) == 4
+        scaled = H * rng.uniform(0.2, 5, (l, k, 1, 1))
+        assert hg.numerical_rank(scaled.transpose(0, 2, 3, 1).reshape(9 * l, k)) > 4
+        assert hg.numerical_rank(scaled.transpose(1, 2, 3, 0).reshape(9 * k, l)) > 4
+
+    def test_prop5_general_motion_two_views(self):
+        rng = np.random.default_rng(5)
+        R, t = _motion(rng)
+        Hs = [rng.uniform(0.2, 5) * hg.standard_homography(K, R, t, n) for n in _planes(rng, 8)]
+        assert hg.numerical_rank(hg.stack(Hs)) == 4
+        # the infinite homography K R K⁻¹ lies in their span
+        basis = hg.rank4_subspace(Hs)
+        assert hg.subspace_residual(K @ R @ np.linalg.inv(K), basis) < 1e-9
+        assert hg.subspace_residual(K @ random_rotation(rng) @ np.linalg.inv(K), basis) > 1e-3
+
+    def test_prop6_paper_nine_views_one_plane(self):
+        K9 = np.diag([1000.0, 1000.0, 1.0])
+        n = np.array([50.0, 50.0, 50.0])
+        motions = [
+            (hg.rotation_z(np.pi / 3), (10, 10, 10)), (hg.rotation_y(np.pi / 4), (10, 0, 0)),
+            (hg.rotation_x(np.pi / 6), (0, 10, 0)), (hg.rotation_z(-np.pi / 3), (0, 0, 10)),
+            (hg.rotation_y(np.pi / 2), (10, 10, 0)), (hg.rotation_x(-np.pi / 6), (10, 0, 10)),
+            (hg.rotation_z(-np.pi / 6), (0, 10, 10)), (hg.rotation_y(np.pi / 6), (10, -10, 10)),
+            (hg.rotation_x(-np.pi / 4), (-10, 10, 10)),
+        ]
+        Hs = [hg.standard_homography(K9, R, np.array(t, float), n) for R, t in motions]
+        M = hg.stack(Hs)
+        assert M.shape == (9, 9) and abs(np.linalg.det(M)) > 0
+        # The rank of the stack is invariant under H -> K⁻¹ H K (an invertible map of the
+        # 9-vectors); there the entries are of one order and the rank is read reliably.
+        Kinv = np.linalg.inv(K9)
+        assert hg.numerical_rank(hg.stack([Kinv @ H @ K9 for H in Hs])) == 9
+
+    def test_prop7_general_motion_many_views_planes_up_to_nine(self):
+        rng = np.random.default_rng(7)
+        planes = _planes(rng, 3)
+        Hs = []
+        for _ in range(4):
+            R, t = _motion(rng)
+            Hs += [hg.standard_homography(K, R, t, n) for n in planes]
+        assert hg.numerical_rank(hg.stack(Hs)) == 9
+
+    def test_corollaries_relative_homographies_general_motion(self):
+        rng = np.random.default_rng(8)
+        planes = _planes(rng, 7)
+        # Corollary 1: one view pair, many planes, relative to plane 0
+        R, t = _motion(rng)
+        Hs = [hg.standard_homography(K, R, t, n) for n in planes]
+        rel = [hg.relative_homography(Hs[0], H) for H in Hs[1:]]
+        assert hg.numerical_rank(hg.stack(rel)) <= 4
+        # ... and each is a pure-translation homography: σ recovers I + e a form
+        for G in rel:
+            s = hg.scale_from_pure_translation(G)
+            assert np.linalg.matrix_rank(G / s - np.eye(3), tol=1e-8) == 1
+        # Corollary 2: one plane pair, many views
+        rel_views = []
+        for _ in range(7):
+            R, t = _motion(rng)
+            rel_views.append(hg.relative_homography(
+                hg.standard_homography(K, R, t, planes[0]), hg.standard_homography(K, R, t, planes[1])))
+        assert hg.numerical_rank(hg.stack(rel_views)) <= 4
+
+
+def _patch_scene(rng, k=8, points=12, radius=30.0, noise=1.0):
+    return planar_patch_scene(rng, K=K, k=k, points=points, radius=radius, noise=noise)
+
+
+def _whole_image_error(H, H_true):
+    return hg.image_transfer_error(H, H_true)
+
+
+class TestJointEstimation:
+    def test_exact_data_recovered(self):
+        rng = np.random.default_rng(9)
+        true, pairs = _patch_scene(rng, noise=0.0)
+        for H, Ht in zip(hg.refine_two_view_homographies(pairs), true):
+            assert _whole_image_error(H, Ht) < 1e-6
+        assert hg.numerical_rank(hg.stack(hg.refine_two_view_homographies(pairs)), 1e-8) == 4
+
+    def test_beats_independent_on_small_patches(self):
+        rng = np.random.default_rng(10)
+        ind, joint = [], []
+        for _ in range(5):
+            true, pairs = _patch_scene(rng, radius=25.0, noise=1.0)
+            Hj = hg.refine_two_view_homographies(pairs)
+            for (x1, x2), H, Ht in zip(pairs, Hj, true):
+                ind.append(_whole_image_error(hg.homography_dlt(x1, x2), Ht))
+                joint.append(_whole_image_error(H, Ht))
+        assert np.median(joint) < 0.5 * np.median(ind)
+
+    def test_planes_with_three_points(self):
+        rng = np.random.default_rng(11)
+        true, pairs = _patch_scene(rng, noise=0.0)
+        pairs[3] = (pairs[3][0][:3], pairs[3][1][:3])
+        Hj = hg.refine_two_view_homographies(pairs)
+        assert _whole_image_error(Hj[3], true[3]) < 1e-6
+
+    def test_bad_input(self):
+        with pytest.raises(ReconError) as e:
+            hg.refine_two_view_homographies([(np.zeros((5, 2)), np.zeros((5, 2)))])
+        assert e.value.reason == "too_few_planes"
+        with pytest.raises(ReconError) as e:
+            hg.refine_two_view_homographies([(np.zeros((5, 2)), np.zeros((4, 2)))] * 2)
+        assert e.value.reason == "bad_shape"
+
+
+class TestMovingPlanes:
+    def test_no_false_alarm_when_static(self):
+        rng = np.random.default_rng(12)
+        for _ in range(3):
+            _, pairs = _patch_scene(rng, k=7, points=20, radius=80, noise=0.5)
+            assert hg.find_moving_planes(pairs) == []
+
+    def test_finds_the_moved_plane(self):
+        rng = np.random.default_rng(13)
+        for _ in range(3):
+            _, pairs = _patch_scene(rng, k=7, points=20, radius=80, noise=0.5)
+            # plane 4 moved: its second image follows a different motion
+            R2, t2 = _motion(rng)
+            n = _planes(rng, 1)[0]
+            x1 = pairs[4][0]
+            pairs[4] = (x1, apply_homography(hg.standard_homography(K, R2, t2, n), x1) + rng.normal(0, 0.5, x1.shape))
+            assert hg.find_moving_planes(pairs) == [4]
