@@ -27,6 +27,7 @@ test-slow: setup
 bench: setup
 	$(PY) scripts/bench_simulation.py
 	$(PY) scripts/bench_speed.py
+	$(PY) scripts/bench_homography.py
 
 clean:
 	rm -rf $(OUT) .pytest_cache
