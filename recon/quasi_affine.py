@@ -22,13 +22,13 @@ def projective_depths(cameras: np.ndarray, points: np.ndarray) -> np.ndarray:
     return np.einsum("mj,nj->mn", cameras[:, 2, :], points)
 
 
-def fix_signs(
-    depths: np.ndarray, seen: np.ndarray, *, iterations: int = 10
-) -> tuple[np.ndarray, np.ndarray, int]:
+def fix_signs(depths: np.ndarray, seen: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     """Signs of cameras (M,) and points (N,) making the observed depths positive.
 
-    Alternating majority votes over the bipartite visibility graph, starting from camera 0
-    positive.
+    Propagates over the bipartite visibility graph from camera 0 (positive): a camera of known
+    sign fixes the sign of every point it sees, and a point every camera that sees it, each
+    decided by the majority of the already-signed neighbours. Exact when a consistent pattern
+    exists; points not connected to camera 0 stay positive.
 
     Parameters
     ----------
@@ -39,18 +39,23 @@ def fix_signs(
     -------
     camera_signs (M,), point_signs (N,), violations (number of observed depths still <= 0)
     """
+    M, N = depths.shape
     sd = np.sign(depths) * seen
-    cam = np.ones(depths.shape[0])
-    for _ in range(iterations):
-        pts = np.sign(cam @ sd)
-        pts[pts == 0] = 1.0
-        new = np.sign(sd @ pts)
-        new[new == 0] = 1.0
-        new = new * new[0]
-        if np.array_equal(new, cam):
+    cam = np.zeros(M)
+    pts = np.zeros(N)
+    cam[0] = 1.0
+    while True:
+        new_pts = (pts == 0) & ((seen & (cam[:, None] != 0)).any(axis=0))
+        if new_pts.any():
+            v = np.sign(cam @ sd)[new_pts]
+            pts[new_pts] = np.where(v == 0, 1.0, v)
+        new_cams = (cam == 0) & ((seen & (pts[None, :] != 0)).any(axis=1))
+        if new_cams.any():
+            v = np.sign(sd @ pts)[new_cams]
+            cam[new_cams] = np.where(v == 0, 1.0, v)
+        if not new_pts.any() and not new_cams.any():
             break
-        cam = new
-    pts = np.sign(cam @ sd)
+    cam[cam == 0] = 1.0
     pts[pts == 0] = 1.0
     violations = int(np.sum((cam[:, None] * pts[None, :] * depths <= 0) & seen))
     return cam, pts, violations

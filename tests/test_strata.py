@@ -159,3 +159,26 @@ class TestMetric:
         for H, R in zip(Hs, scene.rotations[1:]):
             ref = scene.K @ R @ np.linalg.inv(scene.K)
             np.testing.assert_allclose(H / H[2, 2], ref / ref[2, 2], atol=1e-9)
+
+
+def test_fix_signs_on_sparse_visibility():
+    """Chains of two-view points (0-1, 1-2, ..., 5-6) with random true signs: exact recovery.
+
+    The alternating majority vote this replaced stalled on such chains (ties between a signed
+    and an unsigned camera).
+    """
+    from recon.quasi_affine import fix_signs
+
+    rng = np.random.default_rng(0)
+    M, per = 7, 30
+    seen = np.zeros((M, per * (M - 1)), bool)
+    for m in range(M - 1):
+        seen[m : m + 2, m * per : (m + 1) * per] = True
+    cam = rng.choice([-1.0, 1.0], M)
+    cam[0] = 1.0
+    pts = rng.choice([-1.0, 1.0], seen.shape[1])
+    depths = cam[:, None] * pts[None, :] * rng.uniform(0.5, 2.0, seen.shape)
+    c, p, violations = fix_signs(depths, seen)
+    assert violations == 0
+    np.testing.assert_array_equal(c, cam)
+    np.testing.assert_array_equal(p, pts)
