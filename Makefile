@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 OUT ?= out
 
-.PHONY: setup demo test test-slow bench clean
+.PHONY: setup demo simulate test test-slow bench clean
 
 setup: $(VENV)/.installed
 
@@ -15,8 +15,11 @@ $(VENV)/.installed: pyproject.toml scripts/install_system_deps.sh
 	touch $@
 
 demo: setup
-	$(VENV)/bin/recon simulate --json $(OUT)/demo/simulation.json --plots $(OUT)/demo
-	@echo "Results: $(OUT)/demo/simulation.json and the plots in $(OUT)/demo/"
+	$(VENV)/bin/recon run sample_data/block_box --out $(OUT)/demo
+	@echo "Results: $(OUT)/demo/ (points.ply, model/, model_text/, colmap/, report.json)"
+
+simulate: setup
+	$(VENV)/bin/recon simulate --json $(OUT)/simulate/simulation.json --plots $(OUT)/simulate
 
 test: setup
 	$(PY) -m pytest -q

@@ -100,9 +100,13 @@ def pair_reprojection_errors(
 def homography3d_ransac(
     X: np.ndarray, Y: np.ndarray, cameras: np.ndarray, obs_x: np.ndarray, obs_y: np.ndarray,
     threshold: float, rng: np.random.Generator, *, confidence: float = 0.999,
-    max_iterations: int = 1000,
+    max_iterations: int = 1000, coplanar_tol: float = 0.05,
 ) -> tuple[np.ndarray, np.ndarray]:
     """RANSAC over 5-pair samples scored by :func:`pair_reprojection_errors`.
+
+    Samples whose points of the first group are nearly coplanar (third singular value of the
+    centred points below ``coplanar_tol`` of the first) are skipped: on one face of an object
+    any 3-D map of that plane would do, and the largest consensus would be that face alone.
 
     Parameters
     ----------
@@ -115,7 +119,18 @@ def homography3d_ransac(
     -------
     H (4, 4) fitted by DLT on the inliers, inliers (P,) bool
     """
+    fin = np.abs(X[:, 3]) > 1e-9 * np.linalg.norm(X, axis=1)
+    X3 = np.where(fin[:, None], X[:, :3] / np.where(fin, X[:, 3], 1.0)[:, None], 0.0)
+
     def fit(sel):
+        sel = np.asarray(sel)
+        if sel.dtype == bool:
+            sel = np.flatnonzero(sel)
+        if len(sel) == 5 and fin[sel].sum() >= 4:
+            P = X3[sel[fin[sel]]]
+            sv = np.linalg.svd(P - P.mean(0), compute_uv=False)
+            if sv[2] < coplanar_tol * sv[0]:
+                return None  # a coplanar sample fits any map of its plane: degenerate
         H = homography3d_dlt(X[sel], Y[sel])
         return None if abs(np.linalg.det(H)) < 1e-12 else H  # unit-norm H: a degenerate sample
 
@@ -446,16 +461,31 @@ def affine_from_quasi_affine(
     Returns
     -------
     AffineReconstruction, diagnostics dict
+        ``inliers`` (P,) marks the correspondences Ĥ was fitted on; pairs one static point
+        explains (``num_same_point_pairs``) are not among them.
     """
     N = rec.points.shape[0]
     inf = np.zeros(N, bool) if at_infinity is None else np.asarray(at_infinity, bool)
     T2 = rec.normalized_from_pixel
     s = T2[0, 0]
     obs_n = observations * s + T2[:2, 2]
-    i, j = correspondences[:, 0], correspondences[:, 1]
-    X, Y = rec.points[i], rec.points[j]
     cams = rec.cameras
     thr = pair_threshold * s
+    # A pair that one static point explains (Y = X) is the same scene point twice (a track
+    # split between the two labelled regions), not an affine correspondence.
+    i, j = correspondences[:, 0], correspondences[:, 1]
+    finite_pair = ~inf[i] & ~inf[j]
+    same = finite_pair & (pair_reprojection_errors(np.eye(4), cams, obs_n[:, i], obs_n[:, j]) < thr)
+    kept = np.flatnonzero(~same)
+    correspondences = correspondences[kept]
+    i, j = correspondences[:, 0], correspondences[:, 1]
+    if len(correspondences) < 5:
+        raise ReconError(
+            "too_few_correspondences",
+            f"{len(correspondences)} pairs are left once {int(same.sum())} pairs of one static point "
+            "(the same scene point in both regions) are removed; at least 5 are needed.",
+        )
+    X, Y = rec.points[i], rec.points[j]
     if len(correspondences) > 5:
         H, inl = homography3d_ransac(X, Y, cams, obs_n[:, i], obs_n[:, j], thr, rng)
     else:
@@ -499,7 +529,8 @@ def affine_from_quasi_affine(
     X_a[inf, 3] = 0.0
     X_a[inf] = unit_rows(X_a[inf]) if inf.any() else X_a[inf]
     diag["num_inliers"] = int(inl.sum())
-    diag["num_correspondences"] = int(len(correspondences))
+    diag["num_correspondences"] = int(len(correspondences) + same.sum())
+    diag["num_same_point_pairs"] = int(same.sum())
     out = AffineReconstruction(
         cameras=cams_a,
         points=X_a,
@@ -507,7 +538,7 @@ def affine_from_quasi_affine(
         affine_from_quasi_affine=H_a,
         plane_at_infinity=plane,
         homography=H,
-        inliers=inl,
+        inliers=np.isin(np.arange(len(same)), kept[inl]),
     )
     return out, diag
 

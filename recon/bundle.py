@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-from .linalg import orthogonal_complement, rotation_from_axis_angle, skew, unit_rows
+from .linalg import orthogonal_complement, rotation_from_axis_angle, skew, undistort_radial, unit_rows  # noqa: F401
 
 log = logging.getLogger(__name__)
 
@@ -204,7 +204,9 @@ def projective_bundle_adjustment(
     *,
     max_iterations: int = 100,
     huber: float | None = None,
-) -> tuple[np.ndarray, np.ndarray, LMResult]:
+    radial_center: np.ndarray | None = None,
+    radial_scale: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray, LMResult, float]:
     """Projective bundle adjustment with the gauge P_0 fixed.
 
     Cameras and points are kept as unit vectors and moved on their spheres (11 and 3
@@ -220,10 +222,14 @@ def projective_bundle_adjustment(
         Image points, NaN where not seen (in the coordinates the cameras map to).
     huber : float, optional
         Huber threshold in the units of ``observations``.
+    radial_center : (2,), optional
+        Also estimate one radial coefficient λ shared by all views, about this centre (see
+        :func:`undistort_radial`; ``radial_scale`` normalises the radius), in the units of
+        ``observations``.
 
     Returns
     -------
-    cameras (M, 3, 4), points (N, 4), LMResult
+    cameras (M, 3, 4), points (N, 4), LMResult, λ (0 when not estimated)
     """
     M = cameras.shape[0]
     mask = np.all(np.isfinite(observations), axis=-1)
@@ -231,10 +237,17 @@ def projective_bundle_adjustment(
     scale = np.linalg.norm(cameras.reshape(M, 12), axis=1)
     cams0 = cameras / scale[:, None, None]
 
-    def evaluate(cams, X, jac):
+    use_radial = radial_center is not None
+    if use_radial:
+        d = obs - radial_center
+        d_rho2 = d * (np.sum(d**2, axis=-1, keepdims=True) / radial_scale**2)  # du/dλ
+
+    def evaluate(theta, X, jac):
+        cams, lam = theta
         x = np.einsum("mij,nj->mni", cams, X)
+        target = obs + lam * d_rho2 if use_radial else obs
         with np.errstate(divide="ignore", invalid="ignore"):
-            r = x[..., :2] / x[..., 2:3] - obs
+            r = x[..., :2] / x[..., 2:3] - target
         ok = mask & np.isfinite(r).all(-1)
         r = np.where(ok[..., None], r, 0.0)
         if not jac:
@@ -243,32 +256,40 @@ def projective_bundle_adjustment(
         Uc = orthogonal_complement(cams.reshape(M, 12)).reshape(M, 3, 4, 11)
         dx_dc = np.einsum("nc,mrck->mnrk", X, Uc)  # (M, N, 3, 11)
         A = Jp @ dx_dc
+        if use_radial:
+            A = np.concatenate([A, -np.where(ok[..., None], d_rho2, 0.0)[..., None]], axis=-1)
         Bp = orthogonal_complement(X)  # (N, 4, 3)
         dx_dX = np.einsum("mrc,ncd->mnrd", cams, Bp)
         B = Jp @ dx_dX
         return r, A, B, ok
 
-    def update(cams, X, dtheta, dX):
+    def update(theta, X, dtheta, dX):
+        cams, lam = theta
         Uc = orthogonal_complement(cams.reshape(M, 12))  # (M, 12, 11)
         step = np.zeros((M, 11))
-        step[1:] = dtheta.reshape(M - 1, 11)
+        step[1:] = dtheta[: 11 * (M - 1)].reshape(M - 1, 11)
         new = cams.reshape(M, 12) + np.einsum("mck,mk->mc", Uc, step)
         new[0] = cams.reshape(M, 12)[0]
         new = unit_rows(new).reshape(M, 3, 4)
         Bp = orthogonal_complement(X)
         Xn = unit_rows(X + np.einsum("ncd,nd->nc", Bp, dX))
-        return new, Xn
+        return (new, lam + (dtheta[-1] if use_radial else 0.0)), Xn
 
-    slot_index = np.full((M, 11), -1)
+    q = 12 if use_radial else 11
+    p = 11 * (M - 1) + (1 if use_radial else 0)
+    slot_index = np.full((M, q), -1)
     for m in range(1, M):
-        slot_index[m] = (m - 1) * 11 + np.arange(11)
+        slot_index[m, :11] = (m - 1) * 11 + np.arange(11)
+    if use_radial:
+        slot_index[:, 11] = p - 1
     res = schur_levenberg_marquardt(
-        evaluate, update, cams0, unit_rows(points), slot_index, 11 * (M - 1),
+        evaluate, update, (cams0, 0.0), unit_rows(points), slot_index, p,
         max_iterations=max_iterations, huber=huber,
     )
-    cams = res.theta * scale[:, None, None]
+    cams, lam = res.theta
+    cams = cams * scale[:, None, None]
     cams[0] = cameras[0]
-    return cams, res.points, res
+    return cams, res.points, res, float(lam)
 
 
 INTRINSICS_PARAMS = {

@@ -8,6 +8,8 @@ import logging
 import os
 import sys
 
+import numpy as np
+
 from .errors import ReconError
 
 log = logging.getLogger("recon")
@@ -51,6 +53,40 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+def _cmd_run(args) -> int:
+    import os
+
+    from .photos.pipeline import run
+
+    if args.scene is None and (args.images is None or args.labels is None):
+        raise ReconError("bad_arguments", "Give SCENE_DIR (holding images/ and labels.json), or --images and --labels.")
+    images = args.images or os.path.join(args.scene, "images")
+    labels = args.labels or os.path.join(args.scene, "labels.json")
+    out = args.out or os.path.join(args.scene or os.path.dirname(os.path.abspath(labels)), "out")
+    report = run(images, labels, out, colmap=not args.no_colmap, camera_model=args.camera_model,
+                 intrinsics=args.intrinsics, verbose=args.verbose)
+    K = np.array(report["K"])
+    print(f"\nrecon: K = [[{K[0, 0]:.1f}, {K[0, 1]:.2f}, {K[0, 2]:.1f}], [0, {K[1, 1]:.1f}, {K[1, 2]:.1f}]]  "
+          f"k1 = {report['distortion']['k1']:.4f}  rms = {report['reprojection_rms_px']:.3f} px  "
+          f"({report['num_points']} points, {report['num_correspondences_used']} pairs used)")
+    if "colmap" in report:
+        Kc = np.array(report["colmap"]["K"])
+        print(f"COLMAP: K = [[{Kc[0, 0]:.1f}, 0, {Kc[0, 2]:.1f}], [0, {Kc[1, 1]:.1f}, {Kc[1, 2]:.1f}]]  "
+              f"{report['colmap']['distortion']}  ({report['colmap']['num_images_registered']} images)")
+        c = report.get("comparison", {})
+        if "rotation_deg" in c:
+            print(f"after alignment: rotation diff max {max(c['rotation_deg']):.3f} deg, centre diff max "
+                  f"{100 * max(c['center_rel']):.2f} % of the scene, points {100 * c['point_rel_rmse']:.2f} % RMSE")
+    if "ground_truth" in report:
+        g = report["ground_truth"]
+        for who in ("recon", "colmap"):
+            if who in g:
+                print(f"vs ground truth, {who}: focal {100 * g[who]['focal_rel_error']:.2f} %, principal point "
+                      f"{g[who]['principal_point_error_px']:.1f} px")
+    print(f"results in {out}/ (points.ply, model/, model_text/, report.json" + (", colmap/)" if "colmap" in report else ")"))
+    return 0
+
+
 def _write_json_atomic(path: str, data: dict) -> None:
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
@@ -91,6 +127,24 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plots", metavar="DIR", help="write PNG plots of std against noise")
     s.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_simulate)
+    r = sub.add_parser(
+        "run",
+        help="photos + labels -> calibrated camera and metric point cloud",
+        description="Reconstruct a scene folder holding images/ (one fixed-zoom camera) and labels.json "
+        "(the two objects' outlines): COLMAP SIFT features and matches, automatic A/B point pairs, the "
+        "stratified reconstruction, COLMAP's own reconstruction for comparison, and exports "
+        "(OUT/points.ply, OUT/model/, OUT/model_text/, OUT/colmap/, OUT/report.json).",
+    )
+    r.add_argument("scene", nargs="?", metavar="SCENE_DIR", help="folder with images/ and labels.json")
+    r.add_argument("--out", help="output folder (default: SCENE_DIR/out); replaced only when complete")
+    r.add_argument("--images", metavar="DIR", help="image folder, instead of SCENE_DIR/images")
+    r.add_argument("--labels", metavar="FILE", help="labels file, instead of SCENE_DIR/labels.json")
+    r.add_argument("--no-colmap", action="store_true", help="skip COLMAP's reference reconstruction")
+    r.add_argument("--camera-model", default="SIMPLE_RADIAL",
+                   help="COLMAP camera model for feature extraction and the reference (default SIMPLE_RADIAL)")
+    r.add_argument("--intrinsics", choices=("general", "zero_skew", "square_pixels"),
+                   help="recon's intrinsics model (default: general from 3 views, square_pixels from 2)")
+    r.set_defaults(func=_cmd_run)
     return p
 
 

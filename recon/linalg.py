@@ -208,3 +208,14 @@ def ransac(
             break
         best, model = inl, refit
     return model, best
+
+
+def undistort_radial(observations: np.ndarray, radial: float, center: np.ndarray, scale: float) -> np.ndarray:
+    """u = c + (m - c)(1 + λ ρ²), ρ = |m - c| / scale: one radial coefficient about a centre.
+
+    observations (..., 2); the inverse of the lens's radial distortion to first order, applied
+    to the measurements so that the projective model x ≃ P X holds for u.
+    """
+    d = observations - center
+    rho2 = np.sum(d**2, axis=-1, keepdims=True) / scale**2
+    return center + d * (1.0 + radial * rho2)

@@ -13,7 +13,10 @@ import numpy as np
 
 from .bundle import projective_bundle_adjustment
 from .errors import ReconError
-from .linalg import homogeneous, normalizing_transform_2d, null_vector, ransac, reprojection_rms, skew
+from .linalg import (
+    camera_centers, homogeneous, normalizing_transform_2d, null_vector, project, ransac, reprojection_rms, skew,
+    undistort_radial,
+)
 from .types import ProjectiveReconstruction
 
 log = logging.getLogger(__name__)
@@ -132,6 +135,9 @@ def projective_reconstruction(
     huber: float | None = None,
     outlier_threshold: float | None = None,
     max_ba_points: int = 4000,
+    radial_center: np.ndarray | None = None,
+    radial_scale: float = 1.0,
+    reject_outliers: bool = False,
 ) -> ProjectiveReconstruction:
     """Projective cameras and points from M >= 2 views with missing observations.
 
@@ -156,6 +162,15 @@ def projective_reconstruction(
     max_ba_points : int
         The bundle adjustment refines the cameras on at most this many points (a seeded
         random subset); the others are then triangulated with the refined cameras.
+    radial_center : (2,), optional
+        Pixels: estimate one radial distortion coefficient about this centre (usually the
+        image centre) in the bundle adjustment, with radii divided by ``radial_scale`` pixels
+        (:func:`recon.bundle.undistort_radial`); the points and RMS are then those of the
+        undistorted observations.
+    reject_outliers : bool
+        After a first adjustment, drop observations more than max(3 px, 4 σ̂) from their
+        reprojection (σ̂ from the median error) and adjust again; they are marked in
+        ``outliers`` (M, N).
 
     Returns
     -------
@@ -169,27 +184,27 @@ def projective_reconstruction(
     T = normalizing_transform_2d(observations[:, finite].reshape(-1, 2))
     s = T[0, 0]
     obs_n = observations * s + T[:2, 2]
-    # initial pair: view 0 and the view that shares most points with it
-    shared = (seen[0][None] & seen).sum(axis=1)
-    shared[0] = -1
-    j = int(np.argmax(shared))
-    common = seen[0] & seen[j]
+    # Start from the pair of views that share most points; camera 0 is made [I | 0] after.
+    shared = seen.astype(int) @ seen.T.astype(int)
+    np.fill_diagonal(shared, -1)
+    a, b = np.unravel_index(np.argmax(shared), shared.shape)
+    common = seen[a] & seen[b]
     if common.sum() < 8:
         raise ReconError(
             "too_few_points",
-            f"View 0 shares only {int(common.sum())} points with any other view; at least 8 are needed "
-            "to start the projective reconstruction.",
+            f"No two views share 8 points (the best pair shares {int(common.sum())}); the projective "
+            "reconstruction cannot start. Add overlapping photos.",
         )
     thr = (outlier_threshold if outlier_threshold is not None else 3.0) * s
-    F, _ = robust_fundamental(obs_n[0, common], obs_n[j, common], thr, rng)
+    F, inl = robust_fundamental(obs_n[a, common], obs_n[b, common], thr, rng)
     pair = cameras_from_fundamental(F)
     cams = np.full((M, 3, 4), np.nan)
-    cams[0], cams[j] = pair
+    cams[a], cams[b] = pair
     registered = np.zeros(M, bool)
-    registered[[0, j]] = True
+    registered[[a, b]] = True
     X = np.full((N, 4), np.nan)
-    two = seen[0] & seen[j]
-    X[two] = triangulate(cams[[0, j]], obs_n[[0, j]][:, two])
+    two = np.flatnonzero(common)[inl]
+    X[two] = triangulate(cams[[a, b]], obs_n[[a, b]][:, two])
     while not registered.all():
         known = np.isfinite(X[:, 0])
         counts = np.where(registered, -1, (seen & known[None]).sum(axis=1))
@@ -200,13 +215,21 @@ def projective_reconstruction(
                 f"View {m} sees only {int(counts[m])} points that other views reconstruct; at least 6 "
                 "are needed to place it.",
             )
-        sel = seen[m] & known
-        cams[m] = resection(X[sel], obs_n[m, sel])
+        sel = np.flatnonzero(seen[m] & known)
+        cams[m], _ = ransac(
+            len(sel), 6, lambda k, sel=sel: resection(X[sel[k]], obs_n[m, sel[k]]),
+            lambda P, sel=sel: np.linalg.norm(project(P[None], X[sel])[0] - obs_n[m, sel], axis=1),
+            thr, rng,
+        )
         registered[m] = True
         new = ~known & ((seen & registered[:, None]).sum(axis=0) >= 2)
         if new.any():
             views = np.flatnonzero(registered)
             X[new] = triangulate(cams[views], obs_n[views][:, new])
+    # gauge: W = [P_0; C_0ᵀ] is invertible, and P_0 W⁻¹ = [I | 0]
+    W = np.vstack([cams[0], camera_centers(cams[:1])])
+    cams = cams @ np.linalg.inv(W)
+    cams[0] = np.eye(3, 4)
     n_views = seen.sum(axis=0)
     if (n_views < 2).any():
         bad = np.flatnonzero(n_views < 2)
@@ -218,15 +241,31 @@ def projective_reconstruction(
     X = triangulate(cams, obs_n)  # all views, now that all are known
     rms_init = reprojection_rms(cams, X, obs_n) / s
     iterations = 0
+    radial = 0.0
+    outlier_mask = np.zeros((M, N), bool)
     if refine:
         # Cameras from a bundle adjustment of a seeded subset, then every point triangulated
         # with them: the metric bundle adjustment at the end is the estimate over all points.
         sub = np.arange(N) if N <= max_ba_points else np.sort(rng.choice(N, max_ba_points, replace=False))
-        cams, X_sub, res = projective_bundle_adjustment(
-            cams, X[sub], obs_n[:, sub], huber=None if huber is None else huber * s
-        )
-        X = triangulate(cams, obs_n)
-        X[sub] = X_sub
+        center_n = None if radial_center is None else np.asarray(radial_center, float) * s + T[:2, 2]
+        for round_ in range(2 if reject_outliers else 1):
+            cams, X_sub, res, radial = projective_bundle_adjustment(
+                cams, X[sub], obs_n[:, sub], huber=None if huber is None else huber * s,
+                radial_center=center_n, radial_scale=radial_scale * s,
+            )
+            X[sub] = X_sub
+            if round_ == 0 and reject_outliers:
+                u = obs_n if center_n is None else undistort_radial(obs_n, radial, center_n, radial_scale * s)
+                X = _retriangulate(cams, u, X, sub)
+                err = np.linalg.norm(project(cams, X) - u, axis=-1) / s
+                sigma = 1.4826 * np.nanmedian(err) / 1.1774  # median of a 2-D Gaussian norm
+                bad = seen & (err > max(3.0, 4.0 * sigma))
+                obs_n[bad] = np.nan
+                seen = seen & ~bad
+                outlier_mask = bad
+        if radial_center is not None:
+            obs_n = undistort_radial(obs_n, radial, center_n, radial_scale * s)
+        X = _retriangulate(cams, obs_n, X, sub)
         iterations = res.iterations
     rms = reprojection_rms(cams, X, obs_n) / s
     return ProjectiveReconstruction(
@@ -236,4 +275,18 @@ def projective_reconstruction(
         rms_initial=float(rms_init),
         rms=float(rms),
         iterations=iterations,
+        radial=float(radial),
+        radial_center=None if radial_center is None else np.asarray(radial_center, float),
+        radial_scale=float(radial_scale),
+        outliers=outlier_mask,
     )
+
+
+def _retriangulate(cams: np.ndarray, obs: np.ndarray, X: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Points (N, 4) triangulated from all their views, except ``keep`` (indices) kept as they are;
+    points seen in fewer than two views keep their old value."""
+    out = triangulate(cams, obs)
+    few = np.isfinite(obs[..., 0]).sum(axis=0) < 2
+    out[few] = X[few]
+    out[keep] = X[keep]
+    return out

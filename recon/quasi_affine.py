@@ -94,6 +94,23 @@ def cheiral_plane(
     return best
 
 
+def _points_off_any_plane(points: np.ndarray, margin: float = 1e-3) -> np.ndarray:
+    """Indices of the fewest points (N, 4) to drop so that a plane has all others on one side.
+
+    L1 relaxation: minimise the total slack ξ with X̂_jᵀ v >= margin - ξ_j, |v| <= 1.
+    """
+    X = unit_rows(points)
+    n = len(X)
+    A_ub = np.hstack([-X, -np.eye(n)])
+    res = linprog(
+        c=np.concatenate([np.zeros(4), np.ones(n)]), A_ub=A_ub, b_ub=-margin * np.ones(n),
+        bounds=[(-1, 1)] * 4 + [(0, None)] * n, method="highs",
+    )
+    if res.status != 0:
+        return np.zeros(0, int)
+    return np.flatnonzero(res.x[4:] > 1e-9)
+
+
 def quasi_affine_from_projective(
     rec: ProjectiveReconstruction,
     observations: np.ndarray,
@@ -101,6 +118,7 @@ def quasi_affine_from_projective(
     at_infinity: np.ndarray | None = None,
     include_cameras: bool = True,
     margin_tol: float = 1e-9,
+    max_outlier_fraction: float = 0.0,
 ) -> QuasiAffineReconstruction:
     """Upgrade a projective reconstruction to a quasi-affine one.
 
@@ -111,6 +129,10 @@ def quasi_affine_from_projective(
         The observations it was made from (NaN where not seen).
     at_infinity : (N,) bool, optional
         Points known to lie on the plane at infinity; they take no part in the inequalities.
+    max_outlier_fraction : float
+        Up to this fraction of the points may have depths no sign pattern makes positive
+        (outlier tracks): they are kept but left out of the inequalities and listed in
+        ``outliers``. Above it, the data are refused.
     include_cameras : bool
         Keep the camera centres on the same side too (falls back to points only, with
         ``cameras_in_hull=False``, when that is infeasible).
@@ -132,6 +154,13 @@ def quasi_affine_from_projective(
     seen = np.all(np.isfinite(observations), axis=-1) & ~inf[None]
     depths = projective_depths(rec.cameras, rec.points)
     cam_s, pt_s, violations = fix_signs(depths, seen)
+    bad = np.any((cam_s[:, None] * pt_s[None, :] * depths <= 0) & seen, axis=0)
+    if max_outlier_fraction > 0:
+        bad |= ~inf & (seen.sum(axis=0) < 2)  # not reconstructed from two views: not trusted
+    if violations and bad.sum() <= max_outlier_fraction * (~inf).sum():
+        violations = 0
+    if not violations:
+        inf = inf | bad  # outliers: kept, but out of the inequalities
     if violations:
         raise ReconError(
             "cheirality_infeasible",
@@ -147,6 +176,15 @@ def quasi_affine_from_projective(
     if margin <= margin_tol and include_cameras:
         v, margin, eps = cheiral_plane(X[finite], None)
         in_hull = False
+    if margin <= margin_tol and max_outlier_fraction > 0:
+        extra = _points_off_any_plane(X[finite])
+        if 0 < len(extra) <= max_outlier_fraction * finite.sum():
+            idx = np.flatnonzero(finite)[extra]
+            inf = inf.copy()
+            inf[idx] = True
+            finite = ~inf
+            v, margin, eps = cheiral_plane(X[finite], None)
+            in_hull = False
     if margin <= margin_tol:
         raise ReconError(
             "cheirality_infeasible",
@@ -162,6 +200,9 @@ def quasi_affine_from_projective(
         H = flip @ H
         cams_q = cams_q @ flip
         X_q = X_q @ flip
+    given_inf = np.zeros(N, bool) if at_infinity is None else np.asarray(at_infinity, bool)
+    outliers = np.flatnonzero(inf & ~given_inf)
+    finite = ~given_inf
     # Back to camera 0 = [I | 0] with an affine map, which keeps the plane at infinity.
     G = np.eye(4)
     G[:3, :3] = cams_q[0, :, :3]
@@ -173,6 +214,8 @@ def quasi_affine_from_projective(
     X_q = X_q @ G.T
     H = G @ H
     X_q = X_q / np.where(finite, X_q[:, 3], np.linalg.norm(X_q, axis=1))[:, None]
+    # outliers are finite points all the same: put them in the frame like the others
+    X_q[outliers] = X_q[outliers] / np.where(np.abs(X_q[outliers, 3:]) > 1e-12, X_q[outliers, 3:], 1.0)
     return QuasiAffineReconstruction(
         cameras=cams_q,
         points=X_q,
@@ -180,4 +223,5 @@ def quasi_affine_from_projective(
         quasi_affine_from_projective=H,
         margin=float(margin),
         cameras_in_hull=in_hull,
+        outliers=outliers,
     )

@@ -96,6 +96,10 @@ def stratified_reconstruction(
     huber: float | None = None,
     refine_radial: bool = False,
     planes=None,
+    distortion: bool = False,
+    image_size: tuple[int, int] | None = None,
+    max_outlier_fraction: float = 0.0,
+    reject_outliers: bool = False,
 ) -> StratifiedReconstruction:
     """Metric reconstruction and K from images of two objects related by a 3-D affine map.
 
@@ -123,6 +127,20 @@ def stratified_reconstruction(
         Huber threshold (px) for both bundle adjustments; None for plain least squares.
     refine_radial : bool
         Also estimate one radial distortion coefficient in the metric adjustment.
+    distortion : bool
+        Estimate one radial distortion coefficient λ about the image centre inside the
+        projective bundle adjustment (needs ``image_size``); the later strata use the
+        undistorted observations, and the metric adjustment refines a residual k1 on them
+        (``refine_radial``). ``diagnostics["distortion"]`` reports both.
+    max_outlier_fraction : float
+        Fraction of points whose depths cannot be signed consistently (outlier tracks) that is
+        tolerated: they are left out of the cheiral inequalities and listed in
+        ``diagnostics["quasi_affine"]["outliers"]``. 0 (the default) refuses any.
+    reject_outliers : bool
+        Drop observations far from their projective reprojection (see
+        :func:`recon.projective.projective_reconstruction`) before the later strata.
+    image_size : (width, height), optional
+        Pixels; the centre of the distortion is ((width - 1) / 2, (height - 1) / 2).
     planes : list of int arrays, optional
         Columns of ``observations`` known to lie on one plane each (faces of the objects). With
         4 or more, ``diagnostics["affine"]["infinite_homography_in_plane_span"]`` gives, per
@@ -152,10 +170,21 @@ def stratified_reconstruction(
     rng = np.random.default_rng(rng)
     timings = {}
     t = time.perf_counter()
-    proj = projective_reconstruction(obs, rng=rng, at_infinity=inf, huber=huber)
+    radial_center = radial_scale = None
+    if distortion:
+        if image_size is None:
+            raise ReconError("bad_argument", "distortion=True needs image_size=(width, height).")
+        w, h = image_size
+        radial_center = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+        radial_scale = 0.5 * float(np.hypot(w, h))
+    proj = projective_reconstruction(
+        obs, rng=rng, at_infinity=inf, huber=huber, radial_center=radial_center,
+        radial_scale=radial_scale if radial_scale else 1.0, reject_outliers=reject_outliers,
+    )
+    obs = proj.undistort(obs)
     timings["projective"] = time.perf_counter() - t
     t = time.perf_counter()
-    qa = quasi_affine_from_projective(proj, obs, at_infinity=inf)
+    qa = quasi_affine_from_projective(proj, obs, at_infinity=inf, max_outlier_fraction=max_outlier_fraction)
     timings["quasi_affine"] = time.perf_counter() - t
     t = time.perf_counter()
     if pair_threshold is None:
@@ -182,10 +211,20 @@ def stratified_reconstruction(
     diagnostics = {
         "projective": {
             "rms_px_initial": proj.rms_initial, "rms_px": proj.rms, "iterations": proj.iterations,
+            "outlier_observations": int(proj.outliers.sum()) if proj.outliers is not None else 0,
         },
-        "quasi_affine": {"margin": qa.margin, "cameras_in_hull": qa.cameras_in_hull},
+        "quasi_affine": {
+            "margin": qa.margin, "cameras_in_hull": qa.cameras_in_hull, "outliers": qa.outliers.tolist(),
+        },
         "affine": aff_diag | {"homography": aff.homography.tolist()},
         "metric": metric_diag,
+        "distortion": {
+            "projective_lambda": proj.radial,
+            "center_px": None if proj.radial_center is None else proj.radial_center.tolist(),
+            "radius_scale_px": proj.radial_scale,
+            "metric_k1": metric.radial,
+            "model": "u = c + (m - c)(1 + λ |m - c|² / scale²), then x_d = x_n (1 + k1 |x_n|²)",
+        },
         "scale_gauge": metric.scale_gauge,
         "timings": timings,
     }

@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .linalg import undistort_radial
+
 
 @dataclass(frozen=True)
 class _Stratum:
@@ -26,11 +28,29 @@ class _Stratum:
 
 @dataclass(frozen=True)
 class ProjectiveReconstruction(_Stratum):
-    """Projective cameras and points; ``rms`` is the reprojection RMS in pixels."""
+    """Projective cameras and points; ``rms`` is the reprojection RMS in pixels.
+
+    ``radial`` is the coefficient λ estimated about ``radial_center`` (pixels) with radii over
+    ``radial_scale`` pixels (0 and None when not estimated); :meth:`undistort` applies it.
+    """
 
     rms_initial: float = float("nan")
     rms: float = float("nan")
     iterations: int = 0
+    radial: float = 0.0
+    radial_center: np.ndarray | None = None
+    radial_scale: float = 1.0
+    outliers: np.ndarray | None = None  # (M, N) bool: observations dropped as outliers
+
+    def undistort(self, observations: np.ndarray) -> np.ndarray:
+        """Observations (M, N, 2) in pixels with the estimated radial distortion removed and the
+        observations rejected as outliers set to NaN."""
+        out = observations.copy()
+        if self.outliers is not None:
+            out[self.outliers] = np.nan
+        if self.radial_center is None:
+            return out
+        return undistort_radial(out, self.radial, self.radial_center, self.radial_scale)
 
 
 @dataclass(frozen=True)
@@ -39,12 +59,14 @@ class QuasiAffineReconstruction(_Stratum):
 
     ``quasi_affine_from_projective`` (4, 4) maps the projective points to these;
     ``margin`` is the LP's optimal margin (> 0); ``cameras_in_hull`` says whether the
-    camera centres were included in the cheiral inequalities.
+    camera centres were included in the cheiral inequalities; ``outliers`` (K,) the points left
+    out of them because no sign pattern puts them in front of their cameras.
     """
 
     quasi_affine_from_projective: np.ndarray = field(default_factory=lambda: np.eye(4))
     margin: float = 0.0
     cameras_in_hull: bool = True
+    outliers: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,91 @@
+"""Features and verified matches with pycolmap, read back into numpy."""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ReconError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Features:
+    """Keypoints and matches of a set of images, in OpenCV pixel convention.
+
+    names (M,) image file names in view order; keypoints list of (K_m, 2) float; descriptors
+    list of (K_m, 128) uint8; matches dict {(i, j): (L, 2) int keypoint indices} of verified
+    inlier matches with i < j; image_size (width, height).
+    """
+
+    names: list[str]
+    keypoints: list[np.ndarray]
+    descriptors: list[np.ndarray]
+    matches: dict
+    image_size: tuple[int, int]
+
+
+def extract_and_match(
+    image_dir: str, database: str, *, camera_model: str = "SIMPLE_RADIAL",
+    max_features: int = 8192, num_threads: int = 2, verbose: bool = False, seed: int = 0,
+    multiple_models: bool = True,
+) -> None:
+    """SIFT features and exhaustive verified matching into a COLMAP database (one shared camera).
+
+    ``multiple_models`` (recon's default) lets a pair keep several verified geometries;
+    ``False`` is COLMAP's own default, used for the reference reconstruction.
+    """
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 0 if verbose else 2
+    reader = pycolmap.ImageReaderOptions(camera_model=camera_model)
+    extraction = pycolmap.FeatureExtractionOptions(num_threads=num_threads)
+    extraction.sift.max_num_features = max_features
+    pycolmap.extract_features(
+        database, image_dir, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+        extraction_options=extraction, device=pycolmap.Device.cpu,
+    )
+    verification = pycolmap.TwoViewGeometryOptions()
+    # Two affinely related objects look like a second camera: let a pair keep several
+    # geometries, so the static scene's survives next to the object-to-object one.
+    verification.multiple_models = multiple_models
+    verification.ransac.random_seed = seed  # reproducible verification
+    pycolmap.match_exhaustive(
+        database, matching_options=pycolmap.FeatureMatchingOptions(num_threads=num_threads),
+        verification_options=verification, device=pycolmap.Device.cpu,
+    )
+
+
+def read_features(database: str, names: list[str]) -> Features:
+    """Keypoints (shifted by -0.5 to OpenCV's convention), descriptors and verified matches."""
+    import pycolmap
+
+    if not os.path.exists(database):
+        raise ReconError("missing_database", f"{database} does not exist; run `recon features` first.")
+    with pycolmap.Database.open(database) as db:
+        images = {im.name: im for im in db.read_all_images()}
+        missing = [n for n in names if n not in images]
+        if missing:
+            raise ReconError("missing_image", f"{missing[0]} has no features in {database}.")
+        ids = [images[n].image_id for n in names]
+        view = {image_id: v for v, image_id in enumerate(ids)}
+        kps = [np.asarray(db.read_keypoints(i))[:, :2].astype(float) - 0.5 for i in ids]
+        desc = [np.asarray(db.read_descriptors(i).data) for i in ids]
+        cam = db.read_camera(images[names[0]].camera_id)
+        size = (int(cam.width), int(cam.height))
+        pair_ids, tvgs = db.read_two_view_geometries()
+        matches = {}
+        for pid, tvg in zip(pair_ids, tvgs, strict=True):
+            a, b = pycolmap.pair_id_to_image_pair(pid)
+            if a not in view or b not in view:
+                continue
+            m = np.asarray(tvg.inlier_matches, int).reshape(-1, 2)
+            if len(m) == 0:
+                continue
+            i, j = view[a], view[b]
+            matches[(i, j) if i < j else (j, i)] = m if i < j else m[:, ::-1]
+    return Features(list(names), kps, desc, matches, size)

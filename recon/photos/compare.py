@@ -1,0 +1,88 @@
+"""recon's metric result against COLMAP's reconstruction of the same photos."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def similarity_from_points(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Umeyama: (s, Q, q) with dst ≈ s Q src + q, for points (N, 3) each (N >= 3)."""
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src - ms, dst - md
+    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    Q = U @ D @ Vt
+    s = np.trace(np.diag(S) @ D) / np.mean(np.sum(a**2, axis=1))
+    return float(s), Q, md - s * Q @ ms
+
+
+def colmap_intrinsics(camera) -> tuple[np.ndarray, dict]:
+    """K (3, 3) in OpenCV's pixel convention (COLMAP's principal point minus 0.5) and distortion."""
+    K = np.array(camera.calibration_matrix(), float)
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
+    names = list(camera.params_info.split(", ")) if hasattr(camera, "params_info") else []
+    params = dict(zip(names, np.asarray(camera.params, float).tolist(), strict=False))
+    dist = {k: v for k, v in params.items() if k.startswith(("k", "p"))}
+    return K, {"model": camera.model.name if hasattr(camera.model, "name") else str(camera.model), **dist}
+
+
+def compare_with_colmap(result, names: list[str], track_of: list[np.ndarray], colmap) -> dict:
+    """Cameras and points of recon against a pycolmap.Reconstruction after a similarity alignment.
+
+    Parameters
+    ----------
+    result : StratifiedReconstruction
+    names : (M,) image names in view order
+    track_of : per view, keypoint index -> recon track id (-1 none)
+    colmap : pycolmap.Reconstruction of the same database
+
+    Returns
+    -------
+    dict with ``rotation_deg`` and ``center_rel`` per image registered by both (camera centre
+    error over the RMS spread of the common points), ``point_rel_rmse`` (common tracks, same
+    normalisation), ``num_common_points``, ``scale`` of the alignment.
+    """
+    view = {n: m for m, n in enumerate(names)}
+    ours, theirs = [], []
+    for p in colmap.points3D.values():
+        ids = set()
+        for el in p.track.elements:
+            im = colmap.images[el.image_id]
+            m = view.get(im.name)
+            if m is not None and el.point2D_idx < len(track_of[m]):
+                ids.add(int(track_of[m][el.point2D_idx]))
+        ids.discard(-1)
+        if len(ids) == 1:
+            t = ids.pop()
+            X = result.points[t]
+            if abs(X[3]) > 1e-12:
+                ours.append(X[:3] / X[3])
+                theirs.append(np.asarray(p.xyz, float))
+    out = {"num_common_points": len(ours)}
+    if len(ours) < 3:
+        return out
+    ours, theirs = np.array(ours), np.array(theirs)
+    s, Q, q = similarity_from_points(ours, theirs)
+    spread = float(np.sqrt(np.mean(np.sum((theirs - theirs.mean(0)) ** 2, axis=1))))
+    resid = theirs - (s * ours @ Q.T + q)
+    out["point_rel_rmse"] = float(np.sqrt(np.mean(np.sum(resid**2, axis=1)))) / spread
+    out["scale"] = s
+    rot, cen, imgs = [], [], []
+    R, t = result.metric.rotations, result.metric.translations
+    for im in colmap.images.values():
+        m = view.get(im.name)
+        if m is None:
+            continue
+        T = im.cam_from_world()
+        Rc, tc = np.asarray(T.rotation.matrix()), np.asarray(T.translation)
+        Rr = R[m] @ Q.T  # recon camera in COLMAP's world
+        dR = Rc @ Rr.T
+        rot.append(float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))))
+        Cr = s * Q @ (-R[m].T @ t[m]) + q
+        Cc = -Rc.T @ tc
+        cen.append(float(np.linalg.norm(Cr - Cc) / spread))
+        imgs.append(im.name)
+    out.update({"images": imgs, "rotation_deg": rot, "center_rel": cen})
+    return out

@@ -1,0 +1,94 @@
+"""Exports: a coloured PLY through Open3D, and recon's result as a COLMAP model."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..linalg import undistort_radial
+
+
+def point_colors(images: list[np.ndarray], observations: np.ndarray) -> np.ndarray:
+    """RGB (N, 3) uint8 of each track: the mean colour at its observations (BGR images)."""
+    M, N = observations.shape[:2]
+    acc = np.zeros((N, 3))
+    cnt = np.zeros(N)
+    for m, img in enumerate(images):
+        seen = np.isfinite(observations[m, :, 0])
+        xy = np.round(observations[m, seen]).astype(int)
+        h, w = img.shape[:2]
+        xy[:, 0] = np.clip(xy[:, 0], 0, w - 1)
+        xy[:, 1] = np.clip(xy[:, 1], 0, h - 1)
+        acc[seen] += img[xy[:, 1], xy[:, 0], ::-1]
+        cnt[seen] += 1
+    return (acc / np.maximum(cnt, 1)[:, None]).astype(np.uint8)
+
+
+def write_ply(path: str, points: np.ndarray, colors: np.ndarray) -> None:
+    """Coloured point cloud (points (N, 3), colors (N, 3) uint8) with Open3D."""
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(points)
+    pcd.colors = o3d.utility.Vector3dVector(colors / 255.0)
+    if not o3d.io.write_point_cloud(path, pcd):
+        raise OSError(f"Open3D could not write {path}")
+
+
+def opencv_distortion(K: np.ndarray, image_size, proj_radial: float, center, scale: float,
+                      metric_k1: float) -> tuple[float, float]:
+    """OpenCV/COLMAP (k1, k2) closest to recon's model over the image.
+
+    recon's model: x_n → d = x_n (1 + k1 |x_n|²) → u = K d (pixels) → the observed pixel m
+    with u = c + (m - c)(1 + λ |m - c|² / scale²). Fitted: m ≈ K x_n (1 + k1' r² + k2' r⁴).
+    """
+    w, h = image_size
+    g = np.stack(np.meshgrid(np.linspace(0, w - 1, 25), np.linspace(0, h - 1, 19)), -1).reshape(-1, 2)
+    m = g  # observed pixels on a grid
+    u = undistort_radial(m, proj_radial, np.asarray(center, float), scale) if center is not None else m
+    d = (np.c_[u, np.ones(len(u))] @ np.linalg.inv(K).T)[:, :2]
+    x = d.copy()
+    for _ in range(20):  # invert d = x (1 + k1 |x|²)
+        x = d / (1 + metric_k1 * np.sum(x**2, axis=1, keepdims=True))
+    r2 = np.sum(x**2, axis=1)
+    lin = (np.c_[x, np.ones(len(x))] @ K.T)[:, :2]
+    A = np.concatenate([(x @ K[:2, :2].T) * r2[:, None], (x @ K[:2, :2].T) * (r2**2)[:, None]], axis=0)
+    A = np.stack([A[: len(x)].reshape(-1), A[len(x):].reshape(-1)], axis=1)
+    sol, *_ = np.linalg.lstsq(A, (m - lin).reshape(-1), rcond=None)
+    return float(sol[0]), float(sol[1])
+
+
+def to_colmap_model(result, names, image_size, observations, colors, distortion):
+    """recon's metric result as a pycolmap.Reconstruction (one OPENCV camera; skew dropped).
+
+    Points carry their tracks; keypoints are the observations (+0.5: COLMAP's pixel convention).
+    """
+    import pycolmap
+
+    K = result.K
+    k1, k2 = distortion
+    w, h = image_size
+    cam = pycolmap.Camera(
+        model="OPENCV", width=int(w), height=int(h), camera_id=1,
+        params=np.array([K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, k1, k2, 0.0, 0.0]),
+    )
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(cam)
+    M, N = observations.shape[:2]
+    index = -np.ones((M, N), int)
+    for m, name in enumerate(names):
+        seen = np.flatnonzero(np.isfinite(observations[m, :, 0]))
+        index[m, seen] = np.arange(len(seen))
+        im = pycolmap.Image(name=name, keypoints=observations[m, seen] + 0.5, camera_id=1, image_id=m + 1)
+        Rt = np.c_[result.metric.rotations[m], result.metric.translations[m]]
+        rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(Rt))
+    for n in range(N):
+        X = result.points[n]
+        if abs(X[3]) < 1e-12:
+            continue
+        track = pycolmap.Track()
+        for m in range(M):
+            if index[m, n] >= 0:
+                track.add_element(m + 1, int(index[m, n]))
+        if track.length() >= 2:
+            rec.add_point3D(X[:3] / X[3], track, colors[n])
+    return rec

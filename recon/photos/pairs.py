@@ -1,0 +1,148 @@
+"""Affine point correspondences from the labelled polygons: descriptor matches between A and B."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import replace
+
+import cv2
+import numpy as np
+from matplotlib.path import Path
+
+from ..errors import ReconError
+from .colmap_db import Features
+from .labels import Labels
+from .tracks import Tracks
+
+log = logging.getLogger(__name__)
+
+
+def inside(polygon: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(N,) bool: which points (N, 2) lie inside the polygon (V, 2)."""
+    return Path(polygon).contains_points(points)
+
+
+def split_cross_object_matches(features: Features, labels: Labels) -> tuple[Features, list]:
+    """Separate verified matches that join object A in one image to object B in another.
+
+    Two affinely related objects look alike, and their matches across images pass two-view
+    verification as if a second camera saw them; they are not scene correspondences. They are
+    removed from the matches tracks are built from, and returned as candidate A ↔ B matches.
+
+    Returns
+    -------
+    Features without those matches; list of (view of A, keypoints (L,), view of B, keypoints (L,)).
+    """
+    flags = []
+    for m, name in enumerate(features.names):
+        polys = labels.polygons.get(name, {})
+        f = {}
+        for g in ("A", "B"):
+            f[g] = inside(polys[g], features.keypoints[m]) if g in polys else np.zeros(len(features.keypoints[m]), bool)
+        flags.append(f)
+    kept, cross = {}, []
+    for (i, j), mt in features.matches.items():
+        ab = flags[i]["A"][mt[:, 0]] & flags[j]["B"][mt[:, 1]]
+        ba = flags[i]["B"][mt[:, 0]] & flags[j]["A"][mt[:, 1]]
+        if ab.any():
+            cross.append((i, mt[ab, 0], j, mt[ab, 1]))
+        if ba.any():
+            cross.append((j, mt[ba, 1], i, mt[ba, 0]))
+        kept[(i, j)] = mt[~(ab | ba)]
+    return replace(features, matches=kept), cross
+
+
+def correspondences_from_polygons(
+    features: Features, tracks: Tracks, labels: Labels, *, cross_matches=(), ratio: float = 0.9,
+    face_threshold: float = 4.0, min_face_matches: int = 8, max_faces: int = 4,
+) -> np.ndarray:
+    """Track pairs (P, 2) (i in A, j in B) whose features look alike, from every labelled image.
+
+    A track belongs to A (B) when it falls inside A's (B's) polygon in some labelled image; a
+    track in both is dropped. For every view i of A and view j of B, SIFT descriptors inside
+    the polygons are matched (ratio test ``ratio``) and kept when they fit one of up to
+    ``max_faces`` homographies (MAGSAC, ``face_threshold`` px, at least ``min_face_matches``
+    each): a face of one object and the same face of the other. ``cross_matches`` (from
+    :func:`split_cross_object_matches`) add COLMAP's own verified A ↔ B matches. Each match
+    between two tracked keypoints votes for its pair of tracks; pairs are kept one-to-one, most
+    votes first. Wrong pairs are left for the engine's
+    RANSAC over the 3-D homography.
+    """
+    M, N = tracks.keypoint.shape
+    in_a = np.zeros(N, bool)
+    in_b = np.zeros(N, bool)
+    track_of = []  # per view: keypoint index -> track id (-1 untracked)
+    region = {}  # (view, "A"|"B") -> keypoint indices inside the polygon
+    for m, name in enumerate(features.names):
+        t_of = -np.ones(len(features.keypoints[m]), int)
+        tracked = np.flatnonzero(tracks.keypoint[m] >= 0)
+        t_of[tracks.keypoint[m, tracked]] = tracked
+        track_of.append(t_of)
+        for g, flags in (("A", in_a), ("B", in_b)):
+            poly = labels.polygons.get(name, {}).get(g)
+            if poly is not None:
+                kp = np.flatnonzero(inside(poly, features.keypoints[m]))
+                region[(m, g)] = kp
+                flags[t_of[kp][t_of[kp] >= 0]] = True
+    ambiguous = in_a & in_b
+    votes: dict[tuple[int, int], int] = {}
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    # A in view i against B in view j, for every labelled pair of views (the objects may look
+    # most alike from different viewpoints). Matches are kept when they fit one of a few
+    # homographies: a face of A and the same face of B are planes related by a homography in
+    # any two images, which lets a loose ratio test keep recall without losing precision.
+    for (i, ga), ka in region.items():
+        if ga != "A" or len(ka) < min_face_matches:
+            continue
+        da = features.descriptors[i][ka].astype(np.float32)
+        for (j, gb), kb in region.items():
+            if gb != "B" or len(kb) < min_face_matches:
+                continue
+            db = features.descriptors[j][kb].astype(np.float32)
+            good = [mm[0] for mm in matcher.knnMatch(da, db, k=2)
+                    if len(mm) == 2 and mm[0].distance <= ratio * mm[1].distance]
+            if len(good) < min_face_matches:
+                continue
+            qa = np.array([g.queryIdx for g in good])
+            qb = np.array([g.trainIdx for g in good])
+            for face in _face_matches(features.keypoints[i][ka[qa]], features.keypoints[j][kb[qb]],
+                                      face_threshold, min_face_matches, max_faces):
+                for ta, tb in zip(track_of[i][ka[qa[face]]], track_of[j][kb[qb[face]]], strict=True):
+                    if ta >= 0 and tb >= 0 and ta != tb and not (ambiguous[ta] or ambiguous[tb]):
+                        votes[(int(ta), int(tb))] = votes.get((int(ta), int(tb)), 0) + 1
+    for i, ka, j, kb in cross_matches:
+        for ta, tb in zip(track_of[i][ka], track_of[j][kb], strict=True):
+            if ta >= 0 and tb >= 0 and ta != tb and not (ambiguous[ta] or ambiguous[tb]):
+                votes[(int(ta), int(tb))] = votes.get((int(ta), int(tb)), 0) + 1
+    if not in_a.any() or not in_b.any():
+        group = "A" if not in_a.any() else "B"
+        raise ReconError(
+            "no_features_in_polygon",
+            f"No tracked feature lies inside polygon {group} in any image: outline the object more "
+            "generously or photograph it with more texture.",
+        )
+    used_a, used_b, out = set(), set(), []
+    for (i, j), v in sorted(votes.items(), key=lambda kv: -kv[1]):
+        if i in used_a or j in used_b:
+            continue
+        used_a.add(i)
+        used_b.add(j)
+        out.append((i, j))
+    log.info("%d candidate pairs from %d votes", len(out), sum(votes.values()))
+    return np.array(out, int).reshape(-1, 2)
+
+
+def _face_matches(xa: np.ndarray, xb: np.ndarray, threshold: float, min_matches: int, max_faces: int):
+    """Index arrays of matches (xa[k] ↔ xb[k], (K, 2) each) that fit one homography each."""
+    left = np.arange(len(xa))
+    for _ in range(max_faces):
+        if len(left) < min_matches:
+            return
+        H, mask = cv2.findHomography(xa[left], xb[left], cv2.USAC_MAGSAC, threshold, maxIters=5000, confidence=0.999)
+        if H is None:
+            return
+        inl = mask.ravel().astype(bool)
+        if inl.sum() < min_matches:
+            return
+        yield left[inl]
+        left = left[~inl]

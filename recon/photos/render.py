@@ -1,0 +1,192 @@
+"""Deterministic, photo-like renders of a calibration block and a box with known ground truth.
+
+The ``block_box`` scene: a calibration block (a cube) and a box (the block under a 3-D affine
+map: stretched, turned and moved) carrying the same non-repetitive print, on a textured table
+in front of a textured wall; views from a fixed-zoom camera with an off-centre principal point
+and mild barrel distortion, per-face shading, sensor noise and JPEG compression. Used by
+``scripts/make_sample_data.py`` and the tests.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import cv2
+import numpy as np
+
+# Cube corners and faces (corner indices counter-clockwise seen from outside).
+CUBE = np.array([[x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1)], float)
+FACES = [(0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5)]
+
+
+def texture(rng: np.random.Generator, size: int = 512) -> np.ndarray:
+    """A non-repetitive colour print (size, size, 3) uint8: blobs, lines and text-like marks."""
+    img = np.zeros((size, size, 3), np.uint8)
+    img[:] = rng.integers(150, 230, 3)
+    for _ in range(220):
+        c = tuple(int(v) for v in rng.integers(0, 255, 3))
+        kind = rng.integers(0, 3)
+        p = tuple(int(v) for v in rng.integers(0, size, 2))
+        if kind == 0:
+            cv2.circle(img, p, int(rng.integers(3, 25)), c, -1, cv2.LINE_AA)
+        elif kind == 1:
+            q = tuple(int(v) for v in rng.integers(0, size, 2))
+            cv2.line(img, p, q, c, int(rng.integers(1, 5)), cv2.LINE_AA)
+        else:
+            s = "".join(chr(int(v)) for v in rng.integers(65, 91, 3))
+            cv2.putText(img, s, p, cv2.FONT_HERSHEY_SIMPLEX, float(rng.uniform(0.5, 1.5)), c, 2, cv2.LINE_AA)
+    return img
+
+
+def look_at(center: np.ndarray, target: np.ndarray, roll: float) -> tuple[np.ndarray, np.ndarray]:
+    """cam_from_world (R, t) of a camera at ``center`` looking at ``target`` (world z up)."""
+    z = target - center
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    c, s = np.cos(roll), np.sin(roll)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ R
+    return R, -R @ center
+
+
+def project(K, R, t, X):
+    y = X @ R.T + t
+    return (y @ K.T)[:, :2] / (y @ K.T)[:, 2:], y[:, 2]
+
+
+def draw_quad(canvas, depth, tex, corners_img, z, shade):
+    """Warp a texture onto a convex image quad, where it is nearer than what is drawn."""
+    h, w = canvas.shape[:2]
+    s = tex.shape[0] - 1
+    src = np.float32([[0, 0], [s, 0], [s, s], [0, s]])
+    H = cv2.getPerspectiveTransform(src, np.float32(corners_img))
+    warped = cv2.warpPerspective(tex, H, (w, h), flags=cv2.INTER_LINEAR)
+    mask = np.zeros((h, w), np.uint8)
+    cv2.fillConvexPoly(mask, np.int32(np.round(corners_img * 16)), 255, cv2.LINE_AA, shift=4)
+    m = (mask > 127) & (z < depth)
+    canvas[m] = np.clip(warped[m].astype(float) * shade, 0, 255).astype(np.uint8)
+    depth[m] = z[m]
+
+
+def draw_tiled(canvas, depth, tex, quad, K, R, t, shade, tiles=8):
+    """A large textured quad as tiles, skipping tiles that reach behind the camera."""
+    h, w = canvas.shape[:2]
+    n = tex.shape[0] // tiles
+    for i in range(tiles):
+        for j in range(tiles):
+            u0, u1, v0, v1 = i / tiles, (i + 1) / tiles, j / tiles, (j + 1) / tiles
+            P = np.array([quad[0] + (quad[1] - quad[0]) * u + (quad[3] - quad[0]) * v
+                          for u, v in ((u0, v0), (u1, v0), (u1, v1), (u0, v1))])
+            x, z = project(K, R, t, P)
+            if (z < 0.05).any() or (np.abs(x) > 4 * max(h, w)).any():
+                continue
+            sub = tex[j * n : (j + 1) * n, i * n : (i + 1) * n]
+            draw_quad(canvas, depth, np.ascontiguousarray(sub), x, np.full((h, w), z.max()), shade)
+
+
+def distort_image(img: np.ndarray, K: np.ndarray, k1: float) -> np.ndarray:
+    """Image seen through radial distortion x_d = x_n (1 + k1 |x_n|²) (K maps x_d to pixels)."""
+    h, w = img.shape[:2]
+    u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+    Kinv = np.linalg.inv(K)
+    xd = Kinv[0, 0] * u + Kinv[0, 1] * v + Kinv[0, 2]
+    yd = Kinv[1, 1] * v + Kinv[1, 2]
+    xu, yu = xd.copy(), yd.copy()
+    for _ in range(8):  # invert the distortion by fixed-point iteration
+        f = 1 + k1 * (xu**2 + yu**2)
+        xu, yu = xd / f, yd / f
+    mx = (K[0, 0] * xu + K[0, 1] * yu + K[0, 2]).astype(np.float32)
+    my = (K[1, 1] * yu + K[1, 2]).astype(np.float32)
+    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+def distort_points(x: np.ndarray, K: np.ndarray, k1: float) -> np.ndarray:
+    """Pixels (N, 2) of the pinhole image -> pixels of the distorted image."""
+    n = (np.c_[x, np.ones(len(x))] @ np.linalg.inv(K).T)[:, :2]
+    d = n * (1 + k1 * np.sum(n**2, axis=1, keepdims=True))
+    return d @ K[:2, :2].T + K[:2, 2]
+
+
+def make_block_box(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, jpeg: int = 92, k1: float = -0.06) -> None:
+    rng = np.random.default_rng(seed)
+    W, H = size
+    s = W / 1600.0
+    K = np.array([[1500.0 * s, 0.0, W / 2 + 17 * s], [0.0, 1500.0 * s, H / 2 - 11 * s], [0.0, 0.0, 1.0]])
+
+    block = CUBE * 0.30 + np.array([-0.45, -0.15, 0.0])
+    B = np.diag([1.3, 1.2, 1.25])
+    th = 0.3
+    Rz = np.array([[np.cos(th), -np.sin(th), 0], [np.sin(th), np.cos(th), 0], [0, 0, 1]])
+    A = np.eye(4)
+    A[:3, :3] = Rz @ B
+    A[:3, 3] = [0.25, 0.05, 0.0] - Rz @ B @ np.array([-0.45, -0.15, 0.0])
+    box = block @ A[:3, :3].T + A[:3, 3]
+    prints = [texture(np.random.default_rng([seed, f])) for f in range(6)]
+    table_tex = texture(np.random.default_rng([seed, 99]), 1024)
+    wall_tex = texture(np.random.default_rng([seed, 98]), 1024)
+    table = np.array([[-4.0, -4.0, 0], [4.0, -4.0, 0], [4.0, 2.5, 0], [-4.0, 2.5, 0]])
+    wall = np.array([[-6, 2.5, -0.5], [6, 2.5, -0.5], [6, 2.5, 4.0], [-6, 2.5, 4.0]])
+    light = np.array([0.4, -0.5, 0.8])
+    light /= np.linalg.norm(light)
+    target = np.array([0.0, 0.0, 0.15])
+    img_dir = os.path.join(out, "images")
+    os.makedirs(img_dir, exist_ok=True)
+    poses, labels_images = [], []
+    for v in range(views):
+        az = -np.pi / 2 + 0.6 + (v - (views - 1) / 2) * 0.35
+        el = 0.75 + 0.1 * ((v % 2) * 2 - 1)
+        C = target + 1.35 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        R, t = look_at(C, target + np.array([0.05 * v, 0, 0]), roll=0.08 * (v - 1))
+        poses.append((R, t))
+        canvas = np.full((H, W, 3), 90, np.uint8)
+        depth = np.full((H, W), np.inf)
+        for quad, tex, shade in ((wall, wall_tex, 0.7), (table, table_tex, 0.9)):
+            draw_tiled(canvas, depth, tex, quad, K, R, t, shade)
+        polys = {}
+        for name, corners in (("A", block), ("B", box)):
+            hull = []
+            for f, face in enumerate(FACES):
+                P = corners[list(face)]
+                normal = np.cross(P[1] - P[0], P[3] - P[0])
+                centre = P.mean(0)
+                cam = -R.T @ t
+                if normal @ (cam - centre) <= 0:
+                    continue  # back face
+                x, z = project(K, R, t, P)
+                shade = 0.55 + 0.45 * max(0.0, float(normal / np.linalg.norm(normal) @ light))
+                draw_quad(canvas, depth, prints[f], x, np.full((H, W), z.mean()), shade)
+                hull.append(x)
+            pts = distort_points(np.vstack(hull), K, k1)
+            hull = cv2.convexHull(np.float32(pts))[:, 0, :]
+            centre = hull.mean(0)
+            hull = centre + (hull - centre) * 1.04  # the user's outline is a little generous
+            polys[name] = np.clip(hull, 0, [W - 1, H - 1]).round(1).tolist()
+        img = distort_image(canvas, K, k1)
+        img = np.clip(img.astype(float) + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8)
+        name = f"view{v + 1:02d}.jpg"
+        cv2.imwrite(os.path.join(img_dir, name), img, [cv2.IMWRITE_JPEG_QUALITY, jpeg])
+        labels_images.append({"name": name, "A": polys["A"], "B": polys["B"]})
+    labels = {
+        "$schema": "https://recon.invalid/labels.schema.json",
+        "version": 1,
+        "scenario": "affine",
+        "images": [{"name": li["name"], "polygons": {"A": li["A"], "B": li["B"]}} for li in labels_images],
+    }
+    with open(os.path.join(out, "labels.json"), "w") as f:
+        json.dump(labels, f, indent=1)
+    gt = {
+        "K": K.tolist(),
+        "distortion": {"model": "radial_k1_normalized", "k1": k1},
+        "image_size": [W, H],
+        "pixel_convention": "OpenCV: the centre of the top-left pixel is (0, 0)",
+        "cameras": [{"name": f"view{v + 1:02d}.jpg", "cam_from_world_R": R.tolist(), "cam_from_world_t": t.tolist()}
+                    for v, (R, t) in enumerate(poses)],
+        "block_corners": block.tolist(),
+        "box_corners": box.tolist(),
+        "box_from_block": A.tolist(),
+    }
+    with open(os.path.join(out, "ground_truth.json"), "w") as f:
+        json.dump(gt, f, indent=1)

@@ -1,0 +1,30 @@
+"""Render the bundled sample scene (see recon.photos.render) into sample_data/.
+
+Writes SCENE/images/*.jpg, SCENE/labels.json (polygons of both objects in every image, as a
+user would draw them) and SCENE/ground_truth.json (K, distortion, poses, object corners, A).
+
+    python scripts/make_sample_data.py [--out sample_data] [--size 1600x1200] [--views 5]
+"""
+
+import argparse
+import os
+
+from recon.photos.render import make_block_box
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="sample_data")
+    ap.add_argument("--size", default="1600x1200", help="WIDTHxHEIGHT (default 1600x1200)")
+    ap.add_argument("--views", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--k1", type=float, default=-0.06, help="radial distortion (default -0.06)")
+    a = ap.parse_args()
+    W, H = (int(v) for v in a.size.lower().split("x"))
+    out = os.path.join(a.out, "block_box")
+    make_block_box(out, (W, H), a.views, a.seed, k1=a.k1)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,144 @@
+"""The photo pipeline end to end on a small rendered scene, its exports, and its refusals."""
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from recon import ReconError
+from recon.cli import main
+from recon.photos.labels import load_labels, parse_labels, schema
+from recon.photos.pipeline import run
+from recon.photos.render import make_block_box
+
+#: rendered 800×600 scene (half the sample's resolution): what recon must reach
+FOCAL_REL_TOL = 0.01
+PRINCIPAL_POINT_TOL_PX = 6.0
+K1_REL_TOL = 0.25
+CAMERA_CENTER_REL_TOL = 0.01
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scene")
+    d = root / "block_box"
+    make_block_box(str(d), (800, 600), 5, 0)
+    return d
+
+
+@pytest.fixture(scope="module")
+def report(scene):
+    out = scene / "out"
+    run(str(scene / "images"), str(scene / "labels.json"), str(out))
+    return json.loads((out / "report.json").read_text()), out
+
+
+def test_against_ground_truth(report):
+    rep, _ = report
+    g = rep["ground_truth"]["recon"]
+    assert g["focal_rel_error"] < FOCAL_REL_TOL
+    assert g["principal_point_error_px"] < PRINCIPAL_POINT_TOL_PX
+    assert g["k1_rel_error"] < K1_REL_TOL
+    assert max(g["camera_center_rel_error"]) < CAMERA_CENTER_REL_TOL
+    # recon can move the principal point; COLMAP's default run cannot
+    assert g["principal_point_error_px"] < rep["ground_truth"]["colmap"]["principal_point_error_px"]
+
+
+def test_report_contract(report):
+    rep, _ = report
+    for key in ("K", "distortion", "scenario", "num_images_used", "num_points", "num_correspondences", "timings"):
+        assert key in rep
+    assert np.array(rep["K"]).shape == (3, 3) and rep["num_images_used"] == 5
+    for key in ("K", "distortion", "num_images_registered"):
+        assert key in rep["colmap"]
+    for key in ("rotation_deg", "center_rel", "point_rel_rmse"):
+        assert key in rep["comparison"]
+    assert set(rep["timings"]) >= {"features", "tracks", "reconstruct", "colmap", "export", "total"}
+
+
+def test_exports_open_in_their_tools(report):
+    import open3d as o3d
+    import pycolmap
+
+    rep, out = report
+    pcd = o3d.io.read_point_cloud(str(out / "points.ply"))
+    assert len(pcd.points) > 100 and pcd.has_colors()
+    for sub in ("model", "model_text"):
+        rec = pycolmap.Reconstruction(str(out / sub))
+        assert rec.num_reg_images() == 5 and rec.num_points3D() > 100
+        rec.update_point_3d_errors()
+        assert rec.compute_mean_reprojection_error() < 2.0
+    assert pycolmap.Reconstruction(str(out / "colmap" / "0")).num_reg_images() >= 2
+    assert not [n for n in os.listdir(out.parent) if n.startswith(".recon-")]
+
+
+def _copy_scene(scene, tmp_path):
+    d = tmp_path / "s"
+    shutil.copytree(scene / "images", d / "images")
+    shutil.copy(scene / "labels.json", d / "labels.json")
+    return d
+
+
+def _refused(d, reason, capsys=None):
+    out = d / "out"
+    with pytest.raises(ReconError) as e:
+        run(str(d / "images"), str(d / "labels.json"), str(out), colmap=False)
+    assert e.value.reason == reason
+    assert not out.exists()
+    assert not [n for n in os.listdir(d) if n.startswith(".recon-")]
+    return e.value
+
+
+class TestRefusals:
+    def test_missing_folder(self, tmp_path):
+        (tmp_path / "labels.json").write_text("{}")
+        _refused(tmp_path, "missing_images")
+
+    def test_too_few_images(self, scene, tmp_path):
+        d = _copy_scene(scene, tmp_path)
+        for n in sorted(os.listdir(d / "images"))[1:]:
+            os.remove(d / "images" / n)
+        _refused(d, "too_few_images")
+
+    def test_corrupt_image(self, scene, tmp_path):
+        d = _copy_scene(scene, tmp_path)
+        (d / "images" / "view02.jpg").write_bytes(b"not a jpeg")
+        assert "view02.jpg" in _refused(d, "bad_image").message
+
+    def test_mixed_sizes(self, scene, tmp_path):
+        import cv2
+
+        d = _copy_scene(scene, tmp_path)
+        img = cv2.imread(str(d / "images" / "view03.jpg"))
+        cv2.imwrite(str(d / "images" / "view03.jpg"), cv2.resize(img, (400, 300)))
+        _refused(d, "mixed_image_sizes")
+
+    @pytest.mark.parametrize("edit, field", [
+        (lambda L: L["images"][0]["polygons"]["A"].__setitem__(0, [5000.0, 10.0]), "outside"),
+        (lambda L: L["images"][0]["polygons"].__setitem__("A", [[1, 1], [5, 5]]), "images/0/polygons/A"),
+        (lambda L: L.__setitem__("scenario", "teleport"), "scenario"),
+        (lambda L: L.__setitem__("colour", "red"), "colour"),
+    ])
+    def test_bad_labels(self, scene, tmp_path, edit, field):
+        d = _copy_scene(scene, tmp_path)
+        L = json.loads((d / "labels.json").read_text())
+        edit(L)
+        (d / "labels.json").write_text(json.dumps(L))
+        assert field in _refused(d, "bad_labels").message
+
+    def test_cli_exit_code_and_message(self, scene, tmp_path, capsys):
+        d = _copy_scene(scene, tmp_path)
+        (d / "images" / "view02.jpg").write_bytes(b"")
+        assert main(["run", str(d), "--no-colmap"]) == 2
+        assert "view02.jpg" in capsys.readouterr().err
+
+
+def test_labels_schema_validates_the_sample():
+    here = os.path.dirname(__file__)
+    labels = load_labels(os.path.join(here, "..", "sample_data", "block_box", "labels.json"))
+    assert labels.scenario == "affine" and len(labels.polygons) == 5
+    assert schema()["properties"]["scenario"]["enum"] == ["similar", "affine", "mirror", "moving", "vanishing"]
+    with pytest.raises(ReconError, match="version"):
+        parse_labels({"scenario": "affine", "images": []})
