@@ -75,7 +75,7 @@ def schur_levenberg_marquardt(
     num_params: int,
     *,
     max_iterations: int = 100,
-    ftol: float = 1e-10,
+    ftol: float = 1e-8,
     huber: float | None = None,
 ) -> LMResult:
     """Minimise a bundle-adjustment cost with the Schur complement on point blocks.
