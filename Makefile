@@ -31,6 +31,7 @@ bench: setup
 	$(PY) scripts/bench_simulation.py
 	$(PY) scripts/bench_speed.py
 	$(PY) scripts/bench_homography.py
+	$(PY) scripts/bench_photos.py
 
 clean:
 	rm -rf $(OUT) .pytest_cache

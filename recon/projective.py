@@ -216,11 +216,7 @@ def projective_reconstruction(
                 "are needed to place it.",
             )
         sel = np.flatnonzero(seen[m] & known)
-        cams[m], _ = ransac(
-            len(sel), 6, lambda k, sel=sel: resection(X[sel[k]], obs_n[m, sel[k]]),
-            lambda P, sel=sel: np.linalg.norm(project(P[None], X[sel])[0] - obs_n[m, sel], axis=1),
-            thr, rng,
-        )
+        cams[m] = _robust_resection(X[sel], obs_n[m, sel], thr, rng)
         registered[m] = True
         new = ~known & ((seen & registered[:, None]).sum(axis=0) >= 2)
         if new.any():
@@ -290,3 +286,27 @@ def _retriangulate(cams: np.ndarray, obs: np.ndarray, X: np.ndarray, keep: np.nd
     out[few] = X[few]
     out[keep] = X[keep]
     return out
+
+
+def _robust_resection(X: np.ndarray, x: np.ndarray, threshold: float, rng: np.random.Generator,
+                      *, max_score_points: int = 1000) -> np.ndarray:
+    """Camera (3, 4) from points (N, 4) and image points (N, 2), robust to outlier tracks.
+
+    The linear resection of all points is kept when 80 % of them reproject within
+    ``threshold``; otherwise RANSAC over 6-point samples (at most 300, scored on at most
+    ``max_score_points`` points) and a refit on the inliers of all points.
+    """
+
+    def errors(P, idx=slice(None)):
+        return np.linalg.norm(project(P[None], X[idx])[0] - x[idx], axis=1)
+
+    P = resection(X, x)
+    if np.mean(errors(P) < threshold) >= 0.8:
+        return P
+    score = np.arange(len(X)) if len(X) <= max_score_points else rng.choice(len(X), max_score_points, replace=False)
+    P, _ = ransac(
+        len(score), 6, lambda k: resection(X[score[k]], x[score[k]]), lambda P: errors(P, score),
+        threshold, rng, max_iterations=300,
+    )
+    inl = errors(P) < threshold
+    return resection(X[inl], x[inl]) if inl.sum() >= 6 else P

@@ -1,0 +1,61 @@
+"""recon run on rendered scenes with ground truth, against COLMAP's own pipeline.
+
+Renders the block-and-box scene (recon.photos.render) at 1600×1200 with 3 and 5 views, runs
+the full pipeline (with COLMAP's reference) and prints a Markdown table: focal, principal point
+and distortion errors of recon and COLMAP against the truth, camera centre errors, and the time
+of recon's own stages against COLMAP's whole pipeline (extraction, matching, mapping) in the
+same run.
+
+    python scripts/bench_photos.py [--out out/bench]
+"""
+
+import argparse
+import json
+import os
+import tempfile
+
+from recon import ReconError
+from recon.photos.pipeline import run
+from recon.photos.render import make_block_box
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="out/bench")
+    a = ap.parse_args()
+    rows = ["| views | who | focal err | principal point err px | k1 | max camera centre err (of spread) | seconds |",
+            "|---|---|---|---|---|---|---|"]
+    for views in (3, 5):
+        d = tempfile.mkdtemp()
+        scene = os.path.join(d, "block_box")
+        make_block_box(scene, (1600, 1200), views, 0)
+        try:
+            rep = run(os.path.join(scene, "images"), os.path.join(scene, "labels.json"), os.path.join(d, "out"))
+        except ReconError as e:
+            rows.append(f"| {views} | recon | refused: {e.reason} | | | | |")
+            print(rows[-1], flush=True)
+            continue
+        g = rep["ground_truth"]
+        t = rep["timings"]
+        ours = sum(t[k] for k in ("features", "tracks", "reconstruct", "export"))
+        k1_true = g["distortion"]["k1"]
+        rows.append(f"| {views} | recon | {100 * g['recon']['focal_rel_error']:.2f} % | "
+                    f"{g['recon']['principal_point_error_px']:.1f} | {rep['distortion']['k1']:.4f} (true {k1_true}) | "
+                    f"{100 * max(g['recon']['camera_center_rel_error']):.3f} % | {ours:.1f} |")
+        c = g["colmap"]
+        rows.append(f"| {views} | COLMAP | {100 * c['focal_rel_error']:.2f} % | {c['principal_point_error_px']:.1f} | "
+                    f"{rep['colmap']['distortion'].get('k', float('nan')):.4f} | "
+                    f"{100 * max(c.get('camera_center_rel_error', [float('nan')])):.1f} % | {t['colmap']:.1f} |")
+        print("\n".join(rows[-2:]), flush=True)
+        os.makedirs(a.out, exist_ok=True)
+        with open(os.path.join(a.out, f"photos_{views}views.json"), "w") as f:
+            json.dump(rep, f, indent=1)
+    text = "\n".join(rows) + "\n"
+    print(text)
+    os.makedirs(a.out, exist_ok=True)
+    with open(os.path.join(a.out, "photos.md"), "w") as f:
+        f.write(text)
+
+
+if __name__ == "__main__":
+    main()
