@@ -8,10 +8,10 @@ over planes and 20 seeded scenes per cell). Prints a Markdown table for the READ
 """
 
 import argparse
-import os
 import time
 
 import numpy as np
+from benchlib import emit_table
 
 from recon import homography as hg
 from recon.simulate import planar_patch_scene
@@ -41,11 +41,7 @@ def main():
             mi, mj = np.median(ind), np.median(joint)
             rows.append(f"| {radius} | {noise} | {mi:.2f} | {mj:.2f} | {mj / mi:.3f} | {1000 * np.mean(secs):.1f} |")
             print(rows[-1], flush=True)
-    text = "\n".join(rows) + "\n"
-    print(text)
-    os.makedirs(a.out, exist_ok=True)
-    with open(os.path.join(a.out, "homography.md"), "w") as f:
-        f.write(text)
+    emit_table(rows, a.out, "homography.md")
 
 
 if __name__ == "__main__":

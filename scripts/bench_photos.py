@@ -14,6 +14,7 @@ import json
 import os
 import tempfile
 
+from benchlib import emit_table
 from recon import ReconError
 from recon.photos.pipeline import run
 from recon.photos.render import make_block_box
@@ -50,11 +51,7 @@ def main():
         os.makedirs(a.out, exist_ok=True)
         with open(os.path.join(a.out, f"photos_{views}views.json"), "w") as f:
             json.dump(rep, f, indent=1)
-    text = "\n".join(rows) + "\n"
-    print(text)
-    os.makedirs(a.out, exist_ok=True)
-    with open(os.path.join(a.out, "photos.md"), "w") as f:
-        f.write(text)
+    emit_table(rows, a.out, "photos.md")
 
 
 if __name__ == "__main__":

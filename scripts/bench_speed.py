@@ -7,10 +7,10 @@ views, and 3 to 20 views at 5k points. Prints a Markdown table with the seconds 
 """
 
 import argparse
-import os
 import time
 
 import numpy as np
+from benchlib import emit_table
 
 from recon import stratified_reconstruction
 from recon.simulate import random_scene
@@ -33,11 +33,7 @@ def main():
         rows.append(f"| {n} | {m} | {total:.2f} | {T['projective']:.2f} | {T['quasi_affine']:.2f} | "
                     f"{T['affine']:.2f} | {T['metric']:.2f} | {np.abs(r.K - sc.K).max():.2f} |")
         print(rows[-1], flush=True)
-    text = "\n".join(rows) + "\n"
-    print(text)
-    os.makedirs(a.out, exist_ok=True)
-    with open(os.path.join(a.out, "speed.md"), "w") as f:
-        f.write(text)
+    emit_table(rows, a.out, "speed.md")
 
 
 if __name__ == "__main__":
