@@ -53,18 +53,33 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
-def _cmd_run(args) -> int:
+def _scene_paths(args):
     import os
-
-    from .photos.pipeline import run
 
     if args.scene is None and (args.images is None or args.labels is None):
         raise ReconError("bad_arguments", "Give SCENE_DIR (holding images/ and labels.json), or --images and --labels.")
     images = args.images or os.path.join(args.scene, "images")
     labels = args.labels or os.path.join(args.scene, "labels.json")
     out = args.out or os.path.join(args.scene or os.path.dirname(os.path.abspath(labels)), "out")
+    return images, labels, out
+
+
+def _cmd_stage(args) -> int:
+    from .photos import pipeline
+
+    images, labels, out = _scene_paths(args)
+    ws = pipeline.Workspace(images, labels, out, args.camera_model, args.intrinsics, args.verbose)
+    path = getattr(pipeline, f"stage_{args.command}")(ws, args.force)
+    print(f"{args.command}: {path}")
+    return 0
+
+
+def _cmd_run(args) -> int:
+    from .photos.pipeline import run
+
+    images, labels, out = _scene_paths(args)
     report = run(images, labels, out, colmap=not args.no_colmap, camera_model=args.camera_model,
-                 intrinsics=args.intrinsics, verbose=args.verbose)
+                 intrinsics=args.intrinsics, verbose=args.verbose, force=args.force)
     K = np.array(report["K"])
     print(f"\nrecon: K = [[{K[0, 0]:.1f}, {K[0, 1]:.2f}, {K[0, 2]:.1f}], [0, {K[1, 1]:.1f}, {K[1, 2]:.1f}]]  "
           f"k1 = {report['distortion']['k1']:.4f}  rms = {report['reprojection_rms_px']:.3f} px  "
@@ -81,8 +96,10 @@ def _cmd_run(args) -> int:
         g = report["ground_truth"]
         for who in ("recon", "colmap"):
             if who in g:
+                centre = g[who].get("camera_center_rel_error")
+                extra = f", cameras {100 * max(centre):.2f} % of their spread" if centre else ""
                 print(f"vs ground truth, {who}: focal {100 * g[who]['focal_rel_error']:.2f} %, principal point "
-                      f"{g[who]['principal_point_error_px']:.1f} px")
+                      f"{g[who]['principal_point_error_px']:.1f} px{extra}")
     print(f"results in {out}/ (points.ply, model/, model_text/, report.json" + (", colmap/)" if "colmap" in report else ")"))
     return 0
 
@@ -127,24 +144,42 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plots", metavar="DIR", help="write PNG plots of std against noise")
     s.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_simulate)
+    def scene_arguments(r):
+        r.add_argument("scene", nargs="?", metavar="SCENE_DIR", help="folder with images/ and labels.json")
+        r.add_argument("--out", help="output folder and workspace (default: SCENE_DIR/out)")
+        r.add_argument("--images", metavar="DIR", help="image folder, instead of SCENE_DIR/images")
+        r.add_argument("--labels", metavar="FILE", help="labels file, instead of SCENE_DIR/labels.json")
+        r.add_argument("--camera-model", default="SIMPLE_RADIAL",
+                       help="COLMAP camera model for feature extraction and the reference (default SIMPLE_RADIAL)")
+        r.add_argument("--intrinsics", choices=("general", "zero_skew", "square_pixels"),
+                       help="recon's intrinsics model (default: general from 3 views, square_pixels from 2)")
+        r.add_argument("--force", action="store_true", help="redo stages even when their output is current")
+
     r = sub.add_parser(
         "run",
-        help="photos + labels -> calibrated camera and metric point cloud",
+        help="photos + labels -> calibrated camera and metric point cloud (all stages)",
         description="Reconstruct a scene folder holding images/ (one fixed-zoom camera) and labels.json "
         "(the two objects' outlines): COLMAP SIFT features and matches, automatic A/B point pairs, the "
         "stratified reconstruction, COLMAP's own reconstruction for comparison, and exports "
-        "(OUT/points.ply, OUT/model/, OUT/model_text/, OUT/colmap/, OUT/report.json).",
+        "(OUT/points.ply, OUT/model/, OUT/model_text/, OUT/colmap/, OUT/report.json). Stages whose "
+        "output is newer than their inputs are skipped.",
     )
-    r.add_argument("scene", nargs="?", metavar="SCENE_DIR", help="folder with images/ and labels.json")
-    r.add_argument("--out", help="output folder (default: SCENE_DIR/out); replaced only when complete")
-    r.add_argument("--images", metavar="DIR", help="image folder, instead of SCENE_DIR/images")
-    r.add_argument("--labels", metavar="FILE", help="labels file, instead of SCENE_DIR/labels.json")
+    scene_arguments(r)
     r.add_argument("--no-colmap", action="store_true", help="skip COLMAP's reference reconstruction")
-    r.add_argument("--camera-model", default="SIMPLE_RADIAL",
-                   help="COLMAP camera model for feature extraction and the reference (default SIMPLE_RADIAL)")
-    r.add_argument("--intrinsics", choices=("general", "zero_skew", "square_pixels"),
-                   help="recon's intrinsics model (default: general from 3 views, square_pixels from 2)")
     r.set_defaults(func=_cmd_run)
+    helps = {
+        "features": "COLMAP SIFT features into OUT/.work/database.db",
+        "match": "exhaustive verified matching in the workspace database",
+        "reconstruct": "tracks, A/B pairs and the stratified reconstruction (OUT/.work/reconstruction.npz)",
+        "colmap": "COLMAP's own default pipeline into OUT/colmap/ (the reference)",
+        "compare": "recon against COLMAP (OUT/.work/comparison.json)",
+        "export": "OUT/points.ply, OUT/model/, OUT/model_text/, OUT/report.json",
+    }
+    for name, text in helps.items():
+        st = sub.add_parser(name, help=f"stage: {text}", description=f"One stage of `recon run`: {text}. "
+                            "Skipped when its output is newer than its inputs (unless --force).")
+        scene_arguments(st)
+        st.set_defaults(func=_cmd_stage)
     return p
 
 

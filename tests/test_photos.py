@@ -55,7 +55,7 @@ def test_report_contract(report):
         assert key in rep["colmap"]
     for key in ("rotation_deg", "center_rel", "point_rel_rmse"):
         assert key in rep["comparison"]
-    assert set(rep["timings"]) >= {"features", "tracks", "reconstruct", "colmap", "export", "total"}
+    assert set(rep["timings"]) >= {"features", "match", "reconstruct", "colmap", "compare", "export", "recon_total"}
 
 
 def test_exports_open_in_their_tools(report):
@@ -70,7 +70,7 @@ def test_exports_open_in_their_tools(report):
         assert rec.num_reg_images() == 5 and rec.num_points3D() > 100
         rec.update_point_3d_errors()
         assert rec.compute_mean_reprojection_error() < 2.0
-    assert pycolmap.Reconstruction(str(out / "colmap" / "0")).num_reg_images() >= 2
+    assert pycolmap.Reconstruction(str(out / "colmap")).num_reg_images() >= 2
     assert not [n for n in os.listdir(out.parent) if n.startswith(".recon-")]
 
 
@@ -142,3 +142,24 @@ def test_labels_schema_validates_the_sample():
     assert schema()["properties"]["scenario"]["enum"] == ["similar", "affine", "mirror", "moving", "vanishing"]
     with pytest.raises(ReconError, match="version"):
         parse_labels({"scenario": "affine", "images": []})
+
+
+def test_stages_skip_when_current_and_redo_when_inputs_change(report, capsys):
+    rep, out = report
+    scene = out.parent
+    assert main(["run", str(scene)]) == 0
+    err = capsys.readouterr().err
+    for stage in ("features", "match", "reconstruct", "colmap", "compare", "export"):
+        assert f"{stage}: current, skipped" in err
+    os.utime(scene / "labels.json")  # newer labels: the reconstruction and what follows it redo
+    assert main(["reconstruct", str(scene)]) == 0
+    assert "reconstruct: current" not in capsys.readouterr().err
+    assert main(["export", str(scene)]) == 0
+    assert "export: PLY" in capsys.readouterr().err
+    assert json.loads((out / "report.json").read_text())["K"] == rep["K"]  # same data, same result
+
+
+def test_stage_needs_its_input(tmp_path, scene):
+    d = _copy_scene(scene, tmp_path)
+    assert main(["match", str(d)]) == 2
+    assert main(["export", str(d)]) == 2

@@ -29,16 +29,11 @@ class Features:
     image_size: tuple[int, int]
 
 
-def extract_and_match(
-    image_dir: str, database: str, *, camera_model: str = "SIMPLE_RADIAL",
-    max_features: int = 8192, num_threads: int = 2, verbose: bool = False, seed: int = 0,
-    multiple_models: bool = True,
+def extract(
+    image_dir: str, database: str, *, camera_model: str = "SIMPLE_RADIAL", max_features: int = 8192,
+    num_threads: int = 2, verbose: bool = False,
 ) -> None:
-    """SIFT features and exhaustive verified matching into a COLMAP database (one shared camera).
-
-    ``multiple_models`` (recon's default) lets a pair keep several verified geometries;
-    ``False`` is COLMAP's own default, used for the reference reconstruction.
-    """
+    """SIFT features of every image into a COLMAP database, one camera shared by all images."""
     import pycolmap
 
     pycolmap.logging.minloglevel = 0 if verbose else 2
@@ -49,6 +44,18 @@ def extract_and_match(
         database, image_dir, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
         extraction_options=extraction, device=pycolmap.Device.cpu,
     )
+
+
+def match(database: str, *, num_threads: int = 2, verbose: bool = False, seed: int = 0,
+          multiple_models: bool = True) -> None:
+    """Exhaustive matching with verified two-view geometry in a COLMAP database.
+
+    ``multiple_models`` (recon's default) lets a pair keep several verified geometries;
+    ``False`` is COLMAP's own default, used for the reference reconstruction.
+    """
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 0 if verbose else 2
     verification = pycolmap.TwoViewGeometryOptions()
     # Two affinely related objects look like a second camera: let a pair keep several
     # geometries, so the static scene's survives next to the object-to-object one.
@@ -58,6 +65,13 @@ def extract_and_match(
         database, matching_options=pycolmap.FeatureMatchingOptions(num_threads=num_threads),
         verification_options=verification, device=pycolmap.Device.cpu,
     )
+
+
+def extract_and_match(image_dir: str, database: str, *, camera_model: str = "SIMPLE_RADIAL",
+                      verbose: bool = False, multiple_models: bool = True) -> None:
+    """:func:`extract` then :func:`match`."""
+    extract(image_dir, database, camera_model=camera_model, verbose=verbose)
+    match(database, verbose=verbose, multiple_models=multiple_models)
 
 
 def read_features(database: str, names: list[str]) -> Features:

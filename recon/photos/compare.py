@@ -28,12 +28,16 @@ def colmap_intrinsics(camera) -> tuple[np.ndarray, dict]:
     return K, {"model": camera.model.name if hasattr(camera.model, "name") else str(camera.model), **dist}
 
 
-def compare_with_colmap(result, names: list[str], track_of: list[np.ndarray], colmap) -> dict:
+def compare_with_colmap(
+    points: np.ndarray, rotations: np.ndarray, translations: np.ndarray, names: list[str],
+    track_of: list[np.ndarray], colmap,
+) -> dict:
     """Cameras and points of recon against a pycolmap.Reconstruction after a similarity alignment.
 
     Parameters
     ----------
-    result : StratifiedReconstruction
+    points : (N, 4) recon's metric points (one per track)
+    rotations (M, 3, 3), translations (M, 3) : recon's cam_from_world
     names : (M,) image names in view order
     track_of : per view, keypoint index -> recon track id (-1 none)
     colmap : pycolmap.Reconstruction of the same database
@@ -56,7 +60,7 @@ def compare_with_colmap(result, names: list[str], track_of: list[np.ndarray], co
         ids.discard(-1)
         if len(ids) == 1:
             t = ids.pop()
-            X = result.points[t]
+            X = points[t]
             if abs(X[3]) > 1e-12:
                 ours.append(X[:3] / X[3])
                 theirs.append(np.asarray(p.xyz, float))
@@ -70,7 +74,7 @@ def compare_with_colmap(result, names: list[str], track_of: list[np.ndarray], co
     out["point_rel_rmse"] = float(np.sqrt(np.mean(np.sum(resid**2, axis=1)))) / spread
     out["scale"] = s
     rot, cen, imgs = [], [], []
-    R, t = result.metric.rotations, result.metric.translations
+    R, t = rotations, translations
     for im in colmap.images.values():
         m = view.get(im.name)
         if m is None:

@@ -57,14 +57,15 @@ def opencv_distortion(K: np.ndarray, image_size, proj_radial: float, center, sca
     return float(sol[0]), float(sol[1])
 
 
-def to_colmap_model(result, names, image_size, observations, colors, distortion):
+def to_colmap_model(K, rotations, translations, points, names, image_size, observations, colors, distortion):
     """recon's metric result as a pycolmap.Reconstruction (one OPENCV camera; skew dropped).
 
-    Points carry their tracks; keypoints are the observations (+0.5: COLMAP's pixel convention).
+    K (3, 3); rotations (M, 3, 3), translations (M, 3) cam_from_world; points (N, 4);
+    observations (M, N, 2) pixels (OpenCV convention; +0.5 for COLMAP's); colors (N, 3) uint8;
+    distortion (k1, k2). Points carry their tracks.
     """
     import pycolmap
 
-    K = result.K
     k1, k2 = distortion
     w, h = image_size
     cam = pycolmap.Camera(
@@ -79,10 +80,10 @@ def to_colmap_model(result, names, image_size, observations, colors, distortion)
         seen = np.flatnonzero(np.isfinite(observations[m, :, 0]))
         index[m, seen] = np.arange(len(seen))
         im = pycolmap.Image(name=name, keypoints=observations[m, seen] + 0.5, camera_id=1, image_id=m + 1)
-        Rt = np.c_[result.metric.rotations[m], result.metric.translations[m]]
+        Rt = np.c_[rotations[m], translations[m]]
         rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(Rt))
     for n in range(N):
-        X = result.points[n]
+        X = points[n]
         if abs(X[3]) < 1e-12:
             continue
         track = pycolmap.Track()

@@ -1,4 +1,21 @@
-"""`recon run`: photos and labels → metric point cloud, K, COLMAP comparison, exports."""
+"""`recon run` and its stages: photos and labels → metric point cloud, K, COLMAP comparison, exports.
+
+Every stage reads and writes one workspace (the output folder; intermediate artefacts under
+``OUT/.work/``), writes its artefact atomically (a temporary file or folder moved into place), and
+is skipped when its artefact is newer than everything it was made from, so stages can be re-run
+one at a time:
+
+========== ============================================ =================================
+stage      makes                                        from
+========== ============================================ =================================
+features   .work/database.db, .work/features.done       images/
+match      .work/matched (verified matches in the db)   features
+reconstruct .work/reconstruction.npz                    match, labels.json
+colmap     colmap/ (COLMAP's own default pipeline)      images/
+compare    .work/comparison.json                        reconstruct, colmap
+export     points.ply, model/, model_text/, report.json reconstruct (and compare)
+========== ============================================ =================================
+"""
 
 from __future__ import annotations
 
@@ -7,8 +24,8 @@ import logging
 import os
 import shutil
 import sys
-import tempfile
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -20,10 +37,11 @@ log = logging.getLogger(__name__)
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 SUPPORTED_SCENARIOS = ("similar", "affine")
+STAGES = ("features", "match", "reconstruct", "colmap", "compare", "export")
 
 
-def list_images(image_dir: str) -> tuple[list[str], list[np.ndarray], tuple[int, int]]:
-    """Sorted image names, the images (BGR) and their common size; refuses bad folders."""
+def list_images(image_dir: str, *, read: bool = True):
+    """Sorted image names, the images (BGR, or None when ``read`` is False) and their common size."""
     import cv2
 
     if not os.path.isdir(image_dir):
@@ -43,8 +61,338 @@ def list_images(image_dir: str) -> tuple[list[str], list[np.ndarray], tuple[int,
                 f"{n} is {s[0]}×{s[1]} but {names[0]} is {size[0]}×{size[1]}: one fixed-zoom camera, one size.",
             )
         size = s
-        images.append(img)
+        images.append(img if read else None)
     return names, images, size
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """Where a scene's stages read and write. ``out`` is the output folder."""
+
+    image_dir: str
+    labels_path: str
+    out: str
+    camera_model: str = "SIMPLE_RADIAL"
+    intrinsics: str | None = None
+    verbose: bool = False
+
+    def path(self, *parts: str) -> str:
+        return os.path.join(self.out, *parts)
+
+    @property
+    def work(self) -> str:
+        return self.path(".work")
+
+    def work_path(self, name: str) -> str:
+        return os.path.join(self.work, name)
+
+    def image_files(self) -> list[str]:
+        names, _, _ = list_images(self.image_dir, read=False)
+        return [os.path.join(self.image_dir, n) for n in names]
+
+
+def _mtime(path: str) -> float:
+    if os.path.isdir(path):
+        times = [os.path.getmtime(os.path.join(r, f)) for r, _, fs in os.walk(path) for f in fs]
+        return max(times + [os.path.getmtime(path)])
+    return os.path.getmtime(path)
+
+
+def _current(outputs: list[str], inputs: list[str]) -> bool:
+    """True when every output exists and is at least as new as every input."""
+    if not all(os.path.exists(p) for p in outputs):
+        return False
+    return min(_mtime(p) for p in outputs) >= max(_mtime(p) for p in inputs)
+
+
+def _replace(tmp: str, final: str) -> None:
+    """Move a finished file or folder into place, replacing an older one."""
+    if os.path.isdir(final) and not os.path.islink(final):
+        old = final + ".old"
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(final, old)
+        os.replace(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, final)
+
+
+def _timed(ws: Workspace, stage: str, seconds: float) -> None:
+    path = ws.work_path("timings.json")
+    t = json.load(open(path)) if os.path.exists(path) else {}
+    t[stage] = seconds
+    with open(path + ".tmp", "w") as f:
+        json.dump(t, f)
+    os.replace(path + ".tmp", path)
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def stage_features(ws: Workspace, force: bool = False) -> str:
+    """SIFT features into ``.work/database.db``; returns its path."""
+    from .colmap_db import extract
+
+    db = ws.work_path("database.db")
+    done = ws.work_path("features.done")  # reading a COLMAP database touches it: stamps decide
+    if not force and os.path.exists(db) and _current([done], ws.image_files()):
+        _say("features: current, skipped")
+        return db
+    _say("features: COLMAP SIFT ...")
+    os.makedirs(ws.work, exist_ok=True)
+    t = time.perf_counter()
+    tmp = db + ".tmp"
+    if os.path.exists(tmp):
+        os.remove(tmp)
+    extract(ws.image_dir, tmp, camera_model=ws.camera_model, verbose=ws.verbose)
+    _replace(tmp, db)
+    with open(done, "w") as f:
+        f.write("ok\n")
+    _timed(ws, "features", time.perf_counter() - t)
+    return db
+
+
+def stage_match(ws: Workspace, force: bool = False) -> str:
+    """Exhaustive verified matching in the database (several models per pair)."""
+    from .colmap_db import match
+
+    db = ws.work_path("database.db")
+    stamp = ws.work_path("matched")
+    if not os.path.exists(db):
+        raise ReconError("missing_stage", f"{db} does not exist; run `recon features` first.")
+    if not force and _current([stamp], [ws.work_path("features.done")]):
+        _say("match: current, skipped")
+        return db
+    _say("match: exhaustive, verified ...")
+    t = time.perf_counter()
+    tmp = db + ".tmp"
+    shutil.copyfile(db, tmp)
+    match(tmp, verbose=ws.verbose)
+    _replace(tmp, db)
+    with open(stamp, "w") as f:
+        f.write("ok\n")
+    _timed(ws, "match", time.perf_counter() - t)
+    return db
+
+
+def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
+    """Tracks, A/B pairs and the stratified reconstruction into ``.work/reconstruction.npz``."""
+    from .colmap_db import read_features
+    from .pairs import correspondences_from_polygons, split_cross_object_matches
+    from .tracks import build_tracks
+
+    out = ws.work_path("reconstruction.npz")
+    stamp = ws.work_path("matched")
+    if not os.path.exists(stamp):
+        raise ReconError("missing_stage", "No verified matches yet; run `recon match` first.")
+    if not force and _current([out], [stamp, ws.labels_path]):
+        _say("reconstruct: current, skipped")
+        return out
+    names, _, size = list_images(ws.image_dir, read=False)
+    labels = load_labels(ws.labels_path, {n: size for n in names})
+    _check_scenario(labels)
+    t = time.perf_counter()
+    features = read_features(ws.work_path("database.db"), names)
+    scene_features, cross = split_cross_object_matches(features, labels)
+    tracks = build_tracks(scene_features)
+    corr = correspondences_from_polygons(scene_features, tracks, labels, cross_matches=cross)
+    obs, manual = _manual_pairs(labels, names, tracks.observations)
+    corr = np.vstack([corr, manual]).astype(int)
+    if len(corr) < 5:
+        raise ReconError(
+            "too_few_correspondences",
+            f"Only {len(corr)} point pairs were found between objects A and B; outline both objects in "
+            "more images, photograph them with more texture, or click manual pairs.",
+        )
+    _say(f"reconstruct: {tracks.observations.shape[1]} tracks, {len(corr)} A/B pairs, stratified ...")
+    model = ws.intrinsics or ("general" if len(names) >= 3 else "square_pixels")
+    res = stratified_reconstruction(
+        obs, corr, intrinsics=model, rng=0, huber=2.0, refine_radial=True, distortion=True,
+        image_size=size, max_outlier_fraction=0.05, reject_outliers=True,
+    )
+    tmp = out + ".tmp.npz"
+    np.savez(
+        tmp, names=np.array(names), size=np.array(size), K=res.K, points=res.points,
+        rotations=res.metric.rotations, translations=res.metric.translations,
+        observations=obs, correspondences=corr, inliers=res.affine.inliers,
+        keypoint=tracks.keypoint, intrinsics_model=np.array(model), scenario=np.array(labels.scenario),
+        diagnostics=np.array(json.dumps(res.diagnostics)),
+    )
+    _replace(tmp, out)
+    _timed(ws, "reconstruct", time.perf_counter() - t)
+    return out
+
+
+def stage_colmap(ws: Workspace, force: bool = False) -> str:
+    """COLMAP's own default pipeline (own database) into ``colmap/``: the reference."""
+    from .colmap_db import extract_and_match
+    from .reference import colmap_reconstruction
+
+    final = ws.path("colmap")
+    if not force and _current([os.path.join(final, "images.bin")], ws.image_files()):
+        _say("colmap: current, skipped")
+        return final
+    _say("colmap: COLMAP's own pipeline (reference) ...")
+    t = time.perf_counter()
+    os.makedirs(ws.work, exist_ok=True)
+    tmp = ws.work_path("colmap.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    os.makedirs(tmp)
+    db = os.path.join(tmp, "database.db")
+    extract_and_match(ws.image_dir, db, camera_model=ws.camera_model, verbose=ws.verbose, multiple_models=False)
+    ref = colmap_reconstruction(db, ws.image_dir, os.path.join(tmp, "sparse"), verbose=ws.verbose)
+    ref.write(tmp)
+    ref.write_text(tmp)  # beside the binary files: cameras.txt, images.txt, points3D.txt ...
+    shutil.rmtree(os.path.join(tmp, "sparse"), ignore_errors=True)
+    _replace(tmp, final)
+    _timed(ws, "colmap", time.perf_counter() - t)
+    return final
+
+
+def stage_compare(ws: Workspace, force: bool = False) -> str:
+    """recon against COLMAP into ``.work/comparison.json``."""
+    import pycolmap
+
+    from .colmap_db import read_features
+    from .compare import colmap_intrinsics, compare_with_colmap
+
+    out = ws.work_path("comparison.json")
+    rec_path, ref_path = ws.work_path("reconstruction.npz"), ws.path("colmap")
+    for p, stage in ((rec_path, "reconstruct"), (ref_path, "colmap")):
+        if not os.path.exists(p):
+            raise ReconError("missing_stage", f"{p} does not exist; run `recon {stage}` first.")
+    if not force and _current([out], [rec_path, os.path.join(ref_path, "images.bin")]):
+        _say("compare: current, skipped")
+        return out
+    _say("compare: recon against COLMAP ...")
+    t = time.perf_counter()
+    r = np.load(rec_path)
+    names = [str(n) for n in r["names"]]
+    ref = pycolmap.Reconstruction(ref_path)
+    ref.update_point_3d_errors()
+    Kc, dc = colmap_intrinsics(ref.cameras[next(iter(ref.cameras))])
+    ref_features = read_features(os.path.join(ref_path, "database.db"), names) if os.path.exists(
+        os.path.join(ref_path, "database.db")) else None
+    comparison = {}
+    if ref_features is not None:
+        track_of = _track_of_keypoints(ref_features, r["observations"])
+        comparison = compare_with_colmap(r["points"], r["rotations"], r["translations"], names, track_of, ref)
+    data = {
+        "colmap": {
+            "K": Kc.tolist(), "distortion": dc, "num_images_registered": int(ref.num_reg_images()),
+            "num_points": int(ref.num_points3D()),
+            "reprojection_rms_px": float(ref.compute_mean_reprojection_error()),
+            "cameras": {im.name: np.asarray(im.cam_from_world().matrix()).tolist() for im in ref.images.values()},
+        },
+        "comparison": comparison,
+    }
+    with open(out + ".tmp", "w") as f:
+        json.dump(data, f)
+    _replace(out + ".tmp", out)
+    _timed(ws, "compare", time.perf_counter() - t)
+    return out
+
+
+def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = None) -> str:
+    """points.ply (Open3D), model/ and model_text/ (COLMAP), report.json; returns report's path."""
+    from .export import opencv_distortion, point_colors, to_colmap_model, write_ply
+
+    rec_path = ws.work_path("reconstruction.npz")
+    if not os.path.exists(rec_path):
+        raise ReconError("missing_stage", f"{rec_path} does not exist; run `recon reconstruct` first.")
+    cmp_path = ws.work_path("comparison.json")
+    report_path = ws.path("report.json")
+    inputs = [rec_path] + ([cmp_path] if os.path.exists(cmp_path) else [])
+    if not force and _current([report_path, ws.path("points.ply"), ws.path("model")], inputs):
+        _say("export: current, skipped")
+        return report_path
+    _say("export: PLY, COLMAP model, report ...")
+    t = time.perf_counter()
+    r = np.load(rec_path)
+    names = [str(n) for n in r["names"]]
+    size = tuple(int(v) for v in r["size"])
+    K, points, obs = r["K"], r["points"], r["observations"]
+    diagnostics = json.loads(str(r["diagnostics"]))
+    d = diagnostics["distortion"]
+    k1, k2 = opencv_distortion(K, size, d["projective_lambda"], d["center_px"], d["radius_scale_px"], d["metric_k1"])
+    _, images, _ = list_images(ws.image_dir)
+    colors = point_colors(images, obs)
+    tmp = ws.work_path("export.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    os.makedirs(tmp)
+    fin = np.abs(points[:, 3]) > 1e-12
+    write_ply(os.path.join(tmp, "points.ply"), points[fin, :3] / points[fin, 3:], colors[fin])
+    rec = to_colmap_model(K, r["rotations"], r["translations"], points, names, size, obs, colors, (k1, k2))
+    for sub, binary in (("model", True), ("model_text", False)):
+        os.makedirs(os.path.join(tmp, sub))
+        (rec.write if binary else rec.write_text)(os.path.join(tmp, sub))
+    report = {
+        "scenario": str(r["scenario"]),
+        "intrinsics_model": str(r["intrinsics_model"]),
+        "K": K.tolist(),
+        "distortion": {"model": "OPENCV (k1, k2), fitted to recon's model", "k1": k1, "k2": k2, **d},
+        "principal_point": K[:2, 2].tolist(),
+        "num_images_used": len(names),
+        "num_points": int(points.shape[0]),
+        "num_correspondences": int(len(r["correspondences"])),
+        "num_correspondences_used": int(r["inliers"].sum()),
+        "scale_gauge": diagnostics["scale_gauge"],
+        "reprojection_rms_px": diagnostics["metric"]["rms_px"],
+        "diagnostics": diagnostics,
+    }
+    if os.path.exists(cmp_path):
+        report.update(json.load(open(cmp_path)))
+    tpath = ws.work_path("timings.json")
+    timings = json.load(open(tpath)) if os.path.exists(tpath) else {}
+    timings["export"] = time.perf_counter() - t
+    timings["recon_total"] = sum(timings.get(k, 0.0) for k in ("features", "match", "reconstruct", "export"))
+    report["timings"] = timings
+    gt_path = ground_truth or os.path.join(os.path.dirname(os.path.abspath(ws.labels_path)), "ground_truth.json")
+    if os.path.exists(gt_path):
+        report["ground_truth"] = _against_ground_truth(gt_path, report, names, r["rotations"], r["translations"])
+    with open(os.path.join(tmp, "report.json"), "w") as f:
+        json.dump(report, f, indent=2)
+    for name in ("points.ply", "model", "model_text", "report.json"):  # report last: it marks "done"
+        _replace(os.path.join(tmp, name), ws.path(name))
+    shutil.rmtree(tmp, ignore_errors=True)
+    _timed(ws, "export", timings["export"])
+    return report_path
+
+
+def run(
+    image_dir: str, labels_path: str, out: str, *, colmap: bool = True,
+    camera_model: str = "SIMPLE_RADIAL", intrinsics: str | None = None, verbose: bool = False,
+    ground_truth: str | None = None, force: bool = False,
+) -> dict:
+    """All stages, skipping the current ones; returns the report (also OUT/report.json).
+
+    The images and labels are checked before anything is written: on bad input OUT is not
+    created. A stage that fails leaves the earlier stages' complete artefacts and nothing of
+    its own.
+    """
+    names, _, size = list_images(image_dir, read=False)
+    labels = load_labels(labels_path, {n: size for n in names})
+    _check_scenario(labels)
+    ws = Workspace(image_dir, labels_path, out, camera_model, intrinsics, verbose)
+    stage_features(ws, force)
+    stage_match(ws, force)
+    stage_reconstruct(ws, force)
+    if colmap:
+        stage_colmap(ws, force)
+        stage_compare(ws, force)
+    path = stage_export(ws, force, ground_truth)
+    with open(path) as f:
+        return json.load(f)
+
+
+def _check_scenario(labels) -> None:
+    if labels.scenario not in SUPPORTED_SCENARIOS:
+        raise ReconError(
+            "unsupported_scenario",
+            f"recon run handles the scenarios {SUPPORTED_SCENARIOS} so far; {labels.scenario!r} works "
+            "through the library (recon.stratified_reconstruction) with your own correspondences.",
+        )
 
 
 def _manual_pairs(labels, names, observations):
@@ -68,167 +416,23 @@ def _manual_pairs(labels, names, observations):
     return np.concatenate([observations, np.stack(cols, axis=1)], axis=1), np.array(pairs, int)
 
 
-def _stage(n: int, total: int, name: str) -> None:
-    print(f"[{n}/{total}] {name} ...", file=sys.stderr, flush=True)
-
-
-def run(
-    image_dir: str, labels_path: str, out: str, *, colmap: bool = True,
-    camera_model: str = "SIMPLE_RADIAL", intrinsics: str | None = None, verbose: bool = False,
-    ground_truth: str | None = None,
-) -> dict:
-    """The whole pipeline; writes OUT/points.ply, model/, model_text/, colmap/, report.json.
-
-    Everything is written into a temporary folder beside OUT and moved into place at the end:
-    on any error nothing is left half-written.
-
-    Returns
-    -------
-    the report dict (also OUT/report.json)
-    """
-    from .colmap_db import extract_and_match, read_features
-    from .compare import colmap_intrinsics, compare_with_colmap
-    from .export import opencv_distortion, point_colors, to_colmap_model, write_ply
-    from .pairs import correspondences_from_polygons, split_cross_object_matches
-    from .reference import colmap_reconstruction
-    from .tracks import build_tracks
-
-    t_all = time.perf_counter()
-    timings = {}
-    names, images, size = list_images(image_dir)
-    labels = load_labels(labels_path, {n: size for n in names})
-    if labels.scenario not in SUPPORTED_SCENARIOS:
-        raise ReconError(
-            "unsupported_scenario",
-            f"recon run handles the scenarios {SUPPORTED_SCENARIOS} so far; {labels.scenario!r} works "
-            "through the library (recon.stratified_reconstruction) with your own correspondences.",
-        )
-    parent = os.path.dirname(os.path.abspath(out)) or "."
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=".recon-", dir=parent)
-    total = 6 if colmap else 5
-    try:
-        _stage(1, total, "features and matches (COLMAP SIFT)")
-        t = time.perf_counter()
-        db = os.path.join(tmp, "database.db")
-        extract_and_match(image_dir, db, camera_model=camera_model, verbose=verbose)
-        features = read_features(db, names)
-        timings["features"] = time.perf_counter() - t
-
-        _stage(2, total, "tracks and A/B correspondences")
-        t = time.perf_counter()
-        scene_features, cross = split_cross_object_matches(features, labels)
-        tracks = build_tracks(scene_features)
-        corr = correspondences_from_polygons(scene_features, tracks, labels, cross_matches=cross)
-        obs, manual = _manual_pairs(labels, names, tracks.observations)
-        corr = np.vstack([corr, manual])
-        timings["tracks"] = time.perf_counter() - t
-        if len(corr) < 5:
-            raise ReconError(
-                "too_few_correspondences",
-                f"Only {len(corr)} point pairs were found between objects A and B; outline both objects in "
-                "more images, photograph them with more texture, or click manual pairs.",
-            )
-
-        _stage(3, total, f"stratified reconstruction ({tracks.observations.shape[1]} tracks, {len(corr)} pairs)")
-        t = time.perf_counter()
-        model = intrinsics or ("general" if len(names) >= 3 else "square_pixels")
-        res = stratified_reconstruction(
-            obs, corr, intrinsics=model, rng=0, huber=2.0, refine_radial=True, distortion=True,
-            image_size=size, max_outlier_fraction=0.05, reject_outliers=True,
-        )
-        timings["reconstruct"] = time.perf_counter() - t
-        d = res.diagnostics["distortion"]
-        k1, k2 = opencv_distortion(res.K, size, d["projective_lambda"], d["center_px"], d["radius_scale_px"], d["metric_k1"])
-
-        report = {
-            "scenario": labels.scenario,
-            "intrinsics_model": model,
-            "K": res.K.tolist(),
-            "distortion": {"model": "OPENCV (k1, k2), fitted to recon's model", "k1": k1, "k2": k2, **d},
-            "principal_point": res.K[:2, 2].tolist(),
-            "num_images_used": len(names),
-            "num_points": int(res.points.shape[0]),
-            "num_correspondences": int(len(corr)),
-            "num_correspondences_used": int(res.affine.inliers.sum()),
-            "scale_gauge": res.diagnostics["scale_gauge"],
-            "reprojection_rms_px": res.diagnostics["metric"]["rms_px"],
-            "diagnostics": res.diagnostics,
-        }
-
-        step = 4
-        if colmap:
-            _stage(step, total, "COLMAP's own reconstruction (reference)")
-            # COLMAP's own pipeline, defaults and its own database: the fair reference (and the
-            # time recon is measured against)
-            t = time.perf_counter()
-            ref_db = os.path.join(tmp, "colmap_database.db")
-            extract_and_match(image_dir, ref_db, camera_model=camera_model, verbose=verbose, multiple_models=False)
-            ref = colmap_reconstruction(ref_db, image_dir, os.path.join(tmp, "colmap"), verbose=verbose)
-            timings["colmap"] = time.perf_counter() - t
-            ref_features = read_features(ref_db, names)
-            Kc, dc = colmap_intrinsics(ref.cameras[next(iter(ref.cameras))])
-            ref.update_point_3d_errors()
-            report["colmap"] = {
-                "K": Kc.tolist(), "distortion": dc, "num_images_registered": int(ref.num_reg_images()),
-                "num_points": int(ref.num_points3D()),
-                "reprojection_rms_px": float(ref.compute_mean_reprojection_error()),
-            }
-            t = time.perf_counter()
-            # COLMAP's keypoints are its own (same SIFT, same images): map them to recon's tracks
-            # by position.
-            track_of = _track_of_keypoints(ref_features, tracks)
-            report["comparison"] = compare_with_colmap(res, names, track_of, ref)
-            timings["compare"] = time.perf_counter() - t
-            step += 1
-
-        _stage(step, total, "exports (PLY, COLMAP model, report)")
-        t = time.perf_counter()
-        colors = point_colors(images, obs)
-        fin = np.abs(res.points[:, 3]) > 1e-12
-        write_ply(os.path.join(tmp, "points.ply"), res.points[fin, :3] / res.points[fin, 3:], colors[fin])
-        rec = to_colmap_model(res, names, size, obs, colors, (k1, k2))
-        for sub, binary in (("model", True), ("model_text", False)):
-            os.makedirs(os.path.join(tmp, sub))
-            (rec.write if binary else rec.write_text)(os.path.join(tmp, sub))
-        timings["export"] = time.perf_counter() - t
-        timings["total"] = time.perf_counter() - t_all
-        report["timings"] = timings
-        gt_path = ground_truth or os.path.join(os.path.dirname(os.path.abspath(labels_path)), "ground_truth.json")
-        if os.path.exists(gt_path):
-            report["ground_truth"] = _against_ground_truth(
-                gt_path, report, names, res, ref if colmap else None
-            )
-        for f in (db, os.path.join(tmp, "colmap_database.db")):
-            if os.path.exists(f):
-                os.remove(f)
-        with open(os.path.join(tmp, "report.json"), "w") as f:
-            json.dump(report, f, indent=2)
-        _move_into_place(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return report
-
-
-def _track_of_keypoints(features, tracks, tol: float = 0.5) -> list[np.ndarray]:
-    """Per view, keypoint index of ``features`` -> recon track id whose observation is within
-    ``tol`` px (-1 none)."""
+def _track_of_keypoints(features, observations: np.ndarray, tol: float = 0.5) -> list[np.ndarray]:
+    """Per view, keypoint index of ``features`` -> recon track id observed within ``tol`` px (-1 none)."""
     from scipy.spatial import cKDTree
 
     out = []
     for m, kp in enumerate(features.keypoints):
-        seen = np.flatnonzero(np.isfinite(tracks.observations[m, :, 0]))
+        seen = np.flatnonzero(np.isfinite(observations[m, :, 0]))
         tof = -np.ones(len(kp), int)
         if len(seen) and len(kp):
-            d, j = cKDTree(tracks.observations[m, seen]).query(kp, distance_upper_bound=tol)
+            d, j = cKDTree(observations[m, seen]).query(kp, distance_upper_bound=tol)
             ok = np.isfinite(d)
             tof[ok] = seen[j[ok]]
         out.append(tof)
     return out
 
 
-def _against_ground_truth(path: str, report: dict, names, res, colmap_rec) -> dict:
+def _against_ground_truth(path: str, report: dict, names, rotations, translations) -> dict:
     """K, principal point and camera centres of recon (and COLMAP) against ground_truth.json.
 
     Camera centre errors are after a similarity alignment of the centres, over the RMS spread of
@@ -241,14 +445,14 @@ def _against_ground_truth(path: str, report: dict, names, res, colmap_rec) -> di
     K = np.array(gt["K"])
     C_true = {c["name"]: -np.array(c["cam_from_world_R"]).T @ np.array(c["cam_from_world_t"]) for c in gt["cameras"]}
     out = {"K": gt["K"], "distortion": gt.get("distortion")}
-    centres = {"recon": {n: -res.metric.rotations[m].T @ res.metric.translations[m] for m, n in enumerate(names)}}
+    centres = {"recon": {n: -rotations[m].T @ translations[m] for m, n in enumerate(names)}}
     Ks = {"recon": np.array(report["K"])}
-    if colmap_rec is not None:
+    if "colmap" in report:
         Ks["colmap"] = np.array(report["colmap"]["K"])
-        centres["colmap"] = {
-            im.name: -np.asarray(im.cam_from_world().rotation.matrix()).T @ np.asarray(im.cam_from_world().translation)
-            for im in colmap_rec.images.values()
-        }
+        centres["colmap"] = {}
+        for name, P in report["colmap"].get("cameras", {}).items():
+            P = np.array(P)
+            centres["colmap"][name] = -P[:, :3].T @ P[:, 3]
     for who, Kx in Ks.items():
         entry = {
             "focal_rel_error": float(abs(0.5 * (Kx[0, 0] + Kx[1, 1]) / (0.5 * (K[0, 0] + K[1, 1])) - 1)),
@@ -265,13 +469,3 @@ def _against_ground_truth(path: str, report: dict, names, res, colmap_rec) -> di
     if gt.get("distortion") and "k1" in gt["distortion"]:
         out["recon"]["k1_rel_error"] = float(abs(report["distortion"]["k1"] / gt["distortion"]["k1"] - 1))
     return out
-
-
-def _move_into_place(tmp: str, out: str) -> None:
-    old = None
-    if os.path.exists(out):
-        old = out + ".old-" + str(os.getpid())
-        os.replace(out, old)
-    os.replace(tmp, out)
-    if old:
-        shutil.rmtree(old, ignore_errors=True)
