@@ -163,3 +163,16 @@ def test_stage_needs_its_input(tmp_path, scene):
     d = _copy_scene(scene, tmp_path)
     assert main(["match", str(d)]) == 2
     assert main(["export", str(d)]) == 2
+
+
+def test_report_html_is_self_contained(report):
+    import re
+
+    _, out = report
+    page = (out / "report.html").read_text()
+    assert 'class="k-table"' in page and 'id="scene3d"' in page
+    assert page.count("<figure>") == 5  # every image, with its polygons and pairs
+    # nothing is fetched: no external scripts, styles or images
+    assert not re.search(r'<(script|link|img)[^>]+(src|href)="https?://', page)
+    data = json.loads(__import__("html").unescape(re.search(r'id="report-data">(.*?)</script>', page).group(1)))
+    assert np.allclose(data["K"], json.loads((out / "report.json").read_text())["K"])

@@ -13,7 +13,8 @@ match      .work/matched (verified matches in the db)   features
 reconstruct .work/reconstruction.npz                    match, labels.json
 colmap     colmap/ (COLMAP's own default pipeline)      images/
 compare    .work/comparison.json                        reconstruct, colmap
-export     points.ply, model/, model_text/, report.json reconstruct (and compare)
+export     points.ply, model/, model_text/,             reconstruct (and compare)
+           report.html, report.json
 ========== ============================================ =================================
 """
 
@@ -295,7 +296,8 @@ def stage_compare(ws: Workspace, force: bool = False) -> str:
 
 
 def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = None) -> str:
-    """points.ply (Open3D), model/ and model_text/ (COLMAP), report.json; returns report's path."""
+    """points.ply (Open3D), model/ and model_text/ (COLMAP), report.html and report.json."""
+    from ..report import write_report_html
     from .export import opencv_distortion, point_colors, to_colmap_model, write_ply
 
     rec_path = ws.work_path("reconstruction.npz")
@@ -353,7 +355,12 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
         report["ground_truth"] = _against_ground_truth(gt_path, report, names, r["rotations"], r["translations"])
     with open(os.path.join(tmp, "report.json"), "w") as f:
         json.dump(report, f, indent=2)
-    for name in ("points.ply", "model", "model_text", "report.json"):  # report last: it marks "done"
+    labels = load_labels(ws.labels_path)
+    write_report_html(
+        os.path.join(tmp, "report.html"), report, images, names, labels, obs, r["correspondences"],
+        r["inliers"], points, colors, r["rotations"], r["translations"],
+    )
+    for name in ("points.ply", "model", "model_text", "report.html", "report.json"):  # report.json last: "done"
         _replace(os.path.join(tmp, name), ws.path(name))
     shutil.rmtree(tmp, ignore_errors=True)
     _timed(ws, "export", timings["export"])

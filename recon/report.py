@@ -1,0 +1,177 @@
+"""report.html: a self-contained page (no network) of one `recon run`.
+
+The images with the labelled objects and the pairs used, K and distortion of recon next to
+COLMAP's (and the ground truth where known), the comparison, a rotatable 3-D view of the metric
+points and cameras (plotly, its JavaScript embedded), each stratum's diagnostics, and timings.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+
+import numpy as np
+
+
+def _table(rows: list[list], header: list[str], cls: str = "") -> str:
+    head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows)
+    return f'<table class="{cls}"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
+
+
+def _fmt(x, nd=2):
+    if x is None:
+        return "–"
+    if isinstance(x, float):
+        return f"{x:.{nd}f}"
+    return str(x)
+
+
+def _thumbnail(img: np.ndarray, polygons: dict, pair_lines: list, width: int = 480) -> str:
+    """JPEG data URL of an image with polygon A (red), B (blue) and pair lines (green)."""
+    import cv2
+
+    s = width / img.shape[1]
+    im = cv2.resize(img, (width, int(round(img.shape[0] * s))), interpolation=cv2.INTER_AREA)
+    for name, colour in (("A", (40, 40, 230)), ("B", (230, 90, 30))):
+        if name in polygons:
+            cv2.polylines(im, [np.int32(np.asarray(polygons[name]) * s)], True, colour, 2, cv2.LINE_AA)
+    for a, b in pair_lines:
+        cv2.line(im, tuple(int(v) for v in np.asarray(a) * s), tuple(int(v) for v in np.asarray(b) * s),
+                 (60, 200, 60), 1, cv2.LINE_AA)
+    ok, buf = cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, 85])
+    return "data:image/jpeg;base64," + base64.b64encode(buf.tobytes()).decode()
+
+
+def _scene_3d(points: np.ndarray, colors: np.ndarray, centers: np.ndarray, names: list[str],
+              max_points: int = 20000) -> str:
+    import plotly.graph_objects as go
+
+    rng = np.random.default_rng(0)
+    idx = np.arange(len(points)) if len(points) <= max_points else rng.choice(len(points), max_points, replace=False)
+    P, C = points[idx], colors[idx]
+    fig = go.Figure()
+    fig.add_trace(go.Scatter3d(
+        x=P[:, 0], y=P[:, 1], z=P[:, 2], mode="markers", name="points",
+        marker=dict(size=1.5, color=[f"rgb({r},{g},{b})" for r, g, b in C]),
+    ))
+    fig.add_trace(go.Scatter3d(
+        x=centers[:, 0], y=centers[:, 1], z=centers[:, 2], mode="markers+text", name="cameras",
+        text=names, marker=dict(size=5, color="black", symbol="diamond"),
+    ))
+    lo, hi = np.percentile(P, 2, axis=0), np.percentile(P, 98, axis=0)
+    lo, hi = np.minimum(lo, centers.min(0)), np.maximum(hi, centers.max(0))
+    fig.update_layout(
+        height=560, margin=dict(l=0, r=0, t=0, b=0),
+        scene=dict(aspectmode="data", xaxis=dict(range=[lo[0], hi[0]]), yaxis=dict(range=[lo[1], hi[1]]),
+                   zaxis=dict(range=[lo[2], hi[2]])),
+    )
+    return fig.to_html(include_plotlyjs=True, full_html=False, div_id="scene3d")
+
+
+def write_report_html(path: str, report: dict, images: list[np.ndarray], names: list[str],
+                      labels, observations: np.ndarray, correspondences: np.ndarray,
+                      inliers: np.ndarray, points: np.ndarray, colors: np.ndarray,
+                      rotations: np.ndarray, translations: np.ndarray) -> None:
+    """Write report.html (see the module docstring).
+
+    observations (M, N, 2); correspondences (P, 2) and inliers (P,) the pairs and those used;
+    points (N, 4); colors (N, 3) uint8; rotations (M, 3, 3) and translations (M, 3) cam_from_world.
+    """
+    K = np.array(report["K"])
+    cols = ["", "f_u", "f_v", "u_0", "v_0", "skew", "k1 (OpenCV)"]
+    rows = [["recon", *(_fmt(v, 1) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2])), _fmt(K[0, 1], 3),
+             _fmt(report["distortion"]["k1"], 4)]]
+    if "colmap" in report:
+        Kc = np.array(report["colmap"]["K"])
+        rows.append(["COLMAP", *(_fmt(v, 1) for v in (Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2])), "0",
+                     _fmt(report["colmap"]["distortion"].get("k", report["colmap"]["distortion"].get("k1")), 4)])
+    gt = report.get("ground_truth")
+    if gt:
+        Kg = np.array(gt["K"])
+        rows.append(["ground truth", *(_fmt(v, 1) for v in (Kg[0, 0], Kg[1, 1], Kg[0, 2], Kg[1, 2])),
+                     _fmt(Kg[0, 1], 3), _fmt((gt.get("distortion") or {}).get("k1"), 4)])
+    k_table = _table(rows, cols, "k-table")
+
+    comp = report.get("comparison", {})
+    comp_rows = [[n, _fmt(r, 3), _fmt(100 * c, 2) + " %"]
+                 for n, r, c in zip(comp.get("images", []), comp.get("rotation_deg", []), comp.get("center_rel", []), strict=False)]
+    comp_html = _table(comp_rows, ["image", "rotation difference (deg)", "centre difference (of scene spread)"])
+    if "point_rel_rmse" in comp:
+        comp_html += f"<p>Points of common tracks ({comp['num_common_points']}): RMSE {100 * comp['point_rel_rmse']:.2f} % of the scene spread, after a similarity alignment.</p>"
+    gt_html = ""
+    if gt:
+        gt_rows = []
+        for who in ("recon", "colmap"):
+            if who in gt:
+                g = gt[who]
+                cc = g.get("camera_center_rel_error")
+                gt_rows.append([who, _fmt(100 * g["focal_rel_error"], 3) + " %", _fmt(g["principal_point_error_px"], 1),
+                                _fmt(100 * max(cc), 3) + " %" if cc else "–"])
+        gt_html = _table(gt_rows, ["", "focal error", "principal point error (px)", "max camera centre error"])
+
+    view = {n: m for m, n in enumerate(names)}
+    used = correspondences[inliers] if len(correspondences) else correspondences
+    thumbs = []
+    for name, img in zip(names, images, strict=True):
+        m = view[name]
+        lines = []
+        for i, j in used:
+            a, b = observations[m, i], observations[m, j]
+            if np.isfinite(a).all() and np.isfinite(b).all():
+                lines.append((a, b))
+        polys = {k: v.tolist() for k, v in labels.polygons.get(name, {}).items()}
+        thumbs.append(f'<figure><img src="{_thumbnail(img, polys, lines)}" alt="{html.escape(name)}">'
+                      f"<figcaption>{html.escape(name)}: {len(lines)} pairs drawn</figcaption></figure>")
+
+    centers = -np.einsum("mji,mj->mi", rotations, translations)
+    fin = np.abs(points[:, 3]) > 1e-12
+    scene = _scene_3d(points[fin, :3] / points[fin, 3:], colors[fin], centers, names)
+
+    diag = report["diagnostics"]
+    aff = diag["affine"]
+    eig_rows = [[_fmt(re, 4), _fmt(im, 4)] for re, im in aff["eigenvalues"]]
+    cand_rows = [[_fmt(c["eigenvalue"], 4), c["kind"], _fmt(c["modulus_residual"], 4),
+                  _fmt(c["second_singular_ratio"], 4), "chosen" if c["chosen"] else ""] for c in aff["candidates"]]
+    strata = _table([
+        ["projective", f"RMS {diag['projective']['rms_px']:.3f} px after {diag['projective']['iterations']} iterations; "
+                       f"{diag['projective'].get('outlier_observations', 0)} outlier observations dropped"],
+        ["quasi-affine", f"LP margin {diag['quasi_affine']['margin']:.3g}; cameras in the hull: {diag['quasi_affine']['cameras_in_hull']}; "
+                         f"{len(diag['quasi_affine'].get('outliers', []))} outlier points"],
+        ["affine", f"rule: {aff['rule']}; {aff['num_inliers']} of {aff['num_correspondences']} pairs; "
+                   f"modulus residuals {', '.join(f'{v:.3g}' for v in aff['modulus_residuals'])}"],
+        ["metric", f"linear RMS {diag['metric']['rms_px_linear']:.2f} px; refined RMS {diag['metric']['rms_px']:.3f} px; "
+                   f"conic positive definite: {diag['metric']['conic_positive_definite']}"],
+    ], ["stratum", "diagnostics"])
+    timing_rows = [[k, _fmt(v, 2)] for k, v in report.get("timings", {}).items()]
+
+    page = f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>recon report</title>
+<style>
+body {{ font-family: system-ui, sans-serif; margin: 1.5em; color: #222; max-width: 1300px; }}
+table {{ border-collapse: collapse; margin: 0.6em 0; }} th, td {{ border: 1px solid #ccc; padding: 3px 8px; text-align: right; }}
+th {{ background: #f3f3f3; }} td:first-child {{ text-align: left; }}
+figure {{ display: inline-block; margin: 4px; }} figcaption {{ font-size: 0.85em; color: #555; }}
+.note {{ color: #555; font-size: 0.9em; }}
+</style></head><body>
+<h1>recon report</h1>
+<p>Scenario <b>{html.escape(report['scenario'])}</b>, intrinsics model <b>{html.escape(report['intrinsics_model'])}</b>;
+{report['num_images_used']} images, {report['num_points']} points, {report['num_correspondences_used']} of
+{report['num_correspondences']} A/B pairs used; reprojection RMS {report['reprojection_rms_px']:.3f} px.
+Frame: {html.escape(report['scale_gauge'])}.</p>
+<h2>Camera</h2>{k_table}
+<p class="note">Pixel convention: OpenCV's (the centre of the top-left pixel is (0, 0)); COLMAP's principal point converted.</p>
+{"<h2>Against the ground truth</h2>" + gt_html if gt_html else ""}
+<h2>Against COLMAP (after a similarity alignment)</h2>{comp_html}
+<h2>Metric point cloud and cameras</h2>{scene}
+<h2>Images: object A (red), object B (blue), pairs used (green)</h2>{''.join(thumbs)}
+<h2>Strata</h2>{strata}
+<h3>Eigenvalues of Ĥ<sub>P</sub>ᵀ (real, imaginary)</h3>{_table(eig_rows, ["real", "imaginary"])}
+<h3>Candidates for the plane at infinity</h3>{_table(cand_rows, ["eigenvalue", "kind", "modulus residual", "σ₃/σ₁", ""])}
+<h2>Timings (s)</h2>{_table(timing_rows, ["stage", "seconds"])}
+<script type="application/json" id="report-data">{html.escape(json.dumps({k: report[k] for k in ("K", "distortion")}))}</script>
+</body></html>
+"""
+    with open(path, "w") as f:
+        f.write(page)
