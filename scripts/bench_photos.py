@@ -38,7 +38,7 @@ def main():
             continue
         g = rep["ground_truth"]
         t = rep["timings"]
-        ours = sum(t[k] for k in ("features", "tracks", "reconstruct", "export"))
+        ours = t["recon_total"]
         k1_true = g["distortion"]["k1"]
         rows.append(f"| {views} | recon | {100 * g['recon']['focal_rel_error']:.2f} % | "
                     f"{g['recon']['principal_point_error_px']:.1f} | {rep['distortion']['k1']:.4f} (true {k1_true}) | "
