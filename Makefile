@@ -16,7 +16,7 @@ $(VENV)/.installed: pyproject.toml scripts/install_system_deps.sh
 
 demo: setup
 	$(VENV)/bin/recon run sample_data/block_box --out $(OUT)/demo
-	@echo "Results: $(OUT)/demo/ (points.ply, model/, model_text/, colmap/, report.json)"
+	@echo "Results: $(OUT)/demo/ (points.ply, model/, model_text/, colmap/, report.json, report.html: open it in a browser)"
 
 simulate: setup
 	$(VENV)/bin/recon simulate --json $(OUT)/simulate/simulation.json --plots $(OUT)/simulate

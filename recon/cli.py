@@ -100,7 +100,7 @@ def _cmd_run(args) -> int:
                 extra = f", cameras {100 * max(centre):.2f} % of their spread" if centre else ""
                 print(f"vs ground truth, {who}: focal {100 * g[who]['focal_rel_error']:.2f} %, principal point "
                       f"{g[who]['principal_point_error_px']:.1f} px{extra}")
-    print(f"results in {out}/ (points.ply, model/, model_text/, report.json" + (", colmap/)" if "colmap" in report else ")"))
+    print(f"results in {out}/ (points.ply, model/, model_text/, report.json, report.html" + (", colmap/)" if "colmap" in report else ")"))
     return 0
 
 
