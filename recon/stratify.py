@@ -27,8 +27,10 @@ from .types import MetricReconstruction, StratifiedReconstruction
 log = logging.getLogger(__name__)
 
 INTRINSICS_MODELS = ("general", "zero_skew", "square_pixels")
-#: Relative distance of H^{0i} from the planes' homography span above which recon warns.
-PLANE_SPAN_WARNING = 0.05
+#: Relative distance of H^{0i} from the planes' homography span above which recon warns. Seen:
+#: <= 7e-4 on synthetic faces at 1.5 px noise, 0.02–0.11 with the faces found on the rendered
+#: photos, 0.85+ for homographies the cameras do not support.
+PLANE_SPAN_WARNING = 0.3
 SCALE_GAUGE = "camera 0 at the origin looking down +z, unit distance between the centres of cameras 0 and 1"
 
 

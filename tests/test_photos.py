@@ -176,3 +176,13 @@ def test_report_html_is_self_contained(report):
     assert not re.search(r'<(script|link|img)[^>]+(src|href)="https?://', page)
     data = json.loads(__import__("html").unescape(re.search(r'id="report-data">(.*?)</script>', page).group(1)))
     assert np.allclose(data["K"], json.loads((out / "report.json").read_text())["K"])
+
+
+def test_infinite_homography_span_check_reported(report):
+    """WH02 Prop. 5 on the faces the A/B search found: reported per view, in report.json."""
+    rep, _ = report
+    span = rep["diagnostics"]["affine"]["infinite_homography_in_plane_span"]
+    assert len(span) == rep["num_images_used"] - 1
+    finite = [v for v in span if v == v]
+    # well below the 0.85+ of homographies the cameras do not support (see test_engine)
+    assert finite and min(finite) < 0.2

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -52,10 +52,19 @@ def split_cross_object_matches(features: Features, labels: Labels) -> tuple[Feat
     return replace(features, matches=kept), cross
 
 
+@dataclass(frozen=True)
+class AffinePairs:
+    """pairs (P, 2) track indices (i in A, j in B); faces: track index arrays that lie on one
+    plane each (the inliers of one face homography, on either object), largest first."""
+
+    pairs: np.ndarray
+    faces: list
+
+
 def correspondences_from_polygons(
     features: Features, tracks: Tracks, labels: Labels, *, cross_matches=(), ratio: float = 0.9,
     face_threshold: float = 4.0, min_face_matches: int = 8, max_faces: int = 4,
-) -> np.ndarray:
+) -> AffinePairs:
     """Track pairs (P, 2) (i in A, j in B) whose features look alike, from every labelled image.
 
     A track belongs to A (B) when it falls inside A's (B's) polygon in some labelled image; a
@@ -65,7 +74,7 @@ def correspondences_from_polygons(
     each): a face of one object and the same face of the other. ``cross_matches`` (from
     :func:`split_cross_object_matches`) add COLMAP's own verified A ↔ B matches. Each match
     between two tracked keypoints votes for its pair of tracks; pairs are kept one-to-one, most
-    votes first. Wrong pairs are left for the engine's
+    votes first. The tracks of each face homography's inliers form the planar ``faces``. Wrong pairs are left for the engine's
     RANSAC over the 3-D homography.
     """
     M, N = tracks.keypoint.shape
@@ -86,6 +95,7 @@ def correspondences_from_polygons(
                 flags[t_of[kp][t_of[kp] >= 0]] = True
     ambiguous = in_a & in_b
     votes: dict[tuple[int, int], int] = {}
+    groups: list[np.ndarray] = []
     matcher = cv2.BFMatcher(cv2.NORM_L2)
     # A in view i against B in view j, for every labelled pair of views (the objects may look
     # most alike from different viewpoints). Matches are kept when they fit one of a few
@@ -107,6 +117,10 @@ def correspondences_from_polygons(
             qb = np.array([g.trainIdx for g in good])
             for face in _face_matches(features.keypoints[i][ka[qa]], features.keypoints[j][kb[qb]],
                                       face_threshold, min_face_matches, max_faces):
+                for side in (track_of[i][ka[qa[face]]], track_of[j][kb[qb[face]]]):
+                    t = np.unique(side[side >= 0])
+                    if len(t) >= min_face_matches:
+                        groups.append(t)
                 for ta, tb in zip(track_of[i][ka[qa[face]]], track_of[j][kb[qb[face]]], strict=True):
                     if ta >= 0 and tb >= 0 and ta != tb and not (ambiguous[ta] or ambiguous[tb]):
                         votes[(int(ta), int(tb))] = votes.get((int(ta), int(tb)), 0) + 1
@@ -129,7 +143,18 @@ def correspondences_from_polygons(
         used_b.add(j)
         out.append((i, j))
     log.info("%d candidate pairs from %d votes", len(out), sum(votes.values()))
-    return np.array(out, int).reshape(-1, 2)
+    return AffinePairs(np.array(out, int).reshape(-1, 2), _distinct_groups(groups))
+
+
+def _distinct_groups(groups: list[np.ndarray], max_groups: int = 12) -> list[np.ndarray]:
+    """The largest groups, dropping any that shares half its tracks with a larger one kept."""
+    kept: list[np.ndarray] = []
+    for g in sorted(groups, key=len, reverse=True):
+        if all(len(np.intersect1d(g, k)) < 0.5 * len(g) for k in kept):
+            kept.append(g)
+        if len(kept) == max_groups:
+            break
+    return kept
 
 
 def _face_matches(xa: np.ndarray, xb: np.ndarray, threshold: float, min_matches: int, max_faces: int):

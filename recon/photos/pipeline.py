@@ -197,9 +197,9 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     features = read_features(ws.work_path("database.db"), names)
     scene_features, cross = split_cross_object_matches(features, labels)
     tracks = build_tracks(scene_features)
-    corr = correspondences_from_polygons(scene_features, tracks, labels, cross_matches=cross)
+    found = correspondences_from_polygons(scene_features, tracks, labels, cross_matches=cross)
     obs, manual = _manual_pairs(labels, names, tracks.observations)
-    corr = np.vstack([corr, manual]).astype(int)
+    corr = np.vstack([found.pairs, manual]).astype(int)
     if len(corr) < 5:
         raise ReconError(
             "too_few_correspondences",
@@ -211,6 +211,7 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     res = stratified_reconstruction(
         obs, corr, intrinsics=model, rng=0, huber=2.0, refine_radial=True, distortion=True,
         image_size=size, max_outlier_fraction=0.05, reject_outliers=True,
+        planes=found.faces if len(found.faces) >= 4 else None,  # WH02 check on H_inf (Prop. 5)
     )
     tmp = out + ".tmp.npz"
     np.savez(
