@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 OUT ?= out
 
-.PHONY: setup demo simulate test test-slow bench clean
+.PHONY: setup browser demo simulate test test-slow bench clean
 
 setup: $(VENV)/.installed
 
@@ -21,10 +21,14 @@ demo: setup
 simulate: setup
 	$(VENV)/bin/recon simulate --json $(OUT)/simulate/simulation.json --plots $(OUT)/simulate
 
-test: setup
+# Debian's chromium for the browser tests of `recon label` and report.html
+browser:
+	bash scripts/install_system_deps.sh --browser
+
+test: setup browser
 	$(PY) -m pytest -q
 
-test-slow: setup
+test-slow: setup browser
 	$(PY) -m pytest -q -m slow
 
 bench: setup

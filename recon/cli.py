@@ -104,6 +104,14 @@ def _cmd_run(args) -> int:
     return 0
 
 
+def _cmd_label(args) -> int:
+    from .labeltool.server import open_scene, serve
+
+    scene = open_scene(args.scene, args.images, args.labels, args.out)
+    serve(scene, port=args.port, open_browser=not args.no_browser)
+    return 0
+
+
 def _write_json_atomic(path: str, data: dict) -> None:
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
@@ -175,6 +183,22 @@ def build_parser() -> argparse.ArgumentParser:
         "compare": "recon against COLMAP (OUT/.work/comparison.json)",
         "export": "OUT/points.ply, OUT/model/, OUT/model_text/, OUT/report.json",
     }
+    lb = sub.add_parser(
+        "label",
+        help="outline objects A and B in the browser and save labels.json",
+        description="Start a local web page (127.0.0.1 only) showing the scene's images: draw, move and "
+        "delete the polygons of objects A and B, choose the scenario, click manual point pairs (with "
+        "zoom), run the automatic pair search and remove wrong pairs, and save labels.json (validated, "
+        "written atomically). The search reuses and fills the same workspace as `recon run` "
+        "(SCENE_DIR/out unless --out).",
+    )
+    lb.add_argument("scene", nargs="?", metavar="SCENE_DIR", help="folder with images/ (labels.json is written there)")
+    lb.add_argument("--images", metavar="DIR", help="image folder, instead of SCENE_DIR/images")
+    lb.add_argument("--labels", metavar="FILE", help="labels file to read and write, instead of SCENE_DIR/labels.json")
+    lb.add_argument("--out", help="workspace of the automatic pair search (default: SCENE_DIR/out)")
+    lb.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default: a free one)")
+    lb.add_argument("--no-browser", action="store_true", help="print the address only; do not open a browser")
+    lb.set_defaults(func=_cmd_label)
     for name, text in helps.items():
         st = sub.add_parser(name, help=f"stage: {text}", description=f"One stage of `recon run`: {text}. "
                             "Skipped when its output is newer than its inputs (unless --force).")

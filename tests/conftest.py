@@ -1,5 +1,7 @@
 """Shared fixtures and the tolerances of the test suite, kept in one place."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -31,3 +33,23 @@ def multiview_scene():
 def noisy(scene, sigma, seed=0):
     rng = np.random.default_rng(seed)
     return scene.observations + rng.normal(0.0, sigma, scene.observations.shape)
+
+
+@pytest.fixture(scope="session")
+def scene(tmp_path_factory):
+    """The block-and-box scene rendered at 800×600 (half the sample's resolution), 5 views."""
+    from recon.photos.render import make_block_box
+
+    d = tmp_path_factory.mktemp("scene") / "block_box"
+    make_block_box(str(d), (800, 600), 5, 0)
+    return d
+
+
+@pytest.fixture(scope="session")
+def report(scene):
+    """`recon run` on :func:`scene` (with COLMAP's reference): report.json and the output folder."""
+    from recon.photos.pipeline import run
+
+    out = scene / "out"
+    run(str(scene / "images"), str(scene / "labels.json"), str(out))
+    return json.loads((out / "report.json").read_text()), out

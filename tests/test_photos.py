@@ -11,28 +11,12 @@ from recon import ReconError
 from recon.cli import main
 from recon.photos.labels import load_labels, parse_labels, schema
 from recon.photos.pipeline import run
-from recon.photos.render import make_block_box
 
 #: rendered 800×600 scene (half the sample's resolution): what recon must reach
 FOCAL_REL_TOL = 0.01
 PRINCIPAL_POINT_TOL_PX = 6.0
 K1_REL_TOL = 0.25
 CAMERA_CENTER_REL_TOL = 0.01
-
-
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("scene")
-    d = root / "block_box"
-    make_block_box(str(d), (800, 600), 5, 0)
-    return d
-
-
-@pytest.fixture(scope="module")
-def report(scene):
-    out = scene / "out"
-    run(str(scene / "images"), str(scene / "labels.json"), str(out))
-    return json.loads((out / "report.json").read_text()), out
 
 
 def test_against_ground_truth(report):

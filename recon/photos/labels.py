@@ -14,11 +14,13 @@ from ..errors import ReconError
 @dataclass(frozen=True)
 class Labels:
     """scenario; polygons {image name: {"A": (V, 2), "B": (V, 2)}}; pairs list of
-    ({image: (2,)}, {image: (2,)}) manual A/B clicks."""
+    ({image: (2,)}, {image: (2,)}) manual A/B clicks; excluded the same for automatic pairs the
+    user removed."""
 
     scenario: str
     polygons: dict
     pairs: list = field(default_factory=list)
+    excluded: list = field(default_factory=list)
 
 
 def schema() -> dict:
@@ -58,9 +60,17 @@ def parse_labels(data: dict, image_sizes: dict | None = None) -> Labels:
             if area < 1.0:
                 raise ReconError("bad_labels", f"labels.json: polygon {k} in {name} has no area.")
         polygons[name] = polys
-    pairs = [({n: np.asarray(p, float) for n, p in pr["A"].items()},
-              {n: np.asarray(p, float) for n, p in pr["B"].items()}) for pr in data.get("pairs", [])]
-    return Labels(data["scenario"], polygons, pairs)
+    def clicks(key):
+        out = [({n: np.asarray(p, float) for n, p in pr["A"].items()},
+                {n: np.asarray(p, float) for n, p in pr["B"].items()}) for pr in data.get(key, [])]
+        if image_sizes is not None:
+            for a, b in out:
+                for name in (*a, *b):
+                    if name not in image_sizes:
+                        raise ReconError("bad_labels", f"labels.json: {key} names image {name!r}, which is not in images/.")
+        return out
+
+    return Labels(data["scenario"], polygons, clicks("pairs"), clicks("excluded_pairs"))
 
 
 def load_labels(path: str, image_sizes: dict | None = None) -> Labels:

@@ -171,3 +171,32 @@ def _face_matches(xa: np.ndarray, xb: np.ndarray, threshold: float, min_matches:
             return
         yield left[inl]
         left = left[~inl]
+
+
+def drop_excluded(found: AffinePairs, observations: np.ndarray, names: list, excluded: list,
+                  tol: float = 2.0) -> AffinePairs:
+    """``found`` without the automatic pairs the user removed.
+
+    ``excluded`` is a list of ({image: (2,)}, {image: (2,)}): where A's point and B's point of a
+    removed pair were seen. A pair (i, j) of tracks is dropped when, in some image named by an
+    exclusion, track i passes within ``tol`` px of its A point and track j within ``tol`` px of
+    its B point. ``observations`` (M, N, 2) with NaN where unseen.
+    """
+    if not excluded or not len(found.pairs):
+        return found
+    view = {n: m for m, n in enumerate(names)}
+    keep = np.ones(len(found.pairs), bool)
+    ia, ib = found.pairs[:, 0], found.pairs[:, 1]
+    for a_seen, b_seen in excluded:
+        hit_a = np.zeros(len(keep), bool)
+        hit_b = np.zeros(len(keep), bool)
+        for seen, tracks_, hit in ((a_seen, ia, hit_a), (b_seen, ib, hit_b)):
+            for name, xy in seen.items():
+                m = view.get(name)
+                if m is None:
+                    continue
+                d = np.linalg.norm(observations[m, tracks_] - np.asarray(xy, float), axis=1)
+                hit |= np.nan_to_num(d, nan=np.inf) <= tol
+        keep &= ~(hit_a & hit_b)
+    log.info("%d automatic pairs removed by the user's exclusions", int((~keep).sum()))
+    return replace(found, pairs=found.pairs[keep])

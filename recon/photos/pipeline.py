@@ -179,10 +179,6 @@ def stage_match(ws: Workspace, force: bool = False) -> str:
 
 def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     """Tracks, A/B pairs and the stratified reconstruction into ``.work/reconstruction.npz``."""
-    from .colmap_db import read_features
-    from .pairs import correspondences_from_polygons, split_cross_object_matches
-    from .tracks import build_tracks
-
     out = ws.work_path("reconstruction.npz")
     stamp = ws.work_path("matched")
     if not os.path.exists(stamp):
@@ -194,10 +190,7 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     labels = load_labels(ws.labels_path, {n: size for n in names})
     _check_scenario(labels)
     t = time.perf_counter()
-    features = read_features(ws.work_path("database.db"), names)
-    scene_features, cross = split_cross_object_matches(features, labels)
-    tracks = build_tracks(scene_features)
-    found = correspondences_from_polygons(scene_features, tracks, labels, cross_matches=cross)
+    tracks, found = scene_pairs(ws, labels, names)
     obs, manual = _manual_pairs(labels, names, tracks.observations)
     corr = np.vstack([found.pairs, manual]).astype(int)
     if len(corr) < 5:
@@ -224,6 +217,27 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     _replace(tmp, out)
     _timed(ws, "reconstruct", time.perf_counter() - t)
     return out
+
+
+def scene_pairs(ws: Workspace, labels, names: list):
+    """Tracks of the scene and the automatic A/B pairs, after the user's exclusions.
+
+    Reads the verified matches of the workspace database (``recon match``). Matches joining A in
+    one image to B in another are not scene matches: they leave the tracks and vote for pairs.
+
+    Returns
+    -------
+    (Tracks, AffinePairs)
+    """
+    from .colmap_db import read_features
+    from .pairs import correspondences_from_polygons, drop_excluded, split_cross_object_matches
+    from .tracks import build_tracks
+
+    features = read_features(ws.work_path("database.db"), names)
+    scene_features, cross = split_cross_object_matches(features, labels)
+    tracks = build_tracks(scene_features)
+    found = correspondences_from_polygons(scene_features, tracks, labels, cross_matches=cross)
+    return tracks, drop_excluded(found, tracks.observations, names, labels.excluded)
 
 
 def stage_colmap(ws: Workspace, force: bool = False) -> str:

@@ -1,0 +1,270 @@
+"""`recon label`: a local web page to outline objects A and B, click manual pairs and save labels.json.
+
+The server is a Flask application bound to 127.0.0.1. It serves the page's own assets (in
+``recon/labeltool/static/``), the scene's images (only the names found in ``images/``) and a
+small JSON API:
+
+=========================== ===========================================================
+GET  /api/scene             images (name, size, url), the current labels, the scenarios
+POST /api/labels            validate a labels document and write labels.json atomically
+POST /api/pairs             start the automatic A/B pair search on a labels document
+GET  /api/pairs/<job>       the search's state, message and pairs found
+=========================== ===========================================================
+
+Every error is JSON ``{"error": message}``: 400 for a body that is not JSON or not a valid
+labels document, 404 for anything outside the page and the scene's images, 413 for a body over
+``max_body`` bytes, 403 for a Host other than 127.0.0.1/localhost (DNS rebinding).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import threading
+import uuid
+from dataclasses import dataclass
+
+from ..errors import ReconError
+
+STATIC = os.path.join(os.path.dirname(__file__), "static")
+#: request bodies larger than this (bytes) are refused with 413; a labels document is a few kB
+MAX_BODY = 2 * 1024 * 1024
+LOCAL_HOSTS = ("127.0.0.1", "localhost")
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What the tool labels: images (names sorted, common size), the labels file, the workspace
+    the automatic search uses (the same as ``recon run``'s, so its features are reused)."""
+
+    image_dir: str
+    labels_path: str
+    out: str
+    names: tuple
+    size: tuple
+
+
+def open_scene(scene_dir: str | None, images: str | None = None, labels: str | None = None,
+               out: str | None = None) -> Scene:
+    """Check the scene's images and say where its labels go; raises ReconError on bad input."""
+    from ..photos.pipeline import list_images
+
+    if scene_dir is None and images is None:
+        raise ReconError("missing_images", "Give a scene folder (holding images/) or --images DIR.")
+    image_dir = images or os.path.join(scene_dir, "images")
+    labels_path = labels or os.path.join(scene_dir or os.path.dirname(os.path.abspath(image_dir)), "labels.json")
+    names, _, size = list_images(image_dir, read=False)
+    out = out or os.path.join(scene_dir or os.path.dirname(os.path.abspath(image_dir)), "out")
+    return Scene(os.path.abspath(image_dir), os.path.abspath(labels_path), os.path.abspath(out), tuple(names), size)
+
+
+def _scenarios() -> list[str]:
+    from ..photos.labels import schema
+
+    return list(schema()["properties"]["scenario"]["enum"])
+
+
+def _write_atomic(path: str, data: dict) -> None:
+    tmp = f"{path}.{uuid.uuid4().hex}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=1)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+class _Jobs:
+    """The automatic pair searches: one at a time, in a background thread."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.jobs: dict[str, dict] = {}
+        self.running: str | None = None
+
+    def start(self, scene: Scene, labels) -> str:
+        with self.lock:
+            if self.running is not None:
+                return self.running
+            job = uuid.uuid4().hex[:12]
+            self.jobs[job] = {"state": "running", "message": "starting"}
+            self.running = job
+        threading.Thread(target=self._run, args=(job, scene, labels), daemon=True).start()
+        return job
+
+    def _set(self, job: str, **kw) -> None:
+        with self.lock:
+            self.jobs[job].update(kw)
+
+    def _run(self, job: str, scene: Scene, labels) -> None:
+        try:
+            self._set(job, pairs=find_pairs(scene, labels, progress=lambda m: self._set(job, message=m)),
+                      state="done", message="done")
+        except ReconError as e:
+            self._set(job, state="error", message=e.message)
+        except Exception as e:  # noqa: BLE001 - reported to the page, which cannot see the log
+            self._set(job, state="error", message=f"{type(e).__name__}: {e}")
+        finally:
+            with self.lock:
+                self.running = None
+
+    def get(self, job: str) -> dict | None:
+        with self.lock:
+            j = self.jobs.get(job)
+            return dict(j) if j is not None else None
+
+
+def find_pairs(scene: Scene, labels, progress=lambda message: None) -> list[dict]:
+    """The pipeline's automatic A/B pairs for ``labels``, as the page draws them.
+
+    Runs (or reuses) the ``features`` and ``match`` stages in the scene's workspace, then the
+    same search ``recon reconstruct`` does, with the user's exclusions applied.
+
+    Returns
+    -------
+    list of {"tracks": [i, j], "A": {image: [x, y]}, "B": {image: [x, y]}}: where track i (on A)
+    and track j (on B) are seen.
+    """
+    from ..photos.pipeline import Workspace, scene_pairs, stage_features, stage_match
+
+    ws = Workspace(scene.image_dir, scene.labels_path, scene.out)
+    progress("COLMAP SIFT features")
+    stage_features(ws)
+    progress("verified matching")
+    stage_match(ws)
+    progress("A/B pairs")
+    tracks, found = scene_pairs(ws, labels, list(scene.names))
+    obs = tracks.observations
+    out = []
+    for i, j in found.pairs:
+        seen = {}
+        for g, t in (("A", i), ("B", j)):
+            seen[g] = {scene.names[m]: [round(float(obs[m, t, 0]), 2), round(float(obs[m, t, 1]), 2)]
+                       for m in range(obs.shape[0]) if obs[m, t, 0] == obs[m, t, 0]}
+        out.append({"tracks": [int(i), int(j)], **seen})
+    return out
+
+
+def create_app(scene: Scene, *, max_body: int = MAX_BODY):
+    """The Flask application of ``recon label`` for one scene."""
+    from flask import Flask, abort, jsonify, request, send_from_directory
+    from werkzeug.exceptions import HTTPException
+
+    from ..photos.labels import parse_labels
+
+    app = Flask(__name__, static_folder=None)
+    app.config["MAX_CONTENT_LENGTH"] = max_body
+    app.json.sort_keys = False
+    sizes = {n: scene.size for n in scene.names}
+    jobs = _Jobs()
+
+    @app.errorhandler(HTTPException)
+    def _error(e):
+        messages = {413: f"request body over {max_body} bytes", 404: "not found: only the page and the scene's images are served"}
+        return jsonify(error=messages.get(e.code, e.description)), e.code
+
+    @app.before_request
+    def _local_only():
+        if request.host.rsplit(":", 1)[0].strip("[]") not in LOCAL_HOSTS:
+            abort(403, "recon label answers only to 127.0.0.1 and localhost")
+
+    def body_labels():
+        if request.content_length is not None and request.content_length > max_body:
+            abort(413)
+        if not request.is_json:
+            abort(400, "send the labels as JSON (Content-Type: application/json)")
+        data = request.get_json(silent=True)
+        if data is None:
+            abort(400, "the request body is not valid JSON")
+        if not isinstance(data, dict):
+            abort(400, "a labels document is a JSON object")
+        try:
+            return data, parse_labels(data, sizes)
+        except ReconError as e:
+            abort(400, e.message)
+
+    @app.get("/")
+    def index():
+        return send_from_directory(STATIC, "index.html")
+
+    @app.get("/assets/<path:name>")
+    def assets(name):
+        return send_from_directory(STATIC, name)  # safe_join: no path outside STATIC
+
+    @app.get("/images/<name>")
+    def image(name):
+        if name not in sizes:  # only what images/ holds, by exact name
+            abort(404)
+        return send_from_directory(scene.image_dir, name)
+
+    @app.get("/api/scene")
+    def scene_info():
+        labels = None
+        if os.path.exists(scene.labels_path):
+            try:
+                with open(scene.labels_path) as f:
+                    labels = json.load(f)
+                parse_labels(labels, sizes)
+                problem = None
+            except (json.JSONDecodeError, ReconError) as e:
+                problem = getattr(e, "message", str(e))
+                labels = None
+        else:
+            problem = None
+        return jsonify(
+            labels_path=scene.labels_path,
+            images=[{"name": n, "width": scene.size[0], "height": scene.size[1], "url": f"/images/{n}"}
+                    for n in scene.names],
+            labels=labels, labels_problem=problem, scenarios=_scenarios(),
+        )
+
+    @app.post("/api/labels")
+    def save():
+        data, _ = body_labels()
+        data = {"$schema": "https://recon.invalid/labels.schema.json", **{k: v for k, v in data.items() if k != "$schema"}}
+        _write_atomic(scene.labels_path, data)
+        return jsonify(saved=scene.labels_path)
+
+    @app.post("/api/pairs")
+    def pairs_start():
+        _, labels = body_labels()
+        return jsonify(job=jobs.start(scene, labels)), 202
+
+    @app.get("/api/pairs/<job>")
+    def pairs_state(job):
+        j = jobs.get(job)
+        if j is None:
+            abort(404)
+        return jsonify(j)
+
+    return app
+
+
+def serve(scene: Scene, port: int = 0, open_browser: bool = True, ready=None) -> None:
+    """Serve the tool on 127.0.0.1:``port`` (0: a free port) until interrupted.
+
+    ``ready``, when given, is called with the server's URL once it listens (tests use it).
+    """
+    import logging
+    import webbrowser
+
+    from werkzeug.serving import make_server
+
+    if not logging.getLogger().isEnabledFor(logging.INFO):  # request lines only with --verbose
+        logging.getLogger("werkzeug").setLevel(logging.WARNING)
+
+    try:
+        server = make_server("127.0.0.1", port, create_app(scene), threaded=True)
+    except OSError as e:
+        raise ReconError("port_in_use", f"Cannot listen on 127.0.0.1:{port} ({e.strerror}); choose another --port.") from None
+    url = f"http://127.0.0.1:{server.server_port}/"
+    print(f"recon label: {url}  (labels go to {scene.labels_path}; Ctrl-C stops)", file=sys.stderr, flush=True)
+    if open_browser:
+        threading.Timer(0.3, webbrowser.open, args=(url,)).start()
+    if ready is not None:
+        ready(url, server)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()

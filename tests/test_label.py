@@ -1,0 +1,295 @@
+"""`recon label`: the server's contract and refusals, and the page driven in a real headless browser."""
+
+import json
+import os
+import shutil
+import threading
+
+import numpy as np
+import pytest
+
+from recon import ReconError
+from recon.labeltool.server import create_app, open_scene, serve
+from recon.photos.labels import load_labels
+
+#: a click lands within one screen pixel of the requested image pixel: at the fitted zoom of an
+#: 800×600 image in the test's viewport that is under 1 image pixel
+CLICK_TOL_PX = 1.0
+CHROMIUM = os.environ.get("RECON_CHROMIUM", "/usr/bin/chromium")
+
+
+@pytest.fixture
+def fresh_scene(scene, tmp_path):
+    """The rendered scene's images without labels.json."""
+    d = tmp_path / "fresh"
+    shutil.copytree(scene / "images", d / "images")
+    return d
+
+
+@pytest.fixture
+def client(fresh_scene):
+    app = create_app(open_scene(str(fresh_scene)), max_body=64 * 1024)
+    return app.test_client(), fresh_scene
+
+
+def _doc(polygons=None, **extra):
+    polygons = polygons or {"A": [[10, 10], [200, 10], [200, 200]], "B": [[400, 10], [600, 10], [600, 200]]}
+    return {"version": 1, "scenario": "affine", "images": [{"name": "view01.jpg", "polygons": polygons}], **extra}
+
+
+class TestServer:
+    def test_scene_lists_images_and_scenarios(self, client):
+        c, _ = client
+        r = c.get("/api/scene")
+        assert r.status_code == 200
+        data = r.get_json()
+        assert [i["name"] for i in data["images"]] == [f"view0{k}.jpg" for k in range(1, 6)]
+        assert data["images"][0]["width"] == 800 and data["labels"] is None
+        assert "mirror" in data["scenarios"]
+        assert c.get("/images/view01.jpg").data[:2] == b"\xff\xd8"  # a JPEG
+        assert b"recon label" in c.get("/").data and c.get("/assets/label.js").status_code == 200
+
+    @pytest.mark.parametrize("path", [
+        "/images/../labels.json", "/images/..%2flabels.json", "/images/%2e%2e%2f%2e%2e%2fetc%2fpasswd",
+        "/images/missing.jpg", "/assets/../server.py", "/assets/%2e%2e/server.py", "/assets/..%2f__init__.py",
+        "/etc/passwd", "/images//etc/passwd",
+    ])
+    def test_nothing_outside_the_scene_is_served(self, client, path):
+        c, d = client
+        (d / "labels.json").write_text("{}")  # something that exists beside images/
+        r = c.get(path)
+        assert r.status_code == 404
+        assert "error" in r.get_json()
+
+    def test_oversized_body_is_refused(self, client):
+        c, d = client
+        big = _doc(pad=["x" * 1000] * 100)  # about 100 kB, over the 64 kB limit
+        r = c.post("/api/labels", json=big)
+        assert r.status_code == 413 and "bytes" in r.get_json()["error"]
+        assert not (d / "labels.json").exists()
+
+    @pytest.mark.parametrize("body, content_type, words", [
+        (b"{not json", "application/json", "not valid JSON"),
+        (b"", "application/json", "not valid JSON"),
+        (b"[1, 2]", "application/json", "JSON object"),
+        (b'{"version": 1}', "text/plain", "Content-Type"),
+    ])
+    def test_bad_json_is_400_with_a_message(self, client, body, content_type, words):
+        c, d = client
+        for url in ("/api/labels", "/api/pairs"):
+            r = c.post(url, data=body, content_type=content_type)
+            assert r.status_code == 400
+            assert words in r.get_json()["error"]
+        assert not (d / "labels.json").exists()
+
+    @pytest.mark.parametrize("doc, words", [
+        (_doc(scenario="teleport"), "scenario"),
+        (_doc({"A": [[1, 1], [5, 5]]}), "images/0/polygons/A"),
+        (_doc({"A": [[1, 1], [5000, 5], [9, 90]]}), "outside"),
+        (_doc(pairs=[{"A": {"view01.jpg": [1, 2]}, "B": {"view01.jpg": [3, 4], "view02.jpg": [5, 6]}}]), "pairs/0/A"),
+        (_doc(pairs=[{"A": {"view01.jpg": [1, 2], "nope.jpg": [1, 1]}, "B": {"view01.jpg": [3, 4], "view02.jpg": [5, 6]}}]), "nope.jpg"),
+    ])
+    def test_invalid_labels_are_400_and_not_written(self, client, doc, words):
+        c, d = client
+        r = c.post("/api/labels", json=doc)
+        assert r.status_code == 400 and words in r.get_json()["error"]
+        assert not (d / "labels.json").exists()
+
+    def test_save_writes_valid_labels(self, client):
+        c, d = client
+        doc = _doc(pairs=[{"A": {"view01.jpg": [50, 60], "view02.jpg": [55, 66]},
+                           "B": {"view01.jpg": [450, 60], "view03.jpg": [460, 70]}}])
+        r = c.post("/api/labels", json=doc)
+        assert r.status_code == 200, r.get_json()
+        labels = load_labels(str(d / "labels.json"), {f"view0{k}.jpg": (800, 600) for k in range(1, 6)})
+        assert labels.scenario == "affine" and np.allclose(labels.polygons["view01.jpg"]["B"][2], [600, 200])
+        assert np.allclose(labels.pairs[0][1]["view03.jpg"], [460, 70])
+        assert [n for n in os.listdir(d) if n.endswith(".tmp")] == []
+
+    def test_other_hosts_are_refused(self, client):
+        c, _ = client
+        r = c.get("/api/scene", headers={"Host": "attacker.example:80"})
+        assert r.status_code == 403
+
+    def test_bad_scene_is_a_recon_error(self, tmp_path):
+        with pytest.raises(ReconError) as e:
+            open_scene(str(tmp_path))
+        assert e.value.reason == "missing_images"
+
+
+def test_automatic_pairs_and_exclusions(report, scene, tmp_path):
+    """The page's pair search is the pipeline's; a pair the user excludes is gone from the next search."""
+    app = create_app(open_scene(str(scene), labels=str(tmp_path / "labels.json")))
+    c = app.test_client()
+    doc = json.loads((scene / "labels.json").read_text())
+    pairs = _search(c, doc)
+    assert len(pairs) >= 20
+    n_used = report[0]["num_correspondences"]
+    assert len(pairs) == n_used  # the scene has no manual pairs: the same pairs recon run used
+    p = pairs[0]
+    assert len(p["A"]) >= 2 and len(p["B"]) >= 2
+    again = _search(c, {**doc, "excluded_pairs": [{"A": p["A"], "B": p["B"]}]})
+    assert len(again) == len(pairs) - 1 and p["tracks"] not in [q["tracks"] for q in again]
+
+
+def _search(c, doc, timeout=120.0):
+    import time
+
+    r = c.post("/api/pairs", json=doc)
+    assert r.status_code == 202
+    job = r.get_json()["job"]
+    t = time.monotonic()
+    while time.monotonic() - t < timeout:
+        j = c.get(f"/api/pairs/{job}").get_json()
+        if j["state"] != "running":
+            assert j["state"] == "done", j["message"]
+            return j["pairs"]
+        time.sleep(0.2)
+    raise AssertionError("pair search did not finish")
+
+
+# ---- in a real browser ------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    if not os.path.exists(CHROMIUM):
+        pytest.fail(f"{CHROMIUM} is missing: `make test` installs Debian's chromium (scripts/install_system_deps.sh --browser)")
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def served():
+    """Start `recon label` on a free port for a scene; yields a function scene -> URL."""
+    servers = []
+
+    def start(scene_obj):
+        ready = threading.Event()
+        box = {}
+
+        def on_ready(url, server):
+            box.update(url=url, server=server)
+            ready.set()
+
+        threading.Thread(target=serve, args=(scene_obj,), kwargs={"open_browser": False, "ready": on_ready},
+                         daemon=True).start()
+        assert ready.wait(10)
+        servers.append(box["server"])
+        return box["url"]
+
+    yield start
+    for s in servers:
+        s.shutdown()
+
+
+def _page(browser, url):
+    page = browser.new_page(viewport={"width": 1400, "height": 900})
+    errors = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(url)
+    page.wait_for_selector("body[data-ready='1']")
+    return page, errors
+
+
+def _click(page, x, y, **kw):
+    cx, cy = page.evaluate(f"recon.imageToClient({x}, {y})")
+    page.mouse.click(cx, cy, **kw)
+
+
+def test_label_in_browser(browser, served, fresh_scene, tmp_path):
+    """Draw both polygons, add one manual pair over two images, choose the scenario, save."""
+    page, errors = _page(browser, served(open_scene(str(fresh_scene))))
+    a = [(150, 200), (350, 190), (360, 420), (160, 450)]
+    b = [(450, 200), (650, 190), (660, 420), (460, 450)]
+    page.click("#mode-A")
+    for x, y in a:
+        _click(page, x, y)
+    page.click("#mode-B")
+    for x, y in b:
+        _click(page, x, y)
+    # a vertex dragged: the last vertex of B moves to (470, 440)
+    v = page.evaluate("recon.imageToClient(460, 450)")
+    w = page.evaluate("recon.imageToClient(470, 440)")
+    page.mouse.move(*v)
+    page.mouse.down()
+    page.mouse.move(*w, steps=5)
+    page.mouse.up()
+    b[-1] = (470, 440)
+    page.click("#new-pair")
+    _click(page, 250, 300)
+    page.click("#mode-pairB")
+    _click(page, 550, 300)
+    page.click("#save")  # refused on the page: the pair is in one image only
+    page.wait_for_function("document.getElementById('status').className === 'error'")
+    assert "two or more" in page.inner_text("#status")
+    assert not (fresh_scene / "labels.json").exists()
+    page.click("nav#images button[data-index='1']")
+    page.click("#mode-pairA")
+    _click(page, 260, 310)
+    page.click("#mode-pairB")
+    _click(page, 560, 310)
+    page.select_option("#scenario", "similar")
+    page.screenshot(path=str(tmp_path / "label.png"))
+    page.click("#save")
+    page.wait_for_function("document.getElementById('status').className === 'ok'")
+    assert errors == []
+
+    labels = load_labels(str(fresh_scene / "labels.json"), {f"view0{k}.jpg": (800, 600) for k in range(1, 6)})
+    assert labels.scenario == "similar"
+    assert list(labels.polygons) == ["view01.jpg"]
+    assert np.abs(labels.polygons["view01.jpg"]["A"] - np.array(a)).max() < CLICK_TOL_PX
+    assert np.abs(labels.polygons["view01.jpg"]["B"] - np.array(b)).max() < CLICK_TOL_PX
+    (pa, pb), = labels.pairs
+    assert sorted(pa) == sorted(pb) == ["view01.jpg", "view02.jpg"]
+    assert np.abs(pa["view01.jpg"] - [250, 300]).max() < CLICK_TOL_PX
+    assert np.abs(pb["view02.jpg"] - [560, 310]).max() < CLICK_TOL_PX
+    assert (tmp_path / "label.png").stat().st_size > 10_000
+
+
+def test_review_automatic_pairs_in_browser(browser, served, report, scene, tmp_path):
+    """Find pairs on the page, remove one by clicking its line, save: it is excluded."""
+    shutil.copy(scene / "labels.json", tmp_path / "labels.json")
+    page, errors = _page(browser, served(open_scene(str(scene), labels=str(tmp_path / "labels.json"))))
+    page.click("#find-pairs")
+    page.wait_for_function("recon.state.auto.length > 0", timeout=120_000)
+    # the midpoint of the first pair's line in an image that shows both of its ends
+    i, mid = page.evaluate("""() => {
+        const S = recon.state;
+        for (const [i, im] of S.images.entries()) for (const p of S.auto) {
+            const a = p.A[im.name], b = p.B[im.name];
+            if (a && b) return [i, [(a[0] + b[0]) / 2, (a[1] + b[1]) / 2]];
+        }
+    }""")
+    page.click(f"nav#images button[data-index='{i}']")
+    page.click("#mode-prune")
+    _click(page, *mid)
+    assert page.evaluate("recon.state.auto.filter(p => p.removed).length") == 1
+    page.screenshot(path=str(tmp_path / "pairs.png"))
+    page.click("#save")
+    page.wait_for_function("document.getElementById('status').className === 'ok'")
+    assert errors == []
+    saved = json.loads((tmp_path / "labels.json").read_text())
+    assert len(saved["excluded_pairs"]) == 1
+    assert load_labels(str(tmp_path / "labels.json")).excluded
+
+
+def test_report_html_in_browser(browser, report, tmp_path):
+    """report.html opens offline with the K table and a 3-D view that plotly drew."""
+    _, out = report
+    page = browser.new_page(viewport={"width": 1300, "height": 1000})
+    blocked = []
+    page.route("http*://**", lambda route: (blocked.append(route.request.url), route.abort()))
+    page.goto((out / "report.html").as_uri())
+    page.wait_for_selector("#scene3d .main-svg", timeout=30_000)
+    assert page.locator("#scene3d canvas").count() >= 1  # the WebGL scene plotly draws into
+    assert blocked == []  # self-contained: nothing fetched from the network
+    text = page.inner_text("body")
+    K = json.loads((out / "report.json").read_text())["K"]
+    assert f"{K[0][0]:.1f}" in text or f"{K[0][0]:.2f}" in text
+    assert page.locator("table").count() >= 3
+    page.screenshot(path=str(tmp_path / "report.png"), full_page=False)
+    assert (tmp_path / "report.png").stat().st_size > 10_000
