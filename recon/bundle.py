@@ -77,6 +77,7 @@ def schur_levenberg_marquardt(
     max_iterations: int = 100,
     ftol: float = 1e-8,
     huber: float | None = None,
+    stall: tuple[int, float] = (5, 5e-6),
 ) -> LMResult:
     """Minimise a bundle-adjustment cost with the Schur complement on point blocks.
 
@@ -97,6 +98,10 @@ def schur_levenberg_marquardt(
         Global index of each local column of A; -1 for a column that slot does not have.
     num_params : int
         Number of global parameters p.
+    stall : (k, tol)
+        With ``huber``, also stop when the last k accepted steps together lowered the cost
+        by less than ``tol`` of it: reweighted Huber converges linearly and would otherwise
+        creep on for many iterations of no statistical consequence.
 
     Returns
     -------
@@ -110,6 +115,7 @@ def schur_levenberg_marquardt(
     r, A, B, mask = evaluate(theta, points, True)
     w, cost = _robust_weights(r, mask, huber)
     initial_cost = cost
+    history = [cost]
     converged = False
     it = 0
     while it < max_iterations:
@@ -171,7 +177,10 @@ def schur_levenberg_marquardt(
                 theta, points = theta_new, points_new
                 cost = cost_new
                 lam = max(lam / 3.0, 1e-12)
-                if rel < ftol:
+                history.append(cost)
+                k, tol = stall
+                if rel < ftol or (huber is not None and len(history) > k
+                                  and history[-k - 1] - cost < tol * cost):
                     converged = True
             else:
                 lam *= 4.0

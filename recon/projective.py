@@ -248,6 +248,7 @@ def projective_reconstruction(
             cams, X_sub, res, radial = projective_bundle_adjustment(
                 cams, X[sub], obs_n[:, sub], huber=None if huber is None else huber * s,
                 radial_center=center_n, radial_scale=radial_scale * s,
+                max_iterations=20 if round_ == 0 and reject_outliers else 100,  # round 0 finds outliers
             )
             X[sub] = X_sub
             if round_ == 0 and reject_outliers:

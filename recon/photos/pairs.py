@@ -63,7 +63,7 @@ class AffinePairs:
 
 def correspondences_from_polygons(
     features: Features, tracks: Tracks, labels: Labels, *, cross_matches=(), ratio: float = 0.9,
-    face_threshold: float = 4.0, min_face_matches: int = 8, max_faces: int = 4,
+    face_threshold: float = 4.0, min_face_matches: int = 8, max_faces: int = 4, tracked_only: bool = True,
 ) -> AffinePairs:
     """Track pairs (P, 2) (i in A, j in B) whose features look alike, from every labelled image.
 
@@ -74,7 +74,9 @@ def correspondences_from_polygons(
     each): a face of one object and the same face of the other. ``cross_matches`` (from
     :func:`split_cross_object_matches`) add COLMAP's own verified A ↔ B matches. Each match
     between two tracked keypoints votes for its pair of tracks; pairs are kept one-to-one, most
-    votes first. The tracks of each face homography's inliers form the planar ``faces``. Wrong pairs are left for the engine's
+    votes first. The tracks of each face homography's inliers form the planar ``faces``.
+    With ``tracked_only`` only keypoints on tracks are matched (only they can make a pair);
+    that is a fraction of the polygons' keypoints, and the matching is that much faster. Wrong pairs are left for the engine's
     RANSAC over the 3-D homography.
     """
     M, N = tracks.keypoint.shape
@@ -91,12 +93,11 @@ def correspondences_from_polygons(
             poly = labels.polygons.get(name, {}).get(g)
             if poly is not None:
                 kp = np.flatnonzero(inside(poly, features.keypoints[m]))
-                region[(m, g)] = kp
+                region[(m, g)] = kp[t_of[kp] >= 0] if tracked_only else kp
                 flags[t_of[kp][t_of[kp] >= 0]] = True
     ambiguous = in_a & in_b
     votes: dict[tuple[int, int], int] = {}
     groups: list[np.ndarray] = []
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
     # A in view i against B in view j, for every labelled pair of views (the objects may look
     # most alike from different viewpoints). Matches are kept when they fit one of a few
     # homographies: a face of A and the same face of B are planes related by a homography in
@@ -108,13 +109,9 @@ def correspondences_from_polygons(
         for (j, gb), kb in region.items():
             if gb != "B" or len(kb) < min_face_matches:
                 continue
-            db = features.descriptors[j][kb].astype(np.float32)
-            good = [mm[0] for mm in matcher.knnMatch(da, db, k=2)
-                    if len(mm) == 2 and mm[0].distance <= ratio * mm[1].distance]
-            if len(good) < min_face_matches:
+            qa, qb = ratio_matches(da, features.descriptors[j][kb].astype(np.float32), ratio)
+            if len(qa) < min_face_matches:
                 continue
-            qa = np.array([g.queryIdx for g in good])
-            qb = np.array([g.trainIdx for g in good])
             for face in _face_matches(features.keypoints[i][ka[qa]], features.keypoints[j][kb[qb]],
                                       face_threshold, min_face_matches, max_faces):
                 for side in (track_of[i][ka[qa[face]]], track_of[j][kb[qb[face]]]):
@@ -144,6 +141,22 @@ def correspondences_from_polygons(
         out.append((i, j))
     log.info("%d candidate pairs from %d votes", len(out), sum(votes.values()))
     return AffinePairs(np.array(out, int).reshape(-1, 2), _distinct_groups(groups))
+
+
+def ratio_matches(da: np.ndarray, db: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest neighbours of descriptors da (K, D) among db (L, D) that pass Lowe's ratio test
+    (exact, OpenCV's brute-force L2 matcher: on this machine as fast as a BLAS distance matrix,
+    and deterministic where FLANN is not).
+
+    Returns
+    -------
+    (qa, qb) int arrays (P,): da[qa[k]] matches db[qb[k]].
+    """
+    if len(db) < 2 or not len(da):
+        return np.zeros(0, int), np.zeros(0, int)
+    good = [m[0] for m in cv2.BFMatcher(cv2.NORM_L2).knnMatch(da, db, k=2)
+            if len(m) == 2 and m[0].distance <= ratio * m[1].distance]
+    return np.array([g.queryIdx for g in good], int), np.array([g.trainIdx for g in good], int)
 
 
 def _distinct_groups(groups: list[np.ndarray], max_groups: int = 12) -> list[np.ndarray]:
