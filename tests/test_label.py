@@ -129,7 +129,14 @@ def test_automatic_pairs_and_exclusions(report, scene, tmp_path):
     p = pairs[0]
     assert len(p["A"]) >= 2 and len(p["B"]) >= 2
     again = _search(c, {**doc, "excluded_pairs": [{"A": p["A"], "B": p["B"]}]})
-    assert len(again) == len(pairs) - 1 and p["tracks"] not in [q["tracks"] for q in again]
+    kept = [q["tracks"] for q in again]
+    removed = [q for q in pairs if q["tracks"] not in kept]
+    assert p in removed and len(again) == len(pairs) - len(removed)
+
+    def near(q, g):  # within 2 px of the excluded pair's point in an image both were seen in
+        return any(np.linalg.norm(np.subtract(q[g][n], p[g][n])) <= 2.0 for n in set(q[g]) & set(p[g]))
+
+    assert all(near(q, "A") and near(q, "B") for q in removed)  # only that pair (or its duplicate tracks)
 
 
 def _search(c, doc, timeout=120.0):

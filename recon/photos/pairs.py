@@ -213,3 +213,84 @@ def drop_excluded(found: AffinePairs, observations: np.ndarray, names: list, exc
         keep &= ~(hit_a & hit_b)
     log.info("%d automatic pairs removed by the user's exclusions", int((~keep).sum()))
     return replace(found, pairs=found.pairs[keep])
+
+
+def tracks_in_polygon(observations: np.ndarray, names: list, labels: Labels, group: str) -> np.ndarray:
+    """(N,) bool: tracks seen inside ``group``'s polygon ("A" or "B") in some labelled image.
+    ``observations`` (M, N, 2) pixels, NaN where unseen; ``names`` (M,) image names."""
+    out = np.zeros(observations.shape[1], bool)
+    for m, name in enumerate(names):
+        poly = labels.polygons.get(name, {}).get(group)
+        if poly is None:
+            continue
+        seen = np.flatnonzero(np.isfinite(observations[m, :, 0]))
+        out[seen[inside(poly, observations[m, seen])]] = True
+    return out
+
+
+def object_faces(observations: np.ndarray, names: list, labels: Labels, *, threshold: float = 2.0,
+                 min_points: int = 12, max_faces: int = 4) -> list[np.ndarray]:
+    """Planar faces of objects A and B: groups of tracks that one homography maps between views.
+
+    For each view pair (0, i), faces are found one after the other by MAGSAC among each
+    object's tracks (``threshold`` px, at least ``min_points`` tracks, up to ``max_faces`` per
+    object). All faces are planes of one static scene, so their homographies between the two
+    views are then estimated jointly in the rank-4 family H_p = H_∞ + e a_pᵀ (WH02 Proposition 5,
+    :func:`recon.homography.refine_two_view_homographies`), and every track of each object is
+    reassigned to its object's face whose joint homography transfers it within ``threshold``:
+    that adds tracks the sequential search missed and drops ones it took by chance.
+
+    Parameters
+    ----------
+    observations : (M, N, 2) pixels, NaN where unseen.
+
+    Returns
+    -------
+    list of (n_p,) int track index arrays, largest first, none sharing half its tracks with a
+    larger one.
+    """
+    seen = np.isfinite(observations[..., 0])
+    a = tracks_in_polygon(observations, names, labels, "A")
+    b = tracks_in_polygon(observations, names, labels, "B")
+    objects = {"A": a & ~b, "B": b & ~a}
+    groups = []
+    for i in range(1, len(names)):
+        groups += _faces_of_pair(observations, seen, objects, 0, i, threshold, min_points, max_faces)
+    return _distinct_groups(groups, max_groups=4 * max_faces)
+
+
+def _faces_of_pair(observations, seen, objects, i, j, threshold, min_points, max_faces) -> list[np.ndarray]:
+    from .. import homography as hg
+
+    faces, owner = [], []
+    for g, member in objects.items():
+        left = np.flatnonzero(member & seen[i] & seen[j])
+        for _ in range(max_faces):
+            if len(left) < min_points:
+                break
+            H, mask = cv2.findHomography(observations[i, left], observations[j, left], cv2.USAC_MAGSAC,
+                                         threshold, maxIters=5000, confidence=0.999)
+            if H is None or mask.sum() < min_points:
+                break
+            inl = mask.ravel().astype(bool)
+            faces.append(left[inl])
+            owner.append(g)
+            left = left[~inl]
+    if len(faces) < 2:
+        return faces
+    try:
+        Hs = hg.refine_two_view_homographies([(observations[i, f], observations[j, f]) for f in faces])
+    except ReconError as e:  # the joint model cannot be fitted: keep the sequential faces
+        log.info("joint face homographies of views %d, %d not fitted (%s)", i, j, e.message)
+        return faces
+    out = []
+    for g, member in objects.items():
+        cand = np.flatnonzero(member & seen[i] & seen[j])
+        mine = [k for k, o in enumerate(owner) if o == g]
+        if not mine or not len(cand):
+            continue
+        err = np.stack([hg.transfer_errors(Hs[k], observations[i, cand], observations[j, cand]) for k in mine])
+        best = err.argmin(axis=0)
+        ok = err[best, np.arange(len(cand))] < threshold
+        out += [cand[ok & (best == n)] for n in range(len(mine)) if (ok & (best == n)).sum() >= min_points // 2]
+    return out

@@ -206,17 +206,34 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
         image_size=size, max_outlier_fraction=0.05, reject_outliers=True,
         planes=found.faces if len(found.faces) >= 4 else None,  # WH02 check on H_inf (Prop. 5)
     )
+    diagnostics = dict(res.diagnostics, faces={  # the planar faces the span check used
+        "num_faces": len(found.faces), "face_sizes": [int(len(f)) for f in found.faces]})
+    used = _observations_used(res, obs)
     tmp = out + ".tmp.npz"
     np.savez(
-        tmp, names=np.array(names), size=np.array(size), K=res.K, points=res.points,
+        tmp, names=np.array(names), size=np.array(size), K=res.K, points=res.points, used=used,
         rotations=res.metric.rotations, translations=res.metric.translations,
         observations=obs, correspondences=corr, inliers=res.affine.inliers,
         keypoint=tracks.keypoint, intrinsics_model=np.array(model), scenario=np.array(labels.scenario),
-        diagnostics=np.array(json.dumps(res.diagnostics)),
+        diagnostics=np.array(json.dumps(diagnostics)),
     )
     _replace(tmp, out)
     _timed(ws, "reconstruct", time.perf_counter() - t)
     return out
+
+
+def _observations_used(res, obs: np.ndarray, max_px: float = 4.0) -> np.ndarray:
+    """(M, N) bool: observations the result explains: not rejected as outliers by the engine,
+    in front of the camera, and reprojected within ``max_px`` (or 4 RMS) by recon's final model."""
+    from ..bundle import distorted_projection
+
+    m = res.metric
+    u = res.projective.undistort(obs)
+    X = m.points
+    depth = np.einsum("mij,nj->mni", m.rotations, X[:, :3])[..., 2] + m.translations[:, None, 2] * X[None, :, 3]
+    with np.errstate(invalid="ignore"):
+        err = np.linalg.norm(distorted_projection(m.K, m.radial, m.rotations, m.translations, X) - u, axis=-1)
+        return np.isfinite(err) & (err < max(max_px, 4.0 * m.rms)) & (depth > 0)
 
 
 def scene_pairs(ws: Workspace, labels, names: list):
@@ -230,13 +247,19 @@ def scene_pairs(ws: Workspace, labels, names: list):
     (Tracks, AffinePairs)
     """
     from .colmap_db import read_features
-    from .pairs import correspondences_from_polygons, drop_excluded, split_cross_object_matches
+    from dataclasses import replace
+
+    from .pairs import (_distinct_groups, correspondences_from_polygons, drop_excluded, object_faces,
+                        split_cross_object_matches)
     from .tracks import build_tracks
 
     features = read_features(ws.work_path("database.db"), names)
     scene_features, cross = split_cross_object_matches(features, labels)
     tracks = build_tracks(scene_features)
     found = correspondences_from_polygons(scene_features, tracks, labels, cross_matches=cross)
+    # faces of each object between views (joint rank-4 homographies) and of the A/B search
+    faces = _distinct_groups(object_faces(tracks.observations, names, labels) + list(found.faces), 16)
+    found = replace(found, faces=faces)
     return tracks, drop_excluded(found, tracks.observations, names, labels.excluded)
 
 
@@ -334,13 +357,18 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
     d = diagnostics["distortion"]
     k1, k2 = opencv_distortion(K, size, d["projective_lambda"], d["center_px"], d["radius_scale_px"], d["metric_k1"])
     _, images, _ = list_images(ws.image_dir)
-    colors = point_colors(images, obs)
+    # what the exports hold: the observations recon's result explains, and the finite points
+    # seen by two or more of them
+    used = r["used"] if "used" in r.files else np.isfinite(obs[..., 0])
+    keep = (np.abs(points[:, 3]) > 1e-12) & (used.sum(axis=0) >= 2)
+    obs_kept = np.where(used[..., None], obs, np.nan)[:, keep]
+    points_kept = points[keep]
+    colors = point_colors(images, obs_kept)
     tmp = ws.work_path("export.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     os.makedirs(tmp)
-    fin = np.abs(points[:, 3]) > 1e-12
-    write_ply(os.path.join(tmp, "points.ply"), points[fin, :3] / points[fin, 3:], colors[fin])
-    rec = to_colmap_model(K, r["rotations"], r["translations"], points, names, size, obs, colors, (k1, k2))
+    write_ply(os.path.join(tmp, "points.ply"), points_kept[:, :3] / points_kept[:, 3:], colors)
+    rec = to_colmap_model(K, r["rotations"], r["translations"], points_kept, names, size, obs_kept, colors, (k1, k2))
     for sub, binary in (("model", True), ("model_text", False)):
         os.makedirs(os.path.join(tmp, sub))
         (rec.write if binary else rec.write_text)(os.path.join(tmp, sub))
@@ -351,7 +379,9 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
         "distortion": {"model": "OPENCV (k1, k2), fitted to recon's model", "k1": k1, "k2": k2, **d},
         "principal_point": K[:2, 2].tolist(),
         "num_images_used": len(names),
-        "num_points": int(points.shape[0]),
+        "num_points": int(keep.sum()),
+        "num_points_reconstructed": int(points.shape[0]),
+        "num_observations_used": int(used[:, keep].sum()),
         "num_correspondences": int(len(r["correspondences"])),
         "num_correspondences_used": int(r["inliers"].sum()),
         "scale_gauge": diagnostics["scale_gauge"],
@@ -373,7 +403,7 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
     labels = load_labels(ws.labels_path)
     write_report_html(
         os.path.join(tmp, "report.html"), report, images, names, labels, obs, r["correspondences"],
-        r["inliers"], points, colors, r["rotations"], r["translations"],
+        r["inliers"], points_kept, colors, r["rotations"], r["translations"],
     )
     for name in ("points.ply", "model", "model_text", "report.html", "report.json"):  # report.json last: "done"
         _replace(os.path.join(tmp, name), ws.path(name))
