@@ -100,9 +100,14 @@ def pair_reprojection_errors(
 def homography3d_ransac(
     X: np.ndarray, Y: np.ndarray, cameras: np.ndarray, obs_x: np.ndarray, obs_y: np.ndarray,
     threshold: float, rng: np.random.Generator, *, confidence: float = 0.999,
-    max_iterations: int = 1000, coplanar_tol: float = 0.05,
+    max_iterations: int = 1000, coplanar_tol: float = 0.05, min_iterations: int | None = None,
+    frame_points: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """RANSAC over 5-pair samples scored by :func:`pair_reprojection_errors`.
+
+    With two views a pair's four image points leave only one constraint on Ĥ, so a wrong
+    (near-singular) Ĥ can gather a large consensus early: ``min_iterations`` (default 300
+    with two views, 0 otherwise) keeps sampling past it.
 
     Samples whose points of the first group are nearly coplanar (third singular value of the
     centred points below ``coplanar_tol`` of the first) are skipped: on one face of an object
@@ -114,6 +119,10 @@ def homography3d_ransac(
     cameras : (M, 3, 4)
     obs_x, obs_y : (M, P, 2)
     threshold : float, in the units of the observations
+    frame_points : (N, 4), optional
+        All the reconstruction's points: coplanarity of a sample is judged after whitening by
+        their spread, which undoes a projective frame's squashing of depth (two views) while a
+        truly flat sample stays flat.
 
     Returns
     -------
@@ -121,6 +130,12 @@ def homography3d_ransac(
     """
     fin = np.abs(X[:, 3]) > 1e-9 * np.linalg.norm(X, axis=1)
     X3 = np.where(fin[:, None], X[:, :3] / np.where(fin, X[:, 3], 1.0)[:, None], 0.0)
+    if frame_points is not None:
+        F = frame_points[np.abs(frame_points[:, 3]) > 1e-9 * np.linalg.norm(frame_points, axis=1)]
+        if len(F) >= 4:
+            F3 = F[:, :3] / F[:, 3:]
+            w, V = np.linalg.eigh(np.cov(F3.T))
+            X3 = X3 @ V / np.sqrt(np.maximum(w, 1e-12 * w.max()))
 
     def fit(sel):
         sel = np.asarray(sel)
@@ -134,9 +149,11 @@ def homography3d_ransac(
         H = homography3d_dlt(X[sel], Y[sel])
         return None if abs(np.linalg.det(H)) < 1e-12 else H  # unit-norm H: a degenerate sample
 
+    if min_iterations is None:
+        min_iterations = 300 if len(cameras) == 2 else 0
     return ransac(
         len(X), 5, fit, lambda H: pair_reprojection_errors(H, cameras, obs_x, obs_y), threshold, rng,
-        confidence=confidence, max_iterations=max_iterations,
+        confidence=confidence, max_iterations=max_iterations, min_iterations=min_iterations,
     )
 
 
@@ -243,6 +260,7 @@ def plane_at_infinity_from_homography3d(
     same_plane_cos: float = 0.999,
     distinct_plane_cos: float = 0.99,
     intrinsics: str = "general",
+    pair_points: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict]:
     """The plane at infinity (4,) as an eigenvector of Ĥ_Pᵀ, with the reasons for the choice.
 
@@ -269,6 +287,12 @@ def plane_at_infinity_from_homography3d(
         largest means a 2-D (3-D) eigenspace: planar motion (pure translation or mirror). On the
         paper's scene, planar motion gives <= 0.004 up to 1.5 px noise and motion with a
         translation at least 0.3 along the axis >= 0.066.
+        With ``pair_points`` the test is made in the affine frame of the chosen plane,
+        conditioned by those points: singular values are not invariant under the projective
+        change of frame, and a two-view quasi-affine frame can squash a screw motion's Jordan
+        block below the tolerance.
+    pair_points : (P, 4), optional
+        The paired points (both groups) in H's frame, for the test above.
     same_plane_cos : float
         Candidates whose planes (in the conditioned frame) have |cos| above this are one.
     distinct_plane_cos : float
@@ -391,7 +415,7 @@ def plane_at_infinity_from_homography3d(
                 best, rule = close[0], "common_conic"
             chosen = best
     # Refuse, never guess, when the chosen eigenvalue's eigenspace is more than a line.
-    sv = np.linalg.svd(Ht - chosen["eigenvalue"] * np.eye(4), compute_uv=False)
+    sv = _eigenspace_singular_values(H, chosen, Ht, pair_points)
     if points_at_infinity is None and sv[1] / sv[0] < planar_tol:
         raise ReconError(
             "plane_at_infinity_undetermined",
@@ -422,6 +446,28 @@ def plane_at_infinity_from_homography3d(
         "modulus_residuals": chosen["modulus_residuals"].tolist(),
     }
     return chosen["plane"], diag
+
+
+def _eigenspace_singular_values(H, chosen, Ht, pair_points) -> np.ndarray:
+    """Singular values (4,) of Ĥᵀ - λI at the chosen eigenvalue, in the affine frame of the
+    chosen plane conditioned by ``pair_points`` when they are given (else in Ht's frame)."""
+    if pair_points is not None:
+        p = chosen["plane"]
+        X = pair_points
+        # Q sends the plane to infinity: rows e1, e2, e3 and pᵀ; invertible when p[3] != 0
+        if abs(p[3]) > 1e-6 * np.linalg.norm(p):
+            Q = np.vstack([np.eye(4)[:3], p])
+            Xa = X @ Q.T
+            ok = np.abs(Xa[:, 3]) > 1e-9 * np.linalg.norm(Xa, axis=1)
+            if ok.sum() >= 4:
+                Ta = normalizing_transform_3d(Xa[ok, :3] / Xa[ok, 3:])
+                G = Ta @ Q
+                Ha = G @ H @ np.linalg.inv(G)
+                Ha = Ha / Ha[3, 3]
+                lam = float(np.mean(np.abs(np.linalg.eigvals(Ha[:3, :3]))))  # the affine part's
+                # eigenvalue of the plane at infinity is Ha[3, 3] = 1 after the scaling above
+                return np.linalg.svd(Ha.T - np.eye(4), compute_uv=False) if lam > 0 else np.ones(4)
+    return np.linalg.svd(Ht - chosen["eigenvalue"] * np.eye(4), compute_uv=False)
 
 
 def _conic_score(cameras: np.ndarray, plane: np.ndarray, intrinsics: str) -> float:
@@ -487,7 +533,7 @@ def affine_from_quasi_affine(
         )
     X, Y = rec.points[i], rec.points[j]
     if len(correspondences) > 5:
-        H, inl = homography3d_ransac(X, Y, cams, obs_n[:, i], obs_n[:, j], thr, rng)
+        H, inl = homography3d_ransac(X, Y, cams, obs_n[:, i], obs_n[:, j], thr, rng, frame_points=rec.points)
     else:
         H, inl = homography3d_dlt(X, Y), np.ones(len(correspondences), bool)
     if inl.sum() < 5:
@@ -498,6 +544,14 @@ def affine_from_quasi_affine(
         )
     fin_pairs = inl & ~inf[i] & ~inf[j]
     _check_not_coplanar(X[fin_pairs], Y[fin_pairs])
+    for name, cols in (("first (A)", i[fin_pairs]), ("second (B)", j[fin_pairs])):
+        if _coplanar_in_images(obs_n[:, cols], thr):
+            raise ReconError(
+                "coplanar_group",
+                f"The {name} group's paired points lie on one plane (one homography maps them between "
+                "the images), so the 3-D homography between the groups is not determined; add pairs "
+                "on another face of the object.",
+            )
     if inl.sum() > 5:
         # The plane at infinity needs a good Ĥ, not the last digit: refine on at most
         # max_refine_pairs inliers (the metric bundle adjustment later uses every pair).
@@ -508,11 +562,14 @@ def affine_from_quasi_affine(
     if fin_pairs.sum() == 0:
         raise ReconError("too_few_correspondences", "No pair of finite points to fix the homography's sign.")
     H = normalize_homography3d(H, X[fin_pairs], Y[fin_pairs])
-    fin_pts = rec.points[~inf]
+    # The eigen-analysis runs in the frame of the paired points themselves: normalised by the
+    # whole scene (a large table around a small moved object), a screw motion's Jordan block
+    # shrinks below planar_tol and reads as a planar motion.
+    fin_pts = np.vstack([X[fin_pairs], Y[fin_pairs]])
     T3 = normalizing_transform_3d(fin_pts[:, :3] / fin_pts[:, 3:])
     plane, diag = plane_at_infinity_from_homography3d(
         H, cams, points_at_infinity=rec.points[inf] if inf.any() else None, normalization=T3,
-        intrinsics=intrinsics,
+        intrinsics=intrinsics, pair_points=fin_pts,
     )
     if abs(plane[3]) < 1e-9:
         raise ReconError(
@@ -541,6 +598,26 @@ def affine_from_quasi_affine(
         inliers=np.isin(np.arange(len(same)), kept[inl]),
     )
     return out, diag
+
+
+def _coplanar_in_images(obs: np.ndarray, threshold: float, *, min_points: int = 8,
+                        fraction: float = 0.9) -> bool:
+    """True when one homography maps ``fraction`` of the points (M, P, 2) between the two views
+    that share most of them (within ``threshold``): the points lie on one plane, whatever the
+    frame of their reconstruction."""
+    import cv2
+
+    seen = np.isfinite(obs[..., 0])
+    M = len(obs)
+    if M < 2:
+        return False
+    _, a, b = max((int((seen[p] & seen[q]).sum()), p, q) for p in range(M) for q in range(p + 1, M))
+    both = seen[a] & seen[b]
+    if both.sum() < min_points:
+        return False
+    H, mask = cv2.findHomography(obs[a, both].astype(np.float64), obs[b, both].astype(np.float64),
+                                 cv2.RANSAC, threshold, maxIters=2000, confidence=0.999)
+    return H is not None and mask.sum() >= fraction * both.sum()
 
 
 def _check_not_coplanar(X: np.ndarray, Y: np.ndarray) -> None:

@@ -158,6 +158,7 @@ def ransac(
     confidence: float = 0.999,
     max_iterations: int = 1000,
     refits: int = 3,
+    min_iterations: int = 0,
 ):
     """RANSAC with adaptive stopping and a final refit-on-inliers loop.
 
@@ -176,6 +177,9 @@ def ransac(
     rng : numpy Generator
     refits : int
         Times the model is refitted on its inliers (stops when the inliers stop changing).
+    min_iterations : int
+        Samples drawn at least, whatever the adaptive count says: where a wrong model can win
+        a large consensus (weak scoring), stopping at the first big one would keep it.
 
     Returns
     -------
@@ -185,7 +189,7 @@ def ransac(
     best, best_model = np.ones(num, bool), None
     if num > sample_size:
         best_count, needed, it = -1, max_iterations, 0
-        while it < min(needed, max_iterations):
+        while it < min(max(needed, min_iterations), max_iterations):
             it += 1
             model = fit(rng.choice(num, sample_size, replace=False))
             if model is None:

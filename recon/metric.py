@@ -134,6 +134,12 @@ def metric_from_affine(
     if inf.any():
         X[inf, 3] = 0.0
         X[inf, :3] /= np.linalg.norm(X[inf, :3], axis=1, keepdims=True)
+    # The affine frame fixes the cameras only up to one common sign: a reconstruction with the
+    # points behind every camera reprojects as well. Reflecting points and centres through the
+    # origin (X -> -X, t -> -t, R kept) puts them in front; camera 0 = [I | 0] sees depth z.
+    if (~inf).any() and np.median(X[~inf, 2]) < 0:
+        X[:, :3] *= -1.0
+        t = -t
     t, X, _ = fix_scale_gauge(R, t, X)
     return R, t, X, lam
 

@@ -37,17 +37,39 @@ from .labels import load_labels
 log = logging.getLogger(__name__)
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
-SUPPORTED_SCENARIOS = ("similar", "affine")
+SUPPORTED_SCENARIOS = ("similar", "affine", "moving")
 STAGES = ("features", "match", "reconstruct", "colmap", "compare", "export")
 
 
 def list_images(image_dir: str, *, read: bool = True):
-    """Sorted image names, the images (BGR, or None when ``read`` is False) and their common size."""
+    """Sorted image names, the images (BGR, or None when ``read`` is False) and their common size.
+
+    A folder with ``before/`` and ``after/`` (the ``moving`` scenario) gives
+    ``before/NAME`` for every camera, then ``after/NAME`` (the same names in both).
+    """
     import cv2
+
+    from .moving import AFTER, BEFORE, photo_names
 
     if not os.path.isdir(image_dir):
         raise ReconError("missing_images", f"{image_dir} is not a folder of photos.")
-    names = sorted(n for n in os.listdir(image_dir) if n.lower().endswith(IMAGE_EXTENSIONS))
+
+    def photos(d):
+        return sorted(n for n in os.listdir(d) if n.lower().endswith(IMAGE_EXTENSIONS))
+
+    names = photos(image_dir)
+    b, a = os.path.join(image_dir, BEFORE), os.path.join(image_dir, AFTER)
+    if not names and os.path.isdir(b) and os.path.isdir(a):
+        cams, after = photos(b), photos(a)
+        if cams != after:
+            raise ReconError(
+                "bad_layout",
+                f"{b} and {a} must hold the same file names, one per fixed camera; they differ in "
+                f"{sorted(set(cams) ^ set(after))[:5]}.",
+            )
+        if len(cams) < 2:
+            raise ReconError("too_few_images", f"{b} holds {len(cams)} photo(s); the moving scenario needs 2 cameras or more.")
+        names = photo_names(cams)
     if len(names) < 2:
         raise ReconError("too_few_images", f"{image_dir} holds {len(names)} image(s); recon needs at least 2.")
     images, size = [], None
@@ -64,6 +86,13 @@ def list_images(image_dir: str, *, read: bool = True):
         size = s
         images.append(img if read else None)
     return names, images, size
+
+
+def is_before_after(names: list[str]) -> bool:
+    """True for the photos of a before/after scene (:func:`list_images`)."""
+    from .moving import BEFORE
+
+    return bool(names) and names[0].startswith(BEFORE + "/")
 
 
 @dataclass(frozen=True)
@@ -186,35 +215,47 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     if not force and _current([out], [stamp, ws.labels_path]):
         _say("reconstruct: current, skipped")
         return out
-    names, _, size = list_images(ws.image_dir, read=False)
-    labels = load_labels(ws.labels_path, {n: size for n in names})
-    _check_scenario(labels)
+    photos, _, size = list_images(ws.image_dir, read=False)
+    labels = load_labels(ws.labels_path, {n: size for n in photos})
+    _check_scenario(labels, photos)
     t = time.perf_counter()
-    tracks, found = scene_pairs(ws, labels, names)
-    obs, manual = _manual_pairs(labels, names, tracks.observations)
-    corr = np.vstack([found.pairs, manual]).astype(int)
+    if labels.scenario == "moving":
+        from .colmap_db import read_features
+        from .moving import moving_scene
+
+        ms = moving_scene(read_features(ws.work_path("database.db"), photos), labels)
+        names = photos[: len(photos) // 2]  # one view per camera, named by its before photo
+        view_of = {n: m % len(names) for m, n in enumerate(photos)}
+        track_obs, found_pairs, faces, keypoint = ms.observations, ms.pairs, ms.faces, ms.keypoint[: len(names)]
+    else:
+        names = photos
+        view_of = {n: m for m, n in enumerate(names)}
+        tracks, found = scene_pairs(ws, labels, names)
+        track_obs, found_pairs, faces, keypoint = tracks.observations, found.pairs, found.faces, tracks.keypoint
+    obs, manual = _manual_pairs(labels, view_of, track_obs)
+    corr = np.vstack([found_pairs, manual]).astype(int)
     if len(corr) < 5:
         raise ReconError(
             "too_few_correspondences",
             f"Only {len(corr)} point pairs were found between objects A and B; outline both objects in "
             "more images, photograph them with more texture, or click manual pairs.",
         )
-    _say(f"reconstruct: {tracks.observations.shape[1]} tracks, {len(corr)} A/B pairs, stratified ...")
+    _say(f"reconstruct: {track_obs.shape[1]} tracks, {len(corr)} A/B pairs, stratified ...")
     model = ws.intrinsics or ("general" if len(names) >= 3 else "square_pixels")
     res = stratified_reconstruction(
         obs, corr, intrinsics=model, rng=0, huber=2.0, refine_radial=True, distortion=True,
         image_size=size, max_outlier_fraction=0.05, reject_outliers=True,
-        planes=found.faces if len(found.faces) >= 4 else None,  # WH02 check on H_inf (Prop. 5)
+        planes=faces if len(faces) >= 4 else None,  # WH02 check on H_inf (Prop. 5)
     )
     diagnostics = dict(res.diagnostics, faces={  # the planar faces the span check used
-        "num_faces": len(found.faces), "face_sizes": [int(len(f)) for f in found.faces]})
+        "num_faces": len(faces), "face_sizes": [int(len(f)) for f in faces]})
     used = _observations_used(res, obs)
     tmp = out + ".tmp.npz"
     np.savez(
         tmp, names=np.array(names), size=np.array(size), K=res.K, points=res.points, used=used,
         rotations=res.metric.rotations, translations=res.metric.translations,
         observations=obs, correspondences=corr, inliers=res.affine.inliers,
-        keypoint=tracks.keypoint, intrinsics_model=np.array(model), scenario=np.array(labels.scenario),
+        keypoint=keypoint, intrinsics_model=np.array(model), scenario=np.array(labels.scenario),
         diagnostics=np.array(json.dumps(diagnostics)),
     )
     _replace(tmp, out)
@@ -356,7 +397,8 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
     diagnostics = json.loads(str(r["diagnostics"]))
     d = diagnostics["distortion"]
     k1, k2 = opencv_distortion(K, size, d["projective_lambda"], d["center_px"], d["radius_scale_px"], d["metric_k1"])
-    _, images, _ = list_images(ws.image_dir)
+    photos, all_images, _ = list_images(ws.image_dir)
+    images = [all_images[photos.index(n)] for n in names]  # one per view
     # what the exports hold: the observations recon's result explains, and the finite points
     # seen by two or more of them
     used = r["used"] if "used" in r.files else np.isfinite(obs[..., 0])
@@ -425,7 +467,7 @@ def run(
     """
     names, _, size = list_images(image_dir, read=False)
     labels = load_labels(labels_path, {n: size for n in names})
-    _check_scenario(labels)
+    _check_scenario(labels, names)
     ws = Workspace(image_dir, labels_path, out, camera_model, intrinsics, verbose)
     stage_features(ws, force)
     stage_match(ws, force)
@@ -438,7 +480,15 @@ def run(
         return json.load(f)
 
 
-def _check_scenario(labels) -> None:
+def _check_scenario(labels, photos: list[str] | None = None) -> None:
+    if photos is not None and (labels.scenario == "moving") != is_before_after(photos):
+        raise ReconError(
+            "bad_layout",
+            "The moving scenario takes images/before/ and images/after/ (the same file names, one "
+            "per fixed camera); other scenarios take the photos directly in images/."
+            if labels.scenario == "moving" else
+            f"images/ holds before/ and after/ (the moving scenario) but labels.json says {labels.scenario!r}.",
+        )
     if labels.scenario not in SUPPORTED_SCENARIOS:
         raise ReconError(
             "unsupported_scenario",
@@ -447,15 +497,15 @@ def _check_scenario(labels) -> None:
         )
 
 
-def _manual_pairs(labels, names, observations):
-    """Append each manual pair's two points as new tracks; return observations and their pairs."""
-    view = {n: m for m, n in enumerate(names)}
+def _manual_pairs(labels, view, observations):
+    """Append each manual pair's two points as new tracks; return observations and their pairs.
+    ``view`` {image name: view index}."""
     cols, pairs = [], []
-    N = observations.shape[1]
+    M, N = observations.shape[:2]
     for a_clicks, b_clicks in labels.pairs:
         new = []
         for clicks in (a_clicks, b_clicks):
-            col = np.full((len(names), 2), np.nan)
+            col = np.full((M, 2), np.nan)
             for name, xy in clicks.items():
                 if name not in view:
                     raise ReconError("bad_labels", f"labels.json: a manual pair names image {name!r}, not in images/.")

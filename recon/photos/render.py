@@ -110,12 +110,67 @@ def distort_points(x: np.ndarray, K: np.ndarray, k1: float) -> np.ndarray:
     return d @ K[:2, :2].T + K[:2, 2]
 
 
-def make_block_box(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, jpeg: int = 92, k1: float = -0.06) -> None:
-    rng = np.random.default_rng(seed)
+class _Stage:
+    """What every rendered scene shares: the prints, a table, a wall, the light."""
+
+    def __init__(self, seed: int):
+        self.prints = [texture(np.random.default_rng([seed, f])) for f in range(6)]
+        self.table_tex = texture(np.random.default_rng([seed, 99]), 1024)
+        self.wall_tex = texture(np.random.default_rng([seed, 98]), 1024)
+        self.table = np.array([[-4.0, -4.0, 0], [4.0, -4.0, 0], [4.0, 2.5, 0], [-4.0, 2.5, 0]])
+        self.wall = np.array([[-6, 2.5, -0.5], [6, 2.5, -0.5], [6, 2.5, 4.0], [-6, 2.5, 4.0]])
+        light = np.array([0.4, -0.5, 0.8])
+        self.light = light / np.linalg.norm(light)
+
+    def view(self, K, R, t, objects: dict, size, k1: float, rng: np.random.Generator):
+        """The image (H, W, 3) uint8 of ``objects`` {name: corners (8, 3)} and the user's outline
+        of each object (a slightly generous convex hull, pixels)."""
+        W, H = size
+        canvas = np.full((H, W, 3), 90, np.uint8)
+        depth = np.full((H, W), np.inf)
+        for quad, tex, shade in ((self.wall, self.wall_tex, 0.7), (self.table, self.table_tex, 0.9)):
+            draw_tiled(canvas, depth, tex, quad, K, R, t, shade)
+        polys = {}
+        for name, corners in objects.items():
+            hull = []
+            for f, face in enumerate(FACES):
+                P = corners[list(face)]
+                normal = np.cross(P[1] - P[0], P[3] - P[0])
+                centre = P.mean(0)
+                cam = -R.T @ t
+                if normal @ (cam - centre) <= 0:
+                    continue  # back face
+                x, z = project(K, R, t, P)
+                shade = 0.55 + 0.45 * max(0.0, float(normal / np.linalg.norm(normal) @ self.light))
+                draw_quad(canvas, depth, self.prints[f], x, np.full((H, W), z.mean()), shade)
+                hull.append(x)
+            pts = distort_points(np.vstack(hull), K, k1)
+            hull = cv2.convexHull(np.float32(pts))[:, 0, :]
+            centre = hull.mean(0)
+            hull = centre + (hull - centre) * 1.04  # the user's outline is a little generous
+            polys[name] = np.clip(hull, 0, [W - 1, H - 1]).round(1).tolist()
+        img = distort_image(canvas, K, k1)
+        img = np.clip(img.astype(float) + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8)
+        return img, polys
+
+
+def _camera(size):
     W, H = size
     s = W / 1600.0
-    K = np.array([[1500.0 * s, 0.0, W / 2 + 17 * s], [0.0, 1500.0 * s, H / 2 - 11 * s], [0.0, 0.0, 1.0]])
+    return np.array([[1500.0 * s, 0.0, W / 2 + 17 * s], [0.0, 1500.0 * s, H / 2 - 11 * s], [0.0, 0.0, 1.0]])
 
+
+def _write_json(path: str, data: dict) -> None:
+    with open(path, "w") as f:
+        json.dump(data, f, indent=1)
+
+
+def make_block_box(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, jpeg: int = 92, k1: float = -0.06) -> None:
+    """The ``block_box`` scene (``affine``): ``views`` photos of a block and an affinely
+    stretched box, with labels.json and ground_truth.json."""
+    rng = np.random.default_rng(seed)
+    W, H = size
+    K = _camera(size)
     block = CUBE * 0.30 + np.array([-0.45, -0.15, 0.0])
     B = np.diag([1.3, 1.2, 1.25])
     th = 0.3
@@ -124,13 +179,7 @@ def make_block_box(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, j
     A[:3, :3] = Rz @ B
     A[:3, 3] = [0.25, 0.05, 0.0] - Rz @ B @ np.array([-0.45, -0.15, 0.0])
     box = block @ A[:3, :3].T + A[:3, 3]
-    prints = [texture(np.random.default_rng([seed, f])) for f in range(6)]
-    table_tex = texture(np.random.default_rng([seed, 99]), 1024)
-    wall_tex = texture(np.random.default_rng([seed, 98]), 1024)
-    table = np.array([[-4.0, -4.0, 0], [4.0, -4.0, 0], [4.0, 2.5, 0], [-4.0, 2.5, 0]])
-    wall = np.array([[-6, 2.5, -0.5], [6, 2.5, -0.5], [6, 2.5, 4.0], [-6, 2.5, 4.0]])
-    light = np.array([0.4, -0.5, 0.8])
-    light /= np.linalg.norm(light)
+    stage = _Stage(seed)
     target = np.array([0.0, 0.0, 0.15])
     img_dir = os.path.join(out, "images")
     os.makedirs(img_dir, exist_ok=True)
@@ -141,43 +190,15 @@ def make_block_box(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, j
         C = target + 1.35 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         R, t = look_at(C, target + np.array([0.05 * v, 0, 0]), roll=0.08 * (v - 1))
         poses.append((R, t))
-        canvas = np.full((H, W, 3), 90, np.uint8)
-        depth = np.full((H, W), np.inf)
-        for quad, tex, shade in ((wall, wall_tex, 0.7), (table, table_tex, 0.9)):
-            draw_tiled(canvas, depth, tex, quad, K, R, t, shade)
-        polys = {}
-        for name, corners in (("A", block), ("B", box)):
-            hull = []
-            for f, face in enumerate(FACES):
-                P = corners[list(face)]
-                normal = np.cross(P[1] - P[0], P[3] - P[0])
-                centre = P.mean(0)
-                cam = -R.T @ t
-                if normal @ (cam - centre) <= 0:
-                    continue  # back face
-                x, z = project(K, R, t, P)
-                shade = 0.55 + 0.45 * max(0.0, float(normal / np.linalg.norm(normal) @ light))
-                draw_quad(canvas, depth, prints[f], x, np.full((H, W), z.mean()), shade)
-                hull.append(x)
-            pts = distort_points(np.vstack(hull), K, k1)
-            hull = cv2.convexHull(np.float32(pts))[:, 0, :]
-            centre = hull.mean(0)
-            hull = centre + (hull - centre) * 1.04  # the user's outline is a little generous
-            polys[name] = np.clip(hull, 0, [W - 1, H - 1]).round(1).tolist()
-        img = distort_image(canvas, K, k1)
-        img = np.clip(img.astype(float) + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8)
+        img, polys = stage.view(K, R, t, {"A": block, "B": box}, size, k1, rng)
         name = f"view{v + 1:02d}.jpg"
         cv2.imwrite(os.path.join(img_dir, name), img, [cv2.IMWRITE_JPEG_QUALITY, jpeg])
-        labels_images.append({"name": name, "A": polys["A"], "B": polys["B"]})
-    labels = {
-        "$schema": "https://recon.invalid/labels.schema.json",
-        "version": 1,
-        "scenario": "affine",
-        "images": [{"name": li["name"], "polygons": {"A": li["A"], "B": li["B"]}} for li in labels_images],
-    }
-    with open(os.path.join(out, "labels.json"), "w") as f:
-        json.dump(labels, f, indent=1)
-    gt = {
+        labels_images.append({"name": name, "polygons": polys})
+    _write_json(os.path.join(out, "labels.json"), {
+        "$schema": "https://recon.invalid/labels.schema.json", "version": 1, "scenario": "affine",
+        "images": labels_images,
+    })
+    _write_json(os.path.join(out, "ground_truth.json"), {
         "K": K.tolist(),
         "distortion": {"model": "radial_k1_normalized", "k1": k1},
         "image_size": [W, H],
@@ -187,6 +208,58 @@ def make_block_box(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, j
         "block_corners": block.tolist(),
         "box_corners": box.tolist(),
         "box_from_block": A.tolist(),
-    }
-    with open(os.path.join(out, "ground_truth.json"), "w") as f:
-        json.dump(gt, f, indent=1)
+    })
+
+
+def make_moving(out: str, size=(1600, 1200), cameras: int = 2, seed: int = 0, jpeg: int = 92,
+                k1: float = -0.06) -> None:
+    """The ``moving`` scene: ``cameras`` fixed cameras photograph a block, then the block after a
+    rigid motion (turned about a tilted axis and moved: not a planar motion), in front of the
+    same static table and wall. Writes ``images/before/camK.jpg``, ``images/after/camK.jpg``,
+    labels.json (A outlined in the before images, B in the after images) and ground_truth.json.
+    """
+    rng = np.random.default_rng(seed)
+    W, H = size
+    K = _camera(size)
+    block = CUBE * 0.30 + np.array([-0.30, -0.20, 0.0])
+    axis = np.array([0.3, -0.2, 1.0])
+    axis /= np.linalg.norm(axis)
+    th = 0.55
+    Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    Rm = np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx  # Rodrigues
+    c = block.mean(0)
+    motion = np.eye(4)
+    motion[:3, :3] = Rm
+    motion[:3, 3] = c + np.array([0.42, 0.12, 0.10]) - Rm @ c
+    after = block @ Rm.T + motion[:3, 3]
+    stage = _Stage(seed)
+    target = np.array([0.0, 0.0, 0.2])
+    poses, labels_images = [], []
+    for d in ("before", "after"):
+        os.makedirs(os.path.join(out, "images", d), exist_ok=True)
+    for v in range(cameras):
+        az = -np.pi / 2 + 0.35 + (v - (cameras - 1) / 2) * 0.45
+        el = 0.7 + 0.08 * v
+        C = target + 1.5 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        R, t = look_at(C, target + np.array([0.04 * v, 0, 0]), roll=0.06 * (v - 0.5))
+        poses.append((R, t))
+        name = f"cam{v + 1}.jpg"
+        for d, corners, g in (("before", block, "A"), ("after", after, "B")):
+            img, polys = stage.view(K, R, t, {g: corners}, size, k1, rng)
+            cv2.imwrite(os.path.join(out, "images", d, name), img, [cv2.IMWRITE_JPEG_QUALITY, jpeg])
+            labels_images.append({"name": f"{d}/{name}", "polygons": polys})
+    _write_json(os.path.join(out, "labels.json"), {
+        "$schema": "https://recon.invalid/labels.schema.json", "version": 1, "scenario": "moving",
+        "images": labels_images,
+    })
+    _write_json(os.path.join(out, "ground_truth.json"), {
+        "K": K.tolist(),
+        "distortion": {"model": "radial_k1_normalized", "k1": k1},
+        "image_size": [W, H],
+        "pixel_convention": "OpenCV: the centre of the top-left pixel is (0, 0)",
+        "cameras": [{"name": f"before/cam{v + 1}.jpg", "cam_from_world_R": R.tolist(), "cam_from_world_t": t.tolist()}
+                    for v, (R, t) in enumerate(poses)],
+        "block_corners": block.tolist(),
+        "after_corners": after.tolist(),
+        "after_from_before": motion.tolist(),
+    })
