@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 OUT ?= out
 
-.PHONY: setup browser demo simulate test test-slow bench clean
+.PHONY: setup browser demo demo-moving simulate test test-slow bench clean
 
 setup: $(VENV)/.installed
 
@@ -17,6 +17,9 @@ $(VENV)/.installed: pyproject.toml scripts/install_system_deps.sh
 demo: setup
 	$(VENV)/bin/recon run sample_data/block_box --out $(OUT)/demo
 	@echo "Results: $(OUT)/demo/ (points.ply, model/, model_text/, colmap/, report.json, report.html: open it in a browser)"
+
+demo-moving: setup
+	$(VENV)/bin/recon run sample_data/moving_block --out $(OUT)/demo-moving
 
 simulate: setup
 	$(VENV)/bin/recon simulate --json $(OUT)/simulate/simulation.json --plots $(OUT)/simulate

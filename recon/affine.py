@@ -601,23 +601,26 @@ def affine_from_quasi_affine(
 
 
 def _coplanar_in_images(obs: np.ndarray, threshold: float, *, min_points: int = 8,
-                        fraction: float = 0.9) -> bool:
-    """True when one homography maps ``fraction`` of the points (M, P, 2) between the two views
-    that share most of them (within ``threshold``): the points lie on one plane, whatever the
-    frame of their reconstruction."""
+                        min_off_plane: int = 6) -> bool:
+    """True when, in every pair of views sharing ``min_points`` of the points (M, P, 2), one
+    homography maps all but fewer than ``min_off_plane`` of them (within ``threshold``): the
+    points lie on one plane, whatever the frame of their reconstruction. One view pair that
+    shows enough points off the plane is evidence enough against it."""
     import cv2
 
     seen = np.isfinite(obs[..., 0])
-    M = len(obs)
-    if M < 2:
-        return False
-    _, a, b = max((int((seen[p] & seen[q]).sum()), p, q) for p in range(M) for q in range(p + 1, M))
-    both = seen[a] & seen[b]
-    if both.sum() < min_points:
-        return False
-    H, mask = cv2.findHomography(obs[a, both].astype(np.float64), obs[b, both].astype(np.float64),
-                                 cv2.RANSAC, threshold, maxIters=2000, confidence=0.999)
-    return H is not None and mask.sum() >= fraction * both.sum()
+    tested = False
+    for a in range(len(obs)):
+        for b in range(a + 1, len(obs)):
+            both = seen[a] & seen[b]
+            if both.sum() < min_points:
+                continue
+            H, mask = cv2.findHomography(obs[a, both].astype(np.float64), obs[b, both].astype(np.float64),
+                                         cv2.RANSAC, threshold, maxIters=2000, confidence=0.999)
+            if H is None or both.sum() - mask.sum() >= min_off_plane:
+                return False
+            tested = True
+    return tested
 
 
 def _check_not_coplanar(X: np.ndarray, Y: np.ndarray) -> None:

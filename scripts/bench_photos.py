@@ -1,6 +1,7 @@
 """recon run on rendered scenes with ground truth, against COLMAP's own pipeline.
 
-Renders the block-and-box scene (recon.photos.render) at 1600×1200 with 3 and 5 views, runs
+Renders the block-and-box scene (recon.photos.render) at 1600×1200 with 3 and 5 views, and the
+moving-block scene (fixed cameras, before/after) with 2 and 3 cameras, runs
 the full pipeline (with COLMAP's reference) and prints a Markdown table: focal, principal point
 and distortion errors of recon and COLMAP against the truth, camera centre errors, and the time
 of recon's own stages against COLMAP's whole pipeline (extraction, matching, mapping) in the
@@ -17,7 +18,7 @@ import tempfile
 from benchlib import emit_table
 from recon import ReconError
 from recon.photos.pipeline import run
-from recon.photos.render import make_block_box
+from recon.photos.render import make_block_box, make_moving
 
 
 def main():
@@ -26,10 +27,13 @@ def main():
     a = ap.parse_args()
     rows = ["| views | who | focal err | principal point err px | k1 | max camera centre err (of spread) | seconds |",
             "|---|---|---|---|---|---|---|"]
-    for views in (3, 5):
+    for views in (3, 5, "moving 2", "moving 3"):
         d = tempfile.mkdtemp()
-        scene = os.path.join(d, "block_box")
-        make_block_box(scene, (1600, 1200), views, 0)
+        scene = os.path.join(d, "scene")
+        if isinstance(views, str):  # fixed cameras, the block before and after a rigid motion
+            make_moving(scene, (1600, 1200), int(views.split()[1]), 0)
+        else:
+            make_block_box(scene, (1600, 1200), views, 0)
         try:
             rep = run(os.path.join(scene, "images"), os.path.join(scene, "labels.json"), os.path.join(d, "out"))
         except ReconError as e:
@@ -49,7 +53,7 @@ def main():
                     f"{100 * max(c.get('camera_center_rel_error', [float('nan')])):.1f} % | {t['colmap']:.1f} |")
         print("\n".join(rows[-2:]), flush=True)
         os.makedirs(a.out, exist_ok=True)
-        with open(os.path.join(a.out, f"photos_{views}views.json"), "w") as f:
+        with open(os.path.join(a.out, f"photos_{str(views).replace(' ', '_')}views.json"), "w") as f:
             json.dump(rep, f, indent=1)
     emit_table(rows, a.out, "photos.md")
 

@@ -1,7 +1,9 @@
-"""Render the bundled sample scene (see recon.photos.render) into sample_data/.
+"""Render the bundled sample scenes (see recon.photos.render) into sample_data/.
 
-Writes SCENE/images/*.jpg, SCENE/labels.json (polygons of both objects in every image, as a
-user would draw them) and SCENE/ground_truth.json (K, distortion, poses, object corners, A).
+block_box/ (``affine``: a block and a stretched box, --views photos) and moving_block/
+(``moving``: two fixed cameras, the block before and after a rigid motion, in
+images/before/ and images/after/). Each gets images, labels.json (polygons as a user would
+draw them) and ground_truth.json (K, distortion, poses, object corners, the map between them).
 
     python scripts/make_sample_data.py [--out sample_data] [--size 1600x1200] [--views 5]
 """
@@ -9,7 +11,7 @@ user would draw them) and SCENE/ground_truth.json (K, distortion, poses, object 
 import argparse
 import os
 
-from recon.photos.render import make_block_box
+from recon.photos.render import make_block_box, make_moving
 
 
 def main():
@@ -23,6 +25,9 @@ def main():
     W, H = (int(v) for v in a.size.lower().split("x"))
     out = os.path.join(a.out, "block_box")
     make_block_box(out, (W, H), a.views, a.seed, k1=a.k1)
+    print(f"wrote {out}")
+    out = os.path.join(a.out, "moving_block")
+    make_moving(out, (W, H), 2, a.seed, k1=a.k1)
     print(f"wrote {out}")
 
 

@@ -111,6 +111,17 @@ class TestServer:
         r = c.get("/api/scene", headers={"Host": "attacker.example:80"})
         assert r.status_code == 403
 
+    def test_before_after_photos_are_served_by_name(self, tmp_path):
+        from recon.photos.render import make_moving
+
+        make_moving(str(tmp_path / "mv"), (320, 240), 2, 0)
+        c = create_app(open_scene(str(tmp_path / "mv"))).test_client()
+        names = [i["name"] for i in c.get("/api/scene").get_json()["images"]]
+        assert names == ["before/cam1.jpg", "before/cam2.jpg", "after/cam1.jpg", "after/cam2.jpg"]
+        assert c.get("/images/after/cam2.jpg").status_code == 200
+        assert c.get("/images/after/../labels.json").status_code == 404
+        assert c.get("/images/before").status_code == 404
+
     def test_bad_scene_is_a_recon_error(self, tmp_path):
         with pytest.raises(ReconError) as e:
             open_scene(str(tmp_path))

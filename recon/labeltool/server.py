@@ -153,6 +153,7 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY):
 
     app = Flask(__name__, static_folder=None)
     app.config["MAX_CONTENT_LENGTH"] = max_body
+    app.url_map.merge_slashes = False  # "//etc/passwd" is a 404, not a redirect
     app.json.sort_keys = False
     sizes = {n: scene.size for n in scene.names}
     jobs = _Jobs()
@@ -190,9 +191,9 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY):
     def assets(name):
         return send_from_directory(STATIC, name)  # safe_join: no path outside STATIC
 
-    @app.get("/images/<name>")
+    @app.get("/images/<path:name>")
     def image(name):
-        if name not in sizes:  # only what images/ holds, by exact name
+        if name not in sizes:  # only the photos list_images found (before/NAME for moving), by exact name
             abort(404)
         return send_from_directory(scene.image_dir, name)
 

@@ -212,7 +212,7 @@ def make_block_box(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, j
 
 
 def make_moving(out: str, size=(1600, 1200), cameras: int = 2, seed: int = 0, jpeg: int = 92,
-                k1: float = -0.06) -> None:
+                k1: float = -0.06, distance: float = 1.1) -> None:
     """The ``moving`` scene: ``cameras`` fixed cameras photograph a block, then the block after a
     rigid motion (turned about a tilted axis and moved: not a planar motion), in front of the
     same static table and wall. Writes ``images/before/camK.jpg``, ``images/after/camK.jpg``,
@@ -233,14 +233,14 @@ def make_moving(out: str, size=(1600, 1200), cameras: int = 2, seed: int = 0, jp
     motion[:3, 3] = c + np.array([0.42, 0.12, 0.10]) - Rm @ c
     after = block @ Rm.T + motion[:3, 3]
     stage = _Stage(seed)
-    target = np.array([0.0, 0.0, 0.2])
+    target = np.array([0.06, -0.04, 0.2])
     poses, labels_images = [], []
     for d in ("before", "after"):
         os.makedirs(os.path.join(out, "images", d), exist_ok=True)
     for v in range(cameras):
         az = -np.pi / 2 + 0.35 + (v - (cameras - 1) / 2) * 0.45
         el = 0.7 + 0.08 * v
-        C = target + 1.5 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        C = target + distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         R, t = look_at(C, target + np.array([0.04 * v, 0, 0]), roll=0.06 * (v - 0.5))
         poses.append((R, t))
         name = f"cam{v + 1}.jpg"

@@ -1,0 +1,118 @@
+"""The ``moving`` scenario end to end: fixed cameras, an object before and after a rigid motion."""
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from recon import ReconError
+from recon.photos.pipeline import list_images, run
+from recon.photos.render import make_moving
+
+#: 800×600, three fixed cameras (full K): what recon must reach
+FOCAL_REL_TOL = 0.02
+PRINCIPAL_POINT_TOL_PX = 10.0
+K1_REL_TOL = 0.2
+CAMERA_CENTER_REL_TOL = 0.01
+
+
+@pytest.fixture(scope="module")
+def moving_scene(tmp_path_factory):
+    d = tmp_path_factory.mktemp("moving") / "moving_block"
+    make_moving(str(d), (800, 600), 3, 0)
+    return d
+
+
+@pytest.fixture(scope="module")
+def moving_report(moving_scene):
+    out = moving_scene / "out"
+    run(str(moving_scene / "images"), str(moving_scene / "labels.json"), str(out), colmap=False)
+    return json.loads((out / "report.json").read_text()), out
+
+
+def test_layout_lists_before_then_after(moving_scene):
+    names, _, size = list_images(str(moving_scene / "images"), read=False)
+    assert names == [f"before/cam{k}.jpg" for k in (1, 2, 3)] + [f"after/cam{k}.jpg" for k in (1, 2, 3)]
+    assert size == (800, 600)
+
+
+def test_moving_against_ground_truth(moving_report):
+    rep, out = moving_report
+    assert rep["scenario"] == "moving" and rep["num_images_used"] == 3  # one view per camera
+    assert rep["intrinsics_model"] == "general"
+    g = rep["ground_truth"]["recon"]
+    assert g["focal_rel_error"] < FOCAL_REL_TOL
+    assert g["principal_point_error_px"] < PRINCIPAL_POINT_TOL_PX
+    assert g["k1_rel_error"] < K1_REL_TOL
+    assert max(g["camera_center_rel_error"]) < CAMERA_CENTER_REL_TOL
+    # the motion the pairs give is rigid: in the metric frame its linear part is a rotation
+    rule = rep["diagnostics"]["affine"]["rule"]
+    assert rule in ("defective_double_eigenvalue", "modulus_constraint", "common_conic")
+
+
+def test_moving_exports_open(moving_report):
+    import open3d as o3d
+    import pycolmap
+
+    _, out = moving_report
+    assert len(o3d.io.read_point_cloud(str(out / "points.ply")).points) > 200
+    rec = pycolmap.Reconstruction(str(out / "model"))
+    assert sorted(im.name for im in rec.images.values()) == [f"before/cam{k}.jpg" for k in (1, 2, 3)]
+    rec.update_point_3d_errors()
+    assert rec.compute_mean_reprojection_error() < 2.0
+
+
+def test_static_points_inside_a_rough_outline_are_not_paired(moving_report, moving_scene):
+    """Every pair is on the block: the static table inside the generous outline is merged, not paired."""
+    from recon.photos.pipeline import Workspace
+    from recon.photos.colmap_db import read_features
+    from recon.photos.labels import load_labels
+    from recon.photos.moving import moving_scene as scene_of
+
+    names, _, size = list_images(str(moving_scene / "images"), read=False)
+    labels = load_labels(str(moving_scene / "labels.json"), {n: size for n in names})
+    ws = Workspace(str(moving_scene / "images"), str(moving_scene / "labels.json"), str(moving_scene / "out"))
+    ms = scene_of(read_features(ws.work_path("database.db"), names), labels)
+    assert ms.static.sum() > 20  # table and wall points tracked before and after, found in place
+    # pairs join different points: the after point moved in every camera that sees both
+    i, j = ms.pairs.T
+    both = np.isfinite(ms.observations[:, i, 0]) & np.isfinite(ms.observations[:, j, 0])
+    moved = np.linalg.norm(ms.observations[:, i] - ms.observations[:, j], axis=-1)
+    assert np.all(moved[both] > 1.5)
+    assert not ms.static[i].any() and not ms.static[j].any()
+
+
+class TestLayoutRefusals:
+    def _copy(self, scene, tmp_path):
+        d = tmp_path / "m"
+        shutil.copytree(scene / "images", d / "images")
+        shutil.copy(scene / "labels.json", d / "labels.json")
+        return d
+
+    def _refused(self, d, reason):
+        with pytest.raises(ReconError) as e:
+            run(str(d / "images"), str(d / "labels.json"), str(d / "out"), colmap=False)
+        assert e.value.reason == reason
+        assert not (d / "out").exists()
+        return e.value
+
+    def test_names_must_match(self, moving_scene, tmp_path):
+        d = self._copy(moving_scene, tmp_path)
+        os.rename(d / "images" / "after" / "cam3.jpg", d / "images" / "after" / "cam9.jpg")
+        assert "cam9.jpg" in self._refused(d, "bad_layout").message
+
+    def test_moving_labels_need_before_after(self, moving_scene, scene, tmp_path):
+        d = self._copy(scene, tmp_path)  # the flat block_box photos
+        L = json.loads((d / "labels.json").read_text())
+        L["scenario"] = "moving"
+        (d / "labels.json").write_text(json.dumps(L))
+        assert "before/" in self._refused(d, "bad_layout").message
+
+    def test_before_after_needs_moving_labels(self, moving_scene, tmp_path):
+        d = self._copy(moving_scene, tmp_path)
+        L = json.loads((d / "labels.json").read_text())
+        L["scenario"] = "affine"
+        (d / "labels.json").write_text(json.dumps(L))
+        assert "moving" in self._refused(d, "bad_layout").message
