@@ -68,7 +68,8 @@ def _cmd_stage(args) -> int:
     from .photos import pipeline
 
     images, labels, out = _scene_paths(args)
-    ws = pipeline.Workspace(images, labels, out, args.camera_model, args.intrinsics, args.verbose)
+    ws = pipeline.Workspace(images, labels, out, args.camera_model, args.intrinsics, args.verbose,
+                            args.matcher, args.overlap, args.vocab_tree)
     path = getattr(pipeline, f"stage_{args.command}")(ws, args.force)
     print(f"{args.command}: {path}")
     return 0
@@ -79,7 +80,8 @@ def _cmd_run(args) -> int:
 
     images, labels, out = _scene_paths(args)
     report = run(images, labels, out, colmap=not args.no_colmap, camera_model=args.camera_model,
-                 intrinsics=args.intrinsics, verbose=args.verbose, force=args.force)
+                 intrinsics=args.intrinsics, verbose=args.verbose, force=args.force,
+                 matcher=args.matcher, overlap=args.overlap, vocab_tree=args.vocab_tree)
     K = np.array(report["K"])
     print(f"\nrecon: K = [[{K[0, 0]:.1f}, {K[0, 1]:.2f}, {K[0, 2]:.1f}], [0, {K[1, 1]:.1f}, {K[1, 2]:.1f}]]  "
           f"k1 = {report['distortion']['k1']:.4f}  rms = {report['reprojection_rms_px']:.3f} px  "
@@ -162,6 +164,12 @@ def build_parser() -> argparse.ArgumentParser:
         r.add_argument("--intrinsics", choices=("general", "zero_skew", "square_pixels"),
                        help="recon's intrinsics model (default: general from 3 views, square_pixels from 2)")
         r.add_argument("--force", action="store_true", help="redo stages even when their output is current")
+        r.add_argument("--matcher", choices=("exhaustive", "sequential", "vocab_tree"), default="exhaustive",
+                       help="which image pairs COLMAP matches: every pair (default; small sets), each with the "
+                       "next --overlap in name order (sequences), or the most similar by a vocabulary tree "
+                       "(large sets; needs --vocab-tree)")
+        r.add_argument("--overlap", type=_positive_int, default=10, help="sequential matching: neighbours per image (default 10)")
+        r.add_argument("--vocab-tree", metavar="FILE", help="COLMAP vocabulary tree file for --matcher vocab_tree")
 
     r = sub.add_parser(
         "run",

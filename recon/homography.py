@@ -103,6 +103,33 @@ def scale_from_pure_translation(H: np.ndarray) -> float:
     return float(-(f0 @ slope) / den)
 
 
+def pure_translation_homographies(pairs) -> list[dict]:
+    """Standard homographies of planes seen by two views that differ by a pure translation.
+
+    For each plane's point pairs, the homography H (normalised DLT, arbitrary scale), its σ
+    (:func:`scale_from_pure_translation`) and the standard homography H/σ = I + K t nᵀ K⁻¹.
+    ``rank1_residual`` is the second singular value of H/σ - I over its first: 0 for an exact
+    pure translation, so it also tells whether the two views really are one.
+
+    Parameters
+    ----------
+    pairs : list of (x1 (N_p, 2), x2 (N_p, 2)), N_p >= 4, pixels of the same two views
+
+    Returns
+    -------
+    list of {"sigma", "standard_homography" (3, 3) list, "rank1_residual", "points"}
+    """
+    out = []
+    for x1, x2 in pairs:
+        H = homography_dlt(np.asarray(x1, float), np.asarray(x2, float))
+        sigma = scale_from_pure_translation(H)
+        S = H / sigma
+        sv = np.linalg.svd(S - np.eye(3), compute_uv=False)
+        out.append({"sigma": float(sigma), "standard_homography": S.tolist(),
+                    "rank1_residual": float(sv[1] / sv[0]) if sv[0] > 0 else 0.0, "points": int(len(x1))})
+    return out
+
+
 def numerical_rank(M: np.ndarray, tol: float = RANK_TOL) -> int:
     """Number of singular values of M above ``tol`` times the largest."""
     s = np.linalg.svd(M, compute_uv=False)

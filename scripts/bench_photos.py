@@ -46,7 +46,7 @@ def main():
         k1_true = g["distortion"]["k1"]
         rows.append(f"| {views} | recon | {100 * g['recon']['focal_rel_error']:.2f} % | "
                     f"{g['recon']['principal_point_error_px']:.1f} | {rep['distortion']['k1']:.4f} (true {k1_true}) | "
-                    f"{100 * max(g['recon']['camera_center_rel_error']):.3f} % | {ours:.1f} |")
+                    f"{100 * max(g['recon'].get('camera_center_rel_error', [float('nan')])):.3f} % | {ours:.1f} |")
         c = g["colmap"]
         rows.append(f"| {views} | COLMAP | {100 * c['focal_rel_error']:.2f} % | {c['principal_point_error_px']:.1f} | "
                     f"{rep['colmap']['distortion'].get('k', float('nan')):.4f} | "

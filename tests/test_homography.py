@@ -199,3 +199,25 @@ class TestMovingPlanes:
             x1 = pairs[4][0]
             pairs[4] = (x1, apply_homography(hg.standard_homography(K, R2, t2, n), x1) + rng.normal(0, 0.5, x1.shape))
             assert hg.find_moving_planes(pairs) == [4]
+
+
+def test_pure_translation_standard_homographies_recover_sigma():
+    """Planes seen under a pure translation: σ and H/σ = K (I + t nᵀ) K⁻¹ from noisy points."""
+    rng = np.random.default_rng(11)
+    K = np.array([[900.0, 0.5, 320.0], [0.0, 880.0, 240.0], [0.0, 0.0, 1.0]])
+    t = np.array([0.3, -0.1, 0.05])
+    pairs, truth, scales = [], [], []
+    for _ in range(3):
+        n = rng.normal(size=3)
+        n = n / np.linalg.norm(n) * rng.uniform(0.2, 0.5)
+        n[2] = -abs(n[2]) - 0.2  # plane n.x = 1 in front of the camera
+        H = hg.standard_homography(K, np.eye(3), t, n)
+        x1 = rng.uniform([0, 0], [640, 480], (60, 2))
+        x2h = np.c_[x1, np.ones(60)] @ H.T
+        x2 = x2h[:, :2] / x2h[:, 2:] + rng.normal(0, 0.2, (60, 2))
+        pairs.append((x1, x2))
+        truth.append(H)
+    for got, H in zip(hg.pure_translation_homographies(pairs), truth):
+        S = np.array(got["standard_homography"])
+        assert np.linalg.norm(S - H) < 5e-3 * np.linalg.norm(H)  # DLT scale is arbitrary; 0.2 px noise
+        assert got["rank1_residual"] < 1e-2

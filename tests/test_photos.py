@@ -40,6 +40,7 @@ def test_report_contract(report):
     for key in ("rotation_deg", "center_rel", "point_rel_rmse"):
         assert key in rep["comparison"]
     assert set(rep["timings"]) >= {"features", "match", "reconstruct", "colmap", "compare", "export", "recon_total"}
+    assert rep["diagnostics"]["pure_translation"] == []  # every view turns: no standard homographies
 
 
 def test_exports_open_in_their_tools(report):
@@ -170,3 +171,33 @@ def test_infinite_homography_span_check_reported(report):
     finite = [v for v in span if v == v]
     # well below the 0.85+ of homographies the cameras do not support (see test_engine)
     assert finite and min(finite) < 0.2
+
+
+def test_sequential_matching_redoes_the_match_stage(report, tmp_path, capsys):
+    """Changing --matcher invalidates the verified matches; the stamp records the setting."""
+    _, out = report
+    d = tmp_path / "seq"
+    shutil.copytree(out.parent / "images", d / "images")
+    shutil.copy(out.parent / "labels.json", d / "labels.json")
+    assert main(["features", str(d)]) == 0
+    assert main(["match", str(d), "--matcher", "sequential", "--overlap", "2"]) == 0
+    assert (d / "out" / ".work" / "matched").read_text() == "sequential overlap=2\n"
+    assert main(["match", str(d), "--matcher", "sequential", "--overlap", "2"]) == 0
+    assert "match: current, skipped" in capsys.readouterr().err
+    from recon.photos.colmap_db import read_features
+
+    names = sorted(os.listdir(d / "images"))
+    pairs = set(read_features(str(d / "out" / ".work" / "database.db"), names).matches)
+    assert pairs and all(j - i <= 2 for i, j in pairs)  # only neighbours in name order
+    assert main(["match", str(d)]) == 0  # back to exhaustive: redone
+    assert "match: exhaustive, verified" in capsys.readouterr().err
+    pairs = set(read_features(str(d / "out" / ".work" / "database.db"), names).matches)
+    assert any(j - i > 2 for i, j in pairs)
+
+
+def test_vocab_tree_needs_a_tree_file(scene, tmp_path):
+    with pytest.raises(ReconError) as e:
+        run(str(scene / "images"), str(scene / "labels.json"), str(tmp_path / "out"), colmap=False,
+            matcher="vocab_tree", vocab_tree=str(tmp_path / "none.bin"))
+    assert e.value.reason == "missing_vocab_tree"
+    assert not (tmp_path / "out").exists()  # refused before anything is written

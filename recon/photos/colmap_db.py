@@ -46,14 +46,30 @@ def extract(
     )
 
 
-def match(database: str, *, num_threads: int = 2, verbose: bool = False, seed: int = 0,
-          multiple_models: bool = True) -> None:
-    """Exhaustive matching with verified two-view geometry in a COLMAP database.
+MATCHERS = ("exhaustive", "sequential", "vocab_tree")
 
+
+def match(database: str, *, num_threads: int = 2, verbose: bool = False, seed: int = 0,
+          multiple_models: bool = True, matcher: str = "exhaustive", overlap: int = 10,
+          vocab_tree: str | None = None) -> None:
+    """Matching with verified two-view geometry in a COLMAP database.
+
+    ``matcher``: ``exhaustive`` (every pair; small sets), ``sequential`` (each image with the
+    next ``overlap`` in name order; videos and walks) or ``vocab_tree`` (the most similar images
+    by a vocabulary tree, ``vocab_tree`` a COLMAP tree file; large unordered sets).
     ``multiple_models`` (recon's default) lets a pair keep several verified geometries;
     ``False`` is COLMAP's own default, used for the reference reconstruction.
     """
     import pycolmap
+
+    if matcher not in MATCHERS:
+        raise ReconError("bad_argument", f"matcher={matcher!r} is not one of {MATCHERS}.")
+    if matcher == "vocab_tree" and (vocab_tree is None or not os.path.exists(vocab_tree)):
+        raise ReconError(
+            "missing_vocab_tree",
+            f"Vocabulary-tree matching needs a COLMAP vocabulary tree file (--vocab-tree PATH); "
+            f"{vocab_tree!r} does not exist, and recon does not download one.",
+        )
 
     pycolmap.logging.minloglevel = 0 if verbose else 2
     verification = pycolmap.TwoViewGeometryOptions()
@@ -61,10 +77,15 @@ def match(database: str, *, num_threads: int = 2, verbose: bool = False, seed: i
     # geometries, so the static scene's survives next to the object-to-object one.
     verification.multiple_models = multiple_models
     verification.ransac.random_seed = seed  # reproducible verification
-    pycolmap.match_exhaustive(
-        database, matching_options=pycolmap.FeatureMatchingOptions(num_threads=num_threads),
-        verification_options=verification, device=pycolmap.Device.cpu,
-    )
+    options = dict(matching_options=pycolmap.FeatureMatchingOptions(num_threads=num_threads),
+                   verification_options=verification, device=pycolmap.Device.cpu)
+    if matcher == "exhaustive":
+        pycolmap.match_exhaustive(database, **options)
+    elif matcher == "sequential":
+        pycolmap.match_sequential(database, pairing_options=pycolmap.SequentialPairingOptions(overlap=overlap), **options)
+    else:
+        pycolmap.match_vocabtree(database, pairing_options=pycolmap.VocabTreePairingOptions(vocab_tree_path=vocab_tree),
+                                 **options)
 
 
 def extract_and_match(image_dir: str, database: str, *, camera_model: str = "SIMPLE_RADIAL",

@@ -105,6 +105,14 @@ class Workspace:
     camera_model: str = "SIMPLE_RADIAL"
     intrinsics: str | None = None
     verbose: bool = False
+    matcher: str = "exhaustive"
+    overlap: int = 10
+    vocab_tree: str | None = None
+
+    def matching(self) -> str:
+        """The matching settings, as the ``matched`` stamp records them."""
+        extra = {"sequential": f" overlap={self.overlap}", "vocab_tree": f" tree={self.vocab_tree}"}.get(self.matcher, "")
+        return f"{self.matcher}{extra}\n"
 
     def path(self, *parts: str) -> str:
         return os.path.join(self.out, *parts)
@@ -191,19 +199,33 @@ def stage_match(ws: Workspace, force: bool = False) -> str:
     stamp = ws.work_path("matched")
     if not os.path.exists(db):
         raise ReconError("missing_stage", f"{db} does not exist; run `recon features` first.")
-    if not force and _current([stamp], [ws.work_path("features.done")]):
+    same = os.path.exists(stamp) and open(stamp).read() == ws.matching()
+    if not force and same and _current([stamp], [ws.work_path("features.done")]):
         _say("match: current, skipped")
         return db
-    _say("match: exhaustive, verified ...")
+    _say(f"match: {ws.matcher}, verified ...")
     t = time.perf_counter()
     tmp = db + ".tmp"
     shutil.copyfile(db, tmp)
-    match(tmp, verbose=ws.verbose)
+    if not same and os.path.exists(stamp):  # other settings: start from the features alone
+        _clear_matches(tmp)
+    match(tmp, verbose=ws.verbose, matcher=ws.matcher, overlap=ws.overlap, vocab_tree=ws.vocab_tree)
     _replace(tmp, db)
     with open(stamp, "w") as f:
-        f.write("ok\n")
+        f.write(ws.matching())
     _timed(ws, "match", time.perf_counter() - t)
     return db
+
+
+def _clear_matches(database: str) -> None:
+    import pycolmap
+
+    db = pycolmap.Database.open(database)
+    try:
+        db.clear_matches()
+        db.clear_two_view_geometries()
+    finally:
+        db.close()
 
 
 def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
@@ -248,7 +270,8 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
         planes=faces if len(faces) >= 4 else None,  # WH02 check on H_inf (Prop. 5)
     )
     diagnostics = dict(res.diagnostics, faces={  # the planar faces the span check used
-        "num_faces": len(faces), "face_sizes": [int(len(f)) for f in faces]})
+        "num_faces": len(faces), "face_sizes": [int(len(f)) for f in faces]},
+        pure_translation=_pure_translation(res, obs, faces, names))
     used = _observations_used(res, obs)
     tmp = out + ".tmp.npz"
     np.savez(
@@ -260,6 +283,33 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     )
     _replace(tmp, out)
     _timed(ws, "reconstruct", time.perf_counter() - t)
+    return out
+
+
+def _pure_translation(res, obs: np.ndarray, faces: list, names: list, max_rotation_deg: float = 0.5,
+                      min_points: int = 8) -> list[dict]:
+    """WH02 standard homographies (σ) of the faces between view 0 and every view that differs
+    from it by a pure translation (rotation under ``max_rotation_deg``); empty when none does."""
+    from ..errors import ReconError as _E
+    from ..homography import pure_translation_homographies
+
+    u = res.projective.undistort(obs)
+    out = []
+    for i in range(1, len(names)):
+        R = res.metric.rotations[i] @ res.metric.rotations[0].T
+        angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+        if angle >= max_rotation_deg:
+            continue
+        pairs = []
+        for f in faces:
+            seen = f[np.isfinite(u[0, f, 0]) & np.isfinite(u[i, f, 0])]
+            if len(seen) >= min_points:
+                pairs.append((u[0, seen], u[i, seen]))
+        try:
+            planes = pure_translation_homographies(pairs)
+        except _E as e:
+            planes = [{"error": e.message}]
+        out.append({"views": [names[0], names[i]], "rotation_deg": angle, "planes": planes})
     return out
 
 
@@ -457,7 +507,8 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
 def run(
     image_dir: str, labels_path: str, out: str, *, colmap: bool = True,
     camera_model: str = "SIMPLE_RADIAL", intrinsics: str | None = None, verbose: bool = False,
-    ground_truth: str | None = None, force: bool = False,
+    ground_truth: str | None = None, force: bool = False, matcher: str = "exhaustive",
+    overlap: int = 10, vocab_tree: str | None = None,
 ) -> dict:
     """All stages, skipping the current ones; returns the report (also OUT/report.json).
 
@@ -468,7 +519,17 @@ def run(
     names, _, size = list_images(image_dir, read=False)
     labels = load_labels(labels_path, {n: size for n in names})
     _check_scenario(labels, names)
-    ws = Workspace(image_dir, labels_path, out, camera_model, intrinsics, verbose)
+    from .colmap_db import MATCHERS
+
+    if matcher not in MATCHERS:
+        raise ReconError("bad_argument", f"matcher={matcher!r} is not one of {MATCHERS}.")
+    if matcher == "vocab_tree" and (vocab_tree is None or not os.path.exists(vocab_tree)):
+        raise ReconError(
+            "missing_vocab_tree",
+            f"Vocabulary-tree matching needs a COLMAP vocabulary tree file (--vocab-tree PATH); "
+            f"{vocab_tree!r} does not exist, and recon does not download one.",
+        )
+    ws = Workspace(image_dir, labels_path, out, camera_model, intrinsics, verbose, matcher, overlap, vocab_tree)
     stage_features(ws, force)
     stage_match(ws, force)
     stage_reconstruct(ws, force)
