@@ -67,7 +67,8 @@ def moving_scene(features: Features, labels: Labels, *, static_px: float = 1.5) 
     scene_features, cross = split_cross_object_matches(features, labels)
     within = {(i, j): m for (i, j), m in scene_features.matches.items() if (i < M) == (j < M)}
     tracks = build_tracks(replace(scene_features, matches=within))
-    found = correspondences_from_polygons(replace(scene_features, matches=within), tracks, labels, cross_matches=cross)
+    found = correspondences_from_polygons(replace(scene_features, matches=within), tracks, labels, cross_matches=cross,
+                                          tracked_only=False)
     obs2 = tracks.observations
     N = obs2.shape[1]
     is_before = np.isfinite(obs2[:M, :, 0]).any(axis=0)
@@ -112,3 +113,80 @@ def moving_scene(features: Features, labels: Labels, *, static_px: float = 1.5) 
     log.info("moving: %d tracks, %d static merged, %d A/B pairs", N, merged, len(pairs))
     return MovingScene(obs[:, keep], new[pairs].reshape(-1, 2), static[keep], [f for f in faces if len(f) >= 6],
                        tracks.keypoint[:, keep])
+
+
+def moved_planes(scene: MovingScene, names: list, *, threshold: float = 3.0, min_points: int = 8,
+                 max_planes: int = 4) -> dict:
+    """Which planes moved between a before photo and an after photo, by WH02's rank-4 family
+    (:func:`recon.homography.find_moving_planes`): a check of the static/moved split that the
+    pixel test of :func:`moving_scene` makes.
+
+    Between the before photo of camera a and the after photo of camera b, the homographies of
+    the planes that stayed put lie in one family H_∞ + e aᵀ, and a plane that moved leaves it.
+    The object's planes form a family of their own (a rigid body seen by camera a and by
+    camera b moved with it), so the search returns the two rigid groups and cannot say which
+    one is the background; the check is that its split is the pixel test's split. Planes are
+    found by sequential MAGSAC (``threshold`` px, ``min_points``, up to ``max_planes`` of each
+    kind) among the static points and among the A ↔ B pairs (A in photo a, B in photo b), for
+    the first camera pair (a, b), a != b, with two planes of each kind.
+
+    Returns
+    -------
+    {"photos": [before name, after name], "planes": [{"kind": "static" | "object", "points",
+    "moved"}], "static_flagged", "object_flagged", "object_planes", "split_matches": bool};
+    {"error": ...} when no camera pair shows two planes of each kind.
+    """
+    from .. import homography as hg
+
+    obs = scene.observations
+    M = obs.shape[0]
+    found = None
+    for a in range(M):
+        for b in range(M):
+            if a != b and found is None:
+                planes, kinds = _planes_between(scene, a, b, threshold, min_points, max_planes)
+                if kinds.count("static") >= 2 and kinds.count("object") >= 2:
+                    found = (a, b, planes, kinds)
+    if found is None:
+        return {"error": "no camera pair shows two static and two object planes "
+                f"({min_points}+ points each): the split was not checked"}
+    a, b, planes, kinds = found
+    moved = set(hg.find_moving_planes(planes, threshold=threshold))
+    static_idx = {n for n, k in enumerate(kinds) if k == "static"}
+    object_idx = set(range(len(kinds))) - static_idx
+    return {
+        "photos": [f"{BEFORE}/{names[a]}", f"{AFTER}/{names[b]}"],
+        "planes": [{"kind": k, "points": int(len(p[0])), "moved": n in moved}
+                   for n, (k, p) in enumerate(zip(kinds, planes))],
+        "static_flagged": len(moved & static_idx),
+        "object_flagged": len(moved & object_idx),
+        "object_planes": len(object_idx),
+        "split_matches": moved in (static_idx, object_idx),
+    }
+
+
+def _planes_between(scene: MovingScene, a: int, b: int, threshold: float, min_points: int, max_planes: int):
+    import cv2
+
+    obs = scene.observations
+    cols = np.flatnonzero(scene.static & np.isfinite(obs[a, :, 0]) & np.isfinite(obs[b, :, 0]))
+    sources = [("static", obs[a, cols], obs[b, cols])]
+    if len(scene.pairs):
+        i, j = scene.pairs.T
+        ok = np.isfinite(obs[a, i, 0]) & np.isfinite(obs[b, j, 0])
+        sources.append(("object", obs[a, i[ok]], obs[b, j[ok]]))
+    planes, kinds = [], []
+    for kind, x1, x2 in sources:
+        left = np.arange(len(x1))
+        for _ in range(max_planes):
+            if len(left) < min_points:
+                break
+            H, mask = cv2.findHomography(x1[left], x2[left], cv2.USAC_MAGSAC, threshold, maxIters=5000,
+                                         confidence=0.999)
+            if H is None or mask.sum() < min_points:
+                break
+            inl = mask.ravel().astype(bool)
+            planes.append((x1[left[inl]], x2[left[inl]]))
+            kinds.append(kind)
+            left = left[~inl]
+    return planes, kinds

@@ -241,12 +241,14 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     labels = load_labels(ws.labels_path, {n: size for n in photos})
     _check_scenario(labels, photos)
     t = time.perf_counter()
+    extra_diagnostics = {}
     if labels.scenario == "moving":
         from .colmap_db import read_features
-        from .moving import moving_scene
+        from .moving import moved_planes, moving_scene
 
         ms = moving_scene(read_features(ws.work_path("database.db"), photos), labels)
         names = photos[: len(photos) // 2]  # one view per camera, named by its before photo
+        extra_diagnostics["moved_planes"] = moved_planes(ms, [n.split("/", 1)[1] for n in names])
         view_of = {n: m % len(names) for m, n in enumerate(photos)}
         track_obs, found_pairs, faces, keypoint = ms.observations, ms.pairs, ms.faces, ms.keypoint[: len(names)]
     else:
@@ -271,7 +273,7 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     )
     diagnostics = dict(res.diagnostics, faces={  # the planar faces the span check used
         "num_faces": len(faces), "face_sizes": [int(len(f)) for f in faces]},
-        pure_translation=_pure_translation(res, obs, faces, names))
+        pure_translation=_pure_translation(res, obs, faces, names), **extra_diagnostics)
     used = _observations_used(res, obs)
     tmp = out + ".tmp.npz"
     np.savez(

@@ -122,14 +122,17 @@ class _Stage:
         light = np.array([0.4, -0.5, 0.8])
         self.light = light / np.linalg.norm(light)
 
-    def view(self, K, R, t, objects: dict, size, k1: float, rng: np.random.Generator):
+    def view(self, K, R, t, objects: dict, size, k1: float, rng: np.random.Generator, props: dict | None = None):
         """The image (H, W, 3) uint8 of ``objects`` {name: corners (8, 3)} and the user's outline
-        of each object (a slightly generous convex hull, pixels)."""
+        of each object (a slightly generous convex hull, pixels). ``props`` {name: (corners,
+        prints)} are drawn too (with their own prints) but not outlined."""
         W, H = size
         canvas = np.full((H, W, 3), 90, np.uint8)
         depth = np.full((H, W), np.inf)
         for quad, tex, shade in ((self.wall, self.wall_tex, 0.7), (self.table, self.table_tex, 0.9)):
             draw_tiled(canvas, depth, tex, quad, K, R, t, shade)
+        for corners, prints in (props or {}).values():
+            self._draw_box(canvas, depth, K, R, t, corners, prints, size)
         polys = {}
         for name, corners in objects.items():
             hull = []
@@ -152,6 +155,18 @@ class _Stage:
         img = distort_image(canvas, K, k1)
         img = np.clip(img.astype(float) + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8)
         return img, polys
+
+
+    def _draw_box(self, canvas, depth, K, R, t, corners, prints, size):
+        W, H = size
+        for f, face in enumerate(FACES):
+            P = corners[list(face)]
+            normal = np.cross(P[1] - P[0], P[3] - P[0])
+            if normal @ (-R.T @ t - P.mean(0)) <= 0:
+                continue
+            x, z = project(K, R, t, P)
+            shade = 0.55 + 0.45 * max(0.0, float(normal / np.linalg.norm(normal) @ self.light))
+            draw_quad(canvas, depth, prints[f], x, np.full((H, W), z.mean()), shade)
 
 
 def _camera(size):
@@ -212,7 +227,7 @@ def make_block_box(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, j
 
 
 def make_moving(out: str, size=(1600, 1200), cameras: int = 2, seed: int = 0, jpeg: int = 92,
-                k1: float = -0.06, distance: float = 1.1) -> None:
+                k1: float = -0.06, distance: float = 1.1, spread: float = 0.45) -> None:
     """The ``moving`` scene: ``cameras`` fixed cameras photograph a block, then the block after a
     rigid motion (turned about a tilted axis and moved: not a planar motion), in front of the
     same static table and wall. Writes ``images/before/camK.jpg``, ``images/after/camK.jpg``,
@@ -224,7 +239,7 @@ def make_moving(out: str, size=(1600, 1200), cameras: int = 2, seed: int = 0, jp
     block = CUBE * 0.30 + np.array([-0.30, -0.20, 0.0])
     axis = np.array([0.3, -0.2, 1.0])
     axis /= np.linalg.norm(axis)
-    th = 0.55
+    th = -0.55
     Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     Rm = np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx  # Rodrigues
     c = block.mean(0)
@@ -233,19 +248,22 @@ def make_moving(out: str, size=(1600, 1200), cameras: int = 2, seed: int = 0, jp
     motion[:3, 3] = c + np.array([0.42, 0.12, 0.10]) - Rm @ c
     after = block @ Rm.T + motion[:3, 3]
     stage = _Stage(seed)
+    # a static box with its own prints: more static planes than the table, as in a real room
+    crate = CUBE * np.array([0.22, 0.18, 0.16]) + np.array([-0.62, 0.02, 0.0])
+    props = {"crate": (crate, [texture(np.random.default_rng([seed, 50 + f])) for f in range(6)])}
     target = np.array([0.06, -0.04, 0.2])
     poses, labels_images = [], []
     for d in ("before", "after"):
         os.makedirs(os.path.join(out, "images", d), exist_ok=True)
     for v in range(cameras):
-        az = -np.pi / 2 + 0.35 + (v - (cameras - 1) / 2) * 0.45
+        az = -np.pi / 2 + 0.35 + (v - (cameras - 1) / 2) * spread
         el = 0.7 + 0.08 * v
         C = target + distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         R, t = look_at(C, target + np.array([0.04 * v, 0, 0]), roll=0.06 * (v - 0.5))
         poses.append((R, t))
         name = f"cam{v + 1}.jpg"
         for d, corners, g in (("before", block, "A"), ("after", after, "B")):
-            img, polys = stage.view(K, R, t, {g: corners}, size, k1, rng)
+            img, polys = stage.view(K, R, t, {g: corners}, size, k1, rng, props)
             cv2.imwrite(os.path.join(out, "images", d, name), img, [cv2.IMWRITE_JPEG_QUALITY, jpeg])
             labels_images.append({"name": f"{d}/{name}", "polygons": polys})
     _write_json(os.path.join(out, "labels.json"), {
@@ -262,4 +280,5 @@ def make_moving(out: str, size=(1600, 1200), cameras: int = 2, seed: int = 0, jp
         "block_corners": block.tolist(),
         "after_corners": after.tolist(),
         "after_from_before": motion.tolist(),
+        "static_box_corners": crate.tolist(),
     })
