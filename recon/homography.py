@@ -103,6 +103,16 @@ def scale_from_pure_translation(H: np.ndarray) -> float:
     return float(-(f0 @ slope) / den)
 
 
+def thin(pair, max_points: int = 60):
+    """A plane's point pairs (x1, x2) cut to at most ``max_points``, evenly spaced (no
+    randomness): a joint homography fit gains little from more, and costs in proportion."""
+    x1, x2 = pair
+    if len(x1) <= max_points:
+        return x1, x2
+    k = np.linspace(0, len(x1) - 1, max_points).round().astype(int)
+    return x1[k], x2[k]
+
+
 def pure_translation_homographies(pairs) -> list[dict]:
     """Standard homographies of planes seen by two views that differ by a pure translation.
 
@@ -397,6 +407,6 @@ def infinite_homography_check(
         # measured in normalised image coordinates: in pixels the translation entries dominate
         T0 = normalizing_transform_2d(np.vstack([p[0] for p in pairs]))
         Ti = normalizing_transform_2d(np.vstack([p[1] for p in pairs]))
-        Hs = [Ti @ Hp @ np.linalg.inv(T0) for Hp in refine_two_view_homographies(pairs)]
+        Hs = [Ti @ Hp @ np.linalg.inv(T0) for Hp in refine_two_view_homographies([thin(p) for p in pairs])]
         out.append(subspace_residual(Ti @ H @ np.linalg.inv(T0), rank4_subspace(Hs)))
     return out

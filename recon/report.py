@@ -46,28 +46,31 @@ def _thumbnail(img: np.ndarray, polygons: dict, pair_lines: list, width: int = 4
 
 def _scene_3d(points: np.ndarray, colors: np.ndarray, centers: np.ndarray, names: list[str],
               max_points: int = 20000) -> str:
-    import plotly.graph_objects as go
+    """The plotly 3-D view (an HTML fragment with plotly.js inlined). The figure is given to
+    plotly as a plain dict without validation: building graph objects costs more than the page."""
+    import plotly.io as pio
 
     rng = np.random.default_rng(0)
     idx = np.arange(len(points)) if len(points) <= max_points else rng.choice(len(points), max_points, replace=False)
     P, C = points[idx], colors[idx]
-    fig = go.Figure()
-    fig.add_trace(go.Scatter3d(
-        x=P[:, 0], y=P[:, 1], z=P[:, 2], mode="markers", name="points",
-        marker=dict(size=1.5, color=[f"rgb({r},{g},{b})" for r, g, b in C]),
-    ))
-    fig.add_trace(go.Scatter3d(
-        x=centers[:, 0], y=centers[:, 1], z=centers[:, 2], mode="markers+text", name="cameras",
-        text=names, marker=dict(size=5, color="black", symbol="diamond"),
-    ))
     lo, hi = np.percentile(P, 2, axis=0), np.percentile(P, 98, axis=0)
     lo, hi = np.minimum(lo, centers.min(0)), np.maximum(hi, centers.max(0))
-    fig.update_layout(
-        height=560, margin=dict(l=0, r=0, t=0, b=0),
-        scene=dict(aspectmode="data", xaxis=dict(range=[lo[0], hi[0]]), yaxis=dict(range=[lo[1], hi[1]]),
-                   zaxis=dict(range=[lo[2], hi[2]])),
-    )
-    return fig.to_html(include_plotlyjs=True, full_html=False, div_id="scene3d")
+    fig = {
+        "data": [
+            {"type": "scatter3d", "x": P[:, 0].tolist(), "y": P[:, 1].tolist(), "z": P[:, 2].tolist(),
+             "mode": "markers", "name": "points",
+             "marker": {"size": 1.5, "color": [f"rgb({r},{g},{b})" for r, g, b in C]}},
+            {"type": "scatter3d", "x": centers[:, 0].tolist(), "y": centers[:, 1].tolist(),
+             "z": centers[:, 2].tolist(), "mode": "markers+text", "name": "cameras", "text": list(names),
+             "marker": {"size": 5, "color": "black", "symbol": "diamond"}},
+        ],
+        "layout": {
+            "height": 560, "margin": {"l": 0, "r": 0, "t": 0, "b": 0},
+            "scene": {"aspectmode": "data", "xaxis": {"range": [lo[0], hi[0]]}, "yaxis": {"range": [lo[1], hi[1]]},
+                      "zaxis": {"range": [lo[2], hi[2]]}},
+        },
+    }
+    return pio.to_html(fig, include_plotlyjs=True, full_html=False, div_id="scene3d", validate=False)
 
 
 def write_report_html(path: str, report: dict, images: list[np.ndarray], names: list[str],

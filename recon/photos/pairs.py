@@ -279,7 +279,7 @@ def _faces_of_pair(observations, seen, objects, i, j, threshold, min_points, max
     if len(faces) < 2:
         return faces
     try:
-        Hs = hg.refine_two_view_homographies([(observations[i, f], observations[j, f]) for f in faces])
+        Hs = hg.refine_two_view_homographies([hg.thin((observations[i, f], observations[j, f])) for f in faces])
     except ReconError as e:  # the joint model cannot be fitted: keep the sequential faces
         log.info("joint face homographies of views %d, %d not fitted (%s)", i, j, e.message)
         return faces
