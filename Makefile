@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 OUT ?= out
 
-.PHONY: setup browser demo demo-moving simulate test test-slow bench clean
+.PHONY: setup browser demo demo-moving demo-building simulate test test-slow bench clean
 
 setup: $(VENV)/.installed
 
@@ -20,6 +20,9 @@ demo: setup
 
 demo-moving: setup
 	$(VENV)/bin/recon run sample_data/moving_block --out $(OUT)/demo-moving
+
+demo-building: setup
+	$(VENV)/bin/recon run sample_data/building --out $(OUT)/demo-building
 
 simulate: setup
 	$(VENV)/bin/recon simulate --json $(OUT)/simulate/simulation.json --plots $(OUT)/simulate

@@ -18,7 +18,7 @@ import tempfile
 from benchlib import emit_table
 from recon import ReconError
 from recon.photos.pipeline import run
-from recon.photos.render import make_block_box, make_moving
+from recon.photos.render import make_block_box, make_moving, make_vanishing
 
 
 def main():
@@ -27,10 +27,12 @@ def main():
     a = ap.parse_args()
     rows = ["| views | who | focal err | principal point err px | k1 | max camera centre err (of spread) | seconds |",
             "|---|---|---|---|---|---|---|"]
-    for views in (3, 5, "moving 2", "moving 3"):
+    for views in (3, 5, "moving 2", "moving 3", "vanishing 3"):
         d = tempfile.mkdtemp()
         scene = os.path.join(d, "scene")
-        if isinstance(views, str):  # fixed cameras, the block before and after a rigid motion
+        if isinstance(views, str) and views.startswith("vanishing"):  # drawn edges, three directions
+            make_vanishing(scene, (1600, 1200), int(views.split()[1]), 0)
+        elif isinstance(views, str):  # fixed cameras, the block before and after a rigid motion
             make_moving(scene, (1600, 1200), int(views.split()[1]), 0)
         else:
             make_block_box(scene, (1600, 1200), views, 0)
@@ -43,7 +45,7 @@ def main():
         g = rep["ground_truth"]
         t = rep["timings"]
         ours = t["recon_total"]
-        k1_true = g["distortion"]["k1"]
+        k1_true = (g["distortion"] or {}).get("k1", 0.0)
         rows.append(f"| {views} | recon | {100 * g['recon']['focal_rel_error']:.2f} % | "
                     f"{g['recon']['principal_point_error_px']:.1f} | {rep['distortion']['k1']:.4f} (true {k1_true}) | "
                     f"{100 * max(g['recon'].get('camera_center_rel_error', [float('nan')])):.3f} % | {ours:.1f} |")

@@ -21,6 +21,7 @@ class Labels:
     polygons: dict
     pairs: list = field(default_factory=list)
     excluded: list = field(default_factory=list)
+    lines: dict = field(default_factory=dict)  # {image: [(S_k, 4) segments, k = 1..3]} (vanishing)
 
 
 def schema() -> dict:
@@ -42,10 +43,19 @@ def parse_labels(data: dict, image_sizes: dict | None = None) -> Labels:
         e = jsonschema.exceptions.best_match(errors)
         where = "/".join(str(p) for p in e.absolute_path) or "(top level)"
         raise ReconError("bad_labels", f"labels.json at {where}: {e.message}")
-    polygons = {}
+    polygons, lines = {}, {}
     for entry in data["images"]:
         name = entry["name"]
-        polys = {k: np.asarray(v, float) for k, v in entry["polygons"].items()}
+        polys = {k: np.asarray(v, float) for k, v in entry.get("polygons", {}).items()}
+        if "lines" in entry:
+            lines[name] = [np.asarray(d, float).reshape(-1, 4) for d in entry["lines"]]
+            if image_sizes is not None and name in image_sizes:
+                w, h = image_sizes[name]
+                for k, seg in enumerate(lines[name]):
+                    xy = seg.reshape(-1, 2)
+                    if (xy < 0).any() or (xy[:, 0] > w).any() or (xy[:, 1] > h).any():
+                        raise ReconError("bad_labels", f"labels.json: a line of direction {k + 1} in {name} "
+                                         f"leaves the {w}×{h} image.")
         if image_sizes is not None:
             if name not in image_sizes:
                 raise ReconError("bad_labels", f"labels.json names image {name!r}, which is not in images/.")
@@ -59,7 +69,8 @@ def parse_labels(data: dict, image_sizes: dict | None = None) -> Labels:
             area = 0.5 * abs(np.dot(P[:, 0], np.roll(P[:, 1], 1)) - np.dot(P[:, 1], np.roll(P[:, 0], 1)))
             if area < 1.0:
                 raise ReconError("bad_labels", f"labels.json: polygon {k} in {name} has no area.")
-        polygons[name] = polys
+        if polys:
+            polygons[name] = polys
     def clicks(key):
         out = [({n: np.asarray(p, float) for n, p in pr["A"].items()},
                 {n: np.asarray(p, float) for n, p in pr["B"].items()}) for pr in data.get(key, [])]
@@ -70,7 +81,7 @@ def parse_labels(data: dict, image_sizes: dict | None = None) -> Labels:
                         raise ReconError("bad_labels", f"labels.json: {key} names image {name!r}, which is not in images/.")
         return out
 
-    return Labels(data["scenario"], polygons, clicks("pairs"), clicks("excluded_pairs"))
+    return Labels(data["scenario"], polygons, clicks("pairs"), clicks("excluded_pairs"), lines)
 
 
 def load_labels(path: str, image_sizes: dict | None = None) -> Labels:

@@ -37,7 +37,7 @@ from .labels import load_labels
 log = logging.getLogger(__name__)
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
-SUPPORTED_SCENARIOS = ("similar", "affine", "moving")
+SUPPORTED_SCENARIOS = ("similar", "affine", "moving", "vanishing")
 STAGES = ("features", "match", "reconstruct", "colmap", "compare", "export")
 
 
@@ -251,6 +251,24 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
         extra_diagnostics["moved_planes"] = moved_planes(ms, [n.split("/", 1)[1] for n in names])
         view_of = {n: m % len(names) for m, n in enumerate(photos)}
         track_obs, found_pairs, faces, keypoint = ms.observations, ms.pairs, ms.faces, ms.keypoint[: len(names)]
+    elif labels.scenario == "vanishing":
+        from .colmap_db import read_features
+        from .tracks import build_tracks
+        from .vanishing import ordinary_tracks, vanishing_observations
+
+        names = photos
+        view_of = {n: m for m, n in enumerate(names)}
+        tracks = build_tracks(read_features(ws.work_path("database.db"), names))
+        v_obs = vanishing_observations(labels, names)
+        N = tracks.observations.shape[1]
+        track_obs = np.concatenate([tracks.observations, v_obs], axis=1)
+        p4, p5, p6, p7 = ordinary_tracks(tracks.observations)
+        v = N + np.arange(3)  # X = {V1, V2, V3, p4, p5}, Y = {V1, V2, V3, p6, p7}
+        found_pairs = np.array([[v[0], v[0]], [v[1], v[1]], [v[2], v[2]], [p4, p6], [p5, p7]])
+        faces = []
+        keypoint = np.concatenate([tracks.keypoint, -np.ones((len(names), 3), int)], axis=1)
+        at_infinity = np.zeros(track_obs.shape[1], bool)
+        at_infinity[v] = True
     else:
         names = photos
         view_of = {n: m for m, n in enumerate(names)}
@@ -258,6 +276,9 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
         track_obs, found_pairs, faces, keypoint = tracks.observations, found.pairs, found.faces, tracks.keypoint
     obs, manual = _manual_pairs(labels, view_of, track_obs)
     corr = np.vstack([found_pairs, manual]).astype(int)
+    inf = np.zeros(obs.shape[1], bool)
+    if labels.scenario == "vanishing":
+        inf[: len(at_infinity)] = at_infinity
     if len(corr) < 5:
         raise ReconError(
             "too_few_correspondences",
@@ -266,9 +287,10 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
         )
     _say(f"reconstruct: {track_obs.shape[1]} tracks, {len(corr)} A/B pairs, stratified ...")
     model = ws.intrinsics or ("general" if len(names) >= 3 else "square_pixels")
+    vanishing = labels.scenario == "vanishing"  # no radial model: it would move vanishing points
     res = stratified_reconstruction(
-        obs, corr, intrinsics=model, rng=0, huber=2.0, refine_radial=True, distortion=True,
-        image_size=size, max_outlier_fraction=0.05, reject_outliers=True,
+        obs, corr, intrinsics=model, rng=0, huber=2.0, refine_radial=not vanishing, distortion=not vanishing,
+        image_size=size, max_outlier_fraction=0.05, reject_outliers=True, at_infinity=inf if vanishing else None,
         planes=faces if len(faces) >= 4 else None,  # WH02 check on H_inf (Prop. 5)
     )
     diagnostics = dict(res.diagnostics, faces={  # the planar faces the span check used
@@ -552,6 +574,10 @@ def _check_scenario(labels, photos: list[str] | None = None) -> None:
             if labels.scenario == "moving" else
             f"images/ holds before/ and after/ (the moving scenario) but labels.json says {labels.scenario!r}.",
         )
+    if photos is not None and labels.scenario == "vanishing":
+        from .vanishing import vanishing_observations
+
+        vanishing_observations(labels, photos)  # refuses missing or parallel lines up front
     if labels.scenario not in SUPPORTED_SCENARIOS:
         raise ReconError(
             "unsupported_scenario",

@@ -282,3 +282,61 @@ def make_moving(out: str, size=(1600, 1200), cameras: int = 2, seed: int = 0, jp
         "after_from_before": motion.tolist(),
         "static_box_corners": crate.tolist(),
     })
+
+
+def make_vanishing(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, jpeg: int = 92) -> None:
+    """The ``vanishing`` scene: ``views`` photos of a printed box (a "building") on the table,
+    seen corner-on so that its three edge directions converge. labels.json outlines the box (A)
+    and gives, per image, its visible edges grouped by direction (with 0.3 px noise on the
+    end points), as a user would draw them. No lens distortion (the scenario does not model it).
+    """
+    rng = np.random.default_rng(seed)
+    W, H = size
+    K = _camera(size)
+    building = CUBE * np.array([0.55, 0.40, 0.32]) + np.array([-0.27, -0.20, 0.0])
+    stage = _Stage(seed)
+    target = np.array([0.0, 0.0, 0.12])
+    img_dir = os.path.join(out, "images")
+    os.makedirs(img_dir, exist_ok=True)
+    edges = {0: [(0, 1), (2, 3), (4, 5), (6, 7)], 1: [(0, 2), (1, 3), (4, 6), (5, 7)], 2: [(0, 4), (1, 5), (2, 6), (3, 7)]}
+    poses, labels_images = [], []
+    for v in range(views):
+        az = -np.pi / 2 + 0.75 + (v - (views - 1) / 2) * 0.3
+        el = 0.55 + 0.08 * ((v % 2) * 2 - 1)
+        C = target + 1.45 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        R, t = look_at(C, target, roll=0.05 * (v - 1))
+        poses.append((R, t))
+        img, polys = stage.view(K, R, t, {"A": building}, size, 0.0, rng)
+        cam = -R.T @ t
+        visible = set()
+        for face in FACES:
+            P = building[list(face)]
+            if np.cross(P[1] - P[0], P[3] - P[0]) @ (cam - P.mean(0)) > 0:
+                visible |= {tuple(sorted((face[k], face[(k + 1) % 4]))) for k in range(4)}
+        lines = []
+        for d in range(3):
+            segs = []
+            for a, b in edges[d]:
+                if (a, b) not in visible:
+                    continue
+                x, _ = project(K, R, t, building[[a, b]])
+                x = x + rng.normal(0, 0.3, x.shape)
+                if (x >= 1).all() and (x[:, 0] <= W - 2).all() and (x[:, 1] <= H - 2).all():
+                    segs.append(np.round(x.reshape(-1), 2).tolist())
+            lines.append(segs)
+        name = f"view{v + 1:02d}.jpg"
+        cv2.imwrite(os.path.join(img_dir, name), img, [cv2.IMWRITE_JPEG_QUALITY, jpeg])
+        labels_images.append({"name": name, "polygons": polys, "lines": lines})
+    _write_json(os.path.join(out, "labels.json"), {
+        "$schema": "https://recon.invalid/labels.schema.json", "version": 1, "scenario": "vanishing",
+        "images": labels_images,
+    })
+    _write_json(os.path.join(out, "ground_truth.json"), {
+        "K": K.tolist(),
+        "distortion": None,
+        "image_size": [W, H],
+        "pixel_convention": "OpenCV: the centre of the top-left pixel is (0, 0)",
+        "cameras": [{"name": f"view{v + 1:02d}.jpg", "cam_from_world_R": R.tolist(), "cam_from_world_t": t.tolist()}
+                    for v, (R, t) in enumerate(poses)],
+        "building_corners": building.tolist(),
+    })

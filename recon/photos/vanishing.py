@@ -1,0 +1,89 @@
+"""The ``vanishing`` scenario: three vanishing directions (a building's edges) and four tracks.
+
+The user draws two or more line segments along each of three directions in every image
+(``lines`` in labels.json). Each direction's vanishing point in an image is the least-squares
+intersection of its segments. The three vanishing points V_1..V_3 are points at infinity seen in
+the images; with two pairs of ordinary tracks (p4 ↔ p6, p5 ↔ p7) they make the five
+correspondences 𝒳 = {V1, V2, V3, p4, p5} ↔ 𝒴 = {V1, V2, V3, p6, p7} (DESIGN.md §1). The 3-D
+homography of five pairs fixes V1..V3, so it fixes the plane through them: the plane at
+infinity, whichever ordinary tracks are chosen (the engine's rule ``contains_points_at_infinity``).
+
+Lens distortion is not modelled in this scenario: a vanishing point far outside the image would
+be moved arbitrarily by a radial model. Undistort the photos first.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import ReconError
+from .labels import Labels
+
+
+def vanishing_point(segments: np.ndarray) -> np.ndarray:
+    """Least-squares intersection (3,) homogeneous, unit norm, of line segments (S, 4) as
+    (x1, y1, x2, y2) pixels: the null vector of the stacked unit line normals (conditioned by
+    the segments' centroid and spread)."""
+    seg = np.asarray(segments, float).reshape(-1, 4)
+    if len(seg) < 2:
+        raise ReconError("too_few_lines", "A vanishing point needs two or more line segments.")
+    pts = seg.reshape(-1, 2)
+    c = pts.mean(0)
+    s = np.sqrt(2) / max(np.mean(np.linalg.norm(pts - c, axis=1)), 1e-12)
+    T = np.array([[s, 0, -s * c[0]], [0, s, -s * c[1]], [0, 0, 1.0]])
+    a = np.c_[seg[:, :2], np.ones(len(seg))] @ T.T
+    b = np.c_[seg[:, 2:], np.ones(len(seg))] @ T.T
+    L = np.cross(a, b)
+    L /= np.linalg.norm(L[:, :2], axis=1, keepdims=True)
+    v = np.linalg.svd(L)[2][-1]
+    v = np.linalg.solve(T, v)
+    return v / np.linalg.norm(v)
+
+
+def vanishing_observations(labels: Labels, names: list[str]) -> np.ndarray:
+    """(M, 3, 2) pixels of the three vanishing points in each image, NaN where the image has no
+    lines for a direction. A vanishing point at infinity in the image (parallel segments) is
+    refused: recon works with finite image points."""
+    obs = np.full((len(names), 3, 2), np.nan)
+    view = {n: m for m, n in enumerate(names)}
+    for name, dirs in labels.lines.items():
+        for k, seg in enumerate(dirs):
+            if len(seg) == 0:
+                continue
+            v = vanishing_point(seg)
+            if abs(v[2]) < 1e-9:
+                raise ReconError(
+                    "vanishing_point_at_infinity",
+                    f"labels.json: the lines of direction {k + 1} in {name} are parallel in the image; "
+                    "photograph that direction in perspective (not face-on).",
+                )
+            obs[view[name], k] = v[:2] / v[2]
+    seen = np.isfinite(obs[..., 0]).sum(axis=0)
+    if (seen < 2).any():
+        k = int(np.argmin(seen))
+        raise ReconError(
+            "too_few_lines",
+            f"Direction {k + 1} has lines in {int(seen[k])} image(s); draw two or more segments per "
+            "direction in at least two images (better: in all).",
+        )
+    return obs
+
+
+def ordinary_tracks(observations: np.ndarray, k: int = 4) -> np.ndarray:
+    """``k`` tracks (indices) for the ordinary points: among those seen in the most views, far
+    apart in the first image that sees them all (farthest-point sampling, deterministic)."""
+    seen = np.isfinite(observations[..., 0])
+    count = seen.sum(axis=0)
+    best = np.flatnonzero(count == count.max())
+    if len(best) < k:
+        best = np.argsort(-count)[: max(k, 4 * k)]
+    m = int(np.argmax(seen[:, best].all(axis=1))) if seen[:, best].all(axis=1).any() else 0
+    cand = best[seen[m, best]]
+    if len(cand) < k:
+        raise ReconError("too_few_tracks", f"Only {len(cand)} tracks are seen in enough views; recon needs {k}.")
+    x = observations[m, cand]
+    chosen = [int(np.argmax(np.linalg.norm(x - x.mean(0), axis=1)))]
+    while len(chosen) < k:
+        d = np.min(np.linalg.norm(x[:, None] - x[chosen][None], axis=-1), axis=1)
+        chosen.append(int(np.argmax(d)))
+    return cand[chosen]

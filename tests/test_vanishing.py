@@ -1,0 +1,63 @@
+"""The ``vanishing`` scenario: three vanishing directions from drawn line segments, four tracks."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from recon import ReconError
+from recon.photos.pipeline import run
+from recon.photos.render import make_vanishing
+from recon.photos.vanishing import vanishing_point
+
+#: 800×600, three views, general K (skew free): what recon must reach
+FOCAL_REL_TOL = 0.02
+PRINCIPAL_POINT_TOL_PX = 10.0
+SKEW_TOL_PX = 25.0
+CAMERA_CENTER_REL_TOL = 0.05
+
+
+def test_vanishing_point_of_noisy_segments():
+    rng = np.random.default_rng(4)
+    v = np.array([2500.0, -700.0])
+    segs = []
+    for _ in range(4):
+        a = rng.uniform(0, 800, 2)
+        b = a + 0.3 * (v - a)
+        segs.append(np.r_[a, b] + rng.normal(0, 0.1, 4))
+    h = vanishing_point(np.array(segs))
+    assert np.linalg.norm(h[:2] / h[2] - v) < 0.01 * np.linalg.norm(v)
+    with pytest.raises(ReconError):
+        vanishing_point(np.array(segs[:1]))
+
+
+@pytest.fixture(scope="module")
+def building(tmp_path_factory):
+    d = tmp_path_factory.mktemp("vanishing") / "building"
+    make_vanishing(str(d), (800, 600), 3, 0)
+    return d
+
+
+def test_vanishing_against_ground_truth(building):
+    rep = run(str(building / "images"), str(building / "labels.json"), str(building / "out"), colmap=False)
+    assert rep["scenario"] == "vanishing"
+    assert rep["diagnostics"]["affine"]["rule"] == "contains_points_at_infinity"
+    g = rep["ground_truth"]["recon"]
+    assert g["focal_rel_error"] < FOCAL_REL_TOL
+    assert g["principal_point_error_px"] < PRINCIPAL_POINT_TOL_PX
+    assert abs(rep["K"][0][1]) < SKEW_TOL_PX
+    assert max(g["camera_center_rel_error"]) < CAMERA_CENTER_REL_TOL
+
+
+def test_too_few_lines_are_refused(building, tmp_path):
+    d = tmp_path / "b"
+    shutil.copytree(building / "images", d / "images")
+    L = json.loads((building / "labels.json").read_text())
+    for e in L["images"][1:]:
+        e["lines"][2] = []  # direction 3 drawn in one image only
+    (d / "labels.json").write_text(json.dumps(L))
+    with pytest.raises(ReconError) as e:
+        run(str(d / "images"), str(d / "labels.json"), str(d / "out"), colmap=False)
+    assert e.value.reason == "too_few_lines" and "Direction 3" in e.value.message
+    assert not (d / "out").exists()  # refused before anything is written
