@@ -311,3 +311,30 @@ def test_report_html_in_browser(browser, report, tmp_path):
     assert page.locator("table").count() >= 3
     page.screenshot(path=str(tmp_path / "report.png"), full_page=False)
     assert (tmp_path / "report.png").stat().st_size > 10_000
+
+
+def test_draw_vanishing_lines_in_browser(browser, served, tmp_path):
+    """Lines per direction are drawn with two clicks each, kept on load and saved as `lines`."""
+    from recon.photos.render import make_vanishing
+
+    d = tmp_path / "building"
+    make_vanishing(str(d), (800, 600), 3, 0)
+    kept = json.loads((d / "labels.json").read_text())
+    page, errors = _page(browser, served(open_scene(str(d))))
+    assert page.evaluate("Object.keys(recon.state.lines).length") == 3  # loaded from labels.json
+    page.click("#mode-line1")
+    page.evaluate("recon.state.lines['view01.jpg'][1] = []")  # redraw direction 2 by hand
+    segs = [(100, 500, 300, 450), (120, 550, 330, 520)]
+    for x1, y1, x2, y2 in segs:
+        _click(page, x1, y1)
+        _click(page, x2, y2)
+    page.screenshot(path=str(tmp_path / "lines.png"))
+    page.click("#save")
+    page.wait_for_function("document.getElementById('status').className === 'ok'")
+    assert errors == []
+    saved = json.loads((d / "labels.json").read_text())
+    lines = saved["images"][0]["lines"]
+    assert np.abs(np.array(lines[1]) - np.array(segs)).max() < CLICK_TOL_PX
+    assert lines[0] == kept["images"][0]["lines"][0]  # the other directions untouched
+    assert saved["images"][2]["lines"] == kept["images"][2]["lines"]
+    assert load_labels(str(d / "labels.json")).lines["view01.jpg"][1].shape == (2, 4)

@@ -7,9 +7,11 @@
   const canvas = $("canvas");
   const ctx = canvas.getContext("2d");
   const COLOR = { A: "#e0402a", B: "#2a6ee0", auto: "#18c84a", removed: "#999999" };
+  const LINE_COLORS = ["#ff2d2d", "#2dd12d", "#3d7dff"];
   const HIT_PX = 8;
   const S = {
     images: [], current: 0, scenario: "affine", polygons: {}, pairs: [], excluded: [], auto: [],
+    lines: {}, pending: null,
     mode: "A", active: -1, scale: 1, ox: 0, oy: 0, press: null, dirty: false,
   };
   const bitmaps = {};
@@ -146,6 +148,18 @@
       ctx.fillStyle = COLOR[g];
       ctx.fillText(g, c[0] + 8, c[1] - 8);
     }
+    (S.lines[n] || [[], [], []]).forEach((segs, d) => {
+      for (const sg of segs) {
+        const a = toCanvas([sg[0], sg[1]]), b = toCanvas([sg[2], sg[3]]);
+        ctx.beginPath();
+        ctx.moveTo(a[0], a[1]);
+        ctx.lineTo(b[0], b[1]);
+        ctx.strokeStyle = LINE_COLORS[d];
+        ctx.lineWidth = S.mode === `line${d}` ? 3 : 2;
+        ctx.stroke();
+      }
+    });
+    if (S.pending && S.pending.image === n) dot(S.pending.p, LINE_COLORS[S.pending.d], 4, "");
     S.pairs.forEach((pr, k) => {
       const big = k === S.active ? 6 : 4.5;
       if (pr.A[n]) dot(pr.A[n], COLOR.A, big, `${k + 1}A`);
@@ -253,6 +267,16 @@
     } else if (S.mode === "pairA" || S.mode === "pairB") {
       if (S.active < 0) newPair();
       S.pairs[S.active][S.mode === "pairA" ? "A" : "B"][name()] = q;
+    } else if (S.mode.startsWith("line")) {
+      const d = Number(S.mode.slice(4));
+      const n = name();
+      if (S.pending && S.pending.image === n && S.pending.d === d) {
+        S.lines[n] = S.lines[n] || [[], [], []];
+        S.lines[n][d].push([...S.pending.p, ...q]);
+        S.pending = null;
+      } else {
+        S.pending = { image: n, d, p: q };
+      }
     } else if (S.mode === "prune") {
       const n = name();
       let best = -1, bestD = HIT_PX;
@@ -317,7 +341,19 @@
 
   canvas.addEventListener("contextmenu", (ev) => {
     ev.preventDefault();
-    const k = vertexAt(local(ev));
+    const c = local(ev);
+    if (S.mode.startsWith("line")) {  // delete the nearest segment of this direction
+      const d = Number(S.mode.slice(4));
+      const segs = (S.lines[name()] || [[], [], []])[d];
+      let best = -1, bestD = HIT_PX;
+      segs.forEach((sg, k) => {
+        const dd = segmentDistance(c, toCanvas([sg[0], sg[1]]), toCanvas([sg[2], sg[3]]));
+        if (dd < bestD) { bestD = dd; best = k; }
+      });
+      if (best >= 0) { segs.splice(best, 1); changed(); }
+      return;
+    }
+    const k = vertexAt(c);
     if (k >= 0) { polygon(S.mode).splice(k, 1); changed(); }
   });
 
@@ -334,7 +370,11 @@
       const p = S.polygons[im.name] || {};
       const polygons = {};
       for (const g of ["A", "B"]) if (p[g] && p[g].length) polygons[g] = p[g];
-      if (Object.keys(polygons).length) images.push({ name: im.name, polygons });
+      const entry = { name: im.name };
+      if (Object.keys(polygons).length) entry.polygons = polygons;
+      const lines = S.lines[im.name];
+      if (lines && lines.some((d) => d.length)) entry.lines = lines;
+      if (entry.polygons || entry.lines) images.push(entry);
     }
     const doc = { version: 1, scenario: S.scenario, images };
     const pairs = S.pairs.filter((pr) => Object.keys(pr.A).length || Object.keys(pr.B).length);
@@ -352,8 +392,9 @@
         }
       }
     }
-    if (!Object.values(S.polygons).some((p) => (p.A || []).length || (p.B || []).length)) {
-      return "Outline object A and object B in at least one image first.";
+    const anyLines = Object.values(S.lines).some((l) => l.some((d) => d.length));
+    if (!Object.values(S.polygons).some((p) => (p.A || []).length || (p.B || []).length) && !anyLines) {
+      return "Outline object A and object B in at least one image first (or draw lines, for the vanishing scenario).";
     }
     for (const [k, pr] of S.pairs.entries()) {
       const na = Object.keys(pr.A).length, nb = Object.keys(pr.B).length;
@@ -414,7 +455,10 @@
   function load(labels) {
     if (!labels) return;
     S.scenario = labels.scenario || S.scenario;
-    for (const e of labels.images || []) S.polygons[e.name] = JSON.parse(JSON.stringify(e.polygons));
+    for (const e of labels.images || []) {
+      if (e.polygons) S.polygons[e.name] = JSON.parse(JSON.stringify(e.polygons));
+      if (e.lines) S.lines[e.name] = JSON.parse(JSON.stringify(e.lines));
+    }
     S.pairs = (labels.pairs || []).map((p) => ({ A: { ...p.A }, B: { ...p.B } }));
     S.excluded = labels.excluded_pairs || [];
   }
@@ -437,7 +481,7 @@
   window.addEventListener("keydown", (ev) => {
     if (ev.target.tagName === "SELECT") return;
     if ((ev.ctrlKey || ev.metaKey) && ev.key === "s") { ev.preventDefault(); save(); return; }
-    const keys = { a: "A", b: "B", 1: "pairA", 2: "pairB" };
+    const keys = { a: "A", b: "B", 1: "pairA", 2: "pairB", l: "line0" };
     if (keys[ev.key]) setMode(keys[ev.key]);
     else if (ev.key === "n") newPair();
     else if (ev.key === "f") fit();
