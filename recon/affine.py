@@ -261,6 +261,8 @@ def plane_at_infinity_from_homography3d(
     distinct_plane_cos: float = 0.99,
     intrinsics: str = "general",
     pair_points: np.ndarray | None = None,
+    frame_points: np.ndarray | None = None,
+    min_search_views: int = 4,
 ) -> tuple[np.ndarray, dict]:
     """The plane at infinity (4,) as an eigenvector of Ĥ_Pᵀ, with the reasons for the choice.
 
@@ -293,6 +295,14 @@ def plane_at_infinity_from_homography3d(
         block below the tolerance.
     pair_points : (P, 4), optional
         The paired points (both groups) in H's frame, for the test above.
+    frame_points : (N, 4), optional
+        All points of the quasi-affine frame. With them and ``min_search_views`` views or more,
+        a chosen eigenvalue with a 3-D eigenspace (a pure reflection, as in a plane mirror, or a
+        pure translation) is not refused: the plane at infinity is searched inside that
+        eigenspace (a 2-parameter family) for the plane that leaves every point on one side
+        and best satisfies the modulus constraint of every view (rule
+        ``eigenspace_modulus_search``). Refused as ambiguous when a second, distinct plane
+        does almost as well.
     same_plane_cos : float
         Candidates whose planes (in the conditioned frame) have |cos| above this are one.
     distinct_plane_cos : float
@@ -369,6 +379,7 @@ def plane_at_infinity_from_homography3d(
         g[0]["double_root"] = any(c["kind"] == "double" for c in g)
     mods = np.abs(lam)
     rule = None
+    ambiguous = None
     if points_at_infinity is not None and len(points_at_infinity) >= 1:
         V = unit_rows(points_at_infinity)
         fit = [float(np.max(np.abs(V @ c["plane"]))) for c in reps]
@@ -405,26 +416,41 @@ def plane_at_infinity_from_homography3d(
                     c["conic"] = _conic_score(cameras, c["plane"], intrinsics)
                 close.sort(key=lambda c: c["conic"])
                 if close[1]["conic"] < 2.0 * close[0]["conic"]:
-                    raise ReconError(
+                    # raised below unless the eigenvalue's eigenspace is 3-D (then searched)
+                    ambiguous = ReconError(
                         "plane_at_infinity_ambiguous",
                         f"{len(close)} eigenvectors of the 3-D homography could be the plane at infinity: "
                         f"the modulus constraint (residuals {best['modulus']:.3g}, {second['modulus']:.3g}) "
                         "and the fit of one absolute conic to all views do not single one out. Add views "
                         "or pairs, or use two objects related by a more general map.",
                     )
-                best, rule = close[0], "common_conic"
+                else:
+                    best, rule = close[0], "common_conic"
             chosen = best
     # Refuse, never guess, when the chosen eigenvalue's eigenspace is more than a line.
     sv = _eigenspace_singular_values(H, chosen, Ht, pair_points)
-    if points_at_infinity is None and sv[1] / sv[0] < planar_tol:
+    searched = None
+    if (points_at_infinity is None and sv[1] / sv[0] < planar_tol and frame_points is not None
+            and len(cameras) >= min_search_views):
+        searched = _search_eigenspace(Ht, T, chosen["eigenvalue"], cameras, frame_points, intrinsics,
+                                      same_plane_cos)
+        chosen = {"eigenvalue": chosen["eigenvalue"], "kind": "eigenspace", "plane": searched["plane"],
+                  "modulus": searched["modulus"], "sigma_ratio": float(sv[1] / sv[0]), "members": [],
+                  "modulus_residuals": modulus_residuals(cameras, searched["plane"])}
+        reps = reps + [chosen]
+        rule = "eigenspace_modulus_search"
+    elif ambiguous is not None:
+        raise ambiguous
+    elif points_at_infinity is None and sv[1] / sv[0] < planar_tol:
         raise ReconError(
             "plane_at_infinity_undetermined",
             "The 3-D homography between the groups fixes a whole family of planes (its eigenvalue "
             f"{chosen['eigenvalue']:.3g} has a 3-D eigenspace): the groups differ by a pure translation "
-            "or a pure mirror reflection, which leaves the plane at infinity undetermined. Use objects "
-            "related by a rotation as well.",
+            "or a pure mirror reflection, which leaves the plane at infinity undetermined by the "
+            f"homography. With {min_search_views} or more views recon searches that family with the "
+            "modulus constraint; add views, or use objects related by a rotation as well.",
         )
-    if points_at_infinity is None and sv[2] / sv[0] < planar_tol:
+    if points_at_infinity is None and searched is None and sv[2] / sv[0] < planar_tol:
         raise ReconError(
             "planar_motion",
             "The 3-D homography between the groups has a double eigenvalue with a two-dimensional "
@@ -445,7 +471,71 @@ def plane_at_infinity_from_homography3d(
         "rule": rule,
         "modulus_residuals": chosen["modulus_residuals"].tolist(),
     }
+    if searched is not None:
+        diag["eigenspace_search"] = {"minima": searched["minima"]}
     return chosen["plane"], diag
+
+
+def _search_eigenspace(Ht, T, value, cameras, frame_points, intrinsics, same_plane_cos,
+                       grid: int = 800) -> dict:
+    """The plane at infinity inside the 3-D eigenspace of Ĥᵀ at ``value`` (normalised frame Ht,
+    conditioning T): every point on one side, least modulus residuals over all views."""
+    from scipy.optimize import minimize
+
+    E = np.linalg.svd(Ht - value * np.eye(4))[2][-3:].T  # (4, 3) basis of the eigenspace
+    X = frame_points[np.abs(frame_points[:, 3]) > 1e-12]
+
+    def plane_of(c):
+        p = T.T @ (E @ c)
+        p = p / np.linalg.norm(p)
+        return p if p[3] >= 0 else -p
+
+    def cost(c):
+        c = np.asarray(c, float)
+        c = c / np.linalg.norm(c)
+        p = plane_of(c)
+        side = X @ p
+        if not (np.all(side > 0) or np.all(side < 0)):  # the plane cuts the points: not quasi-affine
+            outside = min((side < 0).mean(), (side > 0).mean())
+            return 1.0 + outside
+        return float(np.mean(modulus_residuals(cameras, p) ** 2))
+
+    k = np.arange(grid) + 0.5  # a Fibonacci half-sphere: c and -c are one plane
+    z = k / grid
+    phi = np.pi * (1 + 5**0.5) * k
+    C = np.stack([np.sqrt(1 - z**2) * np.cos(phi), np.sqrt(1 - z**2) * np.sin(phi), z], axis=1)
+    costs = np.array([cost(c) for c in C])
+    found = []
+    for idx in np.argsort(costs)[:12]:
+        if costs[idx] >= 1.0:
+            break
+        r = minimize(cost, C[idx], method="Nelder-Mead", options={"xatol": 1e-7, "fatol": 1e-12, "maxiter": 400})
+        c = r.x / np.linalg.norm(r.x)
+        p = plane_of(c)
+        if all(abs(p @ q["plane"]) < same_plane_cos for q in found):
+            found.append({"plane": p, "cost": float(r.fun)})
+    if not found:
+        raise ReconError(
+            "plane_at_infinity_undetermined",
+            "The 3-D homography fixes a whole family of planes (a pure reflection or translation), and "
+            "no plane of that family leaves every reconstructed point on one side: the data are "
+            "inconsistent (outliers) or too few.",
+        )
+    found.sort(key=lambda f: f["cost"])
+    best = found[0]
+    if len(found) > 1 and found[1]["cost"] < 4.0 * best["cost"] + 1e-12:
+        a, b = found[0], found[1]
+        sa, sb = _conic_score(cameras, a["plane"], intrinsics), _conic_score(cameras, b["plane"], intrinsics)
+        if min(sa, sb) * 2.0 > max(sa, sb):
+            raise ReconError(
+                "plane_at_infinity_ambiguous",
+                "The 3-D homography fixes a whole family of planes (a pure reflection or translation) and "
+                f"two planes in it satisfy the modulus constraint about as well ({a['cost']:.3g}, "
+                f"{b['cost']:.3g}): add views, or photograph objects related by a rotation as well.",
+            )
+        best = a if sa <= sb else b
+    return {"plane": best["plane"], "modulus": float(np.sqrt(best["cost"])),
+            "minima": [float(f["cost"]) for f in found[:4]]}
 
 
 def _eigenspace_singular_values(H, chosen, Ht, pair_points) -> np.ndarray:
@@ -569,7 +659,7 @@ def affine_from_quasi_affine(
     T3 = normalizing_transform_3d(fin_pts[:, :3] / fin_pts[:, 3:])
     plane, diag = plane_at_infinity_from_homography3d(
         H, cams, points_at_infinity=rec.points[inf] if inf.any() else None, normalization=T3,
-        intrinsics=intrinsics, pair_points=fin_pts,
+        intrinsics=intrinsics, pair_points=fin_pts, frame_points=rec.points[~inf],
     )
     if abs(plane[3]) < 1e-9:
         raise ReconError(

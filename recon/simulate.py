@@ -460,7 +460,9 @@ def random_scene(
     """A random scene: two groups of ``num_points // 2`` points, Y = A X, seen by M cameras.
 
     Cameras look at the origin from a ring of radius 10 (heights and roll varied); X is a
-    random cloud in a 2-unit box left of the origin, Y = A X placed right of it. ``missing``
+    random cloud in a 2-unit box left of the origin, Y = A X placed right of it.
+    ``scenario="reflection"`` (not one of the paper's) makes A a pure reflection in a plane
+    through the origin, as a plane mirror gives. ``missing``
     is the probability that an observation is dropped (NaN); every point keeps at least two
     views. No noise is added.
     """
@@ -468,10 +470,16 @@ def random_scene(
     K = PAPER_K.copy() if K is None else K
     half = num_points // 2
     X3 = rng.uniform(-1.0, 1.0, (half, 3)) + np.array([-1.2, 0.0, 0.0])
-    B = _linear_part(scenario, rng) if scenario != "vanishing" else np.eye(3)
-    while abs(np.linalg.det(B)) < 0.2:
-        B = _linear_part(scenario, rng)
-    b = np.array([1.2, 0.0, 0.0]) - B @ X3.mean(0)
+    if scenario == "reflection":  # a pure reflection in a plane through the origin (a plane mirror)
+        n = np.array([1.0, rng.normal(0, 0.2), rng.normal(0, 0.2)])
+        n /= np.linalg.norm(n)
+        B = np.eye(3) - 2.0 * np.outer(n, n)
+        b = np.zeros(3)
+    else:
+        B = _linear_part(scenario, rng) if scenario != "vanishing" else np.eye(3)
+        while abs(np.linalg.det(B)) < 0.2:
+            B = _linear_part(scenario, rng)
+        b = np.array([1.2, 0.0, 0.0]) - B @ X3.mean(0)
     Y3 = X3 @ B.T + b
     A = np.eye(4)
     A[:3, :3], A[:3, 3] = B, b

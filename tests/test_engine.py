@@ -206,3 +206,36 @@ def test_infinite_homography_lies_in_the_span_of_face_homographies():
     K = scene.K
     other = np.stack([K @ random_rotation(np.random.default_rng(k)) @ np.linalg.inv(K) for k in range(2)])
     assert min(infinite_homography_check(other, scene.observations, faces)) > 1e-2
+
+
+class TestPureReflection:
+    """A plane mirror: A is a pure reflection, eigenvalue 1 of Ĥᵀ has a 3-D eigenspace holding
+    the plane at infinity. With 4+ views it is searched there with the modulus constraint."""
+
+    #: K error (max abs entry, px; f = 1000) at 0.5 px noise, 6 views, 200 points
+    NOISY_K_TOL_PX = 15.0
+
+    def test_three_views_are_refused(self):
+        from recon.simulate import random_scene
+
+        scene = random_scene(200, 3, rng=0, scenario="reflection")
+        with pytest.raises(ReconError) as e:
+            stratified_reconstruction(scene.observations, scene.correspondences, rng=0)
+        assert e.value.reason == "plane_at_infinity_undetermined" and "4 or more views" in e.value.message
+
+    @pytest.mark.parametrize("seed", [0, 1, 2, 3])
+    def test_exact_data_give_exact_k(self, seed):
+        from recon.simulate import random_scene
+
+        scene = random_scene(200, 6, rng=seed, scenario="reflection")
+        res = stratified_reconstruction(scene.observations, scene.correspondences, rng=0)
+        assert res.diagnostics["affine"]["rule"] == "eigenspace_modulus_search"
+        assert np.abs(res.K - scene.K).max() < EXACT_K_TOL * 1e3  # search tolerance, not round-off
+
+    @pytest.mark.parametrize("seed", [0, 1, 2, 3])
+    def test_noisy_data(self, seed):
+        from recon.simulate import random_scene
+
+        scene = random_scene(200, 6, rng=seed, scenario="reflection")
+        res = stratified_reconstruction(noisy(scene, 0.5, seed), scene.correspondences, rng=0)
+        assert np.abs(res.K - scene.K).max() < self.NOISY_K_TOL_PX
