@@ -477,9 +477,10 @@ def plane_at_infinity_from_homography3d(
 
 
 def _search_eigenspace(Ht, T, value, cameras, frame_points, intrinsics, same_plane_cos,
-                       grid: int = 800) -> dict:
+                       grid: int = 800, outlier_fraction: float = 0.01) -> dict:
     """The plane at infinity inside the 3-D eigenspace of Ĥᵀ at ``value`` (normalised frame Ht,
-    conditioning T): every point on one side, least modulus residuals over all views."""
+    conditioning T): the points on one side (but ``outlier_fraction`` of them, wrong tracks
+    triangulated behind a camera), least modulus residuals over all views."""
     from scipy.optimize import minimize
 
     E = np.linalg.svd(Ht - value * np.eye(4))[2][-3:].T  # (4, 3) basis of the eigenspace
@@ -495,8 +496,8 @@ def _search_eigenspace(Ht, T, value, cameras, frame_points, intrinsics, same_pla
         c = c / np.linalg.norm(c)
         p = plane_of(c)
         side = X @ p
-        if not (np.all(side > 0) or np.all(side < 0)):  # the plane cuts the points: not quasi-affine
-            outside = min((side < 0).mean(), (side > 0).mean())
+        outside = min((side < 0).mean(), (side > 0).mean())
+        if outside > outlier_fraction:  # the plane cuts the points: not quasi-affine
             return 1.0 + outside
         return float(np.mean(modulus_residuals(cameras, p) ** 2))
 

@@ -18,7 +18,7 @@ import tempfile
 from benchlib import emit_table
 from recon import ReconError
 from recon.photos.pipeline import run
-from recon.photos.render import make_block_box, make_moving, make_vanishing
+from recon.photos.render import make_block_box, make_mirror, make_moving, make_vanishing
 
 
 def main():
@@ -27,10 +27,12 @@ def main():
     a = ap.parse_args()
     rows = ["| views | who | focal err | principal point err px | k1 | max camera centre err (of spread) | seconds |",
             "|---|---|---|---|---|---|---|"]
-    for views in (3, 5, "moving 2", "moving 3", "vanishing 3"):
+    for views in (3, 5, "moving 2", "moving 3", "vanishing 3", "mirror 5"):
         d = tempfile.mkdtemp()
         scene = os.path.join(d, "scene")
-        if isinstance(views, str) and views.startswith("vanishing"):  # drawn edges, three directions
+        if isinstance(views, str) and views.startswith("mirror"):  # a block and its mirror image
+            make_mirror(scene, (1600, 1200), int(views.split()[1]), 0)
+        elif isinstance(views, str) and views.startswith("vanishing"):  # drawn edges, three directions
             make_vanishing(scene, (1600, 1200), int(views.split()[1]), 0)
         elif isinstance(views, str):  # fixed cameras, the block before and after a rigid motion
             make_moving(scene, (1600, 1200), int(views.split()[1]), 0)

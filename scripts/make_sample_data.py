@@ -2,7 +2,7 @@
 
 block_box/ (``affine``: a block and a stretched box, --views photos) and moving_block/
 (``moving``: two fixed cameras, the block before and after a rigid motion, in
-images/before/ and images/after/) and building/ (``vanishing``: a box seen corner-on, its edges
+images/before/ and images/after/) mirror_block/ (``mirror``: a block and its image in a plane mirror, five views) and building/ (``vanishing``: a box seen corner-on, its edges
 drawn per direction, three views, no lens distortion). Each gets images, labels.json (polygons as a user would
 draw them) and ground_truth.json (K, distortion, poses, object corners, the map between them).
 
@@ -12,7 +12,7 @@ draw them) and ground_truth.json (K, distortion, poses, object corners, the map 
 import argparse
 import os
 
-from recon.photos.render import make_block_box, make_moving, make_vanishing
+from recon.photos.render import make_block_box, make_mirror, make_moving, make_vanishing
 
 
 def main():
@@ -29,6 +29,9 @@ def main():
     print(f"wrote {out}")
     out = os.path.join(a.out, "moving_block")
     make_moving(out, (W, H), 2, a.seed, k1=a.k1)
+    print(f"wrote {out}")
+    out = os.path.join(a.out, "mirror_block")
+    make_mirror(out, (W, H), 5, a.seed, k1=a.k1)
     print(f"wrote {out}")
     out = os.path.join(a.out, "building")
     make_vanishing(out, (W, H), 3, a.seed)

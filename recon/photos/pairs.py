@@ -294,3 +294,77 @@ def _faces_of_pair(observations, seen, objects, i, j, threshold, min_points, max
         ok = err[best, np.arange(len(cand))] < threshold
         out += [cand[ok & (best == n)] for n in range(len(mine)) if (ok & (best == n)).sum() >= min_points // 2]
     return out
+
+
+def mirror_pairs(images: list, names: list, tracks: Tracks, labels: Labels, *, ratio: float = 0.85,
+                 face_threshold: float = 4.0, min_face_matches: int = 8, max_faces: int = 4,
+                 track_px: float = 2.0) -> AffinePairs:
+    """A ↔ B track pairs for the ``mirror`` scenario, from mirrored descriptors.
+
+    A mirror image is not matched by ordinary descriptors: its texture is reversed. OpenCV SIFT
+    is computed inside A's polygon on each image and inside B's polygon on the image flipped left
+    to right (so B's descriptors are those of its un-mirrored texture), the keypoints mapped back
+    to the original pixels. A in image i is matched against B in image j for every pair (ratio
+    test ``ratio``), kept when they fit one of up to ``max_faces`` face homographies (MAGSAC), and
+    each match joins the tracks that pass within ``track_px`` of its two keypoints. Pairs are
+    one-to-one, most votes first. ``images`` BGR (H, W, 3), in ``names`` order.
+    """
+    from scipy.spatial import cKDTree
+
+    sift = cv2.SIFT_create(nfeatures=6000)
+    obs = tracks.observations
+    regions = {}
+    for m, (img, name) in enumerate(zip(images, names)):
+        polys = labels.polygons.get(name, {})
+        gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        W = gray.shape[1]
+        for g in ("A", "B"):
+            if g not in polys:
+                continue
+            P = np.asarray(polys[g], float)
+            flip = g == "B"
+            src = gray[:, ::-1].copy() if flip else gray
+            Q = np.c_[W - 1 - P[:, 0], P[:, 1]] if flip else P
+            mask = np.zeros_like(gray)
+            cv2.fillPoly(mask, [np.round(Q).astype(np.int32)], 255)
+            kps, desc = sift.detectAndCompute(src, mask)
+            if desc is None or len(kps) < min_face_matches:
+                continue
+            xy = np.array([k.pt for k in kps], float)
+            if flip:
+                xy[:, 0] = W - 1 - xy[:, 0]
+            seen = np.flatnonzero(np.isfinite(obs[m, :, 0]))
+            t_of = -np.ones(len(xy), int)
+            if len(seen):
+                dist, k = cKDTree(obs[m, seen]).query(xy, distance_upper_bound=track_px)
+                ok = np.isfinite(dist)
+                t_of[ok] = seen[k[ok]]
+            regions[(m, g)] = (xy, desc.astype(np.float32), t_of)
+    votes: dict[tuple[int, int], int] = {}
+    groups = []
+    for (i, ga), (xa, da, ta) in regions.items():
+        if ga != "A":
+            continue
+        for (j, gb), (xb, db, tb) in regions.items():
+            if gb != "B":
+                continue
+            qa, qb = ratio_matches(da, db, ratio)
+            if len(qa) < min_face_matches:
+                continue
+            for face in _face_matches(xa[qa], xb[qb], face_threshold, min_face_matches, max_faces):
+                for side in (ta[qa[face]], tb[qb[face]]):
+                    t = np.unique(side[side >= 0])
+                    if len(t) >= min_face_matches:
+                        groups.append(t)
+                for u, v in zip(ta[qa[face]], tb[qb[face]], strict=True):
+                    if u >= 0 and v >= 0 and u != v:
+                        votes[(int(u), int(v))] = votes.get((int(u), int(v)), 0) + 1
+    used_a, used_b, out = set(), set(), []
+    for (u, v), _ in sorted(votes.items(), key=lambda kv: -kv[1]):
+        if u in used_a or v in used_b:
+            continue
+        used_a.add(u)
+        used_b.add(v)
+        out.append((u, v))
+    log.info("mirror: %d candidate pairs from %d votes", len(out), sum(votes.values()))
+    return AffinePairs(np.array(out, int).reshape(-1, 2), _distinct_groups(groups))

@@ -26,7 +26,7 @@ import os
 import shutil
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -37,7 +37,7 @@ from .labels import load_labels
 log = logging.getLogger(__name__)
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
-SUPPORTED_SCENARIOS = ("similar", "affine", "moving", "vanishing")
+SUPPORTED_SCENARIOS = ("similar", "affine", "mirror", "moving", "vanishing")
 STAGES = ("features", "match", "reconstruct", "colmap", "compare", "export")
 
 
@@ -273,6 +273,17 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
         names = photos
         view_of = {n: m for m, n in enumerate(names)}
         tracks, found = scene_pairs(ws, labels, names)
+        if labels.scenario == "mirror":  # mirrored descriptors find what ordinary ones cannot
+            from .pairs import drop_excluded, mirror_pairs
+
+            _, images, _ = list_images(ws.image_dir)
+            mirrored = drop_excluded(mirror_pairs(images, names, tracks, labels), tracks.observations, names,
+                                     labels.excluded)
+            both = np.vstack([mirrored.pairs, found.pairs])
+            _, first = np.unique(both[:, 0], return_index=True)  # one partner per A track, mirror's first
+            both = both[np.sort(first)]
+            _, first = np.unique(both[:, 1], return_index=True)
+            found = replace(found, pairs=both[np.sort(first)], faces=list(found.faces) + list(mirrored.faces))
         track_obs, found_pairs, faces, keypoint = tracks.observations, found.pairs, found.faces, tracks.keypoint
     obs, manual = _manual_pairs(labels, view_of, track_obs)
     corr = np.vstack([found_pairs, manual]).astype(int)

@@ -122,10 +122,12 @@ class _Stage:
         light = np.array([0.4, -0.5, 0.8])
         self.light = light / np.linalg.norm(light)
 
-    def view(self, K, R, t, objects: dict, size, k1: float, rng: np.random.Generator, props: dict | None = None):
+    def view(self, K, R, t, objects: dict, size, k1: float, rng: np.random.Generator, props: dict | None = None,
+             mirrored: tuple = ()):
         """The image (H, W, 3) uint8 of ``objects`` {name: corners (8, 3)} and the user's outline
         of each object (a slightly generous convex hull, pixels). ``props`` {name: (corners,
-        prints)} are drawn too (with their own prints) but not outlined."""
+        prints)} are drawn too (with their own prints) but not outlined. Objects named in
+        ``mirrored`` are mirror images (their corner order is reversed, and so are their normals)."""
         W, H = size
         canvas = np.full((H, W, 3), 90, np.uint8)
         depth = np.full((H, W), np.inf)
@@ -138,7 +140,7 @@ class _Stage:
             hull = []
             for f, face in enumerate(FACES):
                 P = corners[list(face)]
-                normal = np.cross(P[1] - P[0], P[3] - P[0])
+                normal = np.cross(P[1] - P[0], P[3] - P[0]) * (-1.0 if name in mirrored else 1.0)
                 centre = P.mean(0)
                 cam = -R.T @ t
                 if normal @ (cam - centre) <= 0:
@@ -339,4 +341,51 @@ def make_vanishing(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, j
         "cameras": [{"name": f"view{v + 1:02d}.jpg", "cam_from_world_R": R.tolist(), "cam_from_world_t": t.tolist()}
                     for v, (R, t) in enumerate(poses)],
         "building_corners": building.tolist(),
+    })
+
+
+def make_mirror(out: str, size=(1600, 1200), views: int = 5, seed: int = 0, jpeg: int = 92, k1: float = -0.06) -> None:
+    """The ``mirror`` scene: a block and its mirror image in a vertical plane mirror (the image
+    is drawn as an object behind the mirror's plane, with mirrored prints; the mirror's frame is
+    left out). A is the block, B its image; A = reflection, a pure one, so the plane at infinity
+    is searched in a 3-D eigenspace: four views or more."""
+    rng = np.random.default_rng(seed)
+    W, H = size
+    K = _camera(size)
+    block = CUBE * 0.30 + np.array([-0.50, -0.10, 0.0])
+    n = np.array([np.cos(0.25), np.sin(0.25), 0.0])  # the mirror plane n.x = d, vertical
+    d = -0.02
+    S = np.eye(3) - 2.0 * np.outer(n, n)
+    A = np.eye(4)
+    A[:3, :3], A[:3, 3] = S, 2.0 * d * n
+    image = block @ S.T + A[:3, 3]
+    stage = _Stage(seed)
+    target = np.array([0.0, 0.05, 0.15])
+    img_dir = os.path.join(out, "images")
+    os.makedirs(img_dir, exist_ok=True)
+    poses, labels_images = [], []
+    for v in range(views):
+        az = -np.pi / 2 + 0.15 + (v - (views - 1) / 2) * 0.22
+        el = 0.7 + 0.12 * ((v % 2) * 2 - 1)
+        C = target + 1.4 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        R, t = look_at(C, target + np.array([0.03 * v, 0, 0]), roll=0.07 * (v - 1))
+        poses.append((R, t))
+        img, polys = stage.view(K, R, t, {"A": block, "B": image}, size, k1, rng, mirrored=("B",))
+        name = f"view{v + 1:02d}.jpg"
+        cv2.imwrite(os.path.join(img_dir, name), img, [cv2.IMWRITE_JPEG_QUALITY, jpeg])
+        labels_images.append({"name": name, "polygons": polys})
+    _write_json(os.path.join(out, "labels.json"), {
+        "$schema": "https://recon.invalid/labels.schema.json", "version": 1, "scenario": "mirror",
+        "images": labels_images,
+    })
+    _write_json(os.path.join(out, "ground_truth.json"), {
+        "K": K.tolist(),
+        "distortion": {"model": "radial_k1_normalized", "k1": k1},
+        "image_size": [W, H],
+        "pixel_convention": "OpenCV: the centre of the top-left pixel is (0, 0)",
+        "cameras": [{"name": f"view{v + 1:02d}.jpg", "cam_from_world_R": R.tolist(), "cam_from_world_t": t.tolist()}
+                    for v, (R, t) in enumerate(poses)],
+        "block_corners": block.tolist(),
+        "image_corners": image.tolist(),
+        "image_from_block": A.tolist(),
     })
