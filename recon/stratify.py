@@ -30,6 +30,8 @@ INTRINSICS_MODELS = ("general", "zero_skew", "square_pixels")
 #: Relative distance of H^{0i} from the planes' homography span above which recon warns. Seen:
 #: <= 7e-4 on synthetic faces at 1.5 px noise, 0.02–0.11 with the faces found on the rendered
 #: photos, 0.85+ for homographies the cameras do not support.
+METRIC_RMS_LIMIT_PX = 5.0  # a refined metric result worse than this (and 5x the projective RMS) is refused
+METRIC_RMS_LIMIT_RATIO = 5.0
 PLANE_SPAN_WARNING = 0.3
 SCALE_GAUGE = "camera 0 at the origin looking down +z, unit distance between the centres of cameras 0 and 1"
 
@@ -210,6 +212,15 @@ def stratified_reconstruction(
     t = time.perf_counter()
     metric, metric_diag = _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial)
     timings["metric"] = time.perf_counter() - t
+    limit = max(METRIC_RMS_LIMIT_PX, METRIC_RMS_LIMIT_RATIO * proj.rms)
+    if refine and not metric.rms <= limit:
+        raise ReconError(
+            "metric_upgrade_failed",
+            f"The metric reconstruction reprojects with {metric.rms:.3g} px RMS where the projective one "
+            f"had {proj.rms:.3g} px: the plane at infinity or K found does not fit the images (chosen by "
+            f"rule {aff_diag.get('rule')!r} from {aff_diag.get('num_inliers')} pairs). Add correct pairs "
+            "(manual ones in recon label), more views, or pairs on more faces.",
+        )
     diagnostics = {
         "projective": {
             "rms_px_initial": proj.rms_initial, "rms_px": proj.rms, "iterations": proj.iterations,

@@ -14,3 +14,38 @@ def test_no_failures_and_no_skew_bias_at_1_5_px(scenario):
     assert abs(L["intrinsics"]["s"]["mean"] - 0.1) < 2.0
     for k, truth in (("fu", 1000), ("fv", 1000), ("u0", 512), ("v0", 384)):
         assert abs(L["intrinsics"][k]["mean"] - truth) < 2.0
+
+
+SCEAUX = __import__("os").path.join(__import__("os").path.dirname(__file__), "..", "..", "shared", "data", "real",
+                                    "sceaux_castle", "images")
+
+
+@pytest.mark.slow
+def test_sceaux_mirror_is_solved_or_refused(tmp_path):
+    """The bundled Sceaux labels (a bilateral facade, ``mirror``) validate against the photos, and
+    recon either finds K within 3 % of K.txt or refuses with a reason; never a wrong K quietly.
+    (Today it refuses: mirrored SIFT finds few mirror pairs on the repetitive facade.)"""
+    import os
+
+    import numpy as np
+
+    from recon import ReconError
+    from recon.photos.labels import load_labels
+    from recon.photos.pipeline import list_images, run
+
+    if not os.path.isdir(SCEAUX):
+        pytest.skip(f"{SCEAUX} is not on this machine")
+    labels_path = os.path.join(os.path.dirname(__file__), "data", "sceaux_castle", "labels.json")
+    names, _, size = list_images(SCEAUX, read=False)
+    labels = load_labels(labels_path, {n: size for n in names})
+    assert len(names) == 11 and set(labels.polygons) == set(names)
+    K_nominal = np.loadtxt(os.path.join(SCEAUX, "K.txt"))
+    try:
+        rep = run(SCEAUX, labels_path, str(tmp_path / "out"), colmap=False)
+    except ReconError as e:
+        assert e.reason in ("metric_upgrade_failed", "coplanar_group", "too_few_correspondences",
+                            "plane_at_infinity_ambiguous", "plane_at_infinity_undetermined")
+        assert not (tmp_path / "out" / "report.json").exists()
+        return
+    f = np.array(rep["K"])[0, 0]
+    assert abs(f / K_nominal[0, 0] - 1) < 0.03

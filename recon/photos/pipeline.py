@@ -279,11 +279,9 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
             _, images, _ = list_images(ws.image_dir)
             mirrored = drop_excluded(mirror_pairs(images, names, tracks, labels), tracks.observations, names,
                                      labels.excluded)
-            both = np.vstack([mirrored.pairs, found.pairs])
-            _, first = np.unique(both[:, 0], return_index=True)  # one partner per A track, mirror's first
-            both = both[np.sort(first)]
-            _, first = np.unique(both[:, 1], return_index=True)
-            found = replace(found, pairs=both[np.sort(first)], faces=list(found.faces) + list(mirrored.faces))
+            # ordinary A/B matches are not mirror correspondences (on a symmetric facade they join
+            # each window to its translate, and outvote the mirrored ones): mirrored pairs only
+            found = replace(found, pairs=mirrored.pairs, faces=list(found.faces) + list(mirrored.faces))
         track_obs, found_pairs, faces, keypoint = tracks.observations, found.pairs, found.faces, tracks.keypoint
     obs, manual = _manual_pairs(labels, view_of, track_obs)
     corr = np.vstack([found_pairs, manual]).astype(int)
