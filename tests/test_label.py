@@ -338,3 +338,17 @@ def test_draw_vanishing_lines_in_browser(browser, served, tmp_path):
     assert lines[0] == kept["images"][0]["lines"][0]  # the other directions untouched
     assert saved["images"][2]["lines"] == kept["images"][2]["lines"]
     assert load_labels(str(d / "labels.json")).lines["view01.jpg"][1].shape == (2, 4)
+
+
+def test_pair_search_follows_the_scenario(tmp_path):
+    """moving: A in the before photos, B in the after ones; vanishing: no pairs to review."""
+    from recon.photos.render import make_moving, make_vanishing
+
+    make_moving(str(tmp_path / "mv"), (640, 480), 2, 0)
+    c = create_app(open_scene(str(tmp_path / "mv"))).test_client()
+    pairs = _search(c, json.loads((tmp_path / "mv" / "labels.json").read_text()))
+    assert pairs and all(all(n.startswith("before/") for n in p["A"]) for p in pairs)
+    assert all(all(n.startswith("after/") for n in p["B"]) for p in pairs)
+    make_vanishing(str(tmp_path / "b"), (320, 240), 2, 0)
+    c = create_app(open_scene(str(tmp_path / "b"))).test_client()
+    assert _search(c, json.loads((tmp_path / "b" / "labels.json").read_text())) == []

@@ -132,13 +132,35 @@ def find_pairs(scene: Scene, labels, progress=lambda message: None) -> list[dict
     progress("verified matching")
     stage_match(ws)
     progress("A/B pairs")
-    tracks, found = scene_pairs(ws, labels, list(scene.names))
-    obs = tracks.observations
+    names = list(scene.names)
+    if labels.scenario == "vanishing":
+        return []  # no A/B pairs: vanishing points and four tracks (see recon.photos.vanishing)
+    if labels.scenario == "moving":
+        from ..photos.colmap_db import read_features
+        from ..photos.moving import moving_scene
+
+        ms = moving_scene(read_features(ws.work_path("database.db"), names), labels)
+        M = len(names) // 2
+        obs = ms.observations  # per camera: A columns seen in the before photos, B in the after ones
+        photo = {"A": names[:M], "B": names[M:]}
+        pairs = ms.pairs
+    else:
+        tracks, found = scene_pairs(ws, labels, names)
+        pairs = found.pairs
+        if labels.scenario == "mirror":
+            from ..photos.pairs import drop_excluded, mirror_pairs
+            from ..photos.pipeline import list_images
+
+            _, images, _ = list_images(scene.image_dir)
+            pairs = drop_excluded(mirror_pairs(images, names, tracks, labels), tracks.observations, names,
+                                  labels.excluded).pairs
+        obs = tracks.observations
+        photo = {"A": names, "B": names}
     out = []
-    for i, j in found.pairs:
+    for i, j in pairs:
         seen = {}
         for g, t in (("A", i), ("B", j)):
-            seen[g] = {scene.names[m]: [round(float(obs[m, t, 0]), 2), round(float(obs[m, t, 1]), 2)]
+            seen[g] = {photo[g][m]: [round(float(obs[m, t, 0]), 2), round(float(obs[m, t, 1]), 2)]
                        for m in range(obs.shape[0]) if obs[m, t, 0] == obs[m, t, 0]}
         out.append({"tracks": [int(i), int(j)], **seen})
     return out
