@@ -16,8 +16,19 @@ def test_no_failures_and_no_skew_bias_at_1_5_px(scenario):
         assert abs(L["intrinsics"][k]["mean"] - truth) < 2.0
 
 
-SCEAUX = __import__("os").path.join(__import__("os").path.dirname(__file__), "..", "..", "shared", "data", "real",
-                                    "sceaux_castle", "images")
+def _real_data() -> str:
+    """The real photo sets: $RECON_REAL_DATA, else ../shared/data/real beside the repo."""
+    import os
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    for d in (os.environ.get("RECON_REAL_DATA"), os.path.join(here, "..", "..", "shared", "data", "real"),
+              "/work/shared/data/real"):
+        if d and os.path.isdir(d):
+            return d
+    return os.path.join(here, "..", "..", "shared", "data", "real")
+
+
+SCEAUX = __import__("os").path.join(_real_data(), "sceaux_castle", "images")
 
 
 @pytest.mark.slow
