@@ -185,7 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_run)
     helps = {
         "features": "COLMAP SIFT features into OUT/.work/database.db",
-        "match": "exhaustive verified matching in the workspace database",
+        "match": "verified matching in the workspace database (--matcher exhaustive|sequential|vocab_tree)",
         "reconstruct": "tracks, A/B pairs and the stratified reconstruction (OUT/.work/reconstruction.npz)",
         "colmap": "COLMAP's own default pipeline into OUT/colmap/ (the reference)",
         "compare": "recon against COLMAP (OUT/.work/comparison.json)",

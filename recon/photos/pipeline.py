@@ -241,53 +241,14 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     labels = load_labels(ws.labels_path, {n: size for n in photos})
     _check_scenario(labels, photos)
     t = time.perf_counter()
-    extra_diagnostics = {}
-    if labels.scenario == "moving":
-        from .colmap_db import read_features
-        from .moving import moved_planes, moving_scene
-
-        ms = moving_scene(read_features(ws.work_path("database.db"), photos), labels)
-        names = photos[: len(photos) // 2]  # one view per camera, named by its before photo
-        extra_diagnostics["moved_planes"] = moved_planes(ms, [n.split("/", 1)[1] for n in names])
-        view_of = {n: m % len(names) for m, n in enumerate(photos)}
-        track_obs, found_pairs, faces, keypoint = ms.observations, ms.pairs, ms.faces, ms.keypoint[: len(names)]
-    elif labels.scenario == "vanishing":
-        from .colmap_db import read_features
-        from .tracks import build_tracks
-        from .vanishing import ordinary_tracks, vanishing_observations
-
-        names = photos
-        view_of = {n: m for m, n in enumerate(names)}
-        tracks = build_tracks(read_features(ws.work_path("database.db"), names))
-        v_obs = vanishing_observations(labels, names)
-        N = tracks.observations.shape[1]
-        track_obs = np.concatenate([tracks.observations, v_obs], axis=1)
-        p4, p5, p6, p7 = ordinary_tracks(tracks.observations)
-        v = N + np.arange(3)  # X = {V1, V2, V3, p4, p5}, Y = {V1, V2, V3, p6, p7}
-        found_pairs = np.array([[v[0], v[0]], [v[1], v[1]], [v[2], v[2]], [p4, p6], [p5, p7]])
-        faces = []
-        keypoint = np.concatenate([tracks.keypoint, -np.ones((len(names), 3), int)], axis=1)
-        at_infinity = np.zeros(track_obs.shape[1], bool)
-        at_infinity[v] = True
-    else:
-        names = photos
-        view_of = {n: m for m, n in enumerate(names)}
-        tracks, found = scene_pairs(ws, labels, names)
-        if labels.scenario == "mirror":  # mirrored descriptors find what ordinary ones cannot
-            from .pairs import drop_excluded, mirror_pairs
-
-            _, images, _ = list_images(ws.image_dir)
-            mirrored = drop_excluded(mirror_pairs(images, names, tracks, labels), tracks.observations, names,
-                                     labels.excluded)
-            # ordinary A/B matches are not mirror correspondences (on a symmetric facade they join
-            # each window to its translate, and outvote the mirrored ones): mirrored pairs only
-            found = replace(found, pairs=mirrored.pairs, faces=list(found.faces) + list(mirrored.faces))
-        track_obs, found_pairs, faces, keypoint = tracks.observations, found.pairs, found.faces, tracks.keypoint
+    sc = SCENARIO_INPUTS.get(labels.scenario, _affine_inputs)(ws, labels, photos)
+    names, view_of = sc.names, sc.view_of
+    track_obs, found_pairs, faces, keypoint = sc.observations, sc.pairs, sc.faces, sc.keypoint
+    extra_diagnostics = sc.diagnostics
     obs, manual = _manual_pairs(labels, view_of, track_obs)
     corr = np.vstack([found_pairs, manual]).astype(int)
     inf = np.zeros(obs.shape[1], bool)
-    if labels.scenario == "vanishing":
-        inf[: len(at_infinity)] = at_infinity
+    inf[: len(sc.at_infinity)] = sc.at_infinity
     if len(corr) < 5:
         raise ReconError(
             "too_few_correspondences",
@@ -317,6 +278,85 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     _replace(tmp, out)
     _timed(ws, "reconstruct", time.perf_counter() - t)
     return out
+
+
+@dataclass(frozen=True)
+class ScenarioInputs:
+    """What the engine gets from a scene, whatever the scenario: view ``names`` (M,) and
+    ``view_of`` {photo name: view index}; ``observations`` (M, N, 2) pixels (NaN unseen);
+    ``pairs`` (P, 2) columns (i on A, j on B); ``faces`` column index arrays on one plane each;
+    ``keypoint`` (M, N) keypoint of each column (-1 none); ``at_infinity`` (N,) bool;
+    ``diagnostics`` extra entries for report.json."""
+
+    names: list
+    view_of: dict
+    observations: np.ndarray
+    pairs: np.ndarray
+    faces: list
+    keypoint: np.ndarray
+    at_infinity: np.ndarray
+    diagnostics: dict
+
+
+def _affine_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
+    """similar / affine: the tracks and the automatic A/B pairs."""
+    tracks, found = scene_pairs(ws, labels, photos)
+    return ScenarioInputs(photos, {n: m for m, n in enumerate(photos)}, tracks.observations, found.pairs,
+                          list(found.faces), tracks.keypoint, np.zeros(tracks.observations.shape[1], bool), {})
+
+
+def _mirror_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
+    """mirror: the tracks and A/B pairs from mirrored descriptors only. Ordinary A/B matches are
+    not mirror correspondences: on a symmetric facade they join each window to its translate
+    and outvote the mirrored ones."""
+    from .pairs import drop_excluded, mirror_pairs
+
+    tracks, found = scene_pairs(ws, labels, photos)
+    _, images, _ = list_images(ws.image_dir)
+    mirrored = drop_excluded(mirror_pairs(images, photos, tracks, labels), tracks.observations, photos,
+                             labels.excluded)
+    return ScenarioInputs(photos, {n: m for m, n in enumerate(photos)}, tracks.observations, mirrored.pairs,
+                          list(found.faces) + list(mirrored.faces), tracks.keypoint,
+                          np.zeros(tracks.observations.shape[1], bool), {})
+
+
+def _moving_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
+    """moving: one view per camera (named by its before photo), static points merged, the pairs
+    from before to after, and WH02's check of the static/moved split."""
+    from .colmap_db import read_features
+    from .moving import moved_planes, moving_scene
+
+    ms = moving_scene(read_features(ws.work_path("database.db"), photos), labels)
+    names = photos[: len(photos) // 2]
+    return ScenarioInputs(
+        names, {n: m % len(names) for m, n in enumerate(photos)}, ms.observations, ms.pairs, ms.faces,
+        ms.keypoint[: len(names)], np.zeros(ms.observations.shape[1], bool),
+        {"moved_planes": moved_planes(ms, [n.split("/", 1)[1] for n in names])},
+    )
+
+
+def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
+    """vanishing: the tracks plus three vanishing points (points at infinity) from the drawn
+    lines; X = {V1, V2, V3, p4, p5}, Y = {V1, V2, V3, p6, p7} with four well-spread tracks."""
+    from .colmap_db import read_features
+    from .tracks import build_tracks
+    from .vanishing import ordinary_tracks, vanishing_observations
+
+    tracks = build_tracks(read_features(ws.work_path("database.db"), photos))
+    N = tracks.observations.shape[1]
+    observations = np.concatenate([tracks.observations, vanishing_observations(labels, photos)], axis=1)
+    p4, p5, p6, p7 = ordinary_tracks(tracks.observations)
+    v = N + np.arange(3)
+    pairs = np.array([[v[0], v[0]], [v[1], v[1]], [v[2], v[2]], [p4, p6], [p5, p7]])
+    at_infinity = np.zeros(N + 3, bool)
+    at_infinity[v] = True
+    keypoint = np.concatenate([tracks.keypoint, -np.ones((len(photos), 3), int)], axis=1)
+    return ScenarioInputs(photos, {n: m for m, n in enumerate(photos)}, observations, pairs, [], keypoint,
+                          at_infinity, {})
+
+
+#: scenario -> how its photos and labels become the engine's inputs (similar/affine: the default)
+SCENARIO_INPUTS = {"mirror": _mirror_inputs, "moving": _moving_inputs, "vanishing": _vanishing_inputs}
 
 
 def _pure_translation(res, obs: np.ndarray, faces: list, names: list, max_rotation_deg: float = 0.5,
