@@ -201,3 +201,16 @@ def test_vocab_tree_needs_a_tree_file(scene, tmp_path):
             matcher="vocab_tree", vocab_tree=str(tmp_path / "none.bin"))
     assert e.value.reason == "missing_vocab_tree"
     assert not (tmp_path / "out").exists()  # refused before anything is written
+
+
+def test_ground_truth_without_distortion_reports_absolute_k1_error(tmp_path):
+    from recon.photos.pipeline import _against_ground_truth
+
+    gt = {"K": [[1000, 0, 500], [0, 1000, 400], [0, 0, 1]], "distortion": {"k1": 0.0},
+          "cameras": [{"name": "a.jpg", "cam_from_world_R": np.eye(3).tolist(), "cam_from_world_t": [0, 0, 0]}]}
+    (tmp_path / "gt.json").write_text(json.dumps(gt))
+    report = {"K": [[1010, 0, 503], [0, 1010, 404], [0, 0, 1]], "distortion": {"k1": 0.002}}
+    out = _against_ground_truth(str(tmp_path / "gt.json"), report, ["a.jpg"], np.eye(3)[None], np.zeros((1, 3)))
+    assert abs(out["recon"]["focal_rel_error"] - 0.01) < 1e-12
+    assert abs(out["recon"]["principal_point_error_px"] - 5.0) < 1e-12
+    assert out["recon"]["k1_abs_error"] == 0.002 and "k1_rel_error" not in out["recon"]

@@ -707,5 +707,8 @@ def _against_ground_truth(path: str, report: dict, names, rotations, translation
             entry["camera_center_rel_error"] = (np.linalg.norm(s * A @ Q.T + q - B, axis=1) / spread).tolist()
         out[who] = entry
     if gt.get("distortion") and "k1" in gt["distortion"]:
-        out["recon"]["k1_rel_error"] = float(abs(report["distortion"]["k1"] / gt["distortion"]["k1"] - 1))
+        k1_true = float(gt["distortion"]["k1"])
+        out["recon"]["k1_abs_error"] = float(abs(report["distortion"]["k1"] - k1_true))
+        if k1_true != 0.0:
+            out["recon"]["k1_rel_error"] = float(abs(report["distortion"]["k1"] / k1_true - 1))
     return out
