@@ -76,6 +76,10 @@ def match(database: str, *, num_threads: int = 2, verbose: bool = False, seed: i
     # Two affinely related objects look like a second camera: let a pair keep several
     # geometries, so the static scene's survives next to the object-to-object one.
     verification.multiple_models = multiple_models
+    if multiple_models:
+        # after the models a pair holds, what is left is mostly outliers and RANSAC would run to
+        # COLMAP's 10000-trial cap for every pair; 2000 halves the matching time here
+        verification.ransac.max_num_trials = 2000
     verification.ransac.random_seed = seed  # reproducible verification
     options = dict(matching_options=pycolmap.FeatureMatchingOptions(num_threads=num_threads),
                    verification_options=verification, device=pycolmap.Device.cpu)
