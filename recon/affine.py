@@ -554,10 +554,8 @@ def _eigenspace_singular_values(H, chosen, Ht, pair_points) -> np.ndarray:
                 Ta = normalizing_transform_3d(Xa[ok, :3] / Xa[ok, 3:])
                 G = Ta @ Q
                 Ha = G @ H @ np.linalg.inv(G)
-                Ha = Ha / Ha[3, 3]
-                lam = float(np.mean(np.abs(np.linalg.eigvals(Ha[:3, :3]))))  # the affine part's
-                # eigenvalue of the plane at infinity is Ha[3, 3] = 1 after the scaling above
-                return np.linalg.svd(Ha.T - np.eye(4), compute_uv=False) if lam > 0 else np.ones(4)
+                Ha = Ha / Ha[3, 3]  # the plane at infinity's eigenvalue is now 1
+                return np.linalg.svd(Ha.T - np.eye(4), compute_uv=False)
     return np.linalg.svd(Ht - chosen["eigenvalue"] * np.eye(4), compute_uv=False)
 
 

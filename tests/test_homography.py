@@ -206,7 +206,7 @@ def test_pure_translation_standard_homographies_recover_sigma():
     rng = np.random.default_rng(11)
     K = np.array([[900.0, 0.5, 320.0], [0.0, 880.0, 240.0], [0.0, 0.0, 1.0]])
     t = np.array([0.3, -0.1, 0.05])
-    pairs, truth, scales = [], [], []
+    pairs, truth = [], []
     for _ in range(3):
         n = rng.normal(size=3)
         n = n / np.linalg.norm(n) * rng.uniform(0.2, 0.5)

@@ -124,7 +124,7 @@ def find_pairs(scene: Scene, labels, progress=lambda message: None) -> list[dict
     list of {"tracks": [i, j], "A": {image: [x, y]}, "B": {image: [x, y]}}: where track i (on A)
     and track j (on B) are seen.
     """
-    from ..photos.pipeline import Workspace, scene_pairs, stage_features, stage_match
+    from ..photos.pipeline import Workspace, scenario_inputs, stage_features, stage_match
 
     ws = Workspace(scene.image_dir, scene.labels_path, scene.out)
     progress("COLMAP SIFT features")
@@ -132,32 +132,14 @@ def find_pairs(scene: Scene, labels, progress=lambda message: None) -> list[dict
     progress("verified matching")
     stage_match(ws)
     progress("A/B pairs")
-    names = list(scene.names)
     if labels.scenario == "vanishing":
         return []  # no A/B pairs: vanishing points and four tracks (see recon.photos.vanishing)
-    if labels.scenario == "moving":
-        from ..photos.colmap_db import read_features
-        from ..photos.moving import moving_scene
-
-        ms = moving_scene(read_features(ws.work_path("database.db"), names), labels)
-        M = len(names) // 2
-        obs = ms.observations  # per camera: A columns seen in the before photos, B in the after ones
-        photo = {"A": names[:M], "B": names[M:]}
-        pairs = ms.pairs
-    else:
-        tracks, found = scene_pairs(ws, labels, names)
-        pairs = found.pairs
-        if labels.scenario == "mirror":
-            from ..photos.pairs import drop_excluded, mirror_pairs
-            from ..photos.pipeline import list_images
-
-            _, images, _ = list_images(scene.image_dir)
-            pairs = drop_excluded(mirror_pairs(images, names, tracks, labels), tracks.observations, names,
-                                  labels.excluded).pairs
-        obs = tracks.observations
-        photo = {"A": names, "B": names}
+    sc = scenario_inputs(ws, labels, list(scene.names))
+    # the photo each view's A and B points are seen in (moving: before and after photos)
+    photo = {"A": {m: n for n, m in reversed(list(sc.view_of.items()))}, "B": {m: n for n, m in sc.view_of.items()}}
+    obs = sc.observations
     out = []
-    for i, j in pairs:
+    for i, j in sc.pairs:
         seen = {}
         for g, t in (("A", i), ("B", j)):
             seen[g] = {photo[g][m]: [round(float(obs[m, t, 0]), 2), round(float(obs[m, t, 1]), 2)]

@@ -49,6 +49,18 @@ def extract(
 MATCHERS = ("exhaustive", "sequential", "vocab_tree")
 
 
+def check_matcher(matcher: str, vocab_tree: str | None = None) -> None:
+    """Refuse an unknown matcher, or vocabulary-tree matching without a tree file."""
+    if matcher not in MATCHERS:
+        raise ReconError("bad_argument", f"matcher={matcher!r} is not one of {MATCHERS}.")
+    if matcher == "vocab_tree" and (vocab_tree is None or not os.path.exists(vocab_tree)):
+        raise ReconError(
+            "missing_vocab_tree",
+            f"Vocabulary-tree matching needs a COLMAP vocabulary tree file (--vocab-tree PATH); "
+            f"{vocab_tree!r} does not exist, and recon does not download one.",
+        )
+
+
 def match(database: str, *, num_threads: int = 2, verbose: bool = False, seed: int = 0,
           multiple_models: bool = True, matcher: str = "exhaustive", overlap: int = 10,
           vocab_tree: str | None = None) -> None:
@@ -62,14 +74,7 @@ def match(database: str, *, num_threads: int = 2, verbose: bool = False, seed: i
     """
     import pycolmap
 
-    if matcher not in MATCHERS:
-        raise ReconError("bad_argument", f"matcher={matcher!r} is not one of {MATCHERS}.")
-    if matcher == "vocab_tree" and (vocab_tree is None or not os.path.exists(vocab_tree)):
-        raise ReconError(
-            "missing_vocab_tree",
-            f"Vocabulary-tree matching needs a COLMAP vocabulary tree file (--vocab-tree PATH); "
-            f"{vocab_tree!r} does not exist, and recon does not download one.",
-        )
+    check_matcher(matcher, vocab_tree)
 
     pycolmap.logging.minloglevel = 0 if verbose else 2
     verification = pycolmap.TwoViewGeometryOptions()

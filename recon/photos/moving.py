@@ -140,13 +140,9 @@ def moved_planes(scene: MovingScene, names: list, *, threshold: float = 3.0, min
 
     obs = scene.observations
     M = obs.shape[0]
-    found = None
-    for a in range(M):
-        for b in range(M):
-            if a != b and found is None:
-                planes, kinds = _planes_between(scene, a, b, threshold, min_points, max_planes)
-                if kinds.count("static") >= 2 and kinds.count("object") >= 2:
-                    found = (a, b, planes, kinds)
+    candidates = ((a, b, *_planes_between(scene, a, b, threshold, min_points, max_planes))
+                  for a in range(M) for b in range(M) if a != b)
+    found = next((c for c in candidates if c[3].count("static") >= 2 and c[3].count("object") >= 2), None)
     if found is None:
         return {"error": "no camera pair shows two static and two object planes "
                 f"({min_points}+ points each): the split was not checked"}

@@ -132,15 +132,7 @@ def correspondences_from_polygons(
             f"No tracked feature lies inside polygon {group} in any image: outline the object more "
             "generously or photograph it with more texture.",
         )
-    used_a, used_b, out = set(), set(), []
-    for (i, j), v in sorted(votes.items(), key=lambda kv: -kv[1]):
-        if i in used_a or j in used_b:
-            continue
-        used_a.add(i)
-        used_b.add(j)
-        out.append((i, j))
-    log.info("%d candidate pairs from %d votes", len(out), sum(votes.values()))
-    return AffinePairs(np.array(out, int).reshape(-1, 2), _distinct_groups(groups))
+    return AffinePairs(_one_to_one(votes), _distinct_groups(groups))
 
 
 def ratio_matches(da: np.ndarray, db: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
@@ -157,6 +149,19 @@ def ratio_matches(da: np.ndarray, db: np.ndarray, ratio: float) -> tuple[np.ndar
     good = [m[0] for m in cv2.BFMatcher(cv2.NORM_L2).knnMatch(da, db, k=2)
             if len(m) == 2 and m[0].distance <= ratio * m[1].distance]
     return np.array([g.queryIdx for g in good], int), np.array([g.trainIdx for g in good], int)
+
+
+def _one_to_one(votes: dict) -> np.ndarray:
+    """Track pairs (P, 2) from {(i, j): votes}: most votes first, each track used once."""
+    used_a, used_b, out = set(), set(), []
+    for (i, j), _ in sorted(votes.items(), key=lambda kv: -kv[1]):
+        if i in used_a or j in used_b:
+            continue
+        used_a.add(i)
+        used_b.add(j)
+        out.append((i, j))
+    log.info("%d candidate pairs from %d votes", len(out), sum(votes.values()))
+    return np.array(out, int).reshape(-1, 2)
 
 
 def _distinct_groups(groups: list[np.ndarray], max_groups: int = 12) -> list[np.ndarray]:
@@ -359,12 +364,4 @@ def mirror_pairs(images: list, names: list, tracks: Tracks, labels: Labels, *, r
                 for u, v in zip(ta[qa[face]], tb[qb[face]], strict=True):
                     if u >= 0 and v >= 0 and u != v:
                         votes[(int(u), int(v))] = votes.get((int(u), int(v)), 0) + 1
-    used_a, used_b, out = set(), set(), []
-    for (u, v), _ in sorted(votes.items(), key=lambda kv: -kv[1]):
-        if u in used_a or v in used_b:
-            continue
-        used_a.add(u)
-        used_b.add(v)
-        out.append((u, v))
-    log.info("mirror: %d candidate pairs from %d votes", len(out), sum(votes.values()))
-    return AffinePairs(np.array(out, int).reshape(-1, 2), _distinct_groups(groups))
+    return AffinePairs(_one_to_one(votes), _distinct_groups(groups))

@@ -26,7 +26,7 @@ import os
 import shutil
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -241,7 +241,7 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     labels = load_labels(ws.labels_path, {n: size for n in photos})
     _check_scenario(labels, photos)
     t = time.perf_counter()
-    sc = SCENARIO_INPUTS.get(labels.scenario, _affine_inputs)(ws, labels, photos)
+    sc = scenario_inputs(ws, labels, photos)
     names, view_of = sc.names, sc.view_of
     track_obs, found_pairs, faces, keypoint = sc.observations, sc.pairs, sc.faces, sc.keypoint
     extra_diagnostics = sc.diagnostics
@@ -311,7 +311,7 @@ def _mirror_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     and outvote the mirrored ones."""
     from .pairs import drop_excluded, mirror_pairs
 
-    tracks, found = scene_pairs(ws, labels, photos)
+    tracks, found = scene_pairs(ws, labels, photos, search=False)
     _, images, _ = list_images(ws.image_dir)
     mirrored = drop_excluded(mirror_pairs(images, photos, tracks, labels), tracks.observations, photos,
                              labels.excluded)
@@ -359,6 +359,11 @@ def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
 SCENARIO_INPUTS = {"mirror": _mirror_inputs, "moving": _moving_inputs, "vanishing": _vanishing_inputs}
 
 
+def scenario_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
+    """The engine's inputs for the labels' scenario, from the workspace's verified matches."""
+    return SCENARIO_INPUTS.get(labels.scenario, _affine_inputs)(ws, labels, photos)
+
+
 def _pure_translation(res, obs: np.ndarray, faces: list, names: list, max_rotation_deg: float = 0.5,
                       min_points: int = 8) -> list[dict]:
     """WH02 standard homographies (σ) of the faces between view 0 and every view that differs
@@ -400,27 +405,30 @@ def _observations_used(res, obs: np.ndarray, max_px: float = 4.0) -> np.ndarray:
         return np.isfinite(err) & (err < max(max_px, 4.0 * m.rms)) & (depth > 0)
 
 
-def scene_pairs(ws: Workspace, labels, names: list):
+def scene_pairs(ws: Workspace, labels, names: list, *, search: bool = True):
     """Tracks of the scene and the automatic A/B pairs, after the user's exclusions.
 
     Reads the verified matches of the workspace database (``recon match``). Matches joining A in
     one image to B in another are not scene matches: they leave the tracks and vote for pairs.
+    With ``search=False`` (mirror: ordinary descriptors give no mirror pairs) only the tracks
+    and the objects' faces are made.
 
     Returns
     -------
     (Tracks, AffinePairs)
     """
-    from .colmap_db import read_features
     from dataclasses import replace
 
-    from .pairs import (_distinct_groups, correspondences_from_polygons, drop_excluded, object_faces,
-                        split_cross_object_matches)
+    from .colmap_db import read_features
+    from .pairs import (AffinePairs, _distinct_groups, correspondences_from_polygons, drop_excluded,
+                        object_faces, split_cross_object_matches)
     from .tracks import build_tracks
 
     features = read_features(ws.work_path("database.db"), names)
     scene_features, cross = split_cross_object_matches(features, labels)
     tracks = build_tracks(scene_features)
-    found = correspondences_from_polygons(scene_features, tracks, labels, cross_matches=cross)
+    found = (correspondences_from_polygons(scene_features, tracks, labels, cross_matches=cross) if search
+             else AffinePairs(np.zeros((0, 2), int), []))
     # faces of each object between views (joint rank-4 homographies) and of the A/B search
     faces = _distinct_groups(object_faces(tracks.observations, names, labels) + list(found.faces), 16)
     found = replace(found, faces=faces)
@@ -592,16 +600,9 @@ def run(
     names, _, size = list_images(image_dir, read=False)
     labels = load_labels(labels_path, {n: size for n in names})
     _check_scenario(labels, names)
-    from .colmap_db import MATCHERS
+    from .colmap_db import check_matcher
 
-    if matcher not in MATCHERS:
-        raise ReconError("bad_argument", f"matcher={matcher!r} is not one of {MATCHERS}.")
-    if matcher == "vocab_tree" and (vocab_tree is None or not os.path.exists(vocab_tree)):
-        raise ReconError(
-            "missing_vocab_tree",
-            f"Vocabulary-tree matching needs a COLMAP vocabulary tree file (--vocab-tree PATH); "
-            f"{vocab_tree!r} does not exist, and recon does not download one.",
-        )
+    check_matcher(matcher, vocab_tree)  # before anything is written
     ws = Workspace(image_dir, labels_path, out, camera_model, intrinsics, verbose, matcher, overlap, vocab_tree)
     stage_features(ws, force)
     stage_match(ws, force)

@@ -182,6 +182,25 @@ def _write_json(path: str, data: dict) -> None:
         json.dump(data, f, indent=1)
 
 
+def _write_scene(out: str, scenario: str, labels_images: list, K: np.ndarray, size, k1: float | None,
+                 cameras: list, **objects) -> None:
+    """labels.json (the outlines as a user would draw them) and ground_truth.json: K, distortion
+    (None when ``k1`` is None), the image size, ``cameras`` [(name, R, t)] cam_from_world and
+    ``objects`` (arrays, listed as they are)."""
+    _write_json(os.path.join(out, "labels.json"), {
+        "$schema": "https://recon.invalid/labels.schema.json", "version": 1, "scenario": scenario,
+        "images": labels_images,
+    })
+    _write_json(os.path.join(out, "ground_truth.json"), {
+        "K": K.tolist(),
+        "distortion": None if k1 is None else {"model": "radial_k1_normalized", "k1": k1},
+        "image_size": list(size),
+        "pixel_convention": "OpenCV: the centre of the top-left pixel is (0, 0)",
+        "cameras": [{"name": n, "cam_from_world_R": R.tolist(), "cam_from_world_t": t.tolist()} for n, R, t in cameras],
+        **{k: np.asarray(v).tolist() for k, v in objects.items()},
+    })
+
+
 def make_block_box(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, jpeg: int = 92, k1: float = -0.06) -> None:
     """The ``block_box`` scene (``affine``): ``views`` photos of a block and an affinely
     stretched box, with labels.json and ground_truth.json."""
@@ -211,21 +230,9 @@ def make_block_box(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, j
         name = f"view{v + 1:02d}.jpg"
         cv2.imwrite(os.path.join(img_dir, name), img, [cv2.IMWRITE_JPEG_QUALITY, jpeg])
         labels_images.append({"name": name, "polygons": polys})
-    _write_json(os.path.join(out, "labels.json"), {
-        "$schema": "https://recon.invalid/labels.schema.json", "version": 1, "scenario": "affine",
-        "images": labels_images,
-    })
-    _write_json(os.path.join(out, "ground_truth.json"), {
-        "K": K.tolist(),
-        "distortion": {"model": "radial_k1_normalized", "k1": k1},
-        "image_size": [W, H],
-        "pixel_convention": "OpenCV: the centre of the top-left pixel is (0, 0)",
-        "cameras": [{"name": f"view{v + 1:02d}.jpg", "cam_from_world_R": R.tolist(), "cam_from_world_t": t.tolist()}
-                    for v, (R, t) in enumerate(poses)],
-        "block_corners": block.tolist(),
-        "box_corners": box.tolist(),
-        "box_from_block": A.tolist(),
-    })
+    _write_scene(out, "affine", labels_images, K, size, k1,
+                 [(f"view{v + 1:02d}.jpg", R, t) for v, (R, t) in enumerate(poses)],
+                 block_corners=block, box_corners=box, box_from_block=A)
 
 
 def make_moving(out: str, size=(1600, 1200), cameras: int = 2, seed: int = 0, jpeg: int = 92,
@@ -268,22 +275,9 @@ def make_moving(out: str, size=(1600, 1200), cameras: int = 2, seed: int = 0, jp
             img, polys = stage.view(K, R, t, {g: corners}, size, k1, rng, props)
             cv2.imwrite(os.path.join(out, "images", d, name), img, [cv2.IMWRITE_JPEG_QUALITY, jpeg])
             labels_images.append({"name": f"{d}/{name}", "polygons": polys})
-    _write_json(os.path.join(out, "labels.json"), {
-        "$schema": "https://recon.invalid/labels.schema.json", "version": 1, "scenario": "moving",
-        "images": labels_images,
-    })
-    _write_json(os.path.join(out, "ground_truth.json"), {
-        "K": K.tolist(),
-        "distortion": {"model": "radial_k1_normalized", "k1": k1},
-        "image_size": [W, H],
-        "pixel_convention": "OpenCV: the centre of the top-left pixel is (0, 0)",
-        "cameras": [{"name": f"before/cam{v + 1}.jpg", "cam_from_world_R": R.tolist(), "cam_from_world_t": t.tolist()}
-                    for v, (R, t) in enumerate(poses)],
-        "block_corners": block.tolist(),
-        "after_corners": after.tolist(),
-        "after_from_before": motion.tolist(),
-        "static_box_corners": crate.tolist(),
-    })
+    _write_scene(out, "moving", labels_images, K, size, k1,
+                 [(f"before/cam{v + 1}.jpg", R, t) for v, (R, t) in enumerate(poses)],
+                 block_corners=block, after_corners=after, after_from_before=motion, static_box_corners=crate)
 
 
 def make_vanishing(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, jpeg: int = 92) -> None:
@@ -329,19 +323,9 @@ def make_vanishing(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, j
         name = f"view{v + 1:02d}.jpg"
         cv2.imwrite(os.path.join(img_dir, name), img, [cv2.IMWRITE_JPEG_QUALITY, jpeg])
         labels_images.append({"name": name, "polygons": polys, "lines": lines})
-    _write_json(os.path.join(out, "labels.json"), {
-        "$schema": "https://recon.invalid/labels.schema.json", "version": 1, "scenario": "vanishing",
-        "images": labels_images,
-    })
-    _write_json(os.path.join(out, "ground_truth.json"), {
-        "K": K.tolist(),
-        "distortion": None,
-        "image_size": [W, H],
-        "pixel_convention": "OpenCV: the centre of the top-left pixel is (0, 0)",
-        "cameras": [{"name": f"view{v + 1:02d}.jpg", "cam_from_world_R": R.tolist(), "cam_from_world_t": t.tolist()}
-                    for v, (R, t) in enumerate(poses)],
-        "building_corners": building.tolist(),
-    })
+    _write_scene(out, "vanishing", labels_images, K, size, None,
+                 [(f"view{v + 1:02d}.jpg", R, t) for v, (R, t) in enumerate(poses)],
+                 building_corners=building)
 
 
 def make_mirror(out: str, size=(1600, 1200), views: int = 5, seed: int = 0, jpeg: int = 92, k1: float = -0.06) -> None:
@@ -374,18 +358,6 @@ def make_mirror(out: str, size=(1600, 1200), views: int = 5, seed: int = 0, jpeg
         name = f"view{v + 1:02d}.jpg"
         cv2.imwrite(os.path.join(img_dir, name), img, [cv2.IMWRITE_JPEG_QUALITY, jpeg])
         labels_images.append({"name": name, "polygons": polys})
-    _write_json(os.path.join(out, "labels.json"), {
-        "$schema": "https://recon.invalid/labels.schema.json", "version": 1, "scenario": "mirror",
-        "images": labels_images,
-    })
-    _write_json(os.path.join(out, "ground_truth.json"), {
-        "K": K.tolist(),
-        "distortion": {"model": "radial_k1_normalized", "k1": k1},
-        "image_size": [W, H],
-        "pixel_convention": "OpenCV: the centre of the top-left pixel is (0, 0)",
-        "cameras": [{"name": f"view{v + 1:02d}.jpg", "cam_from_world_R": R.tolist(), "cam_from_world_t": t.tolist()}
-                    for v, (R, t) in enumerate(poses)],
-        "block_corners": block.tolist(),
-        "image_corners": image.tolist(),
-        "image_from_block": A.tolist(),
-    })
+    _write_scene(out, "mirror", labels_images, K, size, k1,
+                 [(f"view{v + 1:02d}.jpg", R, t) for v, (R, t) in enumerate(poses)],
+                 block_corners=block, image_corners=image, image_from_block=A)
