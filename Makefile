@@ -45,6 +45,7 @@ bench: setup
 	$(PY) scripts/bench_speed.py
 	$(PY) scripts/bench_homography.py
 	$(PY) scripts/bench_photos.py
+	$(PY) scripts/bench_real.py
 
 clean:
 	rm -rf $(OUT) .pytest_cache

@@ -101,7 +101,8 @@ def homography3d_ransac(
     X: np.ndarray, Y: np.ndarray, cameras: np.ndarray, obs_x: np.ndarray, obs_y: np.ndarray,
     threshold: float, rng: np.random.Generator, *, confidence: float = 0.999,
     max_iterations: int = 1000, coplanar_tol: float = 0.05, min_iterations: int | None = None,
-    frame_points: np.ndarray | None = None,
+    frame_points: np.ndarray | None = None, local_refits: int = 4, similarity: bool = False,
+    similarity_tol: float = 1.5,
 ) -> tuple[np.ndarray, np.ndarray]:
     """RANSAC over 5-pair samples scored by :func:`pair_reprojection_errors`.
 
@@ -123,6 +124,14 @@ def homography3d_ransac(
         All the reconstruction's points: coplanarity of a sample is judged after whitening by
         their spread, which undoes a projective frame's squashing of depth (two views) while a
         truly flat sample stays flat.
+    local_refits : int
+        LO-RANSAC refits of each new best Ĥ (:func:`recon.linalg.ransac`): a 5-pair DLT is an
+        exact fit, far off when the sample is thin, and its consensus alone undercounts.
+    similarity : bool
+        A is a similarity, reflection or rigid motion: its eigenvalues, which Ĥ shares up to
+        scale in any frame (Ĥ = μ H⁻¹ A H), have moduli (1, s, s, s). An Ĥ (after its local
+        refits) with no three eigenvalue moduli within a factor ``similarity_tol`` of each
+        other is never kept.
 
     Returns
     -------
@@ -154,7 +163,14 @@ def homography3d_ransac(
     return ransac(
         len(X), 5, fit, lambda H: pair_reprojection_errors(H, cameras, obs_x, obs_y), threshold, rng,
         confidence=confidence, max_iterations=max_iterations, min_iterations=min_iterations,
+        local_refits=local_refits, accept=(lambda H: _similarity_like(H, similarity_tol)) if similarity else None,
     )
+
+
+def _similarity_like(H: np.ndarray, tol: float) -> bool:
+    """Three of the eigenvalue moduli of H (4, 4) within a factor ``tol`` of each other."""
+    mods = np.sort(np.abs(np.linalg.eigvals(H)))
+    return bool(min(mods[2] / max(mods[0], 1e-300), mods[3] / max(mods[1], 1e-300)) <= tol)
 
 
 def refine_homography3d(
@@ -298,7 +314,8 @@ def plane_at_infinity_from_homography3d(
     frame_points : (N, 4), optional
         All points of the quasi-affine frame. With them and ``min_search_views`` views or more,
         a chosen eigenvalue with a 3-D eigenspace (a pure reflection, as in a plane mirror, or a
-        pure translation) is not refused: the plane at infinity is searched inside that
+        pure translation; for a reflection, one whose third direction noise has lifted so that
+        it reads as 2-D) is not refused: the plane at infinity is searched inside that
         eigenspace (a 2-parameter family) for the plane that leaves every point on one side
         and best satisfies the modulus constraint of every view (rule
         ``eigenspace_modulus_search``). Refused as ambiguous when a second, distinct plane
@@ -429,8 +446,13 @@ def plane_at_infinity_from_homography3d(
             chosen = best
     # Refuse, never guess, when the chosen eigenvalue's eigenspace is more than a line.
     sv = _eigenspace_singular_values(H, chosen, Ht, pair_points)
+    # A reflection's eigenvalues are (-1, 1, 1, 1) up to scale: with noise its 3-D eigenspace
+    # can read as 2-D (one of its three small singular values lifts first): not a planar motion.
+    real = np.abs(lam.imag) < 1e-3 * np.abs(lam)
+    reflection = bool(np.any(real & (lam.real * chosen["eigenvalue"] < 0)))
+    span = sv[2] / sv[0] if reflection else sv[1] / sv[0]
     searched = None
-    if (points_at_infinity is None and sv[1] / sv[0] < planar_tol and frame_points is not None
+    if (points_at_infinity is None and span < planar_tol and frame_points is not None
             and len(cameras) >= min_search_views):
         searched = _search_eigenspace(Ht, T, chosen["eigenvalue"], cameras, frame_points, intrinsics,
                                       same_plane_cos)
@@ -576,6 +598,7 @@ def affine_from_quasi_affine(
     pair_threshold: float = 3.0,
     intrinsics: str = "general",
     max_refine_pairs: int = 2000,
+    similarity: bool = False,
 ) -> tuple[AffineReconstruction, dict]:
     """Affine reconstruction from affine point correspondences.
 
@@ -592,6 +615,8 @@ def affine_from_quasi_affine(
         The intrinsics model, for telling candidate planes apart.
     max_refine_pairs : int
         Ĥ_P is refined on at most this many inlier pairs (a seeded random subset).
+    similarity : bool
+        A is a similarity, reflection or rigid motion (see :func:`homography3d_ransac`).
 
     Returns
     -------
@@ -622,7 +647,8 @@ def affine_from_quasi_affine(
         )
     X, Y = rec.points[i], rec.points[j]
     if len(correspondences) > 5:
-        H, inl = homography3d_ransac(X, Y, cams, obs_n[:, i], obs_n[:, j], thr, rng, frame_points=rec.points)
+        H, inl = homography3d_ransac(X, Y, cams, obs_n[:, i], obs_n[:, j], thr, rng, frame_points=rec.points,
+                                     similarity=similarity)
     else:
         H, inl = homography3d_dlt(X, Y), np.ones(len(correspondences), bool)
     if inl.sum() < 5:

@@ -159,6 +159,8 @@ def ransac(
     max_iterations: int = 1000,
     refits: int = 3,
     min_iterations: int = 0,
+    local_refits: int = 0,
+    accept=None,
 ):
     """RANSAC with adaptive stopping and a final refit-on-inliers loop.
 
@@ -180,6 +182,15 @@ def ransac(
     min_iterations : int
         Samples drawn at least, whatever the adaptive count says: where a wrong model can win
         a large consensus (weak scoring), stopping at the first big one would keep it.
+    local_refits : int
+        Local optimisation (Chum, Matas & Kittler, LO-RANSAC 2003): each new best model is
+        refitted up to this many times on its inliers under twice the threshold, and the refit
+        kept when it gathers more. Where minimal samples fit badly (a thin or nearly planar
+        point set) the consensus of the true model is found only this way.
+    accept : callable, optional
+        ``accept(model) -> bool``: a model (after its local refits) that fails it never becomes
+        the best one, e.g. one outside a known family. Judged after the refits, because a
+        minimal sample's exact fit can fail it where its refit passes.
 
     Returns
     -------
@@ -197,18 +208,33 @@ def ransac(
             inl = errors(model) < threshold
             c = int(inl.sum())
             if c > best_count:
+                for _ in range(local_refits if c > sample_size else 0):
+                    wide = errors(model) < 2.0 * threshold
+                    refit = fit(wide) if wide.sum() > sample_size else None
+                    if refit is None:
+                        break
+                    inl_r = errors(refit) < threshold
+                    if inl_r.sum() <= c:
+                        break
+                    model, inl, c = refit, inl_r, int(inl_r.sum())
+                if accept is not None and not accept(model):
+                    continue
                 best, best_count, best_model = inl, c, model
                 if c == num:
                     break
                 needed = ransac_iterations(c / num, sample_size, confidence)
+    if accept is not None and best_model is None and num > sample_size:
+        raise ReconError("no_acceptable_model", "No sample of the data gave a model of the expected kind.")
     model = fit(best) if best.sum() >= sample_size else None
+    if model is not None and accept is not None and not accept(model):
+        model = None
     model = best_model if model is None else model
     if model is None:
         raise ReconError("degenerate_data", "Every sample of the data is degenerate; nothing can be fitted.")
     for _ in range(refits):
         inl = errors(model) < threshold
         refit = fit(inl) if inl.sum() >= sample_size and not np.array_equal(inl, best) else None
-        if refit is None:
+        if refit is None or (accept is not None and not accept(refit)):
             break
         best, model = inl, refit
     return model, best

@@ -104,6 +104,7 @@ def stratified_reconstruction(
     image_size: tuple[int, int] | None = None,
     max_outlier_fraction: float = 0.0,
     reject_outliers: bool = False,
+    similarity: bool = False,
 ) -> StratifiedReconstruction:
     """Metric reconstruction and K from images of two objects related by a 3-D affine map.
 
@@ -127,6 +128,11 @@ def stratified_reconstruction(
     pair_threshold : float, optional
         Pixel threshold on each pair's reprojection RMS under Y = Ĥ X (RANSAC over 5-pair
         samples); default max(3 px, 4 × the projective RMS).
+    similarity : bool
+        A is known to be a similarity, a reflection or a rigid motion (scenarios similar,
+        mirror, moving): RANSAC then drops samples whose Ĥ cannot be one (see
+        :func:`recon.affine.homography3d_ransac`). On a thin scene such as a facade, a wrong
+        Ĥ that is right on the dominant plane gathers as large a consensus as the true one.
     huber : float, optional
         Huber threshold (px) for both bundle adjustments; None for plain least squares.
     refine_radial : bool
@@ -195,7 +201,7 @@ def stratified_reconstruction(
         pair_threshold = max(3.0, 4.0 * proj.rms)
     aff, aff_diag = affine_from_quasi_affine(
         qa, obs, corr, at_infinity=inf, rng=rng, pair_threshold=pair_threshold,
-        intrinsics=intrinsics,
+        intrinsics=intrinsics, similarity=similarity,
     )
     if planes is not None and len(planes) >= 4:
         T = aff.normalized_from_pixel

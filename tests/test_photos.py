@@ -214,3 +214,20 @@ def test_ground_truth_without_distortion_reports_absolute_k1_error(tmp_path):
     assert abs(out["recon"]["focal_rel_error"] - 0.01) < 1e-12
     assert abs(out["recon"]["principal_point_error_px"] - 5.0) < 1e-12
     assert out["recon"]["k1_abs_error"] == 0.002 and "k1_rel_error" not in out["recon"]
+
+
+def test_alignment_with_colmap_ignores_a_few_wild_points():
+    """2 % of the points thrown 100× the scene's size away do not move the similarity."""
+    from recon.photos.compare import robust_similarity
+    from recon.simulate import random_rotation
+
+    rng = np.random.default_rng(4)
+    src = rng.normal(size=(500, 3))
+    Q = random_rotation(rng)
+    dst = 2.5 * src @ Q.T + np.array([1.0, -2.0, 3.0]) + rng.normal(0, 0.01, (500, 3))
+    wild = rng.choice(500, 10, replace=False)
+    dst[wild] += rng.normal(0, 100.0, (10, 3))
+    s, Qe, _, agree = robust_similarity(src, dst)
+    assert abs(s - 2.5) < 0.01
+    assert np.degrees(np.arccos(np.clip((np.trace(Qe @ Q.T) - 1) / 2, -1, 1))) < 0.1
+    assert not agree[wild].any() and agree.sum() >= 480

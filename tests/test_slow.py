@@ -32,15 +32,16 @@ SCEAUX = __import__("os").path.join(_real_data(), "sceaux_castle", "images")
 
 
 @pytest.mark.slow
-def test_sceaux_mirror_is_solved_or_refused(tmp_path):
-    """The bundled Sceaux labels (a bilateral facade, ``mirror``) validate against the photos, and
-    recon either finds K within 3 % of K.txt or refuses with a reason; never a wrong K quietly.
-    (Today it refuses: mirrored SIFT finds few mirror pairs on the repetitive facade.)"""
+def test_sceaux_mirror_agrees_with_colmap_and_nominal_K(tmp_path):
+    """The bundled Sceaux labels (a bilateral facade, ``mirror``) on the 11 real photos: every
+    image used; with square pixels (a consumer camera) the focal length within 3 % of K.txt and
+    of COLMAP's self-calibration; after a similarity alignment every camera within 1° of
+    COLMAP's in rotation and within 2 % of the scene's extent in position (issue 3's targets).
+    The symmetry homologies and the second, predicted round of pairs are what solve it."""
     import os
 
     import numpy as np
 
-    from recon import ReconError
     from recon.photos.labels import load_labels
     from recon.photos.pipeline import list_images, run
 
@@ -51,12 +52,14 @@ def test_sceaux_mirror_is_solved_or_refused(tmp_path):
     labels = load_labels(labels_path, {n: size for n in names})
     assert len(names) == 11 and set(labels.polygons) == set(names)
     K_nominal = np.loadtxt(os.path.join(SCEAUX, "K.txt"))
-    try:
-        rep = run(SCEAUX, labels_path, str(tmp_path / "out"), colmap=False)
-    except ReconError as e:
-        assert e.reason in ("metric_upgrade_failed", "coplanar_group", "too_few_correspondences",
-                            "plane_at_infinity_ambiguous", "plane_at_infinity_undetermined")
-        assert not (tmp_path / "out" / "report.json").exists()
-        return
+    rep = run(SCEAUX, labels_path, str(tmp_path / "out"), intrinsics="square_pixels")
+    assert rep["num_images_used"] == 11
     f = np.array(rep["K"])[0, 0]
+    f_colmap = np.array(rep["colmap"]["K"])[0, 0]
     assert abs(f / K_nominal[0, 0] - 1) < 0.03
+    assert abs(f / f_colmap - 1) < 0.03
+    cmp = rep["comparison"]
+    assert len(cmp["rotation_deg"]) == 11
+    assert max(cmp["rotation_deg"]) < 1.0
+    assert max(cmp["center_rel"]) < 0.02
+    assert rep["diagnostics"]["guided_pairs"]["used"]

@@ -17,6 +17,25 @@ def similarity_from_points(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.
     return float(s), Q, md - s * Q @ ms
 
 
+def robust_similarity(src: np.ndarray, dst: np.ndarray, *, iterations: int = 10,
+                      factor: float = 5.0) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """Umeyama on the points that agree: (s, Q, q, inliers (N,) bool) with dst ≈ s Q src + q.
+
+    Each round refits on the points whose residual is under ``factor`` times the median one, so
+    a few badly triangulated points (a track through the sky, a point near a camera's horizon)
+    do not drag the alignment of thousands. ``src``, ``dst`` (N, 3), N >= 3.
+    """
+    keep = np.ones(len(src), bool)
+    for _ in range(iterations):
+        s, Q, q = similarity_from_points(src[keep], dst[keep])
+        r = np.linalg.norm(dst - (s * src @ Q.T + q), axis=1)
+        new = r <= factor * np.median(r[keep])
+        if new.sum() < 3 or np.array_equal(new, keep):
+            break
+        keep = new
+    return s, Q, q, keep
+
+
 def colmap_intrinsics(camera) -> tuple[np.ndarray, dict]:
     """K (3, 3) in OpenCV's pixel convention (COLMAP's principal point minus 0.5) and distortion."""
     K = np.array(camera.calibration_matrix(), float)
@@ -45,8 +64,9 @@ def compare_with_colmap(
     Returns
     -------
     dict with ``rotation_deg`` and ``center_rel`` per image registered by both (camera centre
-    error over the RMS spread of the common points), ``point_rel_rmse`` (common tracks, same
-    normalisation), ``num_common_points``, ``scale`` of the alignment.
+    error over the RMS spread of the aligned points), ``point_rel_rmse`` (the aligned common
+    tracks, same normalisation), ``num_common_points``, ``num_points_aligned`` (the common
+    points :func:`robust_similarity` kept), ``scale`` of the alignment.
     """
     view = {n: m for m, n in enumerate(names)}
     ours, theirs = [], []
@@ -68,10 +88,11 @@ def compare_with_colmap(
     if len(ours) < 3:
         return out
     ours, theirs = np.array(ours), np.array(theirs)
-    s, Q, q = similarity_from_points(ours, theirs)
-    spread = float(np.sqrt(np.mean(np.sum((theirs - theirs.mean(0)) ** 2, axis=1))))
-    resid = theirs - (s * ours @ Q.T + q)
+    s, Q, q, agree = robust_similarity(ours, theirs)
+    spread = float(np.sqrt(np.mean(np.sum((theirs[agree] - theirs[agree].mean(0)) ** 2, axis=1))))
+    resid = theirs[agree] - (s * ours[agree] @ Q.T + q)
     out["point_rel_rmse"] = float(np.sqrt(np.mean(np.sum(resid**2, axis=1)))) / spread
+    out["num_points_aligned"] = int(agree.sum())
     out["scale"] = s
     rot, cen, imgs = [], [], []
     R, t = rotations, translations

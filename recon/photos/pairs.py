@@ -301,25 +301,20 @@ def _faces_of_pair(observations, seen, objects, i, j, threshold, min_points, max
     return out
 
 
-def mirror_pairs(images: list, names: list, tracks: Tracks, labels: Labels, *, ratio: float = 0.85,
-                 face_threshold: float = 4.0, min_face_matches: int = 8, max_faces: int = 4,
-                 track_px: float = 2.0) -> AffinePairs:
-    """A ↔ B track pairs for the ``mirror`` scenario, from mirrored descriptors.
+def mirrored_regions(images: list, names: list, observations: np.ndarray, labels: Labels, *,
+                     min_keypoints: int = 8, track_px: float = 2.0, nfeatures: int = 8000) -> dict:
+    """OpenCV SIFT inside A's polygon of each image and inside B's polygon of the image flipped
+    left to right, so that B's descriptors describe its un-mirrored texture.
 
-    A mirror image is not matched by ordinary descriptors: its texture is reversed. OpenCV SIFT
-    is computed inside A's polygon on each image and inside B's polygon on the image flipped left
-    to right (so B's descriptors are those of its un-mirrored texture), the keypoints mapped back
-    to the original pixels. A in image i is matched against B in image j for every pair (ratio
-    test ``ratio``), kept when they fit one of up to ``max_faces`` face homographies (MAGSAC), and
-    each match joins the tracks that pass within ``track_px`` of its two keypoints. Pairs are
-    one-to-one, most votes first. ``images`` BGR (H, W, 3), in ``names`` order.
+    Returns {(view, "A"|"B"): (xy (K, 2) original pixels, descriptors (K, 128) float32,
+    track (K,) int: the track passing within ``track_px`` of the keypoint in that view, -1 none)}.
+    ``images`` BGR (H, W, 3) in ``names`` order; ``observations`` (M, N, 2) the tracks.
     """
     from scipy.spatial import cKDTree
 
-    sift = cv2.SIFT_create(nfeatures=6000)
-    obs = tracks.observations
+    sift = cv2.SIFT_create(nfeatures=nfeatures)
     regions = {}
-    for m, (img, name) in enumerate(zip(images, names)):
+    for m, (img, name) in enumerate(zip(images, names, strict=True)):
         polys = labels.polygons.get(name, {})
         gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
         W = gray.shape[1]
@@ -333,18 +328,45 @@ def mirror_pairs(images: list, names: list, tracks: Tracks, labels: Labels, *, r
             mask = np.zeros_like(gray)
             cv2.fillPoly(mask, [np.round(Q).astype(np.int32)], 255)
             kps, desc = sift.detectAndCompute(src, mask)
-            if desc is None or len(kps) < min_face_matches:
+            if desc is None or len(kps) < min_keypoints:
                 continue
             xy = np.array([k.pt for k in kps], float)
             if flip:
                 xy[:, 0] = W - 1 - xy[:, 0]
-            seen = np.flatnonzero(np.isfinite(obs[m, :, 0]))
+            seen = np.flatnonzero(np.isfinite(observations[m, :, 0]))
             t_of = -np.ones(len(xy), int)
             if len(seen):
-                dist, k = cKDTree(obs[m, seen]).query(xy, distance_upper_bound=track_px)
+                dist, k = cKDTree(observations[m, seen]).query(xy, distance_upper_bound=track_px)
                 ok = np.isfinite(dist)
                 t_of[ok] = seen[k[ok]]
             regions[(m, g)] = (xy, desc.astype(np.float32), t_of)
+    return regions
+
+
+def mirror_pairs(images: list, names: list, tracks: Tracks, labels: Labels, *, ratio: float = 0.85,
+                 face_threshold: float = 4.0, min_face_matches: int = 8, max_faces: int = 4,
+                 track_px: float = 2.0, symmetric: bool = True, rng: int = 0) -> tuple[AffinePairs, dict]:
+    """A ↔ B track pairs for the ``mirror`` scenario, from mirrored descriptors.
+
+    A mirror image is not matched by ordinary descriptors: its texture is reversed. OpenCV SIFT
+    is computed inside A's polygon on each image and inside B's polygon on the image flipped left
+    to right (so B's descriptors are those of its un-mirrored texture), the keypoints mapped back
+    to the original pixels. A in image i is matched against B in image j for every pair (ratio
+    test ``ratio``), kept when they fit one of up to ``max_faces`` face homographies (MAGSAC), and
+    each match joins the tracks that pass within ``track_px`` of its two keypoints. With
+    ``symmetric`` each image where both objects are seen also votes through its symmetry
+    homology (:func:`recon.photos.symmetry.symmetry_votes`, seeded by ``rng``): that is what
+    pairs the repeated windows of a symmetric facade. Pairs are one-to-one, most votes first.
+    ``images`` BGR (H, W, 3), in ``names`` order.
+
+    Returns
+    -------
+    (AffinePairs, diagnostics {"symmetry": per-image counts, "cross_image_votes", "symmetry_votes"})
+    """
+    from .symmetry import symmetry_votes
+
+    regions = mirrored_regions(images, names, tracks.observations, labels, min_keypoints=min_face_matches,
+                               track_px=track_px)
     votes: dict[tuple[int, int], int] = {}
     groups = []
     for (i, ga), (xa, da, ta) in regions.items():
@@ -364,4 +386,52 @@ def mirror_pairs(images: list, names: list, tracks: Tracks, labels: Labels, *, r
                 for u, v in zip(ta[qa[face]], tb[qb[face]], strict=True):
                     if u >= 0 and v >= 0 and u != v:
                         votes[(int(u), int(v))] = votes.get((int(u), int(v)), 0) + 1
-    return AffinePairs(_one_to_one(votes), _distinct_groups(groups))
+    diag = {"cross_image_votes": int(sum(votes.values())), "symmetry_votes": 0, "symmetry": {}}
+    if symmetric:
+        sym, diag["symmetry"] = symmetry_votes(regions, labels, names, rng=rng)
+        diag["symmetry_votes"] = int(sum(sym.values()))
+        for key, n in sym.items():
+            votes[key] = votes.get(key, 0) + n
+    return AffinePairs(_one_to_one(votes), _distinct_groups(groups)), diag
+
+
+def guided_pairs(result, observations: np.ndarray, in_a: np.ndarray, in_b: np.ndarray, *, tol: float = 3.0,
+                 min_views: int = 2) -> np.ndarray:
+    """More A ↔ B pairs from a first solution: where each A point's image under the affine map lands.
+
+    With the metric reconstruction and the map A of ``result`` (a
+    :class:`recon.StratifiedReconstruction`), every point X of A (``in_a`` (N,) bool) predicts its
+    partner A X; it is projected into each view and paired with the B track (``in_b`` (N,) bool)
+    observed within ``tol`` px there, in the frame the reconstruction fits (distortion of the
+    projective stage removed). A pair needs ``min_views`` views that agree; pairs are one-to-one,
+    most views first. This finds the pairs descriptors cannot: on another depth of a facade, on
+    a repeated window, or where one side is lit and the other is not.
+
+    Returns
+    -------
+    (P, 2) int column pairs (i on A, j on B). Empty when ``result`` has no affine map.
+    """
+    from scipy.spatial import cKDTree
+
+    from ..bundle import distorted_projection
+
+    m = result.metric
+    if m.affine is None:
+        return np.zeros((0, 2), int)
+    obs = result.projective.undistort(observations)
+    X = result.points
+    ia = np.flatnonzero(in_a & np.all(np.isfinite(X), axis=1) & (np.abs(X[:, 3]) > 0))
+    Y = X[ia] @ m.affine.T
+    pixels = distorted_projection(m.K, m.radial, m.rotations, m.translations, Y)
+    depth = np.einsum("mij,nj->mni", m.rotations, Y[:, :3])[..., 2] + m.translations[:, None, 2] * Y[None, :, 3]
+    votes: dict[tuple[int, int], int] = {}
+    for v in range(obs.shape[0]):
+        seen = np.flatnonzero(in_b & np.isfinite(obs[v, :, 0]))
+        ok = (depth[v] > 0) & np.all(np.isfinite(pixels[v]), axis=1)
+        if not len(seen) or not ok.any():
+            continue
+        d, k = cKDTree(obs[v, seen]).query(pixels[v, ok], distance_upper_bound=tol)
+        for a, b in zip(ia[ok][np.isfinite(d)], seen[k[np.isfinite(d)]], strict=True):
+            if a != b:
+                votes[(int(a), int(b))] = votes.get((int(a), int(b)), 0) + 1
+    return _one_to_one({key: n for key, n in votes.items() if n >= min_views})

@@ -244,7 +244,7 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     sc = scenario_inputs(ws, labels, photos)
     names, view_of = sc.names, sc.view_of
     track_obs, found_pairs, faces, keypoint = sc.observations, sc.pairs, sc.faces, sc.keypoint
-    extra_diagnostics = sc.diagnostics
+    extra_diagnostics = dict(sc.diagnostics)
     obs, manual = _manual_pairs(labels, view_of, track_obs)
     corr = np.vstack([found_pairs, manual]).astype(int)
     inf = np.zeros(obs.shape[1], bool)
@@ -258,11 +258,19 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     _say(f"reconstruct: {track_obs.shape[1]} tracks, {len(corr)} A/B pairs, stratified ...")
     model = ws.intrinsics or ("general" if len(names) >= 3 else "square_pixels")
     vanishing = labels.scenario == "vanishing"  # no radial model: it would move vanishing points
-    res = stratified_reconstruction(
-        obs, corr, intrinsics=model, rng=0, huber=2.0, refine_radial=not vanishing, distortion=not vanishing,
-        image_size=size, max_outlier_fraction=0.05, reject_outliers=True, at_infinity=inf if vanishing else None,
-        planes=faces if len(faces) >= 4 else None,  # WH02 check on H_inf (Prop. 5)
-    )
+
+    def solve(pairs):
+        return stratified_reconstruction(
+            obs, pairs, intrinsics=model, rng=0, huber=2.0, refine_radial=not vanishing, distortion=not vanishing,
+            image_size=size, max_outlier_fraction=0.05, reject_outliers=True, at_infinity=inf if vanishing else None,
+            planes=faces if len(faces) >= 4 else None,  # WH02 check on H_inf (Prop. 5)
+            similarity=labels.scenario in SIMILARITY_SCENARIOS,
+        )
+
+    res = solve(corr)
+    if labels.scenario in GUIDED_SCENARIOS:
+        res, corr, extra_diagnostics["guided_pairs"] = _guided_round(res, solve, obs, corr, len(manual), names,
+                                                                     labels)
     diagnostics = dict(res.diagnostics, faces={  # the planar faces the span check used
         "num_faces": len(faces), "face_sizes": [int(len(f)) for f in faces]},
         pure_translation=_pure_translation(res, obs, faces, names), **extra_diagnostics)
@@ -313,11 +321,11 @@ def _mirror_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
 
     tracks, found = scene_pairs(ws, labels, photos, search=False)
     _, images, _ = list_images(ws.image_dir)
-    mirrored = drop_excluded(mirror_pairs(images, photos, tracks, labels), tracks.observations, photos,
-                             labels.excluded)
+    mirrored, diag = mirror_pairs(images, photos, tracks, labels)
+    mirrored = drop_excluded(mirrored, tracks.observations, photos, labels.excluded)
     return ScenarioInputs(photos, {n: m for m, n in enumerate(photos)}, tracks.observations, mirrored.pairs,
                           list(found.faces) + list(mirrored.faces), tracks.keypoint,
-                          np.zeros(tracks.observations.shape[1], bool), {})
+                          np.zeros(tracks.observations.shape[1], bool), {"mirror_pairs": diag})
 
 
 def _moving_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
@@ -362,6 +370,45 @@ SCENARIO_INPUTS = {"mirror": _mirror_inputs, "moving": _moving_inputs, "vanishin
 def scenario_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     """The engine's inputs for the labels' scenario, from the workspace's verified matches."""
     return SCENARIO_INPUTS.get(labels.scenario, _affine_inputs)(ws, labels, photos)
+
+
+SIMILARITY_SCENARIOS = ("similar", "mirror", "moving")  # A is a similarity, reflection or rigid motion
+GUIDED_SCENARIOS = ("similar", "affine", "mirror")  # pairs from descriptors; a second round can add more
+GUIDED_BELOW = 300  # inlier pairs of the first round under which the second round runs
+
+
+def _guided_round(res, solve, obs: np.ndarray, corr: np.ndarray, num_manual: int, names: list, labels):
+    """A second solve with the pairs the first one predicts (:func:`recon.photos.pairs.guided_pairs`).
+
+    Runs when the first round kept fewer than ``GUIDED_BELOW`` pairs; the second result is kept
+    when it succeeds and keeps more pairs. Manual pairs (the last ``num_manual`` rows of ``corr``
+    (P, 2)) stay in. Returns (result, its correspondences (P', 2), diagnostics).
+    """
+    from .pairs import AffinePairs, drop_excluded, guided_pairs, tracks_in_polygon
+
+    first = int(res.affine.inliers.sum())
+    diag = {"first_round_pairs": int(len(corr)), "first_round_inliers": first, "used": False}
+    if first >= GUIDED_BELOW:
+        return res, corr, diag
+    in_a = tracks_in_polygon(obs, names, labels, "A")
+    in_b = tracks_in_polygon(obs, names, labels, "B")
+    guided = guided_pairs(res, obs, in_a & ~in_b, in_b & ~in_a)
+    guided = drop_excluded(AffinePairs(guided, []), obs, names, labels.excluded).pairs
+    diag["pairs"] = int(len(guided))
+    if len(guided) <= first:
+        return res, corr, diag
+    _say(f"reconstruct: {len(guided)} pairs predicted by the first solution ({first} kept), solving again ...")
+    pairs = np.vstack([guided, corr[len(corr) - num_manual:]]).astype(int)
+    try:
+        second = solve(pairs)
+    except ReconError as e:
+        diag["refused"] = e.reason
+        return res, corr, diag
+    diag["inliers"] = int(second.affine.inliers.sum())
+    if diag["inliers"] <= first:
+        return res, corr, diag
+    diag["used"] = True
+    return second, pairs, diag
 
 
 def _pure_translation(res, obs: np.ndarray, faces: list, names: list, max_rotation_deg: float = 0.5,

@@ -1,0 +1,214 @@
+"""Mirror pairs on a bilaterally symmetric object, guided by its symmetry in each image.
+
+A facade symmetric about a vertical plane repeats its windows: a descriptor of one window
+matches every window of the row, and Lowe's ratio test throws most true mirror matches away.
+The symmetry itself tells which window is the mirror of which. In one image, the mirror pairs
+x ↔ x' of points on a plane perpendicular to the symmetry plane are related by a **harmonic
+homology** (an involution, H² ≃ I)
+
+    H = I − 2 v lᵀ / (vᵀ l),
+
+with centre v the vanishing point of the plane's normal direction (the lines x x' meet there)
+and axis l the image of the plane's line of symmetry. Two pairs fix it (v from the two lines,
+one axis point per pair as the harmonic conjugate of v with respect to x and x'). RANSAC over
+seed matches finds it; every tracked keypoint of A is then paired with the B keypoint near its
+predicted mirror H x that looks most alike (a ratio test among those nearby only). Points off
+that plane (a pavilion, the roof) are missed here; :func:`recon.photos.pairs.guided_pairs`
+finds them from the first reconstruction.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import cv2
+import numpy as np
+
+from ..errors import ReconError
+
+log = logging.getLogger(__name__)
+
+MAX_DESCRIPTOR_DISTANCE = 0.6  # of the descriptor's norm: SIFT vectors this far apart are not alike
+
+
+def harmonic_homology(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The harmonic homology H (3, 3) with H x_k ≃ y_k for two pairs x (2, 2) ↔ y (2, 2) pixels.
+
+    Raises ReconError (``degenerate_homology``) when the two lines x_k y_k coincide or the pairs
+    do not determine an axis.
+    """
+    h = np.c_[np.asarray(x, float), np.ones(2)]
+    g = np.c_[np.asarray(y, float), np.ones(2)]
+    lines = np.cross(h, g)
+    v = np.cross(lines[0], lines[1])
+    axis_points = []
+    for p, q in zip(h, g, strict=True):
+        # v = a p + b q on the line p q; the harmonic conjugate of v is a p - b q
+        (a, b), *_ = np.linalg.lstsq(np.c_[p, q], v, rcond=None)
+        axis_points.append(a * p - b * q)
+    axis = np.cross(axis_points[0], axis_points[1])
+    den = float(v @ axis)
+    scale = np.linalg.norm(v) * np.linalg.norm(axis)
+    if not np.isfinite(den) or scale == 0 or abs(den) < 1e-12 * scale:
+        raise ReconError("degenerate_homology", "The two pairs do not determine a harmonic homology.")
+    return np.eye(3) - 2.0 * np.outer(v, axis) / den
+
+
+def transfer(H: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Pixels (K, 2) of H (3, 3) applied to pixels ``points`` (K, 2); NaN on the line sent to infinity."""
+    p = np.c_[points, np.ones(len(points))] @ H.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return p[:, :2] / p[:, 2:]
+
+
+def _polygon_area(P: np.ndarray) -> float:
+    return 0.5 * abs(float(P[:, 0] @ np.roll(P[:, 1], -1) - P[:, 1] @ np.roll(P[:, 0], -1)))
+
+
+def _plausible(H: np.ndarray, poly_a: np.ndarray, poly_b: np.ndarray) -> bool:
+    """H keeps A's polygon finite, of comparable area to B's, centred inside B's."""
+    p = np.c_[poly_a, np.ones(len(poly_a))] @ H.T
+    if np.any(p[:, 2] * p[0, 2] <= 0):
+        return False
+    T = p[:, :2] / p[:, 2:]
+    ratio = _polygon_area(T) / max(_polygon_area(poly_b), 1e-9)
+    if not 1 / 3 < ratio < 3:
+        return False
+    c = T.mean(axis=0)
+    return cv2.pointPolygonTest(poly_b.astype(np.float32), (float(c[0]), float(c[1])), False) >= 0
+
+
+def fit_symmetry_homology(xa: np.ndarray, xb: np.ndarray, poly_a: np.ndarray, poly_b: np.ndarray, *,
+                          threshold: float, rng: np.random.Generator, iterations: int = 2000,
+                          candidates: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                          ) -> tuple[np.ndarray, int]:
+    """RANSAC over seed matches xa (K, 2) ↔ xb (K, 2) for the harmonic homology of one image.
+
+    A hypothesis from two seeds is scored by the number of distinct A keypoints with a
+    candidate match it transfers within ``threshold`` px: ``candidates`` = (A keypoint ids (L,),
+    their pixels (L, 2), the candidate B pixels (L, 2)), e.g. each A keypoint's few nearest B
+    descriptors (on a repeated window the true mirror is often not the nearest); default the
+    seeds. Hypotheses that do not map A's polygon ``poly_a`` (P, 2) onto B's ``poly_b`` (Q, 2)
+    are skipped.
+
+    Returns
+    -------
+    (H (3, 3), score). Raises ReconError (``no_symmetry``) when no plausible hypothesis exists.
+    """
+    K = len(xa)
+    if K < 2:
+        raise ReconError("no_symmetry", "Fewer than two seed matches between A and the mirrored B.")
+    ids, ca, cb = candidates if candidates is not None else (np.arange(K), xa, xb)
+    best, best_H = 0, None
+    for _ in range(iterations):
+        s = rng.choice(K, 2, replace=False)
+        try:
+            H = harmonic_homology(xa[s], xb[s])
+        except ReconError:
+            continue
+        if not _plausible(H, poly_a, poly_b):
+            continue
+        err = np.linalg.norm(transfer(H, ca) - cb, axis=1)
+        score = len(np.unique(ids[err < threshold]))
+        if score > best:
+            best, best_H = score, H
+    if best_H is None:
+        raise ReconError("no_symmetry", "No mirror symmetry maps polygon A onto polygon B in this image.")
+    return best_H, best
+
+
+def symmetry_votes(regions: dict, labels, names: list, *, rng: int | np.random.Generator = 0,
+                   seed_ratio: float = 0.9, guide_ratio: float = 0.9, min_score: int = 20,
+                   max_planes: int = 4, neighbours: int = 3) -> tuple[dict, dict]:
+    """Votes {(track of A, track of B): count} from each image's symmetry homology.
+
+    ``regions`` as from :func:`recon.photos.pairs.mirrored_regions`. In each image holding both
+    polygons: seeds are mirrored-descriptor matches passing ``seed_ratio``; up to ``max_planes``
+    homologies are found one after the other (planes perpendicular to the symmetry plane at
+    different depths: a facade, the fronts of its pavilions, a roof), each kept when at least
+    ``min_score`` A keypoints not yet explained have one of their ``neighbours`` nearest B
+    descriptors within 0.3 % of the objects' diagonal of their mirror. For each,
+    every tracked A keypoint votes for the tracked B keypoint within 1 % of the diagonal of its
+    mirror that is nearest in descriptor space, if it passes ``guide_ratio`` against the others
+    nearby.
+
+    Returns
+    -------
+    (votes, diagnostics {image name: {"seeds", "agreeing": [per homology], "pairs"}})
+    """
+    from scipy.spatial import cKDTree
+
+    from .pairs import ratio_matches
+
+    rng = np.random.default_rng(rng)
+    votes: dict[tuple[int, int], int] = {}
+    diag = {}
+    for m, name in enumerate(names):
+        if (m, "A") not in regions or (m, "B") not in regions:
+            continue
+        xa, da, ta = regions[(m, "A")]
+        xb, db, tb = regions[(m, "B")]
+        polys = labels.polygons[name]
+        pa, pb = np.asarray(polys["A"], float), np.asarray(polys["B"], float)
+        diagonal = float(np.hypot(*(np.r_[pa, pb].max(0) - np.r_[pa, pb].min(0))))
+        qa, qb = ratio_matches(da, db, seed_ratio)
+        knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(da, db, k=neighbours)
+        ca = np.array([k.queryIdx for ks in knn for k in ks], int)
+        cb = np.array([k.trainIdx for ks in knn for k in ks], int)
+        entry = {"seeds": len(qa), "agreeing": [], "pairs": 0}
+        diag[name] = entry
+        if len(qa) < min_score:
+            continue
+        trb = np.flatnonzero(tb >= 0)
+        if not (ta >= 0).any() or not len(trb):
+            continue
+        tree = cKDTree(xb[trb])
+        left = np.arange(len(qa))
+        rest = np.ones(len(ca), bool)
+        threshold = 0.003 * diagonal
+        for _ in range(max_planes):  # the facade, the pavilions' fronts, the roof: one homology each
+            if len(left) < min_score:
+                break
+            try:
+                H, score = fit_symmetry_homology(xa[qa[left]], xb[qb[left]], pa, pb, threshold=threshold, rng=rng,
+                                                 candidates=(ca[rest], xa[ca[rest]], xb[cb[rest]]))
+            except ReconError as e:
+                log.info("%s: %s", name, e.message)
+                break
+            if score < min_score:
+                break
+            entry["agreeing"].append(score)
+            err = np.linalg.norm(transfer(H, xa[qa[left]]) - xb[qb[left]], axis=1)
+            left = left[~(err < threshold)]
+            rest &= ~(np.linalg.norm(transfer(H, xa[ca]) - xb[cb], axis=1) < threshold)
+            entry["pairs"] += _guided_votes(H, regions[(m, "A")], regions[(m, "B")], (trb, tree),
+                                            0.01 * diagonal, guide_ratio, votes)
+    return votes, diag
+
+
+def _guided_votes(H: np.ndarray, region_a: tuple, region_b: tuple, tracked_b: tuple, radius: float, ratio: float,
+                  votes: dict) -> int:
+    """Add to ``votes`` one vote for each tracked A keypoint's best-looking tracked B keypoint
+    within ``radius`` px of its mirror H x; returns how many were added. ``region_a``,
+    ``region_b`` as in :func:`recon.photos.pairs.mirrored_regions`; ``tracked_b`` = (indices of
+    B's tracked keypoints, a cKDTree of their pixels)."""
+    (xa, da, ta), (_, db, tb), (trb, tree) = region_a, region_b, tracked_b
+    tra = np.flatnonzero(ta >= 0)
+    found = 0
+    for i, p in zip(tra, transfer(H, xa[tra]), strict=True):
+        if not np.all(np.isfinite(p)):
+            continue
+        near = trb[tree.query_ball_point(p, radius)]
+        if not len(near):
+            continue
+        d = np.linalg.norm(db[near] - da[i], axis=1)
+        order = np.argsort(d)
+        if d[order[0]] > MAX_DESCRIPTOR_DISTANCE * np.linalg.norm(da[i]):
+            continue  # nothing nearby looks like it (a lone candidate passes any ratio test)
+        if len(order) > 1 and d[order[0]] > ratio * d[order[1]]:
+            continue
+        key = (int(ta[i]), int(tb[near[order[0]]]))
+        if key[0] != key[1]:
+            votes[key] = votes.get(key, 0) + 1
+            found += 1
+    return found

@@ -1,0 +1,87 @@
+"""recon run on real photographs (Sceaux castle, ``mirror``), against COLMAP's own pipeline.
+
+The 11 Sceaux photos (2832×2128, one fixed zoom) with the labels in
+``tests/data/sceaux_castle/labels.json`` (left and right halves of the facade), run once with
+each intrinsics model recon offers. Prints a Markdown table: focal length against K.txt (a
+nominal K) and against COLMAP's self-calibration, principal point, camera rotation and centre
+differences from COLMAP after a similarity alignment, and the time of recon's own stages
+against COLMAP's whole pipeline (extraction, matching, mapping) in the same run. The photos
+are read where they are (``$RECON_REAL_DATA``, else ``../shared/data/real``); they are never
+copied.
+
+    python scripts/bench_real.py [--out out/bench] [--data DIR]
+"""
+
+import argparse
+import json
+import os
+import shutil
+import tempfile
+
+import numpy as np
+from benchlib import emit_table
+
+from recon import ReconError
+from recon.photos.pipeline import run
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="out/bench")
+    ap.add_argument("--data", default=os.environ.get("RECON_REAL_DATA", os.path.join(HERE, "..", "..", "shared",
+                                                                                        "data", "real")))
+    a = ap.parse_args()
+    images = os.path.join(a.data, "sceaux_castle", "images")
+    if not os.path.isdir(images):
+        raise SystemExit(f"{images} not found: pass --data DIR holding sceaux_castle/")
+    labels = os.path.join(HERE, "..", "tests", "data", "sceaux_castle", "labels.json")
+    K_nominal = np.loadtxt(os.path.join(images, "K.txt"))
+    header = ("| Sceaux, 11 photos | intrinsics | fu, fv (vs K.txt / vs COLMAP) | principal point | k1 (OpenCV fit) "
+              "| max rotation diff from COLMAP | max centre diff (of extent) | points RMSE | images | seconds |")
+    rows = [header, "|---|---|---|---|---|---|---|---|---|---|"]
+    d = tempfile.mkdtemp()
+    first = os.path.join(d, "general")
+    for model in ("general", "square_pixels"):
+        out = os.path.join(d, model)
+        if model != "general" and os.path.isdir(first):  # the same features, matches and COLMAP run
+            shutil.copytree(first, out)
+            for name in ("reconstruction.npz", "comparison.json"):
+                p = os.path.join(out, ".work", name)
+                if os.path.exists(p):
+                    os.remove(p)
+        try:
+            rep = run(images, labels, out, intrinsics=model)
+        except ReconError as e:
+            rows.append(f"| recon | {model} | refused: {e.reason} | | | | | | | |")
+            print(rows[-1], flush=True)
+            continue
+        K, Kc = np.array(rep["K"]), np.array(rep["colmap"]["K"])
+        c = rep["comparison"]
+        t = rep["timings"]
+        fu, fv = K[0, 0], K[1, 1]
+        def rel(f, g):
+            return 100 * (f / g - 1)
+
+        rows.append(
+            f"| recon | {model} | {fu:.0f} ({rel(fu, K_nominal[0, 0]):+.1f} % / {rel(fu, Kc[0, 0]):+.1f} %), "
+            f"{fv:.0f} ({rel(fv, K_nominal[1, 1]):+.1f} % / {rel(fv, Kc[1, 1]):+.1f} %) | "
+            f"({K[0, 2]:.0f}, {K[1, 2]:.0f}) | {rep['distortion']['k1']:.3f} | {max(c['rotation_deg']):.2f}° | "
+            f"{100 * max(c['center_rel']):.2f} % | {100 * c['point_rel_rmse']:.2f} % | {rep['num_images_used']} | "
+            f"{t['recon_total']:.0f} |")
+        if model == "general":
+            rows.append(
+                f"| COLMAP | focal, k refined | {Kc[0, 0]:.0f} ({rel(Kc[0, 0], K_nominal[0, 0]):+.1f} % / –) | "
+                f"({Kc[0, 2]:.0f}, {Kc[1, 2]:.0f}) fixed | {rep['colmap']['distortion'].get('k', float('nan')):.3f} "
+                f"(SIMPLE_RADIAL k) | – | – | – | {rep['colmap']['num_images_registered']} | {t['colmap']:.0f} |")
+        print("\n".join(rows[2:]), flush=True)
+        os.makedirs(a.out, exist_ok=True)
+        with open(os.path.join(a.out, f"real_sceaux_{model}.json"), "w") as f:
+            json.dump(rep, f, indent=1)
+    emit_table(rows, a.out, "real.md")
+    shutil.rmtree(d, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,111 @@
+"""Symmetry-guided mirror pairs, predicted pairs from a first solution, and LO-RANSAC."""
+
+import numpy as np
+import pytest
+
+from recon import ReconError, stratified_reconstruction
+from recon.affine import homography3d_ransac, pair_reprojection_errors
+from recon.photos.pairs import guided_pairs
+from recon.photos.symmetry import fit_symmetry_homology, harmonic_homology, transfer
+from recon.simulate import random_scene
+
+#: transfer error (px) that counts as exact for a homology fitted on exact pairs
+EXACT_PX = 1e-6
+
+
+def _facade(rng, n=60):
+    """A facade z = 8 symmetric about x = 0 seen by an oblique camera: pixels of points (n, 2)
+    on the left half, of their mirrors (n, 2), and of the axis line x = 0 (5, 2)."""
+    K = np.array([[1200.0, 0, 640], [0, 1200.0, 480], [0, 0, 1]])
+    a = np.radians(25.0)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    t = np.array([0.5, 0.2, 1.0])
+    left = np.c_[rng.uniform(-4, -0.3, n), rng.uniform(-2, 2, n), np.full(n, 8.0)]
+    right = left * np.array([-1.0, 1.0, 1.0])
+    axis = np.c_[np.zeros(5), np.linspace(-2, 2, 5), np.full(5, 8.0)]
+
+    def project(P):
+        p = (P @ R.T + t) @ K.T
+        return p[:, :2] / p[:, 2:]
+
+    return project(left), project(right), project(axis)
+
+
+def test_harmonic_homology_is_the_involution_of_the_pairs():
+    xa, xb, axis = _facade(np.random.default_rng(0))
+    H = harmonic_homology(xa[:2], xb[:2])
+    assert np.max(np.linalg.norm(transfer(H, xa) - xb, axis=1)) < EXACT_PX
+    assert np.max(np.linalg.norm(transfer(H, xb) - xa, axis=1)) < EXACT_PX  # H² ≃ I
+    HH = H @ H
+    assert np.allclose(HH / HH[2, 2], np.eye(3), atol=1e-9)
+    assert np.max(np.linalg.norm(transfer(H, axis) - axis, axis=1)) < EXACT_PX  # the axis is fixed
+
+
+def test_harmonic_homology_refuses_one_repeated_pair():
+    xa, xb, _ = _facade(np.random.default_rng(1))
+    with pytest.raises(ReconError) as e:
+        harmonic_homology(xa[[0, 0]], xb[[0, 0]])
+    assert e.value.reason == "degenerate_homology"
+
+
+def test_symmetry_homology_found_among_two_thirds_wrong_seeds():
+    rng = np.random.default_rng(2)
+    xa, xb, _ = _facade(rng)
+    # every A point matched to its mirror and to two other "windows"
+    seeds_a = np.r_[xa, xa, xa]
+    seeds_b = np.r_[xb, xb[rng.permutation(len(xb))], xb[rng.permutation(len(xb))]]
+    noisy_b = seeds_b + rng.normal(0, 0.5, seeds_b.shape)
+    pad = 50.0
+    poly_a = np.array([xa.min(0) - pad, [xa[:, 0].max() + pad, xa[:, 1].min() - pad], xa.max(0) + pad,
+                       [xa[:, 0].min() - pad, xa[:, 1].max() + pad]])
+    poly_b = np.array([xb.min(0) - pad, [xb[:, 0].max() + pad, xb[:, 1].min() - pad], xb.max(0) + pad,
+                       [xb[:, 0].min() - pad, xb[:, 1].max() + pad]])
+    H, score = fit_symmetry_homology(seeds_a, noisy_b, poly_a, poly_b, threshold=3.0, rng=np.random.default_rng(0))
+    err = np.linalg.norm(transfer(H, xa) - xb, axis=1)
+    assert np.mean(err < 3.0) >= 0.95
+    assert score >= 0.9 * len(xa)
+
+
+def test_guided_pairs_recover_the_pairs_a_first_solution_did_not_use():
+    """Ten true pairs solve the scene; the pairs predicted from that solution are the true
+    ones (recall and precision at least 95 %), with 0.2 px noise."""
+    scene = random_scene(240, 5, rng=7, scenario="similar")
+    obs = scene.observations + np.random.default_rng(0).normal(0, 0.2, scene.observations.shape)
+    corr = scene.correspondences
+    rng = np.random.default_rng(3)
+    few = corr[rng.choice(len(corr), 12, replace=False)]
+    res = stratified_reconstruction(obs, few, intrinsics="general", rng=0)
+    N = obs.shape[1]
+    in_a = np.zeros(N, bool)
+    in_b = np.zeros(N, bool)
+    in_a[corr[:, 0]] = True
+    in_b[corr[:, 1]] = True
+    found = guided_pairs(res, obs, in_a, in_b, tol=2.0)
+    truth = set(map(tuple, corr.tolist()))
+    hits = sum(tuple(p) in truth for p in found.tolist())
+    assert hits >= 0.95 * len(corr)
+    assert hits >= 0.95 * len(found)
+
+
+def test_homography_ransac_keeps_the_true_pairs_and_drops_the_wrong_third():
+    """A third of the pairs re-paired at random, 0.5 px noise: the 3-D homography RANSAC (with
+    its local optimisation) keeps at least 95 % of the true pairs and at most 5 % of the wrong."""
+    scene = random_scene(300, 3, rng=11, scenario="similar")
+    obs = scene.observations + np.random.default_rng(1).normal(0, 0.5, scene.observations.shape)
+    res = stratified_reconstruction(obs, scene.correspondences, intrinsics="general", rng=0)
+    qa = res.quasi_affine
+    corr = scene.correspondences.copy()
+    rng = np.random.default_rng(5)
+    bad = rng.choice(len(corr), len(corr) // 3, replace=False)
+    corr[bad, 1] = corr[rng.permutation(bad), 1]
+    s = qa.normalized_from_pixel[0, 0]
+    obs_n = obs * s + qa.normalized_from_pixel[:2, 2]
+    i, j = corr[:, 0], corr[:, 1]
+    args = (qa.points[i], qa.points[j], qa.cameras, obs_n[:, i], obs_n[:, j], 2.0 * s)
+    H, inl = homography3d_ransac(*args, np.random.default_rng(0))
+    good = np.ones(len(corr), bool)
+    good[bad] = False
+    good |= corr[:, 1] == scene.correspondences[:, 1]  # a permutation can fix some pairs
+    assert np.mean(inl[good]) >= 0.95
+    assert np.mean(inl[~good]) <= 0.05
+    assert np.median(pair_reprojection_errors(H, qa.cameras, obs_n[:, i[good]], obs_n[:, j[good]]) / s) < 1.0
