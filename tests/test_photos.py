@@ -231,3 +231,36 @@ def test_alignment_with_colmap_ignores_a_few_wild_points():
     assert abs(s - 2.5) < 0.01
     assert np.degrees(np.arccos(np.clip((np.trace(Qe @ Q.T) - 1) / 2, -1, 1))) < 0.1
     assert not agree[wild].any() and agree.sum() >= 480
+
+
+def test_restarts_only_for_refusals_a_ransac_draw_can_cause():
+    from recon.photos.pipeline import ATTEMPTS, _solve_with_restarts
+
+    seeds = []
+
+    def flaky(corr, seed):
+        seeds.append(seed)
+        if seed == 0:
+            raise ReconError("metric_upgrade_failed", "wrong plane")
+        return "result"
+
+    assert _solve_with_restarts(flaky, None) == ("result", ["metric_upgrade_failed", "solved"])
+    assert seeds == [0, 1]
+
+    def refuses(corr, seed):
+        seeds.append(seed)
+        raise ReconError("planar_motion" if seed == 0 else "metric_upgrade_failed", f"seed {seed}")
+
+    seeds.clear()
+    with pytest.raises(ReconError) as e:
+        _solve_with_restarts(refuses, None)
+    assert e.value.reason == "planar_motion" and seeds == list(range(ATTEMPTS))  # the first refusal
+
+    def bad_input(corr, seed):
+        seeds.append(seed)
+        raise ReconError("bad_index", "column out of range")
+
+    seeds.clear()
+    with pytest.raises(ReconError) as e:
+        _solve_with_restarts(bad_input, None)
+    assert e.value.reason == "bad_index" and seeds == [0]

@@ -259,15 +259,15 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     model = ws.intrinsics or ("general" if len(names) >= 3 else "square_pixels")
     vanishing = labels.scenario == "vanishing"  # no radial model: it would move vanishing points
 
-    def solve(pairs):
+    def solve(pairs, seed=0):
         return stratified_reconstruction(
-            obs, pairs, intrinsics=model, rng=0, huber=2.0, refine_radial=not vanishing, distortion=not vanishing,
+            obs, pairs, intrinsics=model, rng=seed, huber=2.0, refine_radial=not vanishing, distortion=not vanishing,
             image_size=size, max_outlier_fraction=0.05, reject_outliers=True, at_infinity=inf if vanishing else None,
             planes=faces if len(faces) >= 4 else None,  # WH02 check on H_inf (Prop. 5)
             similarity=labels.scenario in SIMILARITY_SCENARIOS,
         )
 
-    res = solve(corr)
+    res, extra_diagnostics["attempts"] = _solve_with_restarts(solve, corr)
     if labels.scenario in GUIDED_SCENARIOS:
         res, corr, extra_diagnostics["guided_pairs"] = _guided_round(res, solve, obs, corr, len(manual), names,
                                                                      labels)
@@ -370,6 +370,33 @@ SCENARIO_INPUTS = {"mirror": _mirror_inputs, "moving": _moving_inputs, "vanishin
 def scenario_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     """The engine's inputs for the labels' scenario, from the workspace's verified matches."""
     return SCENARIO_INPUTS.get(labels.scenario, _affine_inputs)(ws, labels, photos)
+
+
+ATTEMPTS = 3  # random streams tried when the engine refuses for a reason a RANSAC draw can cause
+RETRY_REASONS = ("metric_upgrade_failed", "planar_motion", "plane_at_infinity_ambiguous",
+                 "plane_at_infinity_undetermined", "conic_not_positive_definite", "no_acceptable_model",
+                 "coplanar_group", "too_few_correspondences")
+
+
+def _solve_with_restarts(solve, corr: np.ndarray):
+    """``solve(corr, seed)`` for seeds 0, 1, ... until one is not refused for one of
+    ``RETRY_REASONS`` (RANSAC restarts: on a thin scene one random stream in three can settle on
+    a wrong 3-D homography that the engine's checks then refuse). Raises the first refusal when
+    every attempt is refused. Returns (result, [reason refused or "solved" per attempt])."""
+    tried, first = [], None
+    for seed in range(ATTEMPTS):
+        try:
+            res = solve(corr, seed)
+        except ReconError as e:
+            if e.reason not in RETRY_REASONS:
+                raise
+            first = first or e
+            tried.append(e.reason)
+            if seed + 1 < ATTEMPTS:
+                _say(f"reconstruct: refused ({e.reason}) with random stream {seed}, trying another ...")
+            continue
+        return res, [*tried, "solved"]
+    raise first
 
 
 SIMILARITY_SCENARIOS = ("similar", "mirror", "moving")  # A is a similarity, reflection or rigid motion
