@@ -105,6 +105,7 @@ def stratified_reconstruction(
     max_outlier_fraction: float = 0.0,
     reject_outliers: bool = False,
     similarity: bool = False,
+    reuse: StratifiedReconstruction | None = None,
 ) -> StratifiedReconstruction:
     """Metric reconstruction and K from images of two objects related by a 3-D affine map.
 
@@ -128,6 +129,10 @@ def stratified_reconstruction(
     pair_threshold : float, optional
         Pixel threshold on each pair's reprojection RMS under Y = Ĥ X (RANSAC over 5-pair
         samples); default max(3 px, 4 × the projective RMS).
+    reuse : StratifiedReconstruction, optional
+        An earlier result on the same observations with the same projective options: its
+        projective and quasi-affine strata are taken as they are (the pairs do not enter them),
+        and only the affine and metric strata run, on this call's ``correspondences``.
     similarity : bool
         A is known to be a similarity, a reflection or a rigid motion (scenarios similar,
         mirror, moving): RANSAC then drops samples whose Ĥ cannot be one (see
@@ -187,14 +192,20 @@ def stratified_reconstruction(
         w, h = image_size
         radial_center = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
         radial_scale = 0.5 * float(np.hypot(w, h))
-    proj = projective_reconstruction(
-        obs, rng=rng, at_infinity=inf, huber=huber, radial_center=radial_center,
-        radial_scale=radial_scale if radial_scale else 1.0, reject_outliers=reject_outliers,
-    )
+    if reuse is not None and reuse.projective.points.shape[0] != obs.shape[1]:
+        raise ReconError("bad_shape", "`reuse` is a reconstruction of other observations.")
+    if reuse is not None:
+        proj = reuse.projective
+    else:
+        proj = projective_reconstruction(
+            obs, rng=rng, at_infinity=inf, huber=huber, radial_center=radial_center,
+            radial_scale=radial_scale if radial_scale else 1.0, reject_outliers=reject_outliers,
+        )
     obs = proj.undistort(obs)
     timings["projective"] = time.perf_counter() - t
     t = time.perf_counter()
-    qa = quasi_affine_from_projective(proj, obs, at_infinity=inf, max_outlier_fraction=max_outlier_fraction)
+    qa = (reuse.quasi_affine if reuse is not None else
+          quasi_affine_from_projective(proj, obs, at_infinity=inf, max_outlier_fraction=max_outlier_fraction))
     timings["quasi_affine"] = time.perf_counter() - t
     t = time.perf_counter()
     if pair_threshold is None:

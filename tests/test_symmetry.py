@@ -109,3 +109,23 @@ def test_homography_ransac_keeps_the_true_pairs_and_drops_the_wrong_third():
     assert np.mean(inl[good]) >= 0.95
     assert np.mean(inl[~good]) <= 0.05
     assert np.median(pair_reprojection_errors(H, qa.cameras, obs_n[:, i[good]], obs_n[:, j[good]]) / s) < 1.0
+
+
+def test_similarity_prior_tells_a_similarity_from_a_general_affine_map_in_any_frame():
+    """Ĥ = μ G⁻¹ A G shares A's eigenvalues: three equal moduli for a similarity, a reflection
+    or a rigid motion, whatever the projective frame G."""
+    from recon.affine import _similarity_like
+    from recon.simulate import random_rotation
+
+    rng = np.random.default_rng(8)
+    for _ in range(20):
+        G = rng.normal(size=(4, 4))
+        mu = rng.uniform(0.1, 10) * rng.choice([-1, 1])
+        for U in (0.7 * random_rotation(rng), random_rotation(rng) @ np.diag([1, 1, -1.0])):
+            A = np.eye(4)
+            A[:3, :3], A[:3, 3] = U, rng.normal(size=3)
+            assert _similarity_like(mu * np.linalg.inv(G) @ A @ G, 1.5)
+        A = np.eye(4)  # an affine map with eigenvalues 0.3, 2.5, 6 (and 1 for the plane at infinity)
+        S = rng.normal(size=(3, 3))
+        A[:3, :3], A[:3, 3] = S @ np.diag([0.3, 2.5, 6.0]) @ np.linalg.inv(S), rng.normal(size=3)
+        assert not _similarity_like(mu * np.linalg.inv(G) @ A @ G, 1.5)

@@ -259,12 +259,12 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     model = ws.intrinsics or ("general" if len(names) >= 3 else "square_pixels")
     vanishing = labels.scenario == "vanishing"  # no radial model: it would move vanishing points
 
-    def solve(pairs, seed=0):
+    def solve(pairs, seed=0, reuse=None):
         return stratified_reconstruction(
             obs, pairs, intrinsics=model, rng=seed, huber=2.0, refine_radial=not vanishing, distortion=not vanishing,
             image_size=size, max_outlier_fraction=0.05, reject_outliers=True, at_infinity=inf if vanishing else None,
             planes=faces if len(faces) >= 4 else None,  # WH02 check on H_inf (Prop. 5)
-            similarity=labels.scenario in SIMILARITY_SCENARIOS,
+            similarity=labels.scenario in SIMILARITY_SCENARIOS, reuse=reuse,
         )
 
     res, extra_diagnostics["attempts"] = _solve_with_restarts(solve, corr)
@@ -427,7 +427,7 @@ def _guided_round(res, solve, obs: np.ndarray, corr: np.ndarray, num_manual: int
     _say(f"reconstruct: {len(guided)} pairs predicted by the first solution ({first} kept), solving again ...")
     pairs = np.vstack([guided, corr[len(corr) - num_manual:]]).astype(int)
     try:
-        second = solve(pairs)
+        second = solve(pairs, reuse=res)  # the same projective and quasi-affine strata
     except ReconError as e:
         diag["refused"] = e.reason
         return res, corr, diag

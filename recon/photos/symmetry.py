@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from ..errors import ReconError
+from ..linalg import ransac_iterations
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +81,7 @@ def _plausible(H: np.ndarray, poly_a: np.ndarray, poly_b: np.ndarray) -> bool:
 
 def fit_symmetry_homology(xa: np.ndarray, xb: np.ndarray, poly_a: np.ndarray, poly_b: np.ndarray, *,
                           threshold: float, rng: np.random.Generator, iterations: int = 2000,
+                          confidence: float = 0.999,
                           candidates: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                           ) -> tuple[np.ndarray, int]:
     """RANSAC over seed matches xa (K, 2) ↔ xb (K, 2) for the harmonic homology of one image.
@@ -89,7 +91,8 @@ def fit_symmetry_homology(xa: np.ndarray, xb: np.ndarray, poly_a: np.ndarray, po
     their pixels (L, 2), the candidate B pixels (L, 2)), e.g. each A keypoint's few nearest B
     descriptors (on a repeated window the true mirror is often not the nearest); default the
     seeds. Hypotheses that do not map A's polygon ``poly_a`` (P, 2) onto B's ``poly_b`` (Q, 2)
-    are skipped.
+    are skipped. Sampling stops once a 2-seed sample of agreeing seeds has been drawn with
+    ``confidence`` (at most ``iterations`` samples).
 
     Returns
     -------
@@ -99,8 +102,9 @@ def fit_symmetry_homology(xa: np.ndarray, xb: np.ndarray, poly_a: np.ndarray, po
     if K < 2:
         raise ReconError("no_symmetry", "Fewer than two seed matches between A and the mirrored B.")
     ids, ca, cb = candidates if candidates is not None else (np.arange(K), xa, xb)
-    best, best_H = 0, None
-    for _ in range(iterations):
+    best, best_H, needed, it = 0, None, iterations, 0
+    while it < min(needed, iterations):
+        it += 1
         s = rng.choice(K, 2, replace=False)
         try:
             H = harmonic_homology(xa[s], xb[s])
@@ -112,6 +116,9 @@ def fit_symmetry_homology(xa: np.ndarray, xb: np.ndarray, poly_a: np.ndarray, po
         score = len(np.unique(ids[err < threshold]))
         if score > best:
             best, best_H = score, H
+            # adaptive stop: the share of seeds that agree, as an inlier ratio of 2-seed samples
+            agree = np.mean(np.linalg.norm(transfer(H, xa) - xb, axis=1) < threshold)
+            needed = ransac_iterations(max(agree, 1.0 / K), 2, confidence)
     if best_H is None:
         raise ReconError("no_symmetry", "No mirror symmetry maps polygon A onto polygon B in this image.")
     return best_H, best
