@@ -367,7 +367,7 @@ def find_moving_planes(pairs, *, threshold: float = 2.0) -> list[int]:
 
 
 def infinite_homography_check(
-    infinite: np.ndarray, observations: np.ndarray, planes, *, min_points: int = 4
+    infinite: np.ndarray, observations: np.ndarray, planes, *, min_points: int = 12
 ) -> list[float]:
     """Distance of each infinite homography from the span of the planes' homographies.
 
@@ -387,6 +387,10 @@ def infinite_homography_check(
     planes : list of (n_p,) int arrays
         Columns of ``observations`` that lie on one plane each; at least 4 planes (their
         normals not all parallel to one plane) make the span 4-D.
+    min_points : int
+        A plane counts for a view pair when this many of its points are seen in both. A
+        homography from 4 or 5 points tilts the span: on the block-and-box sample one view
+        read 0.32 (a false warning) from such planes, 0.004–0.009 for the others.
 
     Returns
     -------
