@@ -86,6 +86,9 @@ def _cmd_run(args) -> int:
     print(f"\nrecon: K = [[{K[0, 0]:.1f}, {K[0, 1]:.2f}, {K[0, 2]:.1f}], [0, {K[1, 1]:.1f}, {K[1, 2]:.1f}]]  "
           f"k1 = {report['distortion']['k1']:.4f}  rms = {report['reprojection_rms_px']:.3f} px  "
           f"({report['num_points']} points, {report['num_correspondences_used']} pairs used)")
+    hint = report.get("diagnostics", {}).get("intrinsics_hint")
+    if hint:
+        print(f"note: {hint}")
     if "colmap" in report:
         Kc = np.array(report["colmap"]["K"])
         print(f"COLMAP: K = [[{Kc[0, 0]:.1f}, 0, {Kc[0, 2]:.1f}], [0, {Kc[1, 1]:.1f}, {Kc[1, 2]:.1f}]]  "

@@ -264,3 +264,13 @@ def test_restarts_only_for_refusals_a_ransac_draw_can_cause():
     with pytest.raises(ReconError) as e:
         _solve_with_restarts(bad_input, None)
     assert e.value.reason == "bad_index" and seeds == [0]
+
+
+def test_intrinsics_hint_only_for_a_general_k_unlike_a_camera():
+    from recon.photos.pipeline import intrinsics_hint
+
+    sceaux = np.array([[2974.1, -3.6, 1461.8], [0, 3018.3, 1057.0], [0, 0, 1]])  # fv/fu = 1.015
+    demo = np.array([[1500.0, -0.14, 815.5], [0, 1500.26, 586.4], [0, 0, 1]])
+    assert "square_pixels" in intrinsics_hint(sceaux, "general")
+    assert intrinsics_hint(sceaux, "zero_skew") is None  # the user chose the model
+    assert intrinsics_hint(demo, "general") is None

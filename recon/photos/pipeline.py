@@ -271,6 +271,10 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     if labels.scenario in GUIDED_SCENARIOS:
         res, corr, extra_diagnostics["guided_pairs"] = _guided_round(res, solve, obs, corr, len(manual), names,
                                                                      labels)
+    hint = intrinsics_hint(res.K, model)
+    if hint:
+        _say(f"reconstruct: {hint}")
+        extra_diagnostics["intrinsics_hint"] = hint
     diagnostics = dict(res.diagnostics, faces={  # the planar faces the span check used
         "num_faces": len(faces), "face_sizes": [int(len(f)) for f in faces]},
         pure_translation=_pure_translation(res, obs, faces, names), **extra_diagnostics)
@@ -370,6 +374,21 @@ SCENARIO_INPUTS = {"mirror": _mirror_inputs, "moving": _moving_inputs, "vanishin
 def scenario_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     """The engine's inputs for the labels' scenario, from the workspace's verified matches."""
     return SCENARIO_INPUTS.get(labels.scenario, _affine_inputs)(ws, labels, photos)
+
+
+def intrinsics_hint(K: np.ndarray, model: str, *, aspect_tol: float = 5e-3, skew_tol: float = 2e-3) -> str | None:
+    """A sentence for the user when a general K (3, 3) looks unconstrained: digital cameras have
+    square pixels and no skew, so fv/fu off 1 by more than ``aspect_tol`` or |s|/fu above
+    ``skew_tol`` says the views do not pin those parameters down (e.g. rotations about one axis
+    only: photos taken walking along a facade). None when K looks like a camera's."""
+    if model != "general":
+        return None
+    aspect, skew = K[1, 1] / K[0, 0], K[0, 1] / K[0, 0]
+    if abs(aspect - 1) <= aspect_tol and abs(skew) <= skew_tol:
+        return None
+    return (f"the general K has fv/fu = {aspect:.4f} and skew/fu = {skew:.2g}, where a camera has 1 and 0: "
+            "these views probably do not fix the aspect ratio (rotations about one axis only). Run again with "
+            "--intrinsics square_pixels (or zero_skew) unless the pixels are known not to be square.")
 
 
 ATTEMPTS = 3  # random streams tried when the engine refuses for a reason a RANSAC draw can cause
