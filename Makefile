@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 OUT ?= out
 
-.PHONY: setup browser demo demo-moving demo-building demo-mirror simulate test test-slow bench clean
+.PHONY: setup browser demo demo-moving demo-building demo-mirror demo-sceaux simulate test test-slow bench clean
 
 setup: $(VENV)/.installed
 
@@ -26,6 +26,12 @@ demo-building: setup
 
 demo-mirror: setup
 	$(VENV)/bin/recon run sample_data/mirror_block --out $(OUT)/demo-mirror
+
+# the real Sceaux photos (not in the repo: $(REAL)/sceaux_castle) with the shipped labels
+REAL ?= $(or $(RECON_REAL_DATA),../shared/data/real)
+demo-sceaux: setup
+	$(VENV)/bin/recon run --images $(REAL)/sceaux_castle/images --labels tests/data/sceaux_castle/labels.json \
+		--intrinsics square_pixels --out $(OUT)/demo-sceaux
 
 simulate: setup
 	$(VENV)/bin/recon simulate --json $(OUT)/simulate/simulation.json --plots $(OUT)/simulate
