@@ -129,3 +129,36 @@ def test_similarity_prior_tells_a_similarity_from_a_general_affine_map_in_any_fr
         S = rng.normal(size=(3, 3))
         A[:3, :3], A[:3, 3] = S @ np.diag([0.3, 2.5, 6.0]) @ np.linalg.inv(S), rng.normal(size=3)
         assert not _similarity_like(mu * np.linalg.inv(G) @ A @ G, 1.5)
+
+
+def test_symmetry_votes_pair_repeated_windows_the_ratio_test_rejects():
+    """Half of A's keypoints look exactly like a second B keypoint 150 px from their mirror (a
+    repeated window): the ratio test cannot pair those, the symmetry homology can. At least
+    90 % of the true pairs get a vote, and no more than 5 % of the votes are wrong."""
+    from types import SimpleNamespace
+
+    from recon.photos.symmetry import symmetry_votes
+
+    rng = np.random.default_rng(6)
+    xa, xb, _ = _facade(rng, 80)
+    n = len(xa)
+    da = rng.normal(size=(n, 128)).astype(np.float32)
+    da *= 512 / np.linalg.norm(da, axis=1, keepdims=True)
+    db = da + rng.normal(0, 20, da.shape).astype(np.float32)
+    rep = np.arange(n // 2)  # these windows repeat 150 px to the right of their mirror
+    xb_all = np.r_[xb + rng.normal(0, 0.3, xb.shape), xb[rep] + [150.0, 0.0]]
+    db_all = np.r_[db, da[rep] + rng.normal(0, 20, (len(rep), 128)).astype(np.float32)]
+    tb = np.r_[np.arange(n) + 1000, np.arange(len(rep)) + 5000]  # track ids: true mirrors 1000 + i
+    pad = 80.0
+
+    def box(x):
+        lo, hi = x.min(0) - pad, x.max(0) + pad
+        return np.array([lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]]).tolist()
+
+    labels = SimpleNamespace(polygons={"v.jpg": {"A": box(xa), "B": box(xb_all)}})
+    regions = {(0, "A"): (xa, da, np.arange(n)), (0, "B"): (xb_all, db_all, tb)}
+    votes, diag = symmetry_votes(regions, labels, ["v.jpg"], rng=0)
+    right = sum(1 for (a, b) in votes if b == 1000 + a)
+    assert right >= 0.9 * n
+    assert len(votes) - right <= 0.05 * len(votes)
+    assert diag["v.jpg"]["agreeing"] and diag["v.jpg"]["agreeing"][0] >= n // 2
