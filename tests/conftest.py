@@ -35,21 +35,33 @@ def noisy(scene, sigma, seed=0):
     return scene.observations + rng.normal(0.0, sigma, scene.observations.shape)
 
 
+def render_scene(tmp_path_factory, name: str, make, *args):
+    """A scene rendered by ``make(folder, *args)`` (a :mod:`recon.photos.render` maker) into a
+    fresh temporary folder ``name``."""
+    d = tmp_path_factory.mktemp(name) / name
+    make(str(d), *args)
+    return d
+
+
+def run_scene(d, **kwargs):
+    """`recon run` on a rendered scene folder ``d`` (images/, labels.json) into ``d/out``:
+    (report.json as a dict, the output folder)."""
+    from recon.photos.pipeline import run
+
+    out = d / "out"
+    run(str(d / "images"), str(d / "labels.json"), str(out), **kwargs)
+    return json.loads((out / "report.json").read_text()), out
+
+
 @pytest.fixture(scope="session")
 def scene(tmp_path_factory):
     """The block-and-box scene rendered at 800×600 (half the sample's resolution), 5 views."""
     from recon.photos.render import make_block_box
 
-    d = tmp_path_factory.mktemp("scene") / "block_box"
-    make_block_box(str(d), (800, 600), 5, 0)
-    return d
+    return render_scene(tmp_path_factory, "block_box", make_block_box, (800, 600), 5, 0)
 
 
 @pytest.fixture(scope="session")
 def report(scene):
     """`recon run` on :func:`scene` (with COLMAP's reference): report.json and the output folder."""
-    from recon.photos.pipeline import run
-
-    out = scene / "out"
-    run(str(scene / "images"), str(scene / "labels.json"), str(out))
-    return json.loads((out / "report.json").read_text()), out
+    return run_scene(scene)

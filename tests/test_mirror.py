@@ -1,11 +1,10 @@
 """The ``mirror`` scenario end to end: a block and its image in a plane mirror (pure reflection)."""
 
-import json
-
 import pytest
 
-from recon.photos.pipeline import run
 from recon.photos.render import make_mirror
+
+from .conftest import render_scene, run_scene
 
 #: 800×600, five views, general K: what recon must reach
 FOCAL_REL_TOL = 0.02
@@ -16,10 +15,7 @@ CAMERA_CENTER_REL_TOL = 0.01
 
 @pytest.fixture(scope="module")
 def mirror_report(tmp_path_factory):
-    d = tmp_path_factory.mktemp("mirror") / "mirror_block"
-    make_mirror(str(d), (800, 600), 5, 0)
-    run(str(d / "images"), str(d / "labels.json"), str(d / "out"), colmap=False)
-    return json.loads((d / "out" / "report.json").read_text())
+    return run_scene(render_scene(tmp_path_factory, "mirror_block", make_mirror, (800, 600), 5, 0), colmap=False)[0]
 
 
 def test_mirror_against_ground_truth(mirror_report):

@@ -11,6 +11,8 @@ from recon import ReconError
 from recon.photos.pipeline import list_images, run
 from recon.photos.render import make_moving
 
+from .conftest import render_scene, run_scene
+
 #: 800×600, three fixed cameras (full K): what recon must reach
 FOCAL_REL_TOL = 0.03
 PRINCIPAL_POINT_TOL_PX = 15.0
@@ -20,16 +22,12 @@ CAMERA_CENTER_REL_TOL = 0.01
 
 @pytest.fixture(scope="module")
 def moving_scene(tmp_path_factory):
-    d = tmp_path_factory.mktemp("moving") / "moving_block"
-    make_moving(str(d), (800, 600), 3, 0)
-    return d
+    return render_scene(tmp_path_factory, "moving_block", make_moving, (800, 600), 3, 0)
 
 
 @pytest.fixture(scope="module")
 def moving_report(moving_scene):
-    out = moving_scene / "out"
-    run(str(moving_scene / "images"), str(moving_scene / "labels.json"), str(out), colmap=False)
-    return json.loads((out / "report.json").read_text()), out
+    return run_scene(moving_scene, colmap=False)
 
 
 def test_layout_lists_before_then_after(moving_scene):
@@ -66,10 +64,10 @@ def test_moving_exports_open(moving_report):
 
 def test_static_points_inside_a_rough_outline_are_not_paired(moving_report, moving_scene):
     """Every pair is on the block: the static table inside the generous outline is merged, not paired."""
-    from recon.photos.pipeline import Workspace
     from recon.photos.colmap_db import read_features
     from recon.photos.labels import load_labels
     from recon.photos.moving import moving_scene as scene_of
+    from recon.photos.pipeline import Workspace
 
     names, _, size = list_images(str(moving_scene / "images"), read=False)
     labels = load_labels(str(moving_scene / "labels.json"), {n: size for n in names})

@@ -11,6 +11,8 @@ from recon.photos.pipeline import run
 from recon.photos.render import make_vanishing
 from recon.photos.vanishing import vanishing_point
 
+from .conftest import render_scene
+
 #: 800×600, three views, general K (skew free): what recon must reach
 FOCAL_REL_TOL = 0.02
 PRINCIPAL_POINT_TOL_PX = 10.0
@@ -34,9 +36,7 @@ def test_vanishing_point_of_noisy_segments():
 
 @pytest.fixture(scope="module")
 def building(tmp_path_factory):
-    d = tmp_path_factory.mktemp("vanishing") / "building"
-    make_vanishing(str(d), (800, 600), 3, 0)
-    return d
+    return render_scene(tmp_path_factory, "building", make_vanishing, (800, 600), 3, 0)
 
 
 def test_vanishing_against_ground_truth(building):

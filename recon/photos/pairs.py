@@ -79,7 +79,7 @@ def correspondences_from_polygons(
     that is a fraction of the polygons' keypoints, and the matching is that much faster. Wrong pairs are left for the engine's
     RANSAC over the 3-D homography.
     """
-    M, N = tracks.keypoint.shape
+    N = tracks.keypoint.shape[1]
     in_a = np.zeros(N, bool)
     in_b = np.zeros(N, bool)
     track_of = []  # per view: keypoint index -> track id (-1 untracked)
@@ -95,7 +95,7 @@ def correspondences_from_polygons(
                 kp = np.flatnonzero(inside(poly, features.keypoints[m]))
                 region[(m, g)] = kp[t_of[kp] >= 0] if tracked_only else kp
                 flags[t_of[kp][t_of[kp] >= 0]] = True
-    ambiguous = in_a & in_b
+    usable = ~(in_a & in_b)  # a track inside both polygons pairs nothing
     votes: dict[tuple[int, int], int] = {}
     groups: list[np.ndarray] = []
     # A in view i against B in view j, for every labelled pair of views (the objects may look
@@ -109,22 +109,12 @@ def correspondences_from_polygons(
         for (j, gb), kb in region.items():
             if gb != "B" or len(kb) < min_face_matches:
                 continue
-            qa, qb = ratio_matches(da, features.descriptors[j][kb].astype(np.float32), ratio)
-            if len(qa) < min_face_matches:
-                continue
-            for face in _face_matches(features.keypoints[i][ka[qa]], features.keypoints[j][kb[qb]],
-                                      face_threshold, min_face_matches, max_faces):
-                for side in (track_of[i][ka[qa[face]]], track_of[j][kb[qb[face]]]):
-                    t = np.unique(side[side >= 0])
-                    if len(t) >= min_face_matches:
-                        groups.append(t)
-                for ta, tb in zip(track_of[i][ka[qa[face]]], track_of[j][kb[qb[face]]], strict=True):
-                    if ta >= 0 and tb >= 0 and ta != tb and not (ambiguous[ta] or ambiguous[tb]):
-                        votes[(int(ta), int(tb))] = votes.get((int(ta), int(tb)), 0) + 1
+            _vote_face_matches(features.keypoints[i][ka], da, track_of[i][ka], features.keypoints[j][kb],
+                               features.descriptors[j][kb].astype(np.float32), track_of[j][kb], votes, groups,
+                               ratio=ratio, threshold=face_threshold, min_matches=min_face_matches,
+                               max_faces=max_faces, usable=usable)
     for i, ka, j, kb in cross_matches:
-        for ta, tb in zip(track_of[i][ka], track_of[j][kb], strict=True):
-            if ta >= 0 and tb >= 0 and ta != tb and not (ambiguous[ta] or ambiguous[tb]):
-                votes[(int(ta), int(tb))] = votes.get((int(ta), int(tb)), 0) + 1
+        _add_votes(track_of[i][ka], track_of[j][kb], votes, usable)
     if not in_a.any() or not in_b.any():
         group = "A" if not in_a.any() else "B"
         raise ReconError(
@@ -189,6 +179,32 @@ def _face_matches(xa: np.ndarray, xb: np.ndarray, threshold: float, min_matches:
             return
         yield left[inl]
         left = left[~inl]
+
+
+def _add_votes(ta: np.ndarray, tb: np.ndarray, votes: dict, usable: np.ndarray | None = None) -> None:
+    """One vote in ``votes`` {(i, j): count} per match between tracks ta[k] and tb[k] (-1: none),
+    two different tracks both ``usable`` (N,) bool (default all)."""
+    for u, v in zip(ta, tb, strict=True):
+        if u >= 0 and v >= 0 and u != v and (usable is None or (usable[u] and usable[v])):
+            votes[(int(u), int(v))] = votes.get((int(u), int(v)), 0) + 1
+
+
+def _vote_face_matches(xa, da, ta, xb, db, tb, votes: dict, groups: list, *, ratio: float, threshold: float,
+                       min_matches: int, max_faces: int, usable: np.ndarray | None = None) -> None:
+    """Descriptors da (K, D) at pixels xa (K, 2) of tracks ta (K,) matched against B's (ratio
+    test ``ratio``); the matches on one of up to ``max_faces`` homographies (``threshold`` px,
+    ``min_matches`` each) vote for their pairs of tracks (:func:`_add_votes`), and each face's
+    tracks on either side join ``groups``."""
+    qa, qb = ratio_matches(da, db, ratio)
+    if len(qa) < min_matches:
+        return
+    for face in _face_matches(xa[qa], xb[qb], threshold, min_matches, max_faces):
+        ua, ub = ta[qa[face]], tb[qb[face]]
+        for side in (ua, ub):
+            t = np.unique(side[side >= 0])
+            if len(t) >= min_matches:
+                groups.append(t)
+        _add_votes(ua, ub, votes, usable)
 
 
 def drop_excluded(found: AffinePairs, observations: np.ndarray, names: list, excluded: list,
@@ -369,23 +385,14 @@ def mirror_pairs(images: list, names: list, tracks: Tracks, labels: Labels, *, r
                                track_px=track_px)
     votes: dict[tuple[int, int], int] = {}
     groups = []
-    for (i, ga), (xa, da, ta) in regions.items():
+    for (_, ga), (xa, da, ta) in regions.items():
         if ga != "A":
             continue
-        for (j, gb), (xb, db, tb) in regions.items():
+        for (_, gb), (xb, db, tb) in regions.items():
             if gb != "B":
                 continue
-            qa, qb = ratio_matches(da, db, ratio)
-            if len(qa) < min_face_matches:
-                continue
-            for face in _face_matches(xa[qa], xb[qb], face_threshold, min_face_matches, max_faces):
-                for side in (ta[qa[face]], tb[qb[face]]):
-                    t = np.unique(side[side >= 0])
-                    if len(t) >= min_face_matches:
-                        groups.append(t)
-                for u, v in zip(ta[qa[face]], tb[qb[face]], strict=True):
-                    if u >= 0 and v >= 0 and u != v:
-                        votes[(int(u), int(v))] = votes.get((int(u), int(v)), 0) + 1
+            _vote_face_matches(xa, da, ta, xb, db, tb, votes, groups, ratio=ratio, threshold=face_threshold,
+                               min_matches=min_face_matches, max_faces=max_faces)
     diag = {"cross_image_votes": int(sum(votes.values())), "symmetry_votes": 0, "symmetry": {}}
     if symmetric:
         sym, diag["symmetry"] = symmetry_votes(regions, labels, names, rng=rng)

@@ -201,11 +201,25 @@ def _write_scene(out: str, scenario: str, labels_images: list, K: np.ndarray, si
     })
 
 
+def _orbit_pose(target: np.ndarray, radius: float, az: float, el: float, shift: float = 0.0,
+                roll: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """cam_from_world (R (3, 3), t (3,)) of a camera at azimuth ``az`` and elevation ``el``
+    (radians) on a sphere of ``radius`` about ``target`` (3,), looking at target + (shift, 0, 0)."""
+    C = target + radius * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    return look_at(C, target + np.array([shift, 0, 0]), roll=roll)
+
+
+def _photograph(stage: "_Stage", path: str, K, R, t, objects: dict, size, k1: float, rng, jpeg: int, **view) -> list:
+    """Render ``objects`` through (K, R, t) into the JPEG ``path``; returns their outlines."""
+    img, polys = stage.view(K, R, t, objects, size, k1, rng, **view)
+    cv2.imwrite(path, img, [cv2.IMWRITE_JPEG_QUALITY, jpeg])
+    return polys
+
+
 def make_block_box(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, jpeg: int = 92, k1: float = -0.06) -> None:
     """The ``block_box`` scene (``affine``): ``views`` photos of a block and an affinely
     stretched box, with labels.json and ground_truth.json."""
     rng = np.random.default_rng(seed)
-    W, H = size
     K = _camera(size)
     block = CUBE * 0.30 + np.array([-0.45, -0.15, 0.0])
     B = np.diag([1.3, 1.2, 1.25])
@@ -221,14 +235,11 @@ def make_block_box(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, j
     os.makedirs(img_dir, exist_ok=True)
     poses, labels_images = [], []
     for v in range(views):
-        az = -np.pi / 2 + 0.6 + (v - (views - 1) / 2) * 0.35
-        el = 0.75 + 0.1 * ((v % 2) * 2 - 1)
-        C = target + 1.35 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        R, t = look_at(C, target + np.array([0.05 * v, 0, 0]), roll=0.08 * (v - 1))
+        R, t = _orbit_pose(target, 1.35, -np.pi / 2 + 0.6 + (v - (views - 1) / 2) * 0.35,
+                           0.75 + 0.1 * ((v % 2) * 2 - 1), 0.05 * v, 0.08 * (v - 1))
         poses.append((R, t))
-        img, polys = stage.view(K, R, t, {"A": block, "B": box}, size, k1, rng)
         name = f"view{v + 1:02d}.jpg"
-        cv2.imwrite(os.path.join(img_dir, name), img, [cv2.IMWRITE_JPEG_QUALITY, jpeg])
+        polys = _photograph(stage, os.path.join(img_dir, name), K, R, t, {"A": block, "B": box}, size, k1, rng, jpeg)
         labels_images.append({"name": name, "polygons": polys})
     _write_scene(out, "affine", labels_images, K, size, k1,
                  [(f"view{v + 1:02d}.jpg", R, t) for v, (R, t) in enumerate(poses)],
@@ -243,7 +254,6 @@ def make_moving(out: str, size=(1600, 1200), cameras: int = 2, seed: int = 0, jp
     labels.json (A outlined in the before images, B in the after images) and ground_truth.json.
     """
     rng = np.random.default_rng(seed)
-    W, H = size
     K = _camera(size)
     block = CUBE * 0.30 + np.array([-0.30, -0.20, 0.0])
     axis = np.array([0.3, -0.2, 1.0])
@@ -265,15 +275,13 @@ def make_moving(out: str, size=(1600, 1200), cameras: int = 2, seed: int = 0, jp
     for d in ("before", "after"):
         os.makedirs(os.path.join(out, "images", d), exist_ok=True)
     for v in range(cameras):
-        az = -np.pi / 2 + 0.35 + (v - (cameras - 1) / 2) * spread
-        el = 0.7 + 0.08 * v
-        C = target + distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        R, t = look_at(C, target + np.array([0.04 * v, 0, 0]), roll=0.06 * (v - 0.5))
+        R, t = _orbit_pose(target, distance, -np.pi / 2 + 0.35 + (v - (cameras - 1) / 2) * spread, 0.7 + 0.08 * v,
+                           0.04 * v, 0.06 * (v - 0.5))
         poses.append((R, t))
         name = f"cam{v + 1}.jpg"
         for d, corners, g in (("before", block, "A"), ("after", after, "B")):
-            img, polys = stage.view(K, R, t, {g: corners}, size, k1, rng, props)
-            cv2.imwrite(os.path.join(out, "images", d, name), img, [cv2.IMWRITE_JPEG_QUALITY, jpeg])
+            polys = _photograph(stage, os.path.join(out, "images", d, name), K, R, t, {g: corners}, size, k1, rng,
+                                jpeg, props=props)
             labels_images.append({"name": f"{d}/{name}", "polygons": polys})
     _write_scene(out, "moving", labels_images, K, size, k1,
                  [(f"before/cam{v + 1}.jpg", R, t) for v, (R, t) in enumerate(poses)],
@@ -297,12 +305,11 @@ def make_vanishing(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, j
     edges = {0: [(0, 1), (2, 3), (4, 5), (6, 7)], 1: [(0, 2), (1, 3), (4, 6), (5, 7)], 2: [(0, 4), (1, 5), (2, 6), (3, 7)]}
     poses, labels_images = [], []
     for v in range(views):
-        az = -np.pi / 2 + 0.75 + (v - (views - 1) / 2) * 0.3
-        el = 0.55 + 0.08 * ((v % 2) * 2 - 1)
-        C = target + 1.45 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        R, t = look_at(C, target, roll=0.05 * (v - 1))
+        R, t = _orbit_pose(target, 1.45, -np.pi / 2 + 0.75 + (v - (views - 1) / 2) * 0.3,
+                           0.55 + 0.08 * ((v % 2) * 2 - 1), roll=0.05 * (v - 1))
         poses.append((R, t))
-        img, polys = stage.view(K, R, t, {"A": building}, size, 0.0, rng)
+        name = f"view{v + 1:02d}.jpg"
+        polys = _photograph(stage, os.path.join(img_dir, name), K, R, t, {"A": building}, size, 0.0, rng, jpeg)
         cam = -R.T @ t
         visible = set()
         for face in FACES:
@@ -320,8 +327,6 @@ def make_vanishing(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, j
                 if (x >= 1).all() and (x[:, 0] <= W - 2).all() and (x[:, 1] <= H - 2).all():
                     segs.append(np.round(x.reshape(-1), 2).tolist())
             lines.append(segs)
-        name = f"view{v + 1:02d}.jpg"
-        cv2.imwrite(os.path.join(img_dir, name), img, [cv2.IMWRITE_JPEG_QUALITY, jpeg])
         labels_images.append({"name": name, "polygons": polys, "lines": lines})
     _write_scene(out, "vanishing", labels_images, K, size, None,
                  [(f"view{v + 1:02d}.jpg", R, t) for v, (R, t) in enumerate(poses)],
@@ -334,7 +339,6 @@ def make_mirror(out: str, size=(1600, 1200), views: int = 5, seed: int = 0, jpeg
     left out). A is the block, B its image; A = reflection, a pure one, so the plane at infinity
     is searched in a 3-D eigenspace: four views or more."""
     rng = np.random.default_rng(seed)
-    W, H = size
     K = _camera(size)
     block = CUBE * 0.30 + np.array([-0.50, -0.10, 0.0])
     n = np.array([np.cos(0.25), np.sin(0.25), 0.0])  # the mirror plane n.x = d, vertical
@@ -349,14 +353,12 @@ def make_mirror(out: str, size=(1600, 1200), views: int = 5, seed: int = 0, jpeg
     os.makedirs(img_dir, exist_ok=True)
     poses, labels_images = [], []
     for v in range(views):
-        az = -np.pi / 2 + 0.15 + (v - (views - 1) / 2) * 0.22
-        el = 0.7 + 0.12 * ((v % 2) * 2 - 1)
-        C = target + 1.4 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        R, t = look_at(C, target + np.array([0.03 * v, 0, 0]), roll=0.07 * (v - 1))
+        R, t = _orbit_pose(target, 1.4, -np.pi / 2 + 0.15 + (v - (views - 1) / 2) * 0.22,
+                           0.7 + 0.12 * ((v % 2) * 2 - 1), 0.03 * v, 0.07 * (v - 1))
         poses.append((R, t))
-        img, polys = stage.view(K, R, t, {"A": block, "B": image}, size, k1, rng, mirrored=("B",))
         name = f"view{v + 1:02d}.jpg"
-        cv2.imwrite(os.path.join(img_dir, name), img, [cv2.IMWRITE_JPEG_QUALITY, jpeg])
+        polys = _photograph(stage, os.path.join(img_dir, name), K, R, t, {"A": block, "B": image}, size, k1, rng,
+                            jpeg, mirrored=("B",))
         labels_images.append({"name": name, "polygons": polys})
     _write_scene(out, "mirror", labels_images, K, size, k1,
                  [(f"view{v + 1:02d}.jpg", R, t) for v, (R, t) in enumerate(poses)],
