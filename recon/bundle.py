@@ -26,7 +26,8 @@ class LMResult:
     """Outcome of :func:`schur_levenberg_marquardt`.
 
     ``initial_cost`` and ``cost`` are sums of (robustified) squared residuals;
-    ``iterations`` counts accepted and rejected steps.
+    ``iterations`` counts accepted and rejected steps; ``covariance`` (p, p), when asked for,
+    is that of the global parameters at the solution (see :func:`schur_levenberg_marquardt`).
     """
 
     theta: object
@@ -35,6 +36,7 @@ class LMResult:
     cost: float
     iterations: int
     converged: bool
+    covariance: np.ndarray | None = None
 
 
 def _robust_weights(r: np.ndarray, mask: np.ndarray, huber: float | None) -> tuple[np.ndarray, float]:
@@ -78,6 +80,7 @@ def schur_levenberg_marquardt(
     ftol: float = 1e-8,
     huber: float | None = None,
     stall: tuple[int, float] = (5, 5e-6),
+    covariance: bool = False,
 ) -> LMResult:
     """Minimise a bundle-adjustment cost with the Schur complement on point blocks.
 
@@ -102,6 +105,12 @@ def schur_levenberg_marquardt(
         With ``huber``, also stop when the last k accepted steps together lowered the cost
         by less than ``tol`` of it: reweighted Huber converges linearly and would otherwise
         creep on for many iterations of no statistical consequence.
+    covariance : bool
+        Also return the covariance of the global parameters: σ̂² S⁺, with S the Schur
+        complement of the point blocks in the Gauss-Newton matrix at the solution (IRLS
+        weights included) and σ̂² the cost over its degrees of freedom. The pseudo-inverse
+        leaves the gauge freedoms out; parameters they do not touch (the intrinsics) are
+        unaffected by them.
 
     Returns
     -------
@@ -120,30 +129,8 @@ def schur_levenberg_marquardt(
     it = 0
     while it < max_iterations:
         it += 1
-        # w is 0 outside the mask and evaluate() keeps A, B finite there, so a product masks.
-        sw = np.sqrt(w)[..., None]
-        rw = r * sw
-        Aw = A * sw[..., None]
-        Bw = B * sw[..., None]
-        N, d = Bw.shape[1], Bw.shape[-1]
-        Af = Aw.reshape(S, N * 2, q)  # BLAS-friendly layouts of the same numbers
-        Ft = np.swapaxes(Af, 1, 2)
-        U = Ft @ Af  # (S, q, q)
-        ga = (Ft @ rw.reshape(S, N * 2, 1))[..., 0]  # (S, q)
-        Bn = np.transpose(Bw, (1, 0, 2, 3)).reshape(N, S * 2, d)
-        V = np.swapaxes(Bn, 1, 2) @ Bn  # (N, d, d)
-        gb = (np.swapaxes(Bn, 1, 2) @ np.transpose(rw, (1, 0, 2)).reshape(N, S * 2, 1))[..., 0]  # (N, d)
-        W = np.swapaxes(Aw, -1, -2) @ Bw  # (S, N, q, d)
-        # Point-to-global coupling in global coordinates: Wg[n] = sum_s G_s^T W[s, n].
-        Wg = np.zeros((N, p, d))
-        for s_, local, glob, length in runs:
-            Wg[:, glob : glob + length] += W[s_, :, local : local + length]
-        Ug = np.zeros((p + 1, p + 1))
-        np.add.at(Ug, (idx[:, :, None], idx[:, None, :]), U)
-        Ug = Ug[:p, :p]
-        gag = np.zeros(p + 1)
-        np.add.at(gag, idx, ga)
-        gag = gag[:p]
+        Ug, gag, V, gb, Wg = _normal_equations(r, A, B, w, idx, runs, p)
+        N, d = V.shape[0], V.shape[-1]
         diagV = np.einsum("nii->ni", V)
         scaleV = max(float(diagV.mean()), 1e-12)
         diagU = np.diag(Ug).copy()
@@ -192,7 +179,55 @@ def schur_levenberg_marquardt(
             break
         r, A, B, mask = evaluate(theta, points, True)
         w, cost = _robust_weights(r, mask, huber)
-    return LMResult(theta, points, initial_cost, cost, it, converged)
+    cov = None
+    if covariance:
+        r, A, B, mask = evaluate(theta, points, True)
+        w, cost = _robust_weights(r, mask, huber)
+        Ug, _, V, _, Wg = _normal_equations(r, A, B, w, idx, runs, p)
+        Vinv = np.linalg.pinv(V)  # a point seen once has a singular block: it carries no information
+        N, d = V.shape[0], V.shape[-1]
+        Yg = np.transpose(Wg @ Vinv, (1, 0, 2)).reshape(p, N * d)
+        reduced = Ug - Yg @ np.transpose(Wg, (1, 0, 2)).reshape(p, N * d).T
+        dof = max(2 * int(mask.sum()) - p - d * N, 1)
+        # Jacobi scaling first: pixels, radians and unit-sphere steps differ by orders of magnitude,
+        # and the cut-off must only drop the gauge directions.
+        D = 1.0 / np.sqrt(np.maximum(np.diag(reduced), 1e-300))
+        cov = (cost / dof) * D[:, None] * np.linalg.pinv(D[:, None] * reduced * D, rcond=1e-10, hermitian=True) * D
+    return LMResult(theta, points, initial_cost, cost, it, converged, cov)
+
+
+def _normal_equations(r, A, B, w, idx, runs, p):
+    """Gauss-Newton normal equations of weighted residuals, split for the Schur complement.
+
+    r (S, N, 2), A (S, N, 2, q), B (S, N, 2, d), IRLS weights w (S, N); ``idx`` (S, q) global
+    column of each local one (p for none) and ``runs`` from :func:`_contiguous_runs`.
+    Returns Ug (p, p), gag (p,) for the global parameters, V (N, d, d), gb (N, d) for the
+    point blocks and their coupling Wg (N, p, d).
+    """
+    S, _, _, q = A.shape
+    # w is 0 outside the mask and evaluate() keeps A, B finite there, so a product masks.
+    sw = np.sqrt(w)[..., None]
+    rw = r * sw
+    Aw = A * sw[..., None]
+    Bw = B * sw[..., None]
+    N, d = Bw.shape[1], Bw.shape[-1]
+    Af = Aw.reshape(S, N * 2, q)  # BLAS-friendly layouts of the same numbers
+    Ft = np.swapaxes(Af, 1, 2)
+    U = Ft @ Af  # (S, q, q)
+    ga = (Ft @ rw.reshape(S, N * 2, 1))[..., 0]  # (S, q)
+    Bn = np.transpose(Bw, (1, 0, 2, 3)).reshape(N, S * 2, d)
+    V = np.swapaxes(Bn, 1, 2) @ Bn  # (N, d, d)
+    gb = (np.swapaxes(Bn, 1, 2) @ np.transpose(rw, (1, 0, 2)).reshape(N, S * 2, 1))[..., 0]  # (N, d)
+    W = np.swapaxes(Aw, -1, -2) @ Bw  # (S, N, q, d)
+    # Point-to-global coupling in global coordinates: Wg[n] = sum_s G_s^T W[s, n].
+    Wg = np.zeros((N, p, d))
+    for s_, local, glob, length in runs:
+        Wg[:, glob : glob + length] += W[s_, :, local : local + length]
+    Ug = np.zeros((p + 1, p + 1))
+    np.add.at(Ug, (idx[:, :, None], idx[:, None, :]), U)
+    gag = np.zeros(p + 1)
+    np.add.at(gag, idx, ga)
+    return Ug[:p, :p], gag[:p], V, gb, Wg
 
 
 def projection_jacobian(x: np.ndarray) -> np.ndarray:
@@ -358,6 +393,7 @@ def metric_bundle_adjustment(
     refine_radial: bool = False,
     max_iterations: int = 100,
     huber: float | None = None,
+    covariance: bool = False,
 ) -> tuple[MetricModel, LMResult]:
     """Metric bundle adjustment with one shared K and, optionally, the affine constraint.
 
@@ -382,6 +418,10 @@ def metric_bundle_adjustment(
         Estimate the radial coefficient k1 too.
     huber : float, optional
         Huber threshold in pixels.
+    covariance : bool
+        Also return the covariance of the global parameters in ``LMResult.covariance``; its
+        first rows are the intrinsics (``INTRINSICS_PARAMS[intrinsics]``, then k1 with
+        ``refine_radial``), in pixels.
 
     Returns
     -------
@@ -532,7 +572,8 @@ def metric_bundle_adjustment(
         None if not use_affine else np.asarray(model.affine, float).copy(),
     )
     res = schur_levenberg_marquardt(
-        evaluate, update, theta0, X0, slot_index, p, max_iterations=max_iterations, huber=huber
+        evaluate, update, theta0, X0, slot_index, p, max_iterations=max_iterations, huber=huber,
+        covariance=covariance,
     )
     k, k1, R, t, Aff = res.theta
     Xb = res.points

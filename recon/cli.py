@@ -86,6 +86,10 @@ def _cmd_run(args) -> int:
     print(f"\nrecon: K = [[{K[0, 0]:.1f}, {K[0, 1]:.2f}, {K[0, 2]:.1f}], [0, {K[1, 1]:.1f}, {K[1, 2]:.1f}]]  "
           f"k1 = {report['distortion']['k1']:.4f}  rms = {report['reprojection_rms_px']:.3f} px  "
           f"({report['num_points']} points, {report['num_correspondences_used']} pairs used)")
+    std = report.get("K_std")
+    if std:
+        print(f"  1 σ from the adjustment: fu ± {std['fu']:.1f}, fv ± {std['fv']:.1f}, u0 ± {std['u0']:.1f}, "
+              f"v0 ± {std['v0']:.1f}, skew ± {std['skew']:.2f}" + (f", k1 ± {std['k1']:.4f}" if "k1" in std else ""))
     hint = report.get("diagnostics", {}).get("intrinsics_hint")
     if hint:
         print(f"note: {hint}")
@@ -103,8 +107,10 @@ def _cmd_run(args) -> int:
             if who in g:
                 centre = g[who].get("camera_center_rel_error")
                 extra = f", cameras {100 * max(centre):.2f} % of their spread" if centre else ""
+                sigma = g[who].get("principal_point_error_sigma")
+                pp_sigma = f" ({sigma:.1f} σ)" if sigma is not None else ""
                 print(f"vs ground truth, {who}: focal {100 * g[who]['focal_rel_error']:.2f} %, principal point "
-                      f"{g[who]['principal_point_error_px']:.1f} px{extra}")
+                      f"{g[who]['principal_point_error_px']:.1f} px{pp_sigma}{extra}")
     print(f"results in {out}/ (points.ply, model/, model_text/, report.json, report.html" + (", colmap/)" if "colmap" in report else ")"))
     return 0
 

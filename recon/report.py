@@ -86,6 +86,10 @@ def write_report_html(path: str, report: dict, images: list[np.ndarray], names: 
     cols = ["", "f_u", "f_v", "u_0", "v_0", "skew", "k1 (OpenCV)"]
     rows = [["recon", *(_fmt(v, 1) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2])), _fmt(K[0, 1], 3),
              _fmt(report["distortion"]["k1"], 4)]]
+    std = report.get("K_std")
+    if std:
+        rows.append(["recon, 1 σ", *(_fmt(std[k], 1) for k in ("fu", "fv", "u0", "v0")), _fmt(std["skew"], 3),
+                     _fmt(std.get("k1"), 4)])
     if "colmap" in report:
         Kc = np.array(report["colmap"]["K"])
         rows.append(["COLMAP", *(_fmt(v, 1) for v in (Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2])), "0",

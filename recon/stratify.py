@@ -8,7 +8,7 @@ import time
 import numpy as np
 
 from .affine import affine_from_quasi_affine
-from .bundle import MetricModel, distorted_projection, metric_bundle_adjustment
+from .bundle import INTRINSICS_PARAMS, MetricModel, distorted_projection, metric_bundle_adjustment
 from .errors import ReconError
 from .homography import infinite_homography_check
 from .linalg import reprojection_rms, rms_px, unit_rows
@@ -264,6 +264,23 @@ def stratified_reconstruction(
     )
 
 
+def intrinsics_std(covariance: np.ndarray, intrinsics: str, radial: bool) -> dict:
+    """Standard deviations {fu, fv, u0, v0, skew[, k1]} (pixels; k1 unitless) from the metric
+    adjustment's covariance (p, p), whose first rows are the intrinsics of the model
+    (:data:`recon.bundle.INTRINSICS_PARAMS`): a parameter the model fixes has 0, and under
+    square pixels fu and fv share the std of f. This is the precision the images allow,
+    assuming independent errors of the size the residuals show; correlated keypoint errors
+    (systematic misplacement) come on top."""
+    names = INTRINSICS_PARAMS[intrinsics] + (("k1",) if radial else ())
+    std = np.sqrt(np.clip(np.diag(covariance)[: len(names)], 0.0, None))
+    got = dict(zip(names, std.tolist(), strict=True))
+    out = {"fu": got.get("fu", got.get("f")), "fv": got.get("fv", got.get("f")), "u0": got["u0"],
+           "v0": got["v0"], "skew": got.get("s", 0.0)}
+    if radial:
+        out["k1"] = got["k1"]
+    return out
+
+
 def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial):
     T = aff.normalized_from_pixel
     pixel_from_normalized = np.linalg.inv(T)
@@ -297,7 +314,7 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial)
         model = MetricModel(K=K, radial=0.0, rotations=R, translations=t, affine=A, points=unit_rows(X))
         out, res = metric_bundle_adjustment(
             model, obs, pairs=inl, at_infinity=inf, intrinsics=intrinsics,
-            refine_radial=refine_radial, huber=huber,
+            refine_radial=refine_radial, huber=huber, covariance=True,
         )
         K, R, t, A, radial = out.K, out.rotations, out.translations, out.affine, out.radial
         X = out.points.copy()
@@ -306,6 +323,7 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial)
         cams = K @ np.concatenate([R, t[:, :, None]], axis=2)
         diag["refined"] = True
         diag["iterations"] = res.iterations
+        diag["intrinsics_std"] = intrinsics_std(res.covariance, intrinsics, refine_radial)
     diag["rms_px"] = rms_px(distorted_projection(K, radial, R, t, X), obs)
     diag["K"] = K.tolist()
     diag["radial"] = float(radial)

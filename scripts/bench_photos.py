@@ -3,7 +3,8 @@
 Renders the block-and-box scene (recon.photos.render) at 1600×1200 with 3 and 5 views, and the
 moving-block scene (fixed cameras, before/after) with 2 and 3 cameras, runs
 the full pipeline (with COLMAP's reference) and prints a Markdown table: focal, principal point
-and distortion errors of recon and COLMAP against the truth, camera centre errors, and the time
+and distortion errors of recon and COLMAP against the truth (recon's principal point error also
+in units of its own 1 σ, from the metric adjustment's covariance), camera centre errors, and the time
 of recon's own stages against COLMAP's whole pipeline (extraction, matching, mapping) in the
 same run.
 
@@ -25,8 +26,9 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="out/bench")
     a = ap.parse_args()
-    rows = ["| views | who | focal err | principal point err px | k1 | max camera centre err (of spread) | seconds |",
-            "|---|---|---|---|---|---|---|"]
+    rows = ["| views | who | focal err | principal point err px | k1 | max camera centre err (of spread) | seconds "
+            "| recon's 1 σ: f, u0, v0 px |",
+            "|---|---|---|---|---|---|---|---|"]
     for views in (3, 5, "moving 2", "moving 3", "vanishing 3", "mirror 5"):
         d = tempfile.mkdtemp()
         scene = os.path.join(d, "scene")
@@ -41,20 +43,24 @@ def main():
         try:
             rep = run(os.path.join(scene, "images"), os.path.join(scene, "labels.json"), os.path.join(d, "out"))
         except ReconError as e:
-            rows.append(f"| {views} | recon | refused: {e.reason} | | | | |")
+            rows.append(f"| {views} | recon | refused: {e.reason} | | | | | |")
             print(rows[-1], flush=True)
             continue
         g = rep["ground_truth"]
         t = rep["timings"]
         ours = t["recon_total"]
         k1_true = (g["distortion"] or {}).get("k1", 0.0)
+        std = rep.get("K_std") or {}
+        sigma = g["recon"].get("principal_point_error_sigma")
         rows.append(f"| {views} | recon | {100 * g['recon']['focal_rel_error']:.2f} % | "
-                    f"{g['recon']['principal_point_error_px']:.1f} | {rep['distortion']['k1']:.4f} (true {k1_true}) | "
-                    f"{100 * max(g['recon'].get('camera_center_rel_error', [float('nan')])):.3f} % | {ours:.1f} |")
+                    f"{g['recon']['principal_point_error_px']:.1f}" + (f" ({sigma:.1f} σ)" if sigma is not None else "")
+                    + f" | {rep['distortion']['k1']:.4f} (true {k1_true}) | "
+                    f"{100 * max(g['recon'].get('camera_center_rel_error', [float('nan')])):.3f} % | {ours:.1f} | "
+                    + (f"{0.5 * (std['fu'] + std['fv']):.1f}, {std['u0']:.1f}, {std['v0']:.1f} |" if std else "– |"))
         c = g["colmap"]
         rows.append(f"| {views} | COLMAP | {100 * c['focal_rel_error']:.2f} % | {c['principal_point_error_px']:.1f} | "
                     f"{rep['colmap']['distortion'].get('k', float('nan')):.4f} | "
-                    f"{100 * max(c.get('camera_center_rel_error', [float('nan')])):.1f} % | {t['colmap']:.1f} |")
+                    f"{100 * max(c.get('camera_center_rel_error', [float('nan')])):.1f} % | {t['colmap']:.1f} | |")
         print("\n".join(rows[-2:]), flush=True)
         os.makedirs(a.out, exist_ok=True)
         with open(os.path.join(a.out, f"photos_{str(views).replace(' ', '_')}views.json"), "w") as f:

@@ -70,6 +70,28 @@ class TestScenarios:
             errs_ref.append(np.abs(ref.K - scene.K)[:2].sum())
         assert np.mean(errs_ref) < np.mean(errs_lin)
 
+    def test_intrinsics_std_matches_the_spread_of_the_errors(self):
+        # 16 scenes with 1 px Gaussian noise: each error over its reported σ is a draw of unit
+        # variance if the covariance is right; the RMS of 16 such draws lies in [0.5, 1.6] with
+        # probability > 99.8 % (χ²₁₆). A σ off by a factor of 2.5 either way fails.
+        z = []
+        for k in range(16):
+            scene = make_scene("affine", rng=k)
+            res = _run(scene, noisy(scene, 1.0, seed=100 + k))
+            std = res.diagnostics["metric"]["intrinsics_std"]
+            err = res.K[[0, 1, 0, 1], [0, 1, 2, 2]] - scene.K[[0, 1, 0, 1], [0, 1, 2, 2]]
+            z.append(err / np.array([std["fu"], std["fv"], std["u0"], std["v0"]]))
+        rms = np.sqrt(np.mean(np.square(z), axis=0))
+        assert np.all((rms > 0.5) & (rms < 1.6)), rms
+
+    def test_intrinsics_std_follows_the_model(self):
+        scene = random_scene(200, 2, rng=4, K=np.array([[1000.0, 0, 512], [0, 1000, 384], [0, 0, 1]]),
+                             scenario="similar")
+        res = _run(scene, noisy(scene, 0.5, seed=1), intrinsics="square_pixels")
+        std = res.diagnostics["metric"]["intrinsics_std"]
+        assert std["fu"] == std["fv"] > 0 and std["skew"] == 0.0 and std["u0"] > 0
+        assert "intrinsics_std" not in _run(scene, intrinsics="square_pixels", refine=False).diagnostics["metric"]
+
     def test_many_views_with_missing_data(self, multiview_scene):
         res = _run(multiview_scene, noisy(multiview_scene, 0.5))
         np.testing.assert_allclose(res.K, multiview_scene.K, atol=15)

@@ -43,6 +43,17 @@ def test_report_contract(report):
     assert rep["diagnostics"]["pure_translation"] == []  # every view turns: no standard homographies
 
 
+def test_report_gives_k_with_its_uncertainty(report):
+    rep, _ = report
+    std = rep["K_std"]
+    assert set(std) == {"fu", "fv", "u0", "v0", "skew", "k1"}
+    # 5 views of 800×600: f to a fraction of a percent, the principal point to a few pixels
+    assert 0 < std["fu"] < 0.01 * rep["K"][0][0] and 0 < std["u0"] < 5 and 0 < std["v0"] < 5
+    g = rep["ground_truth"]["recon"]
+    pp = np.array(rep["K"])[:2, 2] - np.array(rep["ground_truth"]["K"])[:2, 2]
+    assert g["principal_point_error_sigma"] == pytest.approx(np.hypot(pp[0] / std["u0"], pp[1] / std["v0"]))
+
+
 def test_exports_open_in_their_tools(report):
     import open3d as o3d
     import pycolmap

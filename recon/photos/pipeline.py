@@ -654,6 +654,8 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
         "reprojection_rms_px": diagnostics["metric"]["rms_px"],
         "diagnostics": diagnostics,
     }
+    if "intrinsics_std" in diagnostics["metric"]:  # the precision the images allow (1 σ)
+        report["K_std"] = diagnostics["metric"]["intrinsics_std"]
     if os.path.exists(cmp_path):
         report.update(json.load(open(cmp_path)))
     tpath = ws.work_path("timings.json")
@@ -800,6 +802,14 @@ def _against_ground_truth(path: str, report: dict, names, rotations, translation
             spread = np.sqrt(np.mean(np.sum((B - B.mean(0)) ** 2, axis=1)))
             entry["camera_center_rel_error"] = (np.linalg.norm(s * A @ Q.T + q - B, axis=1) / spread).tolist()
         out[who] = entry
+    std = report.get("K_std")
+    if std and std["u0"] > 0 and std["v0"] > 0:  # the errors in units of recon's own 1 σ
+        Kr = Ks["recon"]
+        du, dv = (Kr[:2, 2] - K[:2, 2]) / np.array([std["u0"], std["v0"]])
+        out["recon"]["principal_point_error_sigma"] = float(np.hypot(du, dv))
+        f_std = 0.5 * np.hypot(std["fu"], std["fv"])
+        if f_std > 0:
+            out["recon"]["focal_error_sigma"] = float(abs(0.5 * (Kr[0, 0] + Kr[1, 1] - K[0, 0] - K[1, 1])) / f_std)
     if gt.get("distortion") and "k1" in gt["distortion"]:
         k1_true = float(gt["distortion"]["k1"])
         out["recon"]["k1_abs_error"] = float(abs(report["distortion"]["k1"] - k1_true))
