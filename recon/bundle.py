@@ -50,6 +50,20 @@ def _robust_weights(r: np.ndarray, mask: np.ndarray, huber: float | None) -> tup
     return w, float(cost.sum())
 
 
+def _whitened(evaluate: Callable, L: np.ndarray) -> Callable:
+    """``evaluate`` with each observation's residual (2,) and Jacobian rows multiplied by L (S, N, 2, 2)."""
+
+    def whitened(theta, points, jac):
+        r, A, B, mask = evaluate(theta, points, jac)
+        r = np.einsum("snij,snj->sni", L, r)
+        if jac:
+            A = L @ A
+            B = L @ B
+        return r, A, B, mask
+
+    return whitened
+
+
 def _contiguous_runs(slot_index: np.ndarray) -> list[tuple[int, int, int, int]]:
     """(slot, local start, global start, length) of each run of consecutive global columns.
 
@@ -81,6 +95,7 @@ def schur_levenberg_marquardt(
     huber: float | None = None,
     stall: tuple[int, float] = (5, 5e-6),
     covariance: bool = False,
+    whitening: np.ndarray | None = None,
 ) -> LMResult:
     """Minimise a bundle-adjustment cost with the Schur complement on point blocks.
 
@@ -111,6 +126,10 @@ def schur_levenberg_marquardt(
         weights included) and σ̂² the cost over its degrees of freedom. The pseudo-inverse
         leaves the gauge freedoms out; parameters they do not touch (the intrinsics) are
         unaffected by them.
+    whitening : (S, N, 2, 2), optional
+        L per observation with Lᵀ L its information relative to a nominal observation (the
+        identity): residuals and Jacobians are multiplied by it, so the cost and ``huber`` are
+        in nominal units.
 
     Returns
     -------
@@ -118,6 +137,8 @@ def schur_levenberg_marquardt(
     """
     S, q = slot_index.shape
     p = num_params
+    if whitening is not None:
+        evaluate = _whitened(evaluate, np.asarray(whitening, float))
     idx = np.where(slot_index < 0, p, slot_index)  # dummy column p, dropped before the solve
     runs = _contiguous_runs(slot_index)
     lam = 1e-3
@@ -394,6 +415,7 @@ def metric_bundle_adjustment(
     max_iterations: int = 100,
     huber: float | None = None,
     covariance: bool = False,
+    observation_covariance: np.ndarray | None = None,
 ) -> tuple[MetricModel, LMResult]:
     """Metric bundle adjustment with one shared K and, optionally, the affine constraint.
 
@@ -422,6 +444,9 @@ def metric_bundle_adjustment(
         Also return the covariance of the global parameters in ``LMResult.covariance``; its
         first rows are the intrinsics (``INTRINSICS_PARAMS[intrinsics]``, then k1 with
         ``refine_radial``), in pixels.
+    observation_covariance : (M, N, 2, 2), optional
+        Covariance of each observation relative to a nominal one (the identity, used where not
+        given); ``huber`` is in pixels of a nominal observation.
 
     Returns
     -------
@@ -456,6 +481,13 @@ def metric_bundle_adjustment(
     mask = np.all(np.isfinite(obs), axis=-1)
     obs = np.where(mask[..., None], obs, 0.0)
     block_inf = inf[block_cols]
+    L = None
+    if observation_covariance is not None:
+        Lobs = whitening_from_covariance(observation_covariance)
+        L = np.broadcast_to(np.eye(2), (S, nb, 2, 2)).copy()
+        L[:M] = Lobs[:, block_cols]
+        if use_affine:
+            L[M:, col_to_block[merged[:, 0]]] = Lobs[:, merged[:, 1]]
 
     names = INTRINSICS_PARAMS[intrinsics]
     nk = len(names)
@@ -573,7 +605,7 @@ def metric_bundle_adjustment(
     )
     res = schur_levenberg_marquardt(
         evaluate, update, theta0, X0, slot_index, p, max_iterations=max_iterations, huber=huber,
-        covariance=covariance,
+        covariance=covariance, whitening=L,
     )
     k, k1, R, t, Aff = res.theta
     Xb = res.points
@@ -590,6 +622,16 @@ def metric_bundle_adjustment(
         points=points,
     )
     return out, res
+
+
+def whitening_from_covariance(cov: np.ndarray) -> np.ndarray:
+    """L (..., 2, 2) with Lᵀ L = cov⁻¹ for covariances (..., 2, 2); the identity where cov is
+    not finite (an observation of nominal precision)."""
+    cov = np.asarray(cov, float)
+    ok = np.all(np.isfinite(cov), axis=(-2, -1))
+    safe = np.where(ok[..., None, None], cov, np.eye(2))
+    # cov = C Cᵀ (Cholesky), so L = C⁻¹ has Lᵀ L = C⁻ᵀ C⁻¹ = cov⁻¹
+    return np.linalg.inv(np.linalg.cholesky(safe))
 
 
 def distorted_projection(

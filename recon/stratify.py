@@ -106,6 +106,7 @@ def stratified_reconstruction(
     reject_outliers: bool = False,
     similarity: bool = False,
     reuse: StratifiedReconstruction | None = None,
+    observation_covariance: np.ndarray | None = None,
 ) -> StratifiedReconstruction:
     """Metric reconstruction and K from images of two objects related by a 3-D affine map.
 
@@ -140,6 +141,11 @@ def stratified_reconstruction(
         Ĥ that is right on the dominant plane gathers as large a consensus as the true one.
     huber : float, optional
         Huber threshold (px) for both bundle adjustments; None for plain least squares.
+    observation_covariance : (M, N, 2, 2) float, optional
+        Covariance (pixels²) of the observations that are less certain than a keypoint, NaN
+        for the others (keypoints). The metric adjustment weighs them by it, against the
+        keypoints' own noise (the projective RMS); vanishing points, intersections of a few
+        drawn lines far outside the image, are the case in point. The other strata ignore it.
     refine_radial : bool
         Also estimate one radial distortion coefficient in the metric adjustment.
     distortion : bool
@@ -182,6 +188,7 @@ def stratified_reconstruction(
         ``too_few_views_for_intrinsics``, ``plane_at_infinity_ambiguous``, ...
     """
     obs, corr, inf = _validate(observations, correspondences, intrinsics, at_infinity)
+    obs_cov = _validate_covariance(observation_covariance, obs)
     rng = np.random.default_rng(rng)
     timings = {}
     t = time.perf_counter()
@@ -227,7 +234,8 @@ def stratified_reconstruction(
             )
     timings["affine"] = time.perf_counter() - t
     t = time.perf_counter()
-    metric, metric_diag = _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial)
+    metric, metric_diag = _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
+                                        _relative_covariance(obs_cov, proj.rms))
     timings["metric"] = time.perf_counter() - t
     limit = max(METRIC_RMS_LIMIT_PX, METRIC_RMS_LIMIT_RATIO * proj.rms)
     if refine and not metric.rms <= limit:
@@ -281,7 +289,31 @@ def intrinsics_std(covariance: np.ndarray, intrinsics: str, radial: bool) -> dic
     return out
 
 
-def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial):
+def _validate_covariance(cov, obs: np.ndarray) -> np.ndarray | None:
+    """``observation_covariance`` as a float (M, N, 2, 2) array, or None."""
+    if cov is None:
+        return None
+    cov = np.asarray(cov, float)
+    if cov.shape != obs.shape[:2] + (2, 2):
+        raise ReconError("bad_shape", f"observation_covariance has shape {cov.shape}; it must be (M, N, 2, 2) = "
+                                      f"{obs.shape[:2] + (2, 2)}, NaN where an observation is a keypoint.")
+    given = np.all(np.isfinite(cov), axis=(-2, -1))
+    sym = np.allclose(cov[given], np.swapaxes(cov[given], -1, -2))
+    if not sym or (len(cov[given]) and np.linalg.eigvalsh(cov[given]).min() <= 0):
+        raise ReconError("bad_covariance", "observation_covariance must be symmetric positive definite where given.")
+    return cov
+
+
+def _relative_covariance(cov: np.ndarray | None, keypoint_rms: float) -> np.ndarray | None:
+    """Covariances (M, N, 2, 2) over a keypoint's (per coordinate, from the projective RMS of
+    2-D errors, at least 0.1 px): the metric adjustment's nominal observation is a keypoint."""
+    if cov is None:
+        return None
+    var = max(float(keypoint_rms) ** 2 / 2.0, 0.01)
+    return cov / var
+
+
+def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial, obs_cov=None):
     T = aff.normalized_from_pixel
     pixel_from_normalized = np.linalg.inv(T)
     H_inf = aff.cameras[1:, :, :3]  # camera 0 is [I | 0]: these are the infinite homographies
@@ -314,7 +346,7 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial)
         model = MetricModel(K=K, radial=0.0, rotations=R, translations=t, affine=A, points=unit_rows(X))
         out, res = metric_bundle_adjustment(
             model, obs, pairs=inl, at_infinity=inf, intrinsics=intrinsics,
-            refine_radial=refine_radial, huber=huber, covariance=True,
+            refine_radial=refine_radial, huber=huber, covariance=True, observation_covariance=obs_cov,
         )
         K, R, t, A, radial = out.K, out.rotations, out.translations, out.affine, out.radial
         X = out.points.copy()

@@ -136,6 +136,29 @@ class TestRefusals:
             stratified_reconstruction(scene.observations, scene.correspondences)
         assert e.value.reason == "too_few_views_for_intrinsics"
 
+    def test_bad_observation_covariance(self, affine_scene):
+        M, N = affine_scene.observations.shape[:2]
+        with pytest.raises(ReconError) as e:
+            _run(affine_scene, observation_covariance=np.full((M, N, 2), np.nan))
+        assert e.value.reason == "bad_shape"
+        cov = np.full((M, N, 2, 2), np.nan)
+        cov[0, 0] = [[1.0, 2.0], [2.0, 1.0]]  # symmetric, not positive definite
+        with pytest.raises(ReconError) as e:
+            _run(affine_scene, observation_covariance=cov)
+        assert e.value.reason == "bad_covariance"
+
+    def test_uncertain_observations_weigh_less(self, affine_scene):
+        # a few observations moved 30 px: given a matching covariance they barely move K
+        obs = affine_scene.observations.copy()
+        M, N = obs.shape[:2]
+        cols = np.arange(0, N, 7)[:12]
+        obs[1, cols] += 30.0
+        cov = np.full((M, N, 2, 2), np.nan)
+        cov[1, cols] = np.eye(2) * 30.0**2
+        err_plain = np.abs(_run(affine_scene, obs, huber=None).K - affine_scene.K).max()
+        err_weighted = np.abs(_run(affine_scene, obs, huber=None, observation_covariance=cov).K - affine_scene.K).max()
+        assert err_weighted < 0.1 * err_plain
+
     def test_unknown_intrinsics_model(self, affine_scene):
         with pytest.raises(ReconError) as e:
             stratified_reconstruction(affine_scene.observations, affine_scene.correspondences, intrinsics="pinhole")

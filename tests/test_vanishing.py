@@ -9,13 +9,13 @@ import pytest
 from recon import ReconError
 from recon.photos.pipeline import run
 from recon.photos.render import make_vanishing
-from recon.photos.vanishing import vanishing_point
+from recon.photos.vanishing import vanishing_point, vanishing_point_covariance
 
 from .conftest import render_scene
 
 #: 800×600, three views, general K (skew free): what recon must reach
 FOCAL_REL_TOL = 0.02
-PRINCIPAL_POINT_TOL_PX = 10.0
+PRINCIPAL_POINT_TOL_PX = 5.0
 SKEW_TOL_PX = 25.0
 CAMERA_CENTER_REL_TOL = 0.05
 
@@ -32,6 +32,24 @@ def test_vanishing_point_of_noisy_segments():
     assert np.linalg.norm(h[:2] / h[2] - v) < 0.01 * np.linalg.norm(v)
     with pytest.raises(ReconError):
         vanishing_point(np.array(segs[:1]))
+
+
+def test_vanishing_point_covariance_matches_the_spread_of_noisy_segments():
+    # three segments towards a point far outside an 800×600 image, end points with 0.5 px noise:
+    # the predicted covariance against 3000 noisy draws (both axes of its ellipse within 10 %)
+    rng = np.random.default_rng(7)
+    v = np.array([2600.0, -500.0])
+    starts = np.array([[100.0, 200.0], [150.0, 500.0], [60.0, 350.0]])
+    segs = np.array([np.r_[a, a + 300.0 * (v - a) / np.linalg.norm(v - a)] for a in starts])
+    predicted = vanishing_point_covariance(segs, v, 0.5)
+    draws = []
+    for _ in range(3000):
+        h = vanishing_point(segs + rng.normal(0, 0.5, segs.shape))
+        draws.append(h[:2] / h[2])
+    measured = np.cov(np.array(draws).T)
+    w_pred, w_meas = np.linalg.eigvalsh(predicted), np.linalg.eigvalsh(measured)
+    np.testing.assert_allclose(np.sqrt(w_meas), np.sqrt(w_pred), rtol=0.1)
+    assert np.sqrt(w_pred[1]) > 20 * np.sqrt(w_pred[0])  # long along the lines, short across
 
 
 @pytest.fixture(scope="module")

@@ -15,13 +15,15 @@ from ..errors import ReconError
 class Labels:
     """scenario; polygons {image name: {"A": (V, 2), "B": (V, 2)}}; pairs list of
     ({image: (2,)}, {image: (2,)}) manual A/B clicks; excluded the same for automatic pairs the
-    user removed."""
+    user removed; lines {image: [segments (S_k, 4) per direction]} and line_sigma_px the
+    precision of their end points (vanishing)."""
 
     scenario: str
     polygons: dict
     pairs: list = field(default_factory=list)
     excluded: list = field(default_factory=list)
     lines: dict = field(default_factory=dict)  # {image: [(S_k, 4) segments, k = 1..3]} (vanishing)
+    line_sigma_px: float = 0.5
 
 
 def schema() -> dict:
@@ -81,7 +83,8 @@ def parse_labels(data: dict, image_sizes: dict | None = None) -> Labels:
                         raise ReconError("bad_labels", f"labels.json: {key} names image {name!r}, which is not in images/.")
         return out
 
-    return Labels(data["scenario"], polygons, clicks("pairs"), clicks("excluded_pairs"), lines)
+    return Labels(data["scenario"], polygons, clicks("pairs"), clicks("excluded_pairs"), lines,
+                  float(data.get("line_sigma_px", 0.5)))
 
 
 def load_labels(path: str, image_sizes: dict | None = None) -> Labels:

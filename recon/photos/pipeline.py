@@ -247,6 +247,10 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     extra_diagnostics = dict(sc.diagnostics)
     obs, manual = _manual_pairs(labels, view_of, track_obs)
     corr = np.vstack([found_pairs, manual]).astype(int)
+    cov = None
+    if sc.covariance is not None:  # the manual pairs' columns are clicks: as precise as keypoints
+        cov = np.full(obs.shape[:2] + (2, 2), np.nan)
+        cov[:, : sc.covariance.shape[1]] = sc.covariance
     inf = np.zeros(obs.shape[1], bool)
     inf[: len(sc.at_infinity)] = sc.at_infinity
     if len(corr) < 5:
@@ -264,7 +268,7 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
             obs, pairs, intrinsics=model, rng=seed, huber=2.0, refine_radial=not vanishing, distortion=not vanishing,
             image_size=size, max_outlier_fraction=0.05, reject_outliers=True, at_infinity=inf if vanishing else None,
             planes=faces if len(faces) >= 4 else None,  # WH02 check on H_inf (Prop. 5)
-            similarity=labels.scenario in SIMILARITY_SCENARIOS, reuse=reuse,
+            similarity=labels.scenario in SIMILARITY_SCENARIOS, reuse=reuse, observation_covariance=cov,
         )
 
     res, extra_diagnostics["attempts"] = _solve_with_restarts(solve, corr)
@@ -298,7 +302,8 @@ class ScenarioInputs:
     ``view_of`` {photo name: view index}; ``observations`` (M, N, 2) pixels (NaN unseen);
     ``pairs`` (P, 2) columns (i on A, j on B); ``faces`` column index arrays on one plane each;
     ``keypoint`` (M, N) keypoint of each column (-1 none); ``at_infinity`` (N,) bool;
-    ``diagnostics`` extra entries for report.json."""
+    ``diagnostics`` extra entries for report.json; ``covariance`` (M, N, 2, 2) pixels² of the
+    observations less certain than a keypoint (NaN for keypoints), or None."""
 
     names: list
     view_of: dict
@@ -308,6 +313,7 @@ class ScenarioInputs:
     keypoint: np.ndarray
     at_infinity: np.ndarray
     diagnostics: dict
+    covariance: np.ndarray | None = None
 
 
 def _affine_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
@@ -355,8 +361,10 @@ def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     from .vanishing import ordinary_tracks, vanishing_observations
 
     tracks = build_tracks(read_features(ws.work_path("database.db"), photos))
-    N = tracks.observations.shape[1]
-    observations = np.concatenate([tracks.observations, vanishing_observations(labels, photos)], axis=1)
+    M, N = tracks.observations.shape[:2]
+    points, cov = vanishing_observations(labels, photos)
+    observations = np.concatenate([tracks.observations, points], axis=1)
+    covariance = np.concatenate([np.full((M, N, 2, 2), np.nan), cov], axis=1)
     p4, p5, p6, p7 = ordinary_tracks(tracks.observations)
     v = N + np.arange(3)
     pairs = np.array([[v[0], v[0]], [v[1], v[1]], [v[2], v[2]], [p4, p6], [p5, p7]])
@@ -364,7 +372,7 @@ def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     at_infinity[v] = True
     keypoint = np.concatenate([tracks.keypoint, -np.ones((len(photos), 3), int)], axis=1)
     return ScenarioInputs(photos, {n: m for m, n in enumerate(photos)}, observations, pairs, [], keypoint,
-                          at_infinity, {})
+                          at_infinity, {}, covariance)
 
 
 #: scenario -> how its photos and labels become the engine's inputs (similar/affine: the default)

@@ -183,13 +183,13 @@ def _write_json(path: str, data: dict) -> None:
 
 
 def _write_scene(out: str, scenario: str, labels_images: list, K: np.ndarray, size, k1: float | None,
-                 cameras: list, **objects) -> None:
+                 cameras: list, labels_extra: dict | None = None, **objects) -> None:
     """labels.json (the outlines as a user would draw them) and ground_truth.json: K, distortion
     (None when ``k1`` is None), the image size, ``cameras`` [(name, R, t)] cam_from_world and
     ``objects`` (arrays, listed as they are)."""
     _write_json(os.path.join(out, "labels.json"), {
         "$schema": "https://recon.invalid/labels.schema.json", "version": 1, "scenario": scenario,
-        "images": labels_images,
+        "images": labels_images, **(labels_extra or {}),
     })
     _write_json(os.path.join(out, "ground_truth.json"), {
         "K": K.tolist(),
@@ -288,11 +288,15 @@ def make_moving(out: str, size=(1600, 1200), cameras: int = 2, seed: int = 0, jp
                  block_corners=block, after_corners=after, after_from_before=motion, static_box_corners=crate)
 
 
+#: the noise (px, per coordinate) on the drawn edges' end points of the vanishing scene
+LINE_SIGMA_PX = 0.3
+
+
 def make_vanishing(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, jpeg: int = 92) -> None:
     """The ``vanishing`` scene: ``views`` photos of a printed box (a "building") on the table,
     seen corner-on so that its three edge directions converge. labels.json outlines the box (A)
-    and gives, per image, its visible edges grouped by direction (with 0.3 px noise on the
-    end points), as a user would draw them. No lens distortion (the scenario does not model it).
+    and gives, per image, its visible edges grouped by direction (with ``LINE_SIGMA_PX`` of noise
+    on the end points, said in ``line_sigma_px``), as a user would draw them. No lens distortion (the scenario does not model it).
     """
     rng = np.random.default_rng(seed)
     W, H = size
@@ -323,14 +327,14 @@ def make_vanishing(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, j
                 if (a, b) not in visible:
                     continue
                 x, _ = project(K, R, t, building[[a, b]])
-                x = x + rng.normal(0, 0.3, x.shape)
+                x = x + rng.normal(0, LINE_SIGMA_PX, x.shape)
                 if (x >= 1).all() and (x[:, 0] <= W - 2).all() and (x[:, 1] <= H - 2).all():
                     segs.append(np.round(x.reshape(-1), 2).tolist())
             lines.append(segs)
         labels_images.append({"name": name, "polygons": polys, "lines": lines})
     _write_scene(out, "vanishing", labels_images, K, size, None,
                  [(f"view{v + 1:02d}.jpg", R, t) for v, (R, t) in enumerate(poses)],
-                 building_corners=building)
+                 labels_extra={"line_sigma_px": LINE_SIGMA_PX}, building_corners=building)
 
 
 def make_mirror(out: str, size=(1600, 1200), views: int = 5, seed: int = 0, jpeg: int = 92, k1: float = -0.06) -> None:

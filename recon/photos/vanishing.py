@@ -2,7 +2,8 @@
 
 The user draws two or more line segments along each of three directions in every image
 (``lines`` in labels.json). Each direction's vanishing point in an image is the least-squares
-intersection of its segments. The three vanishing points V_1..V_3 are points at infinity seen in
+intersection of its segments, with a covariance from the segments' lengths and distances (the
+metric adjustment weighs it against the keypoints' noise). The three vanishing points V_1..V_3 are points at infinity seen in
 the images; with two pairs of ordinary tracks (p4 ↔ p6, p5 ↔ p7) they make the five
 correspondences 𝒳 = {V1, V2, V3, p4, p5} ↔ 𝒴 = {V1, V2, V3, p6, p7} (DESIGN.md §1). The 3-D
 homography of five pairs fixes V1..V3, so it fixes the plane through them: the plane at
@@ -18,6 +19,10 @@ import numpy as np
 
 from ..errors import ReconError
 from .labels import Labels
+
+#: how far (px, per coordinate) a drawn segment's end points are taken to be off the true edge,
+#: unless labels.json says (``line_sigma_px``)
+LINE_ENDPOINT_SIGMA_PX = 0.5
 
 
 def vanishing_point(segments: np.ndarray) -> np.ndarray:
@@ -40,11 +45,36 @@ def vanishing_point(segments: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def vanishing_observations(labels: Labels, names: list[str]) -> np.ndarray:
+def vanishing_point_covariance(segments: np.ndarray, point: np.ndarray,
+                               endpoint_sigma: float = LINE_ENDPOINT_SIGMA_PX) -> np.ndarray:
+    """Covariance (2, 2), pixels², of the vanishing point ``point`` (2,) of segments (S, 4) whose
+    end points are off the true edge by independent errors of ``endpoint_sigma`` px per coordinate.
+
+    A segment of length ℓ then has a line whose offset normal to itself, at a distance D along
+    it from the segment's midpoint, has variance σ² (1/2 + 2 D² / ℓ²): the midpoint's error
+    plus the angle's, D times larger. The point is where the lines meet in least squares; its
+    information is Σ n nᵀ / var, n the unit normals, each var taken at the point. Far outside
+    the image this is tens to thousands of px along the lines' direction and a few across.
+    """
+    seg = np.asarray(segments, float).reshape(-1, 4)
+    a, b = seg[:, :2], seg[:, 2:]
+    d = b - a
+    length = np.linalg.norm(d, axis=1)
+    u = d / length[:, None]
+    n = np.c_[-u[:, 1], u[:, 0]]
+    D = np.einsum("si,si->s", np.asarray(point, float) - 0.5 * (a + b), u)
+    var = endpoint_sigma**2 * (0.5 + 2.0 * D**2 / length**2)
+    info = np.einsum("si,sj,s->ij", n, n, 1.0 / var)
+    return np.linalg.inv(info)
+
+
+def vanishing_observations(labels: Labels, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
     """(M, 3, 2) pixels of the three vanishing points in each image, NaN where the image has no
-    lines for a direction. A vanishing point at infinity in the image (parallel segments) is
-    refused: recon works with finite image points."""
+    lines for a direction, and their covariances (M, 3, 2, 2) (:func:`vanishing_point_covariance`,
+    NaN where there is no point; end points off by ``labels.line_sigma_px``). A vanishing point at infinity in the image (parallel
+    segments) is refused: recon works with finite image points."""
     obs = np.full((len(names), 3, 2), np.nan)
+    cov = np.full((len(names), 3, 2, 2), np.nan)
     view = {n: m for m, n in enumerate(names)}
     for name, dirs in labels.lines.items():
         for k, seg in enumerate(dirs):
@@ -58,6 +88,7 @@ def vanishing_observations(labels: Labels, names: list[str]) -> np.ndarray:
                     "photograph that direction in perspective (not face-on).",
                 )
             obs[view[name], k] = v[:2] / v[2]
+            cov[view[name], k] = vanishing_point_covariance(seg, v[:2] / v[2], labels.line_sigma_px)
     seen = np.isfinite(obs[..., 0]).sum(axis=0)
     if (seen < 2).any():
         k = int(np.argmin(seen))
@@ -66,7 +97,7 @@ def vanishing_observations(labels: Labels, names: list[str]) -> np.ndarray:
             f"Direction {k + 1} has lines in {int(seen[k])} image(s); draw two or more segments per "
             "direction in at least two images (better: in all).",
         )
-    return obs
+    return obs, cov
 
 
 def ordinary_tracks(observations: np.ndarray, k: int = 4) -> np.ndarray:
