@@ -151,8 +151,12 @@ def stratified_reconstruction(
     distortion : bool
         Estimate one radial distortion coefficient λ about the image centre inside the
         projective bundle adjustment (needs ``image_size``); the later strata use the
-        undistorted observations, and the metric adjustment refines a residual k1 on them
-        (``refine_radial``). ``diagnostics["distortion"]`` reports both.
+        undistorted observations. With ``refine_radial`` the metric adjustment then works on
+        the observed pixels with the whole distortion as k1 about the principal point (the
+        model of COLMAP's SIMPLE_RADIAL camera), started from λ; without it, its k1 stays 0 on
+        the undistorted observations. ``diagnostics["distortion"]`` reports both, and
+        :meth:`StratifiedReconstruction.metric_observations` gives the observations the metric
+        model reprojects into.
     max_outlier_fraction : float
         Fraction of points whose depths cannot be signed consistently (outlier tracks) that is
         tolerated: they are left out of the cheiral inequalities and listed in
@@ -208,6 +212,7 @@ def stratified_reconstruction(
             obs, rng=rng, at_infinity=inf, huber=huber, radial_center=radial_center,
             radial_scale=radial_scale if radial_scale else 1.0, reject_outliers=reject_outliers,
         )
+    raw = np.where(np.isfinite(proj.undistort(obs)[..., :1]), obs, np.nan)  # outliers dropped
     obs = proj.undistort(obs)
     timings["projective"] = time.perf_counter() - t
     t = time.perf_counter()
@@ -235,7 +240,7 @@ def stratified_reconstruction(
     timings["affine"] = time.perf_counter() - t
     t = time.perf_counter()
     metric, metric_diag = _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
-                                        _relative_covariance(obs_cov, proj.rms))
+                                        _relative_covariance(obs_cov, proj.rms), raw if distortion else None, proj)
     timings["metric"] = time.perf_counter() - t
     limit = max(METRIC_RMS_LIMIT_PX, METRIC_RMS_LIMIT_RATIO * proj.rms)
     if refine and not metric.rms <= limit:
@@ -261,7 +266,11 @@ def stratified_reconstruction(
             "center_px": None if proj.radial_center is None else proj.radial_center.tolist(),
             "radius_scale_px": proj.radial_scale,
             "metric_k1": metric.radial,
-            "model": "u = c + (m - c)(1 + λ |m - c|² / scale²), then x_d = x_n (1 + k1 |x_n|²)",
+            "metric_on_raw_pixels": metric.raw_pixels,
+            "model": ("x_d = x_n (1 + k1 |x_n|²) about the principal point, on the observed pixels "
+                      "(λ about the image centre, u = c + (m - c)(1 + λ |m - c|² / scale²), only seeds k1)"
+                      if metric.raw_pixels else
+                      "u = c + (m - c)(1 + λ |m - c|² / scale²), then x_d = x_n (1 + k1 |x_n|²)"),
         },
         "scale_gauge": metric.scale_gauge,
         "timings": timings,
@@ -313,7 +322,13 @@ def _relative_covariance(cov: np.ndarray | None, keypoint_rms: float) -> np.ndar
     return cov / var
 
 
-def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial, obs_cov=None):
+def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial, obs_cov=None, raw=None, proj=None):
+    """The linear K and metric frame from the undistorted ``obs``, then (``refine``) the metric
+    bundle adjustment. With ``raw`` (the observed pixels, outliers NaN) it adjusts on those,
+    with the whole distortion as k1 about the principal point, started from the projective
+    λ about the image centre (k1 ≈ -λ f² / scale²): a λ fixed about the image centre plus a
+    k1 about the principal point cannot hold a lens's distortion exactly, and the misfit
+    moves the principal point."""
     T = aff.normalized_from_pixel
     pixel_from_normalized = np.linalg.inv(T)
     H_inf = aff.cameras[1:, :, :3]  # camera 0 is [I | 0]: these are the infinite homographies
@@ -342,10 +357,14 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
     A = affine_map_from_points(X[inl[fin, 0]], X[inl[fin, 1]]) if fin.sum() >= 4 else None
     radial = 0.0
     diag["refined"] = False
+    on_raw = bool(refine and raw is not None and refine_radial)
     if refine:
-        model = MetricModel(K=K, radial=0.0, rotations=R, translations=t, affine=A, points=unit_rows(X))
+        k1 = 0.0
+        if on_raw:
+            k1 = -proj.radial * float(np.sqrt(abs(K[0, 0] * K[1, 1]))) ** 2 / proj.radial_scale**2
+        model = MetricModel(K=K, radial=k1, rotations=R, translations=t, affine=A, points=unit_rows(X))
         out, res = metric_bundle_adjustment(
-            model, obs, pairs=inl, at_infinity=inf, intrinsics=intrinsics,
+            model, raw if on_raw else obs, pairs=inl, at_infinity=inf, intrinsics=intrinsics,
             refine_radial=refine_radial, huber=huber, covariance=True, observation_covariance=obs_cov,
         )
         K, R, t, A, radial = out.K, out.rotations, out.translations, out.affine, out.radial
@@ -356,11 +375,12 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
         diag["refined"] = True
         diag["iterations"] = res.iterations
         diag["intrinsics_std"] = intrinsics_std(res.covariance, intrinsics, refine_radial)
-    diag["rms_px"] = rms_px(distorted_projection(K, radial, R, t, X), obs)
+    diag["rms_px"] = rms_px(distorted_projection(K, radial, R, t, X), raw if on_raw else obs)
+    diag["on_raw_pixels"] = on_raw
     diag["K"] = K.tolist()
     diag["radial"] = float(radial)
     metric = MetricReconstruction(
         K=K, cameras=cams, rotations=R, translations=t, points=X, affine=A, radial=float(radial),
-        rms=diag["rms_px"], scale_gauge=SCALE_GAUGE,
+        rms=diag["rms_px"], scale_gauge=SCALE_GAUGE, raw_pixels=on_raw,
     )
     return metric, diag

@@ -94,6 +94,9 @@ class MetricReconstruction:
     homogeneous, finite ones with last entry 1; affine (4, 4) the map Y = A X between the
     groups in this frame (None if not estimated); radial the k1 of the distortion model
     (0 unless estimated); ``scale_gauge`` says how the similarity ambiguity was fixed.
+    ``raw_pixels``: the model (K, k1, poses, points) reprojects into the observed pixels, the
+    whole lens distortion being k1 about the principal point; otherwise into the projective
+    stratum's undistorted observations (see :meth:`StratifiedReconstruction.metric_observations`).
     """
 
     K: np.ndarray
@@ -105,6 +108,7 @@ class MetricReconstruction:
     radial: float
     rms: float
     scale_gauge: str
+    raw_pixels: bool = False
 
 
 @dataclass(frozen=True)
@@ -124,3 +128,14 @@ class StratifiedReconstruction:
     quasi_affine: QuasiAffineReconstruction
     affine: AffineReconstruction
     metric: MetricReconstruction
+
+    def metric_observations(self, observations: np.ndarray) -> np.ndarray:
+        """Observations (M, N, 2) as the metric model reprojects them (with
+        :func:`recon.bundle.distorted_projection` of ``metric``): the outliers the projective
+        stratum rejected set to NaN, and its distortion removed unless the metric model holds
+        all of it (``metric.raw_pixels``)."""
+        out = self.projective.undistort(observations)
+        if self.metric.raw_pixels:
+            keep = np.isfinite(out[..., :1])
+            out = np.where(keep, observations, np.nan)
+        return out

@@ -13,10 +13,13 @@ from recon.photos.render import make_moving
 
 from .conftest import render_scene, run_scene
 
-#: 800×600, three fixed cameras (full K): what recon must reach
-FOCAL_REL_TOL = 0.03
-PRINCIPAL_POINT_TOL_PX = 15.0
-K1_REL_TOL = 0.2
+#: 800×600, three fixed cameras (full K): what recon must reach. The weakest geometry of the
+#: suite: recon's own 1 σ is 5 and 13 px for (u0, v0), 2.3 % for f and 10 % for k1 here, so
+#: the bounds are 2-3 σ (and the error must agree with the σ recon reports).
+FOCAL_REL_TOL = 0.04
+PRINCIPAL_POINT_TOL_PX = 30.0
+PRINCIPAL_POINT_MAX_SIGMA = 4.0
+K1_REL_TOL = 0.3
 CAMERA_CENTER_REL_TOL = 0.01
 
 
@@ -43,6 +46,7 @@ def test_moving_against_ground_truth(moving_report):
     g = rep["ground_truth"]["recon"]
     assert g["focal_rel_error"] < FOCAL_REL_TOL
     assert g["principal_point_error_px"] < PRINCIPAL_POINT_TOL_PX
+    assert g["principal_point_error_sigma"] < PRINCIPAL_POINT_MAX_SIGMA
     assert g["k1_rel_error"] < K1_REL_TOL
     assert max(g["camera_center_rel_error"]) < CAMERA_CENTER_REL_TOL
     # the motion the pairs give is rigid: in the metric frame its linear part is a rotation

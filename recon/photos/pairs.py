@@ -425,7 +425,7 @@ def guided_pairs(result, observations: np.ndarray, in_a: np.ndarray, in_b: np.nd
     m = result.metric
     if m.affine is None:
         return np.zeros((0, 2), int)
-    obs = result.projective.undistort(observations)
+    obs = result.metric_observations(observations)
     X = result.points
     ia = np.flatnonzero(in_a & np.all(np.isfinite(X), axis=1) & (np.abs(X[:, 3]) > 0))
     Y = X[ia] @ m.affine.T

@@ -498,7 +498,7 @@ def _observations_used(res, obs: np.ndarray, max_px: float = 4.0) -> np.ndarray:
     from ..bundle import distorted_projection
 
     m = res.metric
-    u = res.projective.undistort(obs)
+    u = res.metric_observations(obs)
     X = m.points
     depth = np.einsum("mij,nj->mni", m.rotations, X[:, :3])[..., 2] + m.translations[:, None, 2] * X[None, :, 3]
     with np.errstate(invalid="ignore"):
@@ -628,7 +628,11 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
     K, points, obs = r["K"], r["points"], r["observations"]
     diagnostics = json.loads(str(r["diagnostics"]))
     d = diagnostics["distortion"]
-    k1, k2 = opencv_distortion(K, size, d["projective_lambda"], d["center_px"], d["radius_scale_px"], d["metric_k1"])
+    if d.get("metric_on_raw_pixels"):  # recon's model is OpenCV's with k2 = 0
+        k1, k2 = float(d["metric_k1"]), 0.0
+    else:
+        k1, k2 = opencv_distortion(K, size, d["projective_lambda"], d["center_px"], d["radius_scale_px"],
+                                   d["metric_k1"])
     photos, all_images, _ = list_images(ws.image_dir)
     images = [all_images[photos.index(n)] for n in names]  # one per view
     # what the exports hold: the observations recon's result explains, and the finite points
@@ -650,7 +654,8 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
         "scenario": str(r["scenario"]),
         "intrinsics_model": str(r["intrinsics_model"]),
         "K": K.tolist(),
-        "distortion": {"model": "OPENCV (k1, k2), fitted to recon's model", "k1": k1, "k2": k2, **d},
+        "distortion": {"model": "OPENCV (k1, k2)" + ("" if d.get("metric_on_raw_pixels") else ", fitted to recon's model"),
+                       "k1": k1, "k2": k2, **{k: v for k, v in d.items() if k != "model"}, "recon_model": d["model"]},
         "principal_point": K[:2, 2].tolist(),
         "num_images_used": len(names),
         "num_points": int(keep.sum()),
