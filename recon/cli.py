@@ -101,9 +101,15 @@ def _cmd_run(args) -> int:
         if "rotation_deg" in c:
             print(f"after alignment: rotation diff max {max(c['rotation_deg']):.3f} deg, centre diff max "
                   f"{100 * max(c['center_rel']):.2f} % of the scene, points {100 * c['point_rel_rmse']:.2f} % RMSE")
+    if "colmap_pp_refined" in report:
+        Kp = np.array(report["colmap_pp_refined"]["K"])
+        c = report.get("comparison_pp_refined", {})
+        rot = f", rotation diff from recon max {max(c['rotation_deg']):.3f} deg" if "rotation_deg" in c else ""
+        print(f"COLMAP, principal point refined: K = [[{Kp[0, 0]:.1f}, 0, {Kp[0, 2]:.1f}], [0, {Kp[1, 1]:.1f}, "
+              f"{Kp[1, 2]:.1f}]]{rot}")
     if "ground_truth" in report:
         g = report["ground_truth"]
-        for who in ("recon", "colmap"):
+        for who in ("recon", "colmap", "colmap_pp_refined"):
             if who in g:
                 centre = g[who].get("camera_center_rel_error")
                 extra = f", cameras {100 * max(centre):.2f} % of their spread" if centre else ""
@@ -196,7 +202,8 @@ def build_parser() -> argparse.ArgumentParser:
         "features": "COLMAP SIFT features into OUT/.work/database.db",
         "match": "verified matching in the workspace database (--matcher exhaustive|sequential|vocab_tree)",
         "reconstruct": "tracks, A/B pairs and the stratified reconstruction (OUT/.work/reconstruction.npz)",
-        "colmap": "COLMAP's own default pipeline into OUT/colmap/ (the reference)",
+        "colmap": "COLMAP's own default pipeline into OUT/colmap/ (the reference), and again with the "
+                  "principal point refined into OUT/colmap/pp_refined/",
         "compare": "recon against COLMAP (OUT/.work/comparison.json)",
         "export": "OUT/points.ply, OUT/model/, OUT/model_text/, OUT/report.json",
     }

@@ -94,6 +94,11 @@ def write_report_html(path: str, report: dict, images: list[np.ndarray], names: 
         Kc = np.array(report["colmap"]["K"])
         rows.append(["COLMAP", *(_fmt(v, 1) for v in (Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2])), "0",
                      _fmt(report["colmap"]["distortion"].get("k", report["colmap"]["distortion"].get("k1")), 4)])
+    if "colmap_pp_refined" in report:
+        Kp = np.array(report["colmap_pp_refined"]["K"])
+        dp = report["colmap_pp_refined"]["distortion"]
+        rows.append(["COLMAP, principal point refined", *(_fmt(v, 1) for v in (Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2])),
+                     "0", _fmt(dp.get("k", dp.get("k1")), 4)])
     gt = report.get("ground_truth")
     if gt:
         Kg = np.array(gt["K"])
@@ -110,11 +115,12 @@ def write_report_html(path: str, report: dict, images: list[np.ndarray], names: 
     gt_html = ""
     if gt:
         gt_rows = []
-        for who in ("recon", "colmap"):
+        label = {"recon": "recon", "colmap": "COLMAP", "colmap_pp_refined": "COLMAP, principal point refined"}
+        for who in ("recon", "colmap", "colmap_pp_refined"):
             if who in gt:
                 g = gt[who]
                 cc = g.get("camera_center_rel_error")
-                gt_rows.append([who, _fmt(100 * g["focal_rel_error"], 3) + " %", _fmt(g["principal_point_error_px"], 1),
+                gt_rows.append([label[who], _fmt(100 * g["focal_rel_error"], 3) + " %", _fmt(g["principal_point_error_px"], 1),
                                 _fmt(100 * max(cc), 3) + " %" if cc else "–"])
         gt_html = _table(gt_rows, ["", "focal error", "principal point error (px)", "max camera centre error"])
 

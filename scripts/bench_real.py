@@ -27,6 +27,12 @@ from recon.photos.pipeline import run
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
+def std_text(rep: dict) -> str:
+    """recon's 1 σ of f (the mean of fu and fv), u0 and v0, from report.json's K_std."""
+    std = rep.get("K_std")
+    return f"{0.5 * (std['fu'] + std['fv']):.1f}, {std['u0']:.1f}, {std['v0']:.1f}" if std else "–"
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="out/bench")
@@ -38,9 +44,10 @@ def main():
         raise SystemExit(f"{images} not found: pass --data DIR holding sceaux_castle/")
     labels = os.path.join(HERE, "..", "tests", "data", "sceaux_castle", "labels.json")
     K_nominal = np.loadtxt(os.path.join(images, "K.txt"))
-    header = ("| Sceaux, 11 photos | intrinsics | fu, fv (vs K.txt / vs COLMAP) | principal point | k1 (OpenCV fit) "
-              "| max rotation diff from COLMAP | max centre diff (of extent) | points RMSE | images | seconds |")
-    rows = [header, "|---|---|---|---|---|---|---|---|---|---|"]
+    header = ("| Sceaux, 11 photos | intrinsics | fu, fv (vs K.txt / vs COLMAP) | principal point | k1 "
+              "| recon's 1 σ: f, u0, v0 px | max rotation diff from COLMAP | max centre diff (of extent) | points RMSE "
+              "| images | seconds |")
+    rows = [header, "|---|---|---|---|---|---|---|---|---|---|---|"]
     d = tempfile.mkdtemp()
     first = os.path.join(d, "general")
     for model in ("general", "square_pixels"):
@@ -54,7 +61,7 @@ def main():
         try:
             rep = run(images, labels, out, intrinsics=model)
         except ReconError as e:
-            rows.append(f"| recon | {model} | refused: {e.reason} | | | | | | | |")
+            rows.append(f"| recon | {model} | refused: {e.reason} | | | | | | | | |")
             print(rows[-1], flush=True)
             continue
         K, Kc = np.array(rep["K"]), np.array(rep["colmap"]["K"])
@@ -67,14 +74,15 @@ def main():
         rows.append(
             f"| recon | {model} | {fu:.0f} ({rel(fu, K_nominal[0, 0]):+.1f} % / {rel(fu, Kc[0, 0]):+.1f} %), "
             f"{fv:.0f} ({rel(fv, K_nominal[1, 1]):+.1f} % / {rel(fv, Kc[1, 1]):+.1f} %) | "
-            f"({K[0, 2]:.0f}, {K[1, 2]:.0f}) | {rep['distortion']['k1']:.3f} | {max(c['rotation_deg']):.2f}° | "
+            f"({K[0, 2]:.0f}, {K[1, 2]:.0f}) | {rep['distortion']['k1']:.3f} | {std_text(rep)} | "
+            f"{max(c['rotation_deg']):.2f}° | "
             f"{100 * max(c['center_rel']):.2f} % | {100 * c['point_rel_rmse']:.2f} % | {rep['num_images_used']} | "
             f"{t['recon_total']:.0f} |")
         if model == "general":
             rows.append(
                 f"| COLMAP | focal, k refined | {Kc[0, 0]:.0f} ({rel(Kc[0, 0], K_nominal[0, 0]):+.1f} % / –) | "
                 f"({Kc[0, 2]:.0f}, {Kc[1, 2]:.0f}) fixed | {rep['colmap']['distortion'].get('k', float('nan')):.3f} "
-                f"(SIMPLE_RADIAL k) | – | – | – | {rep['colmap']['num_images_registered']} | {t['colmap']:.0f} |")
+                f"(SIMPLE_RADIAL k) | – | – | – | – | {rep['colmap']['num_images_registered']} | {t['colmap']:.0f} |")
         print("\n".join(rows[2:]), flush=True)
         os.makedirs(a.out, exist_ok=True)
         with open(os.path.join(a.out, f"real_sceaux_{model}.json"), "w") as f:

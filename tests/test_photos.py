@@ -38,7 +38,10 @@ def test_report_contract(report):
     for key in ("K", "distortion", "num_images_registered"):
         assert key in rep["colmap"]
     for key in ("rotation_deg", "center_rel", "point_rel_rmse"):
-        assert key in rep["comparison"]
+        assert key in rep["comparison"] and key in rep["comparison_pp_refined"]
+    for key in ("K", "distortion", "num_images_registered"):  # the second reference
+        assert key in rep["colmap_pp_refined"]
+    assert rep["colmap_pp_refined"]["K"][0][2] != rep["colmap"]["K"][0][2]  # its principal point moved
     assert set(rep["timings"]) >= {"features", "match", "reconstruct", "colmap", "compare", "export", "recon_total"}
     assert rep["diagnostics"]["pure_translation"] == []  # every view turns: no standard homographies
 

@@ -11,7 +11,8 @@ stage      makes                                        from
 features   .work/database.db, .work/features.done       images/
 match      .work/matched (verified matches in the db)   features
 reconstruct .work/reconstruction.npz                    match, labels.json
-colmap     colmap/ (COLMAP's own default pipeline)      images/
+colmap     colmap/ (COLMAP's own default pipeline;      images/
+           colmap/pp_refined/: principal point refined)
 compare    .work/comparison.json                        reconstruct, colmap
 export     points.ply, model/, model_text/,             reconstruct (and compare)
            report.html, report.json
@@ -375,6 +376,9 @@ def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
                           at_infinity, {}, covariance)
 
 
+#: COLMAP's second reference, the principal point refined too: OUT/colmap/<this>/
+PP_REFINED = "pp_refined"
+
 #: scenario -> how its photos and labels become the engine's inputs (similar/affine: the default)
 SCENARIO_INPUTS = {"mirror": _mirror_inputs, "moving": _moving_inputs, "vanishing": _vanishing_inputs}
 
@@ -557,8 +561,22 @@ def stage_colmap(ws: Workspace, force: bool = False) -> str:
     ref.write(tmp)
     ref.write_text(tmp)  # beside the binary files: cameras.txt, images.txt, points3D.txt ...
     shutil.rmtree(os.path.join(tmp, "sparse"), ignore_errors=True)
+    seconds = time.perf_counter() - t
+    # The second reference: the same database mapped again with the principal point refined too.
+    t = time.perf_counter()
+    pp_dir = os.path.join(tmp, PP_REFINED)
+    try:
+        ref_pp = colmap_reconstruction(db, ws.image_dir, os.path.join(tmp, "sparse_pp"), verbose=ws.verbose,
+                                       refine_principal_point=True)
+        os.makedirs(pp_dir)
+        ref_pp.write(pp_dir)
+        ref_pp.write_text(pp_dir)
+    except ReconError as e:
+        log.warning("COLMAP with the principal point refined failed (%s); only the default reference is kept", e)
+    shutil.rmtree(os.path.join(tmp, "sparse_pp"), ignore_errors=True)
     _replace(tmp, final)
-    _timed(ws, "colmap", time.perf_counter() - t)
+    _timed(ws, "colmap", seconds)  # the default pipeline: what recon's speed is measured against
+    _timed(ws, "colmap_pp_refined", time.perf_counter() - t)
     return final
 
 
@@ -582,23 +600,28 @@ def stage_compare(ws: Workspace, force: bool = False) -> str:
     r = np.load(rec_path)
     names = [str(n) for n in r["names"]]
     ref = pycolmap.Reconstruction(ref_path)
-    ref.update_point_3d_errors()
-    Kc, dc = colmap_intrinsics(ref.cameras[next(iter(ref.cameras))])
     ref_features = read_features(os.path.join(ref_path, "database.db"), names) if os.path.exists(
         os.path.join(ref_path, "database.db")) else None
-    comparison = {}
-    if ref_features is not None:
-        track_of = _track_of_keypoints(ref_features, r["observations"])
-        comparison = compare_with_colmap(r["points"], r["rotations"], r["translations"], names, track_of, ref)
-    data = {
-        "colmap": {
-            "K": Kc.tolist(), "distortion": dc, "num_images_registered": int(ref.num_reg_images()),
-            "num_points": int(ref.num_points3D()),
-            "reprojection_rms_px": float(ref.compute_mean_reprojection_error()),
-            "cameras": {im.name: np.asarray(im.cam_from_world().matrix()).tolist() for im in ref.images.values()},
-        },
-        "comparison": comparison,
-    }
+    track_of = _track_of_keypoints(ref_features, r["observations"]) if ref_features is not None else None
+
+    def against(model) -> tuple[dict, dict]:
+        """COLMAP's model summarised, and recon compared with it."""
+        model.update_point_3d_errors()
+        Kc, dc = colmap_intrinsics(model.cameras[next(iter(model.cameras))])
+        summary = {
+            "K": Kc.tolist(), "distortion": dc, "num_images_registered": int(model.num_reg_images()),
+            "num_points": int(model.num_points3D()),
+            "reprojection_rms_px": float(model.compute_mean_reprojection_error()),
+            "cameras": {im.name: np.asarray(im.cam_from_world().matrix()).tolist() for im in model.images.values()},
+        }
+        comparison = ({} if track_of is None else
+                      compare_with_colmap(r["points"], r["rotations"], r["translations"], names, track_of, model))
+        return summary, comparison
+
+    data = dict(zip(("colmap", "comparison"), against(ref), strict=True))
+    pp_path = os.path.join(ref_path, PP_REFINED)
+    if os.path.exists(os.path.join(pp_path, "images.bin")):
+        data["colmap_pp_refined"], data["comparison_pp_refined"] = against(pycolmap.Reconstruction(pp_path))
     with open(out + ".tmp", "w") as f:
         json.dump(data, f)
     _replace(out + ".tmp", out)
@@ -796,12 +819,13 @@ def _against_ground_truth(path: str, report: dict, names, rotations, translation
     out = {"K": gt["K"], "distortion": gt.get("distortion")}
     centres = {"recon": {n: -rotations[m].T @ translations[m] for m, n in enumerate(names)}}
     Ks = {"recon": np.array(report["K"])}
-    if "colmap" in report:
-        Ks["colmap"] = np.array(report["colmap"]["K"])
-        centres["colmap"] = {}
-        for name, P in report["colmap"].get("cameras", {}).items():
-            P = np.array(P)
-            centres["colmap"][name] = -P[:, :3].T @ P[:, 3]
+    for who in ("colmap", "colmap_pp_refined"):
+        if who in report:
+            Ks[who] = np.array(report[who]["K"])
+            centres[who] = {}
+            for name, P in report[who].get("cameras", {}).items():
+                P = np.array(P)
+                centres[who][name] = -P[:, :3].T @ P[:, 3]
     for who, Kx in Ks.items():
         entry = {
             "focal_rel_error": float(abs(0.5 * (Kx[0, 0] + Kx[1, 1]) / (0.5 * (K[0, 0] + K[1, 1])) - 1)),
