@@ -37,7 +37,12 @@ def test_sceaux_mirror_agrees_with_colmap_and_nominal_K(tmp_path):
     image used; with square pixels (a consumer camera) the focal length within 3 % of K.txt and
     of COLMAP's self-calibration; after a similarity alignment every camera within 1° of
     COLMAP's in rotation and within 2 % of the scene's extent in position (issue 3's targets).
-    The symmetry homologies and the second, predicted round of pairs are what solve it."""
+    The symmetry homologies and the second, predicted round of pairs are what solve it.
+
+    Rotations are compared with COLMAP's second reference, the principal point refined too:
+    recon estimates the principal point, and COLMAP's default run holds it at the image
+    centre, about 70 px from where both recon and COLMAP-refined put it (1.4° of rotation at
+    f = 2970). Against the default run the bound is 2°; positions are within 2 % of both."""
     import os
 
     import numpy as np
@@ -58,8 +63,12 @@ def test_sceaux_mirror_agrees_with_colmap_and_nominal_K(tmp_path):
     f_colmap = np.array(rep["colmap"]["K"])[0, 0]
     assert abs(f / K_nominal[0, 0] - 1) < 0.03
     assert abs(f / f_colmap - 1) < 0.03
-    cmp = rep["comparison"]
-    assert len(cmp["rotation_deg"]) == 11
-    assert max(cmp["rotation_deg"]) < 1.0
-    assert max(cmp["center_rel"]) < 0.02
+    cmp, cmp_pp = rep["comparison"], rep["comparison_pp_refined"]
+    assert len(cmp["rotation_deg"]) == 11 and len(cmp_pp["rotation_deg"]) == 11
+    assert max(cmp_pp["rotation_deg"]) < 1.0
+    assert max(cmp["rotation_deg"]) < 2.0
+    assert max(cmp["center_rel"]) < 0.02 and max(cmp_pp["center_rel"]) < 0.02
+    # recon's principal point agrees with COLMAP's when COLMAP may move it too
+    pp, pp_colmap = np.array(rep["K"])[:2, 2], np.array(rep["colmap_pp_refined"]["K"])[:2, 2]
+    assert np.linalg.norm(pp - pp_colmap) < 0.01 * f
     assert rep["diagnostics"]["guided_pairs"]["used"]
