@@ -524,7 +524,7 @@ def metric_bundle_adjustment(
         if use_affine:
             Xs[M:] = X @ Aff.T
         Rs, ts = R[views], t[views]
-        Y3 = np.einsum("sij,snj->sni", Rs, Xs[..., :3])
+        Y3 = Xs[..., :3] @ np.swapaxes(Rs, 1, 2)
         y = Y3 + ts[:, None, :] * Xs[..., 3:4]
         with np.errstate(divide="ignore", invalid="ignore"):
             n = y[..., :2] / y[..., 2:3]
@@ -559,7 +559,7 @@ def metric_bundle_adjustment(
             if entry is not None:
                 A[..., entry[1], c] = entry[0]
         if refine_radial:
-            A[..., nk] = np.einsum("ij,snj->sni", Kd, ns * rs[..., None])
+            A[..., nk] = (ns * rs[..., None]) @ Kd.T
         o = nk + nr
         A[..., o : o + 3] = Jy @ (-skew(Y3))
         A[..., o + 3 : o + 6] = Jy * Xs[..., 3][..., None, None]
@@ -572,7 +572,7 @@ def metric_bundle_adjustment(
         if use_affine:
             T[M:] = Aff
         RtT = np.concatenate([Rs, ts[:, :, None]], axis=2) @ T  # (S, 3, 4)
-        B = Jy @ np.einsum("src,ncd->snrd", RtT, Bp)
+        B = Jy @ (RtT[:, None] @ Bp[None])  # (S, nb, 2, 3)
         return r, A, B, ok
 
     def update(theta, X, dtheta, dX):

@@ -133,7 +133,8 @@ def stratified_reconstruction(
     reuse : StratifiedReconstruction, optional
         An earlier result on the same observations with the same projective options: its
         projective and quasi-affine strata are taken as they are (the pairs do not enter them),
-        and only the affine and metric strata run, on this call's ``correspondences``.
+        and only the affine and metric strata run, on this call's ``correspondences``; the
+        metric adjustment starts from its metric result (``diagnostics["metric"]["started_from"]``).
     similarity : bool
         A is known to be a similarity, a reflection or a rigid motion (scenarios similar,
         mirror, moving): RANSAC then drops samples whose Ĥ cannot be one (see
@@ -240,7 +241,8 @@ def stratified_reconstruction(
     timings["affine"] = time.perf_counter() - t
     t = time.perf_counter()
     metric, metric_diag = _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
-                                        _relative_covariance(obs_cov, proj.rms), raw if distortion else None, proj)
+                                        _relative_covariance(obs_cov, proj.rms), raw if distortion else None, proj,
+                                        None if reuse is None else reuse.metric)
     timings["metric"] = time.perf_counter() - t
     limit = max(METRIC_RMS_LIMIT_PX, METRIC_RMS_LIMIT_RATIO * proj.rms)
     if refine and not metric.rms <= limit:
@@ -322,13 +324,15 @@ def _relative_covariance(cov: np.ndarray | None, keypoint_rms: float) -> np.ndar
     return cov / var
 
 
-def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial, obs_cov=None, raw=None, proj=None):
+def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial, obs_cov=None, raw=None, proj=None,
+                  warm=None):
     """The linear K and metric frame from the undistorted ``obs``, then (``refine``) the metric
     bundle adjustment. With ``raw`` (the observed pixels, outliers NaN) it adjusts on those,
     with the whole distortion as k1 about the principal point, started from the projective
     λ about the image centre (k1 ≈ -λ f² / scale²): a λ fixed about the image centre plus a
     k1 about the principal point cannot hold a lens's distortion exactly, and the misfit
-    moves the principal point."""
+    moves the principal point. ``warm``, an earlier metric result on the same observations,
+    is where the adjustment starts instead of the linear solution (which is still reported)."""
     T = aff.normalized_from_pixel
     pixel_from_normalized = np.linalg.inv(T)
     H_inf = aff.cameras[1:, :, :3]  # camera 0 is [I | 0]: these are the infinite homographies
@@ -363,6 +367,14 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
         if on_raw:
             k1 = -proj.radial * float(np.sqrt(abs(K[0, 0] * K[1, 1]))) ** 2 / proj.radial_scale**2
         model = MetricModel(K=K, radial=k1, rotations=R, translations=t, affine=A, points=unit_rows(X))
+        diag["started_from"] = "linear"
+        if warm is not None and warm.raw_pixels == on_raw and fin.sum() >= 4:
+            # the same observations solved before (with other pairs): start where that ended
+            Xw = warm.points
+            model = MetricModel(K=warm.K, radial=warm.radial, rotations=warm.rotations,
+                                translations=warm.translations, points=unit_rows(Xw),
+                                affine=affine_map_from_points(Xw[inl[fin, 0]], Xw[inl[fin, 1]]))
+            diag["started_from"] = "reused_metric"
         out, res = metric_bundle_adjustment(
             model, raw if on_raw else obs, pairs=inl, at_infinity=inf, intrinsics=intrinsics,
             refine_radial=refine_radial, huber=huber, covariance=True, observation_covariance=obs_cov,

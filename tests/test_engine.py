@@ -84,6 +84,24 @@ class TestScenarios:
         rms = np.sqrt(np.mean(np.square(z), axis=0))
         assert np.all((rms > 0.5) & (rms < 1.6)), rms
 
+    def test_reuse_keeps_the_projective_strata_and_starts_from_the_metric_result(self):
+        scene = make_scene("affine", rng=11)
+        obs = noisy(scene, 0.5, seed=3)
+        first = stratified_reconstruction(obs, scene.correspondences[::2], at_infinity=scene.at_infinity, rng=0)
+        cold = _run(scene, obs)
+        warm = stratified_reconstruction(obs, scene.correspondences, at_infinity=scene.at_infinity, rng=0,
+                                         reuse=first)
+        assert warm.projective is first.projective and warm.quasi_affine is first.quasi_affine
+        assert warm.diagnostics["metric"]["started_from"] == "reused_metric"
+        assert cold.diagnostics["metric"]["started_from"] == "linear"
+        # the same minimum from either start (all pairs, the same observations)
+        np.testing.assert_allclose(warm.K, cold.K, atol=0.05)
+        N = obs.shape[1]
+        kept = scene.correspondences[(scene.correspondences < N - 1).all(axis=1)]
+        with pytest.raises(ReconError) as e:  # other observations: refused
+            stratified_reconstruction(obs[:, :-1], kept, rng=0, reuse=first)
+        assert e.value.reason == "bad_shape"
+
     def test_intrinsics_std_follows_the_model(self):
         scene = random_scene(200, 2, rng=4, K=np.array([[1000.0, 0, 512], [0, 1000, 384], [0, 0, 1]]),
                              scenario="similar")

@@ -735,6 +735,7 @@ def run(
 
     check_matcher(matcher, vocab_tree)  # before anything is written
     ws = Workspace(image_dir, labels_path, out, camera_model, intrinsics, verbose, matcher, overlap, vocab_tree)
+    _import_in_background("open3d")  # 0.6 s of imports (its web visualiser), needed by export only
     stage_features(ws, force)
     stage_match(ws, force)
     stage_reconstruct(ws, force)
@@ -744,6 +745,22 @@ def run(
     path = stage_export(ws, force, ground_truth)
     with open(path) as f:
         return json.load(f)
+
+
+def _import_in_background(module: str) -> None:
+    """Start importing ``module`` in a daemon thread, so that a later ``import`` finds it loaded
+    (or waits for the import lock) instead of paying for it then. A failure is left for the real
+    import to report."""
+    import importlib
+    import threading
+
+    def load():
+        try:
+            importlib.import_module(module)
+        except Exception:  # reported by the import that needs it
+            pass
+
+    threading.Thread(target=load, name=f"import {module}", daemon=True).start()
 
 
 def _check_scenario(labels, photos: list[str] | None = None) -> None:
