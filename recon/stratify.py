@@ -213,8 +213,9 @@ def stratified_reconstruction(
             obs, rng=rng, at_infinity=inf, huber=huber, radial_center=radial_center,
             radial_scale=radial_scale if radial_scale else 1.0, reject_outliers=reject_outliers,
         )
-    raw = np.where(np.isfinite(proj.undistort(obs)[..., :1]), obs, np.nan)  # outliers dropped
-    obs = proj.undistort(obs)
+    undistorted = proj.undistort(obs)
+    raw = np.where(np.isfinite(undistorted[..., :1]), obs, np.nan)  # the observed pixels, outliers dropped
+    obs = undistorted
     timings["projective"] = time.perf_counter() - t
     t = time.perf_counter()
     qa = (reuse.quasi_affine if reuse is not None else
@@ -240,9 +241,11 @@ def stratified_reconstruction(
             )
     timings["affine"] = time.perf_counter() - t
     t = time.perf_counter()
-    metric, metric_diag = _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
-                                        _relative_covariance(obs_cov, proj.rms), raw if distortion else None, proj,
-                                        None if reuse is None else reuse.metric)
+    metric, metric_diag = _metric_stage(
+        aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
+        obs_cov=_relative_covariance(obs_cov, proj.rms), raw=raw if distortion else None, proj=proj,
+        warm=None if reuse is None else reuse.metric,
+    )
     timings["metric"] = time.perf_counter() - t
     limit = max(METRIC_RMS_LIMIT_PX, METRIC_RMS_LIMIT_RATIO * proj.rms)
     if refine and not metric.rms <= limit:
