@@ -106,6 +106,12 @@ class TestRefusals:
         (d / "images" / "view02.jpg").write_bytes(b"not a jpeg")
         assert "view02.jpg" in _refused(d, "bad_image").message
 
+    def test_truncated_jpeg(self, scene, tmp_path):
+        d = _copy_scene(scene, tmp_path)
+        jpeg = (d / "images" / "view03.jpg").read_bytes()
+        (d / "images" / "view03.jpg").write_bytes(jpeg[: len(jpeg) // 2])  # OpenCV still decodes it
+        assert "truncated" in _refused(d, "bad_image").message
+
     def test_mixed_sizes(self, scene, tmp_path):
         import cv2
 

@@ -75,9 +75,13 @@ def list_images(image_dir: str, *, read: bool = True):
         raise ReconError("too_few_images", f"{image_dir} holds {len(names)} image(s); recon needs at least 2.")
     images, size = [], None
     for n in names:
-        img = cv2.imread(os.path.join(image_dir, n), cv2.IMREAD_COLOR)
+        path = os.path.join(image_dir, n)
+        img = cv2.imread(path, cv2.IMREAD_COLOR)
         if img is None:
             raise ReconError("bad_image", f"{n} cannot be read as an image (corrupt or not an image file).")
+        if _truncated_jpeg(path):  # OpenCV decodes what there is and fills the rest with grey
+            raise ReconError("bad_image", f"{n} is a truncated JPEG (no end-of-image marker): copy it again "
+                                          "from the camera.")
         s = (img.shape[1], img.shape[0])
         if size is not None and s != size:
             raise ReconError(
@@ -87,6 +91,16 @@ def list_images(image_dir: str, *, read: bool = True):
         size = s
         images.append(img if read else None)
     return names, images, size
+
+
+def _truncated_jpeg(path: str, tail: int = 4096) -> bool:
+    """True for a JPEG file whose last ``tail`` bytes hold no end-of-image marker (FF D9)."""
+    if not path.lower().endswith((".jpg", ".jpeg")):
+        return False
+    with open(path, "rb") as f:
+        f.seek(0, os.SEEK_END)
+        f.seek(max(0, f.tell() - tail))
+        return b"\xff\xd9" not in f.read()
 
 
 def is_before_after(names: list[str]) -> bool:
