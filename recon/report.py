@@ -14,6 +14,10 @@ import json
 import numpy as np
 
 
+#: the reconstructions a report compares, as the tables name them
+WHO = {"recon": "recon", "colmap": "COLMAP", "colmap_pp_refined": "COLMAP, principal point refined"}
+
+
 def _table(rows: list[list], header: list[str], cls: str = "") -> str:
     head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
     body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows)
@@ -90,15 +94,11 @@ def write_report_html(path: str, report: dict, images: list[np.ndarray], names: 
     if std:
         rows.append(["recon, 1 σ", *(_fmt(std[k], 1) for k in ("fu", "fv", "u0", "v0")), _fmt(std["skew"], 3),
                      _fmt(std.get("k1"), 4)])
-    if "colmap" in report:
-        Kc = np.array(report["colmap"]["K"])
-        rows.append(["COLMAP", *(_fmt(v, 1) for v in (Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2])), "0",
-                     _fmt(report["colmap"]["distortion"].get("k", report["colmap"]["distortion"].get("k1")), 4)])
-    if "colmap_pp_refined" in report:
-        Kp = np.array(report["colmap_pp_refined"]["K"])
-        dp = report["colmap_pp_refined"]["distortion"]
-        rows.append(["COLMAP, principal point refined", *(_fmt(v, 1) for v in (Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2])),
-                     "0", _fmt(dp.get("k", dp.get("k1")), 4)])
+    for key in ("colmap", "colmap_pp_refined"):
+        if key in report:
+            Kc, dc = np.array(report[key]["K"]), report[key]["distortion"]
+            rows.append([WHO[key], *(_fmt(v, 1) for v in (Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2])), "0",
+                         _fmt(dc.get("k", dc.get("k1")), 4)])
     gt = report.get("ground_truth")
     if gt:
         Kg = np.array(gt["K"])
@@ -115,12 +115,11 @@ def write_report_html(path: str, report: dict, images: list[np.ndarray], names: 
     gt_html = ""
     if gt:
         gt_rows = []
-        label = {"recon": "recon", "colmap": "COLMAP", "colmap_pp_refined": "COLMAP, principal point refined"}
-        for who in ("recon", "colmap", "colmap_pp_refined"):
+        for who in WHO:
             if who in gt:
                 g = gt[who]
                 cc = g.get("camera_center_rel_error")
-                gt_rows.append([label[who], _fmt(100 * g["focal_rel_error"], 3) + " %", _fmt(g["principal_point_error_px"], 1),
+                gt_rows.append([WHO[who], _fmt(100 * g["focal_rel_error"], 3) + " %", _fmt(g["principal_point_error_px"], 1),
                                 _fmt(100 * max(cc), 3) + " %" if cc else "–"])
         gt_html = _table(gt_rows, ["", "focal error", "principal point error (px)", "max camera centre error"])
 

@@ -213,9 +213,8 @@ def stratified_reconstruction(
             obs, rng=rng, at_infinity=inf, huber=huber, radial_center=radial_center,
             radial_scale=radial_scale if radial_scale else 1.0, reject_outliers=reject_outliers,
         )
-    undistorted = proj.undistort(obs)
-    raw = np.where(np.isfinite(undistorted[..., :1]), obs, np.nan)  # the observed pixels, outliers dropped
-    obs = undistorted
+    raw = proj.without_outliers(obs)  # the observed pixels
+    obs = proj.undistort(obs)
     timings["projective"] = time.perf_counter() - t
     t = time.perf_counter()
     qa = (reuse.quasi_affine if reuse is not None else

@@ -42,12 +42,17 @@ class ProjectiveReconstruction(_Stratum):
     radial_scale: float = 1.0
     outliers: np.ndarray | None = None  # (M, N) bool: observations dropped as outliers
 
-    def undistort(self, observations: np.ndarray) -> np.ndarray:
-        """Observations (M, N, 2) in pixels with the estimated radial distortion removed and the
-        observations rejected as outliers set to NaN."""
+    def without_outliers(self, observations: np.ndarray) -> np.ndarray:
+        """Observations (M, N, 2), a copy with those rejected as outliers set to NaN."""
         out = observations.copy()
         if self.outliers is not None:
             out[self.outliers] = np.nan
+        return out
+
+    def undistort(self, observations: np.ndarray) -> np.ndarray:
+        """Observations (M, N, 2) in pixels with the estimated radial distortion removed and the
+        observations rejected as outliers set to NaN."""
+        out = self.without_outliers(observations)
         if self.radial_center is None:
             return out
         return undistort_radial(out, self.radial, self.radial_center, self.radial_scale)
@@ -134,8 +139,6 @@ class StratifiedReconstruction:
         :func:`recon.bundle.distorted_projection` of ``metric``): the outliers the projective
         stratum rejected set to NaN, and its distortion removed unless the metric model holds
         all of it (``metric.raw_pixels``)."""
-        out = self.projective.undistort(observations)
         if self.metric.raw_pixels:
-            keep = np.isfinite(out[..., :1])
-            out = np.where(keep, observations, np.nan)
-        return out
+            return self.projective.without_outliers(observations)
+        return self.projective.undistort(observations)
