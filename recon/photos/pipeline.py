@@ -875,7 +875,7 @@ def _against_ground_truth(path: str, report: dict, names, rotations, translation
         Kr = Ks["recon"]
         du, dv = (Kr[:2, 2] - K[:2, 2]) / np.array([std["u0"], std["v0"]])
         out["recon"]["principal_point_error_sigma"] = float(np.hypot(du, dv))
-        f_std = 0.5 * np.hypot(std["fu"], std["fv"])
+        f_std = 0.5 * (std["fu"] + std["fv"])  # exact for square pixels (one f); fu, fv correlate otherwise
         if f_std > 0:
             out["recon"]["focal_error_sigma"] = float(abs(0.5 * (Kr[0, 0] + Kr[1, 1] - K[0, 0] - K[1, 1])) / f_std)
     if gt.get("distortion") and "k1" in gt["distortion"]:
