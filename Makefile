@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 OUT ?= out
 
-.PHONY: setup browser demo demo-moving demo-building demo-mirror demo-sceaux simulate test test-slow bench clean
+.PHONY: setup browser demo demo-moving demo-building demo-facade demo-mirror demo-sceaux simulate test test-slow bench clean
 
 setup: $(VENV)/.installed
 
@@ -23,6 +23,9 @@ demo-moving: setup
 
 demo-building: setup
 	$(VENV)/bin/recon run sample_data/building --out $(OUT)/demo-building
+
+demo-facade: setup
+	$(VENV)/bin/recon run sample_data/facade --out $(OUT)/demo-facade
 
 demo-mirror: setup
 	$(VENV)/bin/recon run sample_data/mirror_block --out $(OUT)/demo-mirror

@@ -29,13 +29,15 @@ def main():
     rows = ["| views | who | focal err | principal point err px | k1 | max camera centre err (of spread) | seconds "
             "| recon's 1 σ: f, u0, v0 px |",
             "|---|---|---|---|---|---|---|---|"]
-    for views in (3, 5, "moving 2", "moving 3", "vanishing 3", "mirror 5"):
+    for views in (3, 5, "moving 2", "moving 3", "vanishing 3", "facade 3", "mirror 5"):
         d = tempfile.mkdtemp()
         scene = os.path.join(d, "scene")
         if isinstance(views, str) and views.startswith("mirror"):  # a block and its mirror image
             make_mirror(scene, (1600, 1200), int(views.split()[1]), 0)
         elif isinstance(views, str) and views.startswith("vanishing"):  # drawn edges, three directions
             make_vanishing(scene, (1600, 1200), int(views.split()[1]), 0)
+        elif isinstance(views, str) and views.startswith("facade"):  # windows, lines found by recon
+            make_vanishing(scene, (1600, 1200), int(views.split()[1]), 0, facade=True, draw_lines=False)
         elif isinstance(views, str):  # fixed cameras, the block before and after a rigid motion
             make_moving(scene, (1600, 1200), int(views.split()[1]), 0)
         else:

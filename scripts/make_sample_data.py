@@ -3,7 +3,8 @@
 block_box/ (``affine``: a block and a stretched box, --views photos) and moving_block/
 (``moving``: two fixed cameras, the block before and after a rigid motion, in
 images/before/ and images/after/) mirror_block/ (``mirror``: a block and its image in a plane mirror, five views) and building/ (``vanishing``: a box seen corner-on, its edges
-drawn per direction, three views, no lens distortion). Each gets images, labels.json (polygons as a user would
+drawn per direction, three views, no lens distortion) and facade/ (``vanishing`` too, the box's walls with
+windows, no lines drawn: recon finds them). Each gets images, labels.json (polygons as a user would
 draw them) and ground_truth.json (K, distortion, poses, object corners, the map between them).
 
     python scripts/make_sample_data.py [--out sample_data] [--size 1600x1200] [--views 5]
@@ -35,6 +36,9 @@ def main():
     print(f"wrote {out}")
     out = os.path.join(a.out, "building")
     make_vanishing(out, (W, H), 3, a.seed)
+    print(f"wrote {out}")
+    out = os.path.join(a.out, "facade")
+    make_vanishing(out, (W, H), 3, a.seed, facade=True, draw_lines=False)
     print(f"wrote {out}")
 
 

@@ -377,6 +377,9 @@ def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
 
     tracks = build_tracks(read_features(ws.work_path("database.db"), photos))
     M, N = tracks.observations.shape[:2]
+    diagnostics = {}
+    if not labels.lines:
+        labels, diagnostics["detected_lines"] = _detect_lines(ws, labels, photos, tracks.observations)
     points, cov = vanishing_observations(labels, photos)
     observations = np.concatenate([tracks.observations, points], axis=1)
     covariance = np.concatenate([np.full((M, N, 2, 2), np.nan), cov], axis=1)
@@ -387,7 +390,52 @@ def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     at_infinity[v] = True
     keypoint = np.concatenate([tracks.keypoint, -np.ones((len(photos), 3), int)], axis=1)
     return ScenarioInputs(photos, {n: m for m, n in enumerate(photos)}, observations, pairs, [], keypoint,
-                          at_infinity, {}, covariance)
+                          at_infinity, diagnostics, covariance)
+
+
+#: the random stream of line detection's RANSAC (the result is reproducible)
+LINE_DETECTION_SEED = 0
+
+
+def _check_detection_regions(labels, photos: list) -> None:
+    """Without drawn lines every image needs polygon A, the region to find them in."""
+    missing = [n for n in photos if "A" not in labels.polygons.get(n, {})]
+    if missing:
+        raise ReconError(
+            "too_few_lines",
+            f"labels.json has no lines and no polygon A in {', '.join(missing[:3])}: draw the lines (two or more "
+            "segments per direction), or outline the building (A) in every image so that recon can find them.",
+        )
+
+
+def _detect_lines(ws: Workspace, labels, photos: list, observations: np.ndarray):
+    """labels.json gives no lines: find them inside each image's polygon A
+    (:mod:`recon.photos.lines`). Returns the labels with the lines and their estimated end-point
+    noise, and the diagnostics entry: the segments per direction per image, the noise and
+    the vanishing points (px)."""
+    import dataclasses
+
+    import cv2
+
+    from .lines import detect_vanishing_lines
+
+    _check_detection_regions(labels, photos)
+    _say("vanishing: no lines in labels.json, finding them with OpenCV's line segment detector inside polygon A ...")
+    grays = [cv2.imread(os.path.join(ws.image_dir, n), cv2.IMREAD_GRAYSCALE) for n in photos]
+    found = detect_vanishing_lines(grays, [labels.polygons[n]["A"] for n in photos], observations,
+                                   np.random.default_rng(LINE_DETECTION_SEED))
+    lines = {photos[m]: segs for m, segs in found.lines.items()}
+    diag = {
+        "sigma_px": found.sigma_px,
+        "sigma_scatter_px": found.sigma_scatter_px,
+        "covariance_scale": found.covariance_scale,
+        "segments": {n: [len(s) for s in lines[n]] for n in photos},
+        "vanishing_points_px": {n: found.points[m].tolist() for m, n in enumerate(photos)},
+        "lines": {n: [np.round(s, 2).tolist() for s in lines[n]] for n in photos},
+    }
+    _say("vanishing: " + ", ".join(f"{n}: {'/'.join(str(c) for c in diag['segments'][n])}" for n in photos)
+         + f" segments per direction; end-point noise {found.sigma_px:.2f} px")
+    return dataclasses.replace(labels, lines=lines, line_sigma_px=found.sigma_px), diag
 
 
 #: COLMAP's second reference, the principal point refined too: OUT/colmap/<this>/
@@ -789,7 +837,10 @@ def _check_scenario(labels, photos: list[str] | None = None) -> None:
     if photos is not None and labels.scenario == "vanishing":
         from .vanishing import vanishing_observations
 
-        vanishing_observations(labels, photos)  # refuses missing or parallel lines up front
+        if labels.lines:
+            vanishing_observations(labels, photos)  # refuses missing or parallel lines up front
+        else:
+            _check_detection_regions(labels, photos)
     if labels.scenario not in SUPPORTED_SCENARIOS:
         raise ReconError(
             "unsupported_scenario",

@@ -39,6 +39,29 @@ def texture(rng: np.random.Generator, size: int = 512) -> np.ndarray:
     return img
 
 
+def facade(rng: np.random.Generator, size: int = 512) -> np.ndarray:
+    """A building's face (size, size, 3) uint8: the non-repetitive print of :func:`texture` under
+    a grid of framed windows and floor bands, whose edges run along the face's two axes (what
+    line detection finds the vanishing points from on a real building). Window sizes and colours
+    vary so that features stay distinctive."""
+    img = texture(rng, size)
+    rows, cols = 4, 5
+    frame = tuple(int(v) for v in rng.integers(20, 70, 3))
+    for r in range(rows):
+        y0 = int(size * (r + 0.22) / rows)
+        cv2.rectangle(img, (0, y0 - 12), (size - 1, y0 - 6), frame, -1)  # a floor band
+        for c in range(cols):
+            x0 = int(size * (c + rng.uniform(0.15, 0.3)) / cols)
+            x1 = int(size * (c + rng.uniform(0.7, 0.85)) / cols)
+            y1 = int(size * (r + rng.uniform(0.75, 0.9)) / rows)
+            glass = tuple(int(v) for v in rng.integers(120, 250, 3))
+            cv2.rectangle(img, (x0, y0), (x1, y1), frame, -1)
+            cv2.rectangle(img, (x0 + 5, y0 + 5), (x1 - 5, y1 - 5), glass, -1)
+            xm = (x0 + x1) // 2
+            cv2.line(img, (xm, y0 + 5), (xm, y1 - 5), frame, 3)  # the mullion
+    return img
+
+
 def look_at(center: np.ndarray, target: np.ndarray, roll: float) -> tuple[np.ndarray, np.ndarray]:
     """cam_from_world (R, t) of a camera at ``center`` looking at ``target`` (world z up)."""
     z = target - center
@@ -292,17 +315,24 @@ def make_moving(out: str, size=(1600, 1200), cameras: int = 2, seed: int = 0, jp
 LINE_SIGMA_PX = 0.3
 
 
-def make_vanishing(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, jpeg: int = 92) -> None:
+def make_vanishing(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, jpeg: int = 92,
+                   facade: bool = False, draw_lines: bool = True) -> None:
     """The ``vanishing`` scene: ``views`` photos of a printed box (a "building") on the table,
     seen corner-on so that its three edge directions converge. labels.json outlines the box (A)
-    and gives, per image, its visible edges grouped by direction (with ``LINE_SIGMA_PX`` of noise
-    on the end points, said in ``line_sigma_px``), as a user would draw them. No lens distortion (the scenario does not model it).
+    and, with ``draw_lines``, gives per image its visible edges grouped by direction (with
+    ``LINE_SIGMA_PX`` of noise on the end points, said in ``line_sigma_px``), as a user would
+    draw them; without, recon has to find the lines. ``facade``: the four walls carry windows
+    and floor bands (:func:`facade`), lines along the directions as on a real building. No lens
+    distortion (the scenario does not model it).
     """
     rng = np.random.default_rng(seed)
     W, H = size
     K = _camera(size)
     building = CUBE * np.array([0.55, 0.40, 0.32]) + np.array([-0.27, -0.20, 0.0])
     stage = _Stage(seed)
+    if facade:
+        stage.prints = [globals()["facade"](np.random.default_rng([seed, 50 + f])) if f >= 2 else p
+                        for f, p in enumerate(stage.prints)]
     target = np.array([0.0, 0.0, 0.12])
     img_dir = os.path.join(out, "images")
     os.makedirs(img_dir, exist_ok=True)
@@ -331,10 +361,10 @@ def make_vanishing(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, j
                 if (x >= 1).all() and (x[:, 0] <= W - 2).all() and (x[:, 1] <= H - 2).all():
                     segs.append(np.round(x.reshape(-1), 2).tolist())
             lines.append(segs)
-        labels_images.append({"name": name, "polygons": polys, "lines": lines})
+        labels_images.append({"name": name, "polygons": polys, **({"lines": lines} if draw_lines else {})})
     _write_scene(out, "vanishing", labels_images, K, size, None,
                  [(f"view{v + 1:02d}.jpg", R, t) for v, (R, t) in enumerate(poses)],
-                 labels_extra={"line_sigma_px": LINE_SIGMA_PX}, building_corners=building)
+                 labels_extra={"line_sigma_px": LINE_SIGMA_PX} if draw_lines else None, building_corners=building)
 
 
 def make_mirror(out: str, size=(1600, 1200), views: int = 5, seed: int = 0, jpeg: int = 92, k1: float = -0.06) -> None:

@@ -1,7 +1,7 @@
 """The ``vanishing`` scenario: three vanishing directions (a building's edges) and four tracks.
 
 The user draws two or more line segments along each of three directions in every image
-(``lines`` in labels.json). Each direction's vanishing point in an image is the least-squares
+(``lines`` in labels.json), or leaves them out and recon finds them (:mod:`recon.photos.lines`). Each direction's vanishing point in an image is the least-squares
 intersection of its segments, with a covariance from the segments' lengths and distances (the
 metric adjustment weighs it against the keypoints' noise). The three vanishing points V_1..V_3 are points at infinity seen in
 the images; with two pairs of ordinary tracks (p4 ↔ p6, p5 ↔ p7) they make the five
@@ -25,10 +25,15 @@ from .labels import Labels
 LINE_ENDPOINT_SIGMA_PX = 0.5
 
 
-def vanishing_point(segments: np.ndarray) -> np.ndarray:
+def vanishing_point(segments: np.ndarray, weighted: bool = False) -> np.ndarray:
     """Least-squares intersection (3,) homogeneous, unit norm, of line segments (S, 4) as
     (x1, y1, x2, y2) pixels: the null vector of the stacked unit line normals (conditioned by
-    the segments' centroid and spread)."""
+    the segments' centroid and spread).
+
+    ``weighted``: each line's residual is then divided by its standard deviation at the point
+    (:func:`vanishing_point_covariance`'s model: a short segment far from the point counts
+    less), re-weighted three times from the unweighted start. For many segments of mixed
+    lengths (detected ones) this is the maximum-likelihood point."""
     seg = np.asarray(segments, float).reshape(-1, 4)
     if len(seg) < 2:
         raise ReconError("too_few_lines", "A vanishing point needs two or more line segments.")
@@ -41,6 +46,14 @@ def vanishing_point(segments: np.ndarray) -> np.ndarray:
     L = np.cross(a, b)
     L /= np.linalg.norm(L[:, :2], axis=1, keepdims=True)
     v = np.linalg.svd(L)[2][-1]
+    if weighted:
+        mid, d = 0.5 * (a + b)[:, :2], (b - a)[:, :2]
+        length2 = np.sum(d**2, axis=1)
+        for _ in range(3):
+            if abs(v[2]) < 1e-12:
+                break  # parallel in the image: no distance to weigh by
+            D2 = np.einsum("si,si->s", v[:2] / v[2] - mid, d) ** 2 / length2
+            v = np.linalg.svd(L / np.sqrt(0.5 + 2.0 * D2 / length2)[:, None])[2][-1]
     v = np.linalg.solve(T, v)
     return v / np.linalg.norm(v)
 
