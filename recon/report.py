@@ -32,8 +32,14 @@ def _fmt(x, nd=2):
     return str(x)
 
 
-def _thumbnail(img: np.ndarray, polygons: dict, pair_lines: list, width: int = 480) -> str:
-    """JPEG data URL of an image with polygon A (red), B (blue) and pair lines (green)."""
+#: BGR colours of the vanishing directions 1..3 on the thumbnails (yellow, magenta, cyan)
+DIRECTION_COLOURS = ((0, 215, 255), (200, 60, 220), (230, 200, 0))
+
+
+def _thumbnail(img: np.ndarray, polygons: dict, pair_lines: list, width: int = 480,
+               segments: list | None = None) -> str:
+    """JPEG data URL of an image with polygon A (red), B (blue), pair lines (green) and the
+    vanishing directions' segments [(S_k, 4) px per direction] in ``DIRECTION_COLOURS``."""
     import cv2
 
     s = width / img.shape[1]
@@ -44,6 +50,9 @@ def _thumbnail(img: np.ndarray, polygons: dict, pair_lines: list, width: int = 4
     for a, b in pair_lines:
         cv2.line(im, tuple(int(v) for v in np.asarray(a) * s), tuple(int(v) for v in np.asarray(b) * s),
                  (60, 200, 60), 1, cv2.LINE_AA)
+    for segs, colour in zip(segments or [], DIRECTION_COLOURS):
+        for x1, y1, x2, y2 in np.asarray(segs, float).reshape(-1, 4) * s:
+            cv2.line(im, (int(x1), int(y1)), (int(x2), int(y2)), colour, 1, cv2.LINE_AA)
     ok, buf = cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, 85])
     return "data:image/jpeg;base64," + base64.b64encode(buf.tobytes()).decode()
 
@@ -124,6 +133,7 @@ def write_report_html(path: str, report: dict, images: list[np.ndarray], names: 
         gt_html = _table(gt_rows, ["", "focal error", "principal point error (px)", "max camera centre error"])
 
     view = {n: m for m, n in enumerate(names)}
+    found_lines = report.get("diagnostics", {}).get("detected_lines", {}).get("lines", {})
     used = correspondences[inliers] if len(correspondences) else correspondences
     thumbs = []
     for name, img in zip(names, images, strict=True):
@@ -134,8 +144,13 @@ def write_report_html(path: str, report: dict, images: list[np.ndarray], names: 
             if np.isfinite(a).all() and np.isfinite(b).all():
                 lines.append((a, b))
         polys = {k: v.tolist() for k, v in labels.polygons.get(name, {}).items()}
-        thumbs.append(f'<figure><img src="{_thumbnail(img, polys, lines)}" alt="{html.escape(name)}">'
-                      f"<figcaption>{html.escape(name)}: {len(lines)} pairs drawn</figcaption></figure>")
+        segs = found_lines.get(name) or labels.lines.get(name)
+        what = f"{len(lines)} pairs drawn"
+        if segs:
+            counts = "/".join(str(len(np.asarray(d).reshape(-1, 4))) for d in segs)
+            what += f", segments per direction {counts} ({'found by recon' if found_lines else 'drawn'})"
+        thumbs.append(f'<figure><img src="{_thumbnail(img, polys, lines, segments=segs)}" alt="{html.escape(name)}">'
+                      f"<figcaption>{html.escape(name)}: {what}</figcaption></figure>")
 
     centers = -np.einsum("mji,mj->mi", rotations, translations)
     fin = np.abs(points[:, 3]) > 1e-12

@@ -128,9 +128,15 @@ def test_association_matches_directions_across_images_whatever_their_order():
 
 
 @pytest.fixture(scope="module")
-def facade(tmp_path_factory):
+def facade_out(tmp_path_factory):
     out = tmp_path_factory.mktemp("facade") / "out"
-    return run(str(FACADE / "images"), str(FACADE / "labels.json"), str(out), colmap=False)
+    run(str(FACADE / "images"), str(FACADE / "labels.json"), str(out), colmap=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def facade(facade_out):
+    return json.loads((facade_out / "report.json").read_text())
 
 
 def test_found_lines_give_k_and_the_vanishing_points(facade):
@@ -162,3 +168,16 @@ def test_found_lines_need_polygon_a_in_every_image(tmp_path):
         run(str(d / "images"), str(d / "labels.json"), str(d / "out"), colmap=False)
     assert e.value.reason == "too_few_lines" and "polygon A" in e.value.message
     assert not (d / "out").exists()
+
+
+def test_found_lines_are_in_the_report_in_the_labels_layout(facade, facade_out):
+    from recon.photos.labels import parse_labels
+
+    found = facade["diagnostics"]["detected_lines"]
+    labels = json.loads((FACADE / "labels.json").read_text())
+    for entry in labels["images"]:
+        entry["lines"] = found["lines"][entry["name"]]
+        assert [len(d) for d in entry["lines"]] == found["segments"][entry["name"]]
+    parse_labels(labels)  # what the user can copy into labels.json to edit
+    page = (facade_out / "report.html").read_text()
+    assert page.count("(found by recon)") == len(labels["images"])

@@ -29,6 +29,8 @@ import numpy as np
 from ..errors import ReconError
 from .vanishing import vanishing_point, vanishing_point_covariance
 
+#: the scale LSD first resamples the image by (its default is 0.8)
+LSD_SCALE = 0.8
 #: LSD pieces shorter than this fraction of the image diagonal are ignored
 MIN_PIECE = 0.006
 #: merged segments shorter than this fraction of the diagonal do not vote for vanishing points
@@ -167,7 +169,7 @@ def detect_segments(gray: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     LSD, pieces kept inside the (dilated) polygon and moved onto the edges
     (:func:`refine_to_edges`), collinear pieces merged, the short dropped."""
     diag = float(np.hypot(*gray.shape[:2]))
-    lsd = cv2.createLineSegmentDetector(cv2.LSD_REFINE_STD)
+    lsd = cv2.createLineSegmentDetector(cv2.LSD_REFINE_STD, LSD_SCALE)
     found = lsd.detect(gray)[0]
     if found is None:
         return np.zeros((0, 4))
