@@ -124,7 +124,7 @@ def refine_to_edges(gray: np.ndarray, segments: np.ndarray, reach_px: float = 1.
     img = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 0.7)
     out = seg.copy()
     offsets = np.arange(-(reach_px + 1.0), reach_px + 1.0 + 1e-9, 0.25)
-    inner = np.abs(offsets[1:-1]) <= reach_px
+    cols = np.flatnonzero(np.abs(offsets[1:-1]) <= reach_px)
     for i, (x1, y1, x2, y2) in enumerate(seg):
         a, b = np.array([x1, y1]), np.array([x2, y2])
         length = np.linalg.norm(b - a)
@@ -136,18 +136,17 @@ def refine_to_edges(gray: np.ndarray, segments: np.ndarray, reach_px: float = 1.
         p = a + t[:, None, None] * u + offsets[None, :, None] * n  # (T, O, 2)
         prof = cv2.remap(img, p[..., 0].astype(np.float32), p[..., 1].astype(np.float32), cv2.INTER_LINEAR)
         d = np.gradient(prof, axis=1)[:, 1:-1]  # (T, O-2), derivative across the segment
-        sign = np.sign(np.sum(d[:, inner]))
-        d = np.where(inner, sign * d, -np.inf)
-        k = np.argmax(d, axis=1)
-        ok = (k > 0) & (k < d.shape[1] - 1) & np.isfinite(d[np.arange(len(t)), k])
-        ok &= np.isfinite(d[np.arange(len(t)), np.clip(k - 1, 0, None)]) & np.isfinite(d[np.arange(len(t)), np.clip(k + 1, None, d.shape[1] - 1)])
+        d *= np.sign(np.sum(d[:, cols]))  # the segment's polarity made positive
+        k = cols[np.argmax(d[:, cols], axis=1)]  # the peak within reach (never at the border)
+        rows = np.arange(len(t))
+        dm, d0, dp = d[rows, k - 1], d[rows, k], d[rows, k + 1]
+        ok = (d0 > 0) & (d0 >= dm) & (d0 >= dp)
         if ok.sum() < 6:
             continue
-        r = np.arange(len(t))[ok]
-        dm, d0, dp = d[r, k[ok] - 1], d[r, k[ok]], d[r, k[ok] + 1]
+        dm, d0, dp, k = dm[ok], d0[ok], dp[ok], k[ok]
         den = dm - 2 * d0 + dp
         frac = np.where(den < 0, 0.5 * (dm - dp) / np.where(den < 0, den, -1.0), 0.0)
-        s_edge = offsets[1:-1][k[ok]] + 0.25 * np.clip(frac, -0.5, 0.5)
+        s_edge = offsets[1:-1][k] + 0.25 * np.clip(frac, -0.5, 0.5)
         pts = a + t[ok, None] * u + s_edge[:, None] * n
         keep = np.ones(len(pts), bool)
         for _ in range(2):  # total least squares, then without the points more than 0.5 px off
@@ -206,9 +205,10 @@ def vanishing_candidates(segments: np.ndarray, tol_px: float, rng: np.random.Gen
     while len(out) < count and free.sum() >= 3:
         idx = np.flatnonzero(free)
         p = length[idx] / length[idx].sum()
-        pairs = np.array([rng.choice(idx, 2, replace=False, p=p) for _ in range(samples)])
-        h = lambda s: np.cross(np.c_[s[:, :2], np.ones(len(s))], np.c_[s[:, 2:], np.ones(len(s))])
-        v = np.cross(h(seg[pairs[:, 0]]), h(seg[pairs[:, 1]]))
+        pairs = rng.choice(idx, (samples, 2), p=p)
+        pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+        lines = np.cross(np.c_[seg[:, :2], np.ones(len(seg))], np.c_[seg[:, 2:], np.ones(len(seg))])
+        v = np.cross(lines[pairs[:, 0]], lines[pairs[:, 1]])
         v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
         inl = _residuals(seg[idx], v) < tol_px
         support = inl @ length[idx]
