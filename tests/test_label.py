@@ -150,7 +150,30 @@ def test_automatic_pairs_and_exclusions(report, scene, tmp_path):
     assert all(near(q, "A") and near(q, "B") for q in removed)  # only that pair (or its duplicate tracks)
 
 
-def _search(c, doc, timeout=120.0):
+def test_page_finds_the_vanishing_lines(tmp_path):
+    """For the vanishing scenario the page's search returns the lines recon finds, per image and
+    direction; put into labels.json they are drawn lines that validate and are enough to run."""
+    from pathlib import Path
+
+    from recon.photos.labels import parse_labels
+    from recon.photos.vanishing import vanishing_observations
+
+    src = Path(__file__).resolve().parents[1] / "sample_data" / "facade"
+    shutil.copytree(src / "images", tmp_path / "facade" / "images")
+    app = create_app(open_scene(str(tmp_path / "facade"), labels=str(tmp_path / "labels.json")))
+    doc = json.loads((src / "labels.json").read_text())
+    lines = _search(c := app.test_client(), doc, key="lines")
+    assert sorted(lines) == sorted(e["name"] for e in doc["images"])
+    for e in doc["images"]:
+        assert len(lines[e["name"]]) == 3
+        e["lines"] = lines[e["name"]]
+    labels = parse_labels(doc)
+    points, _ = vanishing_observations(labels, sorted(lines))  # refuses a direction seen in under two images
+    assert np.isfinite(points[..., 0]).sum() >= 7
+    assert c.get("/api/scene").status_code == 200
+
+
+def _search(c, doc, timeout=120.0, key="pairs"):
     import time
 
     r = c.post("/api/pairs", json=doc)
@@ -160,8 +183,10 @@ def _search(c, doc, timeout=120.0):
     while time.monotonic() - t < timeout:
         j = c.get(f"/api/pairs/{job}").get_json()
         if j["state"] != "running":
+            if key is None:
+                return j
             assert j["state"] == "done", j["message"]
-            return j["pairs"]
+            return j[key]
         time.sleep(0.2)
     raise AssertionError("pair search did not finish")
 
@@ -341,7 +366,7 @@ def test_draw_vanishing_lines_in_browser(browser, served, tmp_path):
 
 
 def test_pair_search_follows_the_scenario(tmp_path):
-    """moving: A in the before photos, B in the after ones; vanishing: no pairs to review."""
+    """moving: A in the before photos, B in the after ones; vanishing: lines, not pairs."""
     from recon.photos.render import make_moving, make_vanishing
 
     make_moving(str(tmp_path / "mv"), (640, 480), 2, 0)
@@ -349,6 +374,32 @@ def test_pair_search_follows_the_scenario(tmp_path):
     pairs = _search(c, json.loads((tmp_path / "mv" / "labels.json").read_text()))
     assert pairs and all(all(n.startswith("before/") for n in p["A"]) for p in pairs)
     assert all(all(n.startswith("after/") for n in p["B"]) for p in pairs)
+    # vanishing: the search looks for lines, not pairs; on a 320×240 box with a random print
+    # (no edges along the directions but its own) it says it found too few and what to do
     make_vanishing(str(tmp_path / "b"), (320, 240), 2, 0)
     c = create_app(open_scene(str(tmp_path / "b"))).test_client()
-    assert _search(c, json.loads((tmp_path / "b" / "labels.json").read_text())) == []
+    j = _search(c, json.loads((tmp_path / "b" / "labels.json").read_text()), key=None)
+    assert j["state"] == "error" and "Draw the lines" in j["message"] and not j.get("pairs")
+
+
+def test_page_find_lines_fills_the_three_directions(browser, served, tmp_path):
+    """vanishing: the button reads Find lines; pressed, it fills Line 1/2/3 of every image with
+    the lines recon finds (the facade sample, no lines drawn), which Save writes."""
+    from pathlib import Path
+
+    src = Path(__file__).resolve().parents[1] / "sample_data" / "facade"
+    shutil.copytree(src / "images", tmp_path / "facade" / "images")
+    shutil.copy(src / "labels.json", tmp_path / "facade" / "labels.json")
+    page, errors = _page(browser, served(open_scene(str(tmp_path / "facade"))))
+    assert page.inner_text("#find-pairs") == "Find lines"
+    page.click("#find-pairs")
+    page.wait_for_function("document.getElementById('status').className !== '' && "
+                           "!document.getElementById('status').textContent.startsWith('finding')", timeout=120_000)
+    assert "lines found" in page.inner_text("#status")
+    counts = page.evaluate("Object.values(recon.state.lines).map((l) => l.map((d) => d.length))")
+    assert len(counts) == 3 and all(len(c) == 3 and sum(c) > 20 for c in counts)
+    page.keyboard.press("Control+s")
+    page.wait_for_function("document.getElementById('status').textContent.startsWith('saved')")
+    saved = load_labels(str(tmp_path / "facade" / "labels.json"))
+    assert all(sum(len(d) for d in saved.lines[n]) > 20 for n in saved.lines) and len(saved.lines) == 3
+    assert not errors

@@ -97,8 +97,12 @@ class _Jobs:
 
     def _run(self, job: str, scene: Scene, labels) -> None:
         try:
-            self._set(job, pairs=find_pairs(scene, labels, progress=lambda m: self._set(job, message=m)),
-                      state="done", message="done")
+            progress = lambda m: self._set(job, message=m)  # noqa: E731
+            if labels.scenario == "vanishing":
+                self._set(job, pairs=[], lines=find_lines(scene, labels, progress=progress))
+            else:
+                self._set(job, pairs=find_pairs(scene, labels, progress=progress))
+            self._set(job, state="done", message="done")
         except ReconError as e:
             self._set(job, state="error", message=e.message)
         except Exception as e:  # noqa: BLE001 - reported to the page, which cannot see the log
@@ -111,6 +115,35 @@ class _Jobs:
         with self.lock:
             j = self.jobs.get(job)
             return dict(j) if j is not None else None
+
+
+def find_lines(scene: Scene, labels, progress=lambda message: None) -> dict:
+    """The lines ``recon reconstruct`` would find for the vanishing scenario (drawn lines
+    ignored; polygon A in every image is the region), as the page draws them.
+
+    Runs (or reuses) the ``features`` and ``match`` stages in the scene's workspace (the tracks
+    give the epipolar geometry that joins one direction across the images).
+
+    Returns
+    -------
+    {image: [[[x1, y1, x2, y2], ...] per direction, three directions]}
+    """
+    import dataclasses
+
+    from ..photos.colmap_db import read_features
+    from ..photos.pipeline import Workspace, detect_lines, stage_features, stage_match
+    from ..photos.tracks import build_tracks
+
+    ws = Workspace(scene.image_dir, scene.labels_path, scene.out)
+    progress("COLMAP SIFT features")
+    stage_features(ws)
+    progress("verified matching")
+    stage_match(ws)
+    progress("line segments and vanishing points")
+    photos = list(scene.names)
+    tracks = build_tracks(read_features(ws.work_path("database.db"), photos))
+    _, found = detect_lines(ws, dataclasses.replace(labels, lines={}), photos, tracks.observations)
+    return found["lines"]
 
 
 def find_pairs(scene: Scene, labels, progress=lambda message: None) -> list[dict]:
@@ -133,7 +166,7 @@ def find_pairs(scene: Scene, labels, progress=lambda message: None) -> list[dict
     stage_match(ws)
     progress("A/B pairs")
     if labels.scenario == "vanishing":
-        return []  # no A/B pairs: vanishing points and four tracks (see recon.photos.vanishing)
+        return []  # no A/B pairs: vanishing points and four tracks (see find_lines)
     sc = scenario_inputs(ws, labels, list(scene.names))
     # the photo each view's A and B points are seen in (moving: before and after photos)
     photo = {"A": {m: n for n, m in reversed(list(sc.view_of.items()))}, "B": {m: n for n, m in sc.view_of.items()}}

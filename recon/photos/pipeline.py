@@ -379,7 +379,7 @@ def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     M, N = tracks.observations.shape[:2]
     diagnostics = {}
     if not labels.lines:
-        labels, diagnostics["detected_lines"] = _detect_lines(ws, labels, photos, tracks.observations)
+        labels, diagnostics["detected_lines"] = detect_lines(ws, labels, photos, tracks.observations)
     points, cov = vanishing_observations(labels, photos)
     observations = np.concatenate([tracks.observations, points], axis=1)
     covariance = np.concatenate([np.full((M, N, 2, 2), np.nan), cov], axis=1)
@@ -408,7 +408,7 @@ def _check_detection_regions(labels, photos: list) -> None:
         )
 
 
-def _detect_lines(ws: Workspace, labels, photos: list, observations: np.ndarray):
+def detect_lines(ws: Workspace, labels, photos: list, observations: np.ndarray):
     """labels.json gives no lines: find them inside each image's polygon A
     (:mod:`recon.photos.lines`). Returns the labels with the lines and their estimated end-point
     noise, and the diagnostics entry: the segments per direction per image, the noise and

@@ -436,8 +436,17 @@
         await new Promise((ok) => setTimeout(ok, 500));
         const r = await fetch(`/api/pairs/${job}`);
         const j = await r.json();
-        if (j.state === "running") { status(`finding pairs: ${j.message} …`); continue; }
+        if (j.state === "running") { status(`${S.scenario === "vanishing" ? "finding lines" : "finding pairs"}: ${j.message} …`); continue; }
         if (j.state === "error") throw new Error(j.message);
+        if (j.lines) {
+          const drawn = Object.values(S.lines).some((l) => l.some((d) => d.length));
+          if (drawn && !window.confirm("Replace the lines drawn with those recon finds?")) { status("lines kept as drawn"); break; }
+          S.lines = j.lines;
+          const n = Object.values(j.lines).map((l) => l.map((d) => d.length).join("/")).join(", ");
+          status(`lines found (segments per direction: ${n}); right-click a wrong one to delete it, then Save`, "ok");
+          changed();
+          break;
+        }
         S.excluded = labelsDocument().excluded_pairs || [];
         S.auto = j.pairs.map((p) => ({ A: p.A, B: p.B, tracks: p.tracks, removed: false }));
         status(`${S.auto.length} automatic pairs (green); remove wrong ones with "Remove pairs"`, "ok");
@@ -476,7 +485,8 @@
   $("zoom-in").onclick = () => zoom(1.25);
   $("zoom-out").onclick = () => zoom(0.8);
   $("zoom-fit").onclick = fit;
-  $("scenario").onchange = (ev) => { S.scenario = ev.target.value; S.dirty = true; };
+  const searchLabel = () => { $("find-pairs").textContent = S.scenario === "vanishing" ? "Find lines" : "Find pairs"; };
+  $("scenario").onchange = (ev) => { S.scenario = ev.target.value; S.dirty = true; searchLabel(); };
   window.addEventListener("resize", resize);
   window.addEventListener("keydown", (ev) => {
     if (ev.target.tagName === "SELECT") return;
@@ -496,6 +506,7 @@
     for (const s of scene.scenarios) sel.add(new Option(s, s));
     load(scene.labels);
     sel.value = S.scenario;
+    searchLabel();
     setMode("A");
     listImages();
     resize();
