@@ -271,6 +271,7 @@ def projective_bundle_adjustment(
     huber: float | None = None,
     radial_center: np.ndarray | None = None,
     radial_scale: float = 1.0,
+    undistorted: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, LMResult, float]:
     """Projective bundle adjustment with the gauge P_0 fixed.
 
@@ -291,6 +292,9 @@ def projective_bundle_adjustment(
         Also estimate one radial coefficient λ shared by all views, about this centre (see
         :func:`undistort_radial`; ``radial_scale`` normalises the radius), in the units of
         ``observations``.
+    undistorted : (N,) bool, optional
+        Columns observed free of distortion (vanishing points of undistorted lines): λ does
+        not apply to them.
 
     Returns
     -------
@@ -306,6 +310,8 @@ def projective_bundle_adjustment(
     if use_radial:
         d = obs - radial_center
         d_rho2 = d * (np.sum(d**2, axis=-1, keepdims=True) / radial_scale**2)  # du/dλ
+        if undistorted is not None:
+            d_rho2[:, np.asarray(undistorted, bool)] = 0.0
 
     def evaluate(theta, X, jac):
         cams, lam = theta
@@ -416,6 +422,7 @@ def metric_bundle_adjustment(
     huber: float | None = None,
     covariance: bool = False,
     observation_covariance: np.ndarray | None = None,
+    undistorted: np.ndarray | None = None,
 ) -> tuple[MetricModel, LMResult]:
     """Metric bundle adjustment with one shared K and, optionally, the affine constraint.
 
@@ -447,6 +454,9 @@ def metric_bundle_adjustment(
     observation_covariance : (M, N, 2, 2), optional
         Covariance of each observation relative to a nominal one (the identity, used where not
         given); ``huber`` is in pixels of a nominal observation.
+    undistorted : (N,) bool, optional
+        Columns observed free of distortion (vanishing points of undistorted lines): k1 does
+        not apply to them.
 
     Returns
     -------
@@ -481,6 +491,9 @@ def metric_bundle_adjustment(
     mask = np.all(np.isfinite(obs), axis=-1)
     obs = np.where(mask[..., None], obs, 0.0)
     block_inf = inf[block_cols]
+    pinhole = np.zeros((S, nb, 1), bool)  # the slots k1 leaves alone (Y slots are never such)
+    if undistorted is not None:
+        pinhole[:M, :, 0] = np.asarray(undistorted, bool)[block_cols][None]
     L = None
     if observation_covariance is not None:
         Lobs = whitening_from_covariance(observation_covariance)
@@ -529,7 +542,8 @@ def metric_bundle_adjustment(
         with np.errstate(divide="ignore", invalid="ignore"):
             n = y[..., :2] / y[..., 2:3]
         rho = np.sum(n**2, axis=-1, keepdims=True)
-        dist = n * (1.0 + k1 * rho)
+        k1s = np.where(pinhole, 0.0, k1)  # (S, nb, 1)
+        dist = n * (1.0 + k1s * rho)
         Kd = K[:2, :2]
         pix = dist @ Kd.T + K[:2, 2]
         r = pix - obs
@@ -541,7 +555,8 @@ def metric_bundle_adjustment(
         Jn = projection_jacobian(ysafe)  # dn/dy (S, nb, 2, 3)
         ns = np.where(ok[..., None], n, 0.0)
         rs = np.sum(ns**2, axis=-1)
-        Jd = (1.0 + k1 * rs)[..., None, None] * np.eye(2) + 2.0 * k1 * ns[..., :, None] * ns[..., None, :]
+        k1m = k1s[..., 0]
+        Jd = (1.0 + k1m * rs)[..., None, None] * np.eye(2) + 2.0 * k1m[..., None, None] * ns[..., :, None] * ns[..., None, :]
         Jy = Kd @ Jd @ Jn  # dpix/dy (S, nb, 2, 3)
         ds = np.where(ok[..., None], dist, 0.0)
         A = np.zeros((S, nb, 2, q))
@@ -559,7 +574,7 @@ def metric_bundle_adjustment(
             if entry is not None:
                 A[..., entry[1], c] = entry[0]
         if refine_radial:
-            A[..., nk] = (ns * rs[..., None]) @ Kd.T
+            A[..., nk] = np.where(pinhole, 0.0, ns * rs[..., None]) @ Kd.T
         o = nk + nr
         A[..., o : o + 3] = Jy @ (-skew(Y3))
         A[..., o + 3 : o + 6] = Jy * Xs[..., 3][..., None, None]
@@ -635,15 +650,20 @@ def whitening_from_covariance(cov: np.ndarray) -> np.ndarray:
 
 
 def distorted_projection(
-    K: np.ndarray, radial: float, rotations: np.ndarray, translations: np.ndarray, points: np.ndarray
+    K: np.ndarray, radial: float, rotations: np.ndarray, translations: np.ndarray, points: np.ndarray,
+    undistorted: np.ndarray | None = None,
 ) -> np.ndarray:
     """Pixels (M, N, 2) of points (N, 4) through K, radial k1 and poses (M, 3, 3), (M, 3).
 
     The model of :func:`metric_bundle_adjustment`: x_n = y[:2] / y[2] with y = R X + t w,
-    x_d = x_n (1 + k1 |x_n|²), pixel = K[:2, :2] x_d + K[:2, 2].
+    x_d = x_n (1 + k1 |x_n|²), pixel = K[:2, :2] x_d + K[:2, 2]; without k1 for the
+    ``undistorted`` (N,) columns.
     """
     y = np.einsum("mij,nj->mni", rotations, points[:, :3]) + translations[:, None, :] * points[None, :, 3:]
     with np.errstate(divide="ignore", invalid="ignore"):
         n = y[..., :2] / y[..., 2:3]
-    d = n * (1.0 + radial * np.sum(n**2, axis=-1, keepdims=True))
+    k1 = np.full((1, len(points), 1), radial)
+    if undistorted is not None:
+        k1[0, np.asarray(undistorted, bool)] = 0.0
+    d = n * (1.0 + k1 * np.sum(n**2, axis=-1, keepdims=True))
     return d @ K[:2, :2].T + K[:2, 2]

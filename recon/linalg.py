@@ -240,12 +240,18 @@ def ransac(
     return model, best
 
 
-def undistort_radial(observations: np.ndarray, radial: float, center: np.ndarray, scale: float) -> np.ndarray:
+def undistort_radial(observations: np.ndarray, radial: float, center: np.ndarray, scale: float,
+                     undistorted: np.ndarray | None = None) -> np.ndarray:
     """u = c + (m - c)(1 + λ ρ²), ρ = |m - c| / scale: one radial coefficient about a centre.
 
     observations (..., 2); the inverse of the lens's radial distortion to first order, applied
-    to the measurements so that the projective model x ≃ P X holds for u.
+    to the measurements so that the projective model x ≃ P X holds for u. ``undistorted``
+    (N,) bool, for observations (M, N, 2): columns left as they are (observed free of
+    distortion already, such as vanishing points of undistorted lines).
     """
     d = observations - center
     rho2 = np.sum(d**2, axis=-1, keepdims=True) / scale**2
-    return center + d * (1.0 + radial * rho2)
+    out = center + d * (1.0 + radial * rho2)
+    if undistorted is not None:
+        out[:, undistorted] = observations[:, undistorted]
+    return out

@@ -138,6 +138,7 @@ def projective_reconstruction(
     radial_center: np.ndarray | None = None,
     radial_scale: float = 1.0,
     reject_outliers: bool = False,
+    undistorted: np.ndarray | None = None,
 ) -> ProjectiveReconstruction:
     """Projective cameras and points from M >= 2 views with missing observations.
 
@@ -171,6 +172,9 @@ def projective_reconstruction(
         After a first adjustment, drop observations more than max(3 px, 4 σ̂) from their
         reprojection (σ̂ from the median error) and adjust again; they are marked in
         ``outliers`` (M, N).
+    undistorted : (N,) bool, optional
+        Columns observed free of lens distortion (vanishing points of undistorted lines): the
+        radial model leaves them as they are.
 
     Returns
     -------
@@ -248,11 +252,12 @@ def projective_reconstruction(
             cams, X_sub, res, radial = projective_bundle_adjustment(
                 cams, X[sub], obs_n[:, sub], huber=None if huber is None else huber * s,
                 radial_center=center_n, radial_scale=radial_scale * s,
+                undistorted=None if undistorted is None else np.asarray(undistorted, bool)[sub],
                 max_iterations=20 if round_ == 0 and reject_outliers else 100,  # round 0 finds outliers
             )
             X[sub] = X_sub
             if round_ == 0 and reject_outliers:
-                u = obs_n if center_n is None else undistort_radial(obs_n, radial, center_n, radial_scale * s)
+                u = obs_n if center_n is None else undistort_radial(obs_n, radial, center_n, radial_scale * s, undistorted)
                 X = _retriangulate(cams, u, X, sub)
                 err = np.linalg.norm(project(cams, X) - u, axis=-1) / s
                 sigma = 1.4826 * np.nanmedian(err) / 1.1774  # median of a 2-D Gaussian norm
@@ -261,7 +266,7 @@ def projective_reconstruction(
                 seen = seen & ~bad
                 outlier_mask = bad
         if radial_center is not None:
-            obs_n = undistort_radial(obs_n, radial, center_n, radial_scale * s)
+            obs_n = undistort_radial(obs_n, radial, center_n, radial_scale * s, undistorted)
         X = _retriangulate(cams, obs_n, X, sub)
         iterations = res.iterations
     rms = reprojection_rms(cams, X, obs_n) / s
@@ -276,6 +281,7 @@ def projective_reconstruction(
         radial_center=None if radial_center is None else np.asarray(radial_center, float),
         radial_scale=float(radial_scale),
         outliers=outlier_mask,
+        undistorted=None if undistorted is None else np.asarray(undistorted, bool),
     )
 
 

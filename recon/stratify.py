@@ -107,6 +107,7 @@ def stratified_reconstruction(
     similarity: bool = False,
     reuse: StratifiedReconstruction | None = None,
     observation_covariance: np.ndarray | None = None,
+    undistorted: np.ndarray | None = None,
 ) -> StratifiedReconstruction:
     """Metric reconstruction and K from images of two objects related by a 3-D affine map.
 
@@ -158,6 +159,10 @@ def stratified_reconstruction(
         the undistorted observations. ``diagnostics["distortion"]`` reports both, and
         :meth:`StratifiedReconstruction.metric_observations` gives the observations the metric
         model reprojects into.
+    undistorted : (N,) bool, optional
+        With ``distortion``: columns observed free of lens distortion already, such as
+        vanishing points of lines undistorted with the λ of the tracks alone. Neither λ nor k1
+        applies to them, and they do not enter λ's estimate.
     max_outlier_fraction : float
         Fraction of points whose depths cannot be signed consistently (outlier tracks) that is
         tolerated: they are left out of the cheiral inequalities and listed in
@@ -194,6 +199,10 @@ def stratified_reconstruction(
     """
     obs, corr, inf = _validate(observations, correspondences, intrinsics, at_infinity)
     obs_cov = _validate_covariance(observation_covariance, obs)
+    if undistorted is not None:
+        undistorted = np.asarray(undistorted, bool)
+        if undistorted.shape != (obs.shape[1],):
+            raise ReconError("bad_shape", f"undistorted must be ({obs.shape[1]},) bool, one per column.")
     rng = np.random.default_rng(rng)
     timings = {}
     t = time.perf_counter()
@@ -212,6 +221,7 @@ def stratified_reconstruction(
         proj = projective_reconstruction(
             obs, rng=rng, at_infinity=inf, huber=huber, radial_center=radial_center,
             radial_scale=radial_scale if radial_scale else 1.0, reject_outliers=reject_outliers,
+            undistorted=undistorted if distortion else None,
         )
     raw = proj.without_outliers(obs)  # the observed pixels
     obs = proj.undistort(obs)
@@ -243,7 +253,7 @@ def stratified_reconstruction(
     metric, metric_diag = _metric_stage(
         aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
         obs_cov=_relative_covariance(obs_cov, proj.rms), raw=raw if distortion else None, proj=proj,
-        warm=None if reuse is None else reuse.metric,
+        warm=None if reuse is None else reuse.metric, undistorted=undistorted if distortion else None,
     )
     timings["metric"] = time.perf_counter() - t
     limit = max(METRIC_RMS_LIMIT_PX, METRIC_RMS_LIMIT_RATIO * proj.rms)
@@ -327,7 +337,7 @@ def _relative_covariance(cov: np.ndarray | None, keypoint_rms: float) -> np.ndar
 
 
 def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial, obs_cov=None, raw=None, proj=None,
-                  warm=None):
+                  warm=None, undistorted=None):
     """The linear K and metric frame from the undistorted ``obs``, then (``refine``) the metric
     bundle adjustment. With ``raw`` (the observed pixels, outliers NaN) it adjusts on those,
     with the whole distortion as k1 about the principal point, started from the projective
@@ -380,6 +390,7 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
         out, res = metric_bundle_adjustment(
             model, raw if on_raw else obs, pairs=inl, at_infinity=inf, intrinsics=intrinsics,
             refine_radial=refine_radial, huber=huber, covariance=True, observation_covariance=obs_cov,
+            undistorted=undistorted if on_raw else None,
         )
         K, R, t, A, radial = out.K, out.rotations, out.translations, out.affine, out.radial
         X = out.points.copy()
@@ -389,7 +400,8 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
         diag["refined"] = True
         diag["iterations"] = res.iterations
         diag["intrinsics_std"] = intrinsics_std(res.covariance, intrinsics, refine_radial)
-    diag["rms_px"] = rms_px(distorted_projection(K, radial, R, t, X), raw if on_raw else obs)
+    diag["rms_px"] = rms_px(distorted_projection(K, radial, R, t, X, undistorted if on_raw else None),
+                            raw if on_raw else obs)
     diag["on_raw_pixels"] = on_raw
     diag["K"] = K.tolist()
     diag["radial"] = float(radial)

@@ -31,7 +31,8 @@ class ProjectiveReconstruction(_Stratum):
     """Projective cameras and points; ``rms`` is the reprojection RMS in pixels.
 
     ``radial`` is the coefficient λ estimated about ``radial_center`` (pixels) with radii over
-    ``radial_scale`` pixels (0 and None when not estimated); :meth:`undistort` applies it.
+    ``radial_scale`` pixels (0 and None when not estimated); :meth:`undistort` applies it,
+    except to the ``undistorted`` columns (observed free of distortion).
     """
 
     rms_initial: float = float("nan")
@@ -40,6 +41,7 @@ class ProjectiveReconstruction(_Stratum):
     radial: float = 0.0
     radial_center: np.ndarray | None = None
     radial_scale: float = 1.0
+    undistorted: np.ndarray | None = None  # (N,) bool columns the radial model leaves alone
     outliers: np.ndarray | None = None  # (M, N) bool: observations dropped as outliers
 
     def without_outliers(self, observations: np.ndarray) -> np.ndarray:
@@ -55,7 +57,7 @@ class ProjectiveReconstruction(_Stratum):
         out = self.without_outliers(observations)
         if self.radial_center is None:
             return out
-        return undistort_radial(out, self.radial, self.radial_center, self.radial_scale)
+        return undistort_radial(out, self.radial, self.radial_center, self.radial_scale, self.undistorted)
 
 
 @dataclass(frozen=True)

@@ -35,9 +35,9 @@ def main():
         if isinstance(views, str) and views.startswith("mirror"):  # a block and its mirror image
             make_mirror(scene, (1600, 1200), int(views.split()[1]), 0)
         elif isinstance(views, str) and views.startswith("vanishing"):  # drawn edges, three directions
-            make_vanishing(scene, (1600, 1200), int(views.split()[1]), 0)
+            make_vanishing(scene, (1600, 1200), int(views.split()[1]), 0, k1=-0.06)
         elif isinstance(views, str) and views.startswith("facade"):  # windows, lines found by recon
-            make_vanishing(scene, (1600, 1200), int(views.split()[1]), 0, facade=True, draw_lines=False)
+            make_vanishing(scene, (1600, 1200), int(views.split()[1]), 0, facade=True, draw_lines=False, k1=-0.06)
         elif isinstance(views, str):  # fixed cameras, the block before and after a rigid motion
             make_moving(scene, (1600, 1200), int(views.split()[1]), 0)
         else:

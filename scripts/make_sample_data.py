@@ -3,7 +3,7 @@
 block_box/ (``affine``: a block and a stretched box, --views photos) and moving_block/
 (``moving``: two fixed cameras, the block before and after a rigid motion, in
 images/before/ and images/after/) mirror_block/ (``mirror``: a block and its image in a plane mirror, five views) and building/ (``vanishing``: a box seen corner-on, its edges
-drawn per direction, three views, no lens distortion) and facade/ (``vanishing`` too, the box's walls with
+drawn per direction, three views) and facade/ (``vanishing`` too, the box's walls with
 windows, no lines drawn: recon finds them). Each gets images, labels.json (polygons as a user would
 draw them) and ground_truth.json (K, distortion, poses, object corners, the map between them).
 
@@ -35,10 +35,10 @@ def main():
     make_mirror(out, (W, H), 5, a.seed, k1=a.k1)
     print(f"wrote {out}")
     out = os.path.join(a.out, "building")
-    make_vanishing(out, (W, H), 3, a.seed)
+    make_vanishing(out, (W, H), 3, a.seed, k1=a.k1)
     print(f"wrote {out}")
     out = os.path.join(a.out, "facade")
-    make_vanishing(out, (W, H), 3, a.seed, facade=True, draw_lines=False)
+    make_vanishing(out, (W, H), 3, a.seed, facade=True, draw_lines=False, k1=a.k1)
     print(f"wrote {out}")
 
 

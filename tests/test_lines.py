@@ -15,10 +15,14 @@ from recon.photos.vanishing import vanishing_point_covariance
 
 FACADE = Path(__file__).resolve().parents[1] / "sample_data" / "facade"
 
-#: the rendered facade, 1600×1200, three views, general K, lines found by recon
+#: the rendered facade, 1600×1200, three views, general K, k1 = -0.06, lines found by recon;
+#: the vanishing points come from lines undistorted with one λ about the image centre, which
+#: leaves up to a pixel of the lens near the corners: the worst point is off by up to 0.6°
 FOCAL_REL_TOL = 0.01
 PRINCIPAL_POINT_TOL_PX = 15.0
-VANISHING_ANGLE_TOL_DEG = 0.3
+K1_REL_TOL = 0.15
+VANISHING_ANGLE_TOL_DEG = 0.6
+VANISHING_ANGLE_MEDIAN_TOL_DEG = 0.2
 
 
 def test_merge_joins_the_pieces_of_one_line_and_keeps_near_parallels_apart():
@@ -146,6 +150,8 @@ def test_found_lines_give_k_and_the_vanishing_points(facade):
     found = facade["diagnostics"]["detected_lines"]
     truth = json.loads((FACADE / "ground_truth.json").read_text())
     K = np.array(truth["K"])
+    assert abs(facade["distortion"]["k1"] / truth["distortion"]["k1"] - 1) < K1_REL_TOL
+    angles = []
     for cam in truth["cameras"]:
         R = np.array(cam["cam_from_world_R"])
         rays = (np.linalg.inv(K) @ np.c_[np.array(found["vanishing_points_px"][cam["name"]]), np.ones(3)].T).T
@@ -153,8 +159,9 @@ def test_found_lines_give_k_and_the_vanishing_points(facade):
             if seg_count == 0:
                 continue
             r /= np.linalg.norm(r)
-            angle = np.degrees(np.arccos(np.max(np.abs(R.T @ r))))  # to the nearest building axis
-            assert angle < VANISHING_ANGLE_TOL_DEG
+            angles.append(np.degrees(np.arccos(min(np.max(np.abs(R.T @ r)), 1.0))))  # to the nearest axis
+    assert len(angles) >= 7 and max(angles) < VANISHING_ANGLE_TOL_DEG
+    assert np.median(angles) < VANISHING_ANGLE_MEDIAN_TOL_DEG
     assert found["covariance_scale"] >= 1.0 and found["sigma_px"] > 0
 
 

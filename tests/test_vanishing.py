@@ -1,5 +1,7 @@
-"""The ``vanishing`` scenario: three vanishing directions from drawn line segments, four tracks."""
+"""The ``vanishing`` scenario: three vanishing directions from drawn line segments, four tracks,
+through a lens with barrel distortion."""
 
+import functools
 import json
 import shutil
 
@@ -13,9 +15,11 @@ from recon.photos.vanishing import vanishing_point, vanishing_point_covariance
 
 from .conftest import render_scene
 
-#: 800×600, three views, general K (skew free): what recon must reach
+#: 800×600, three views, general K (skew free) and k1: what recon must reach (recon's own 1 σ
+#: of the principal point is about 4.5 px here)
 FOCAL_REL_TOL = 0.02
-PRINCIPAL_POINT_TOL_PX = 5.0
+PRINCIPAL_POINT_TOL_PX = 9.0
+PRINCIPAL_POINT_TOL_SIGMA = 3.0
 SKEW_TOL_PX = 25.0
 CAMERA_CENTER_REL_TOL = 0.05
 
@@ -52,9 +56,38 @@ def test_vanishing_point_covariance_matches_the_spread_of_noisy_segments():
     assert np.sqrt(w_pred[1]) > 20 * np.sqrt(w_pred[0])  # long along the lines, short across
 
 
+#: the rendered building's lens (the other scenes' mild barrel distortion)
+K1 = -0.06
+K1_REL_TOL = 0.15
+
+
+def test_engine_takes_vanishing_points_as_undistorted_observations():
+    # the paper's vanishing scene through a lens (k1 = -0.05) seen by the tracks only: the
+    # vanishing points are where undistorted lines meet, and the engine leaves them so
+    from recon import stratified_reconstruction
+    from recon.bundle import distorted_projection
+    from recon.simulate import IMAGE_SIZE, make_scene
+
+    rng = np.random.default_rng(2)
+    sc = make_scene("vanishing", 0)
+    k1 = -0.05
+    obs = distorted_projection(sc.K, k1, sc.rotations, sc.translations, sc.points, undistorted=sc.at_infinity)
+    pinhole = distorted_projection(sc.K, 0.0, sc.rotations, sc.translations, sc.points)
+    np.testing.assert_allclose(obs[:, sc.at_infinity], pinhole[:, sc.at_infinity])
+    assert np.abs(obs[:, ~sc.at_infinity] - pinhole[:, ~sc.at_infinity]).max() > 5.0  # the lens shows
+    obs[:, ~sc.at_infinity] += rng.normal(0, 0.3, obs[:, ~sc.at_infinity].shape)
+    res = stratified_reconstruction(obs, sc.correspondences, at_infinity=sc.at_infinity, distortion=True,
+                                    refine_radial=True, undistorted=sc.at_infinity, image_size=IMAGE_SIZE, rng=0)
+    assert abs(res.K[0, 0] / sc.K[0, 0] - 1) < 0.005
+    assert np.linalg.norm(res.K[:2, 2] - sc.K[:2, 2]) < 3.0
+    assert abs(res.metric.radial / k1 - 1) < 0.05
+    with pytest.raises(ReconError):
+        stratified_reconstruction(obs, sc.correspondences, undistorted=sc.at_infinity[:-1])
+
+
 @pytest.fixture(scope="module")
 def building(tmp_path_factory):
-    return render_scene(tmp_path_factory, "building", make_vanishing, (800, 600), 3, 0)
+    return render_scene(tmp_path_factory, "building", functools.partial(make_vanishing, k1=K1), (800, 600), 3, 0)
 
 
 def test_vanishing_against_ground_truth(building):
@@ -64,8 +97,12 @@ def test_vanishing_against_ground_truth(building):
     g = rep["ground_truth"]["recon"]
     assert g["focal_rel_error"] < FOCAL_REL_TOL
     assert g["principal_point_error_px"] < PRINCIPAL_POINT_TOL_PX
+    assert g["principal_point_error_sigma"] < PRINCIPAL_POINT_TOL_SIGMA
     assert abs(rep["K"][0][1]) < SKEW_TOL_PX
     assert max(g["camera_center_rel_error"]) < CAMERA_CENTER_REL_TOL
+    # the lens is modelled: k1 from the tracks, the lines undistorted with the tracks' λ
+    assert abs(rep["distortion"]["k1"] / K1 - 1) < K1_REL_TOL
+    assert rep["diagnostics"]["lines_undistorted_with"]["lambda"] > 0  # barrel: λ > 0 undistorts outwards
 
 
 def test_too_few_lines_are_refused(building, tmp_path):

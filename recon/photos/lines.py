@@ -352,16 +352,23 @@ def associate(candidates: list, F: dict, centre: np.ndarray) -> list:
 
 
 def detect_vanishing_lines(grays: list, polygons: list, observations: np.ndarray,
-                           rng: np.random.Generator) -> DetectedLines:
+                           rng: np.random.Generator, undistort=None) -> DetectedLines:
     """The three directions' segments in each image, found rather than drawn.
 
     grays: M grayscale images (H, W) uint8; polygons: M polygons A (V, 2) px (the region to look
     in); observations (M, N, 2) px of the tracks (NaN where unseen), for the epipolar geometry.
-    The directions are numbered by total segment length, strongest first.
+    The directions are numbered by total segment length, strongest first. ``undistort``
+    (pixels (..., 2) -> (..., 2)), when given, takes segments and tracks out of the lens's
+    distortion before the vanishing points are fitted; the segments returned are as found in
+    the images, the points are undistorted.
     """
     diag = float(np.hypot(*grays[0].shape[:2]))
     tol = max(1.0, 5e-4 * diag)
-    segments = [detect_segments(g, p) for g, p in zip(grays, polygons)]
+    found = [detect_segments(g, p) for g, p in zip(grays, polygons)]
+    if undistort is None:
+        undistort = lambda x: x  # noqa: E731
+    segments = [undistort(f.reshape(-1, 2)).reshape(-1, 4) for f in found]
+    observations = undistort(observations)
     cands = []
     for seg, poly in zip(segments, polygons):
         cs = vanishing_candidates(seg, tol, rng) if len(seg) >= 3 else []
@@ -393,7 +400,7 @@ def detect_vanishing_lines(grays: list, polygons: list, observations: np.ndarray
             if m in chain:
                 v, members = cands[m][chain[m]][:2]
                 points[m, k] = v
-                lines[m].append(segments[m][members])
+                lines[m].append(found[m][members])
             else:
                 lines[m].append(np.zeros((0, 4)))
     return DetectedLines(lines, sigma * scale, points, sigma, scale)

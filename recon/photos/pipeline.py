@@ -268,6 +268,10 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
         cov[:, : sc.covariance.shape[1]] = sc.covariance
     inf = np.zeros(obs.shape[1], bool)
     inf[: len(sc.at_infinity)] = sc.at_infinity
+    undistorted = None
+    if sc.undistorted is not None:
+        undistorted = np.zeros(obs.shape[1], bool)
+        undistorted[: len(sc.undistorted)] = sc.undistorted
     if len(corr) < 5:
         raise ReconError(
             "too_few_correspondences",
@@ -276,11 +280,12 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
         )
     _say(f"reconstruct: {track_obs.shape[1]} tracks, {len(corr)} A/B pairs, stratified ...")
     model = ws.intrinsics or ("general" if len(names) >= 3 else "square_pixels")
-    vanishing = labels.scenario == "vanishing"  # no radial model: it would move vanishing points
+    vanishing = labels.scenario == "vanishing"
 
     def solve(pairs, seed=0, reuse=None):
         return stratified_reconstruction(
-            obs, pairs, intrinsics=model, rng=seed, huber=2.0, refine_radial=not vanishing, distortion=not vanishing,
+            obs, pairs, intrinsics=model, rng=seed, huber=2.0, refine_radial=True, distortion=True,
+            undistorted=undistorted,  # vanishing points of undistorted lines: no lens model on them
             image_size=size, max_outlier_fraction=0.05, reject_outliers=True, at_infinity=inf if vanishing else None,
             planes=faces if len(faces) >= 4 else None,  # WH02 check on H_inf (Prop. 5)
             similarity=labels.scenario in SIMILARITY_SCENARIOS, reuse=reuse, observation_covariance=cov,
@@ -318,7 +323,8 @@ class ScenarioInputs:
     ``pairs`` (P, 2) columns (i on A, j on B); ``faces`` column index arrays on one plane each;
     ``keypoint`` (M, N) keypoint of each column (-1 none); ``at_infinity`` (N,) bool;
     ``diagnostics`` extra entries for report.json; ``covariance`` (M, N, 2, 2) pixels² of the
-    observations less certain than a keypoint (NaN for keypoints), or None."""
+    observations less certain than a keypoint (NaN for keypoints), or None; ``undistorted``
+    (N,) bool columns observed free of lens distortion (vanishing points), or None."""
 
     names: list
     view_of: dict
@@ -329,6 +335,7 @@ class ScenarioInputs:
     at_infinity: np.ndarray
     diagnostics: dict
     covariance: np.ndarray | None = None
+    undistorted: np.ndarray | None = None
 
 
 def _affine_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
@@ -377,10 +384,10 @@ def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
 
     tracks = build_tracks(read_features(ws.work_path("database.db"), photos))
     M, N = tracks.observations.shape[:2]
-    diagnostics = {}
+    undistort, diagnostics = _lens_of_tracks(tracks.observations, list_images(ws.image_dir, read=False)[2])
     if not labels.lines:
-        labels, diagnostics["detected_lines"] = detect_lines(ws, labels, photos, tracks.observations)
-    points, cov = vanishing_observations(labels, photos)
+        labels, diagnostics["detected_lines"] = detect_lines(ws, labels, photos, tracks.observations, undistort)
+    points, cov = vanishing_observations(labels, photos, undistort)
     observations = np.concatenate([tracks.observations, points], axis=1)
     covariance = np.concatenate([np.full((M, N, 2, 2), np.nan), cov], axis=1)
     p4, p5, p6, p7 = ordinary_tracks(tracks.observations)
@@ -390,7 +397,26 @@ def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     at_infinity[v] = True
     keypoint = np.concatenate([tracks.keypoint, -np.ones((len(photos), 3), int)], axis=1)
     return ScenarioInputs(photos, {n: m for m, n in enumerate(photos)}, observations, pairs, [], keypoint,
-                          at_infinity, diagnostics, covariance)
+                          at_infinity, diagnostics, covariance, undistorted=at_infinity)
+
+
+def _lens_of_tracks(observations: np.ndarray, size: tuple):
+    """λ about the image centre from the tracks (M, N, 2) alone in images of ``size`` (width,
+    height) (the projective bundle adjustment the engine runs), and a function undistorting pixels (..., 2) with it: the
+    vanishing points are then intersections of undistorted lines, and the engine leaves them
+    undistorted. Returns (function, {"lines_undistorted_with": {...}})."""
+    from ..linalg import undistort_radial
+    from ..projective import projective_reconstruction
+    w, h = size
+    center, scale = np.array([(w - 1) / 2.0, (h - 1) / 2.0]), 0.5 * float(np.hypot(w, h))
+    proj = projective_reconstruction(observations, rng=np.random.default_rng(0), huber=2.0, radial_center=center,
+                                     radial_scale=scale, reject_outliers=True)
+    lam = float(proj.radial)
+
+    def undistort(x: np.ndarray) -> np.ndarray:
+        return undistort_radial(np.asarray(x, float), lam, center, scale)
+
+    return undistort, {"lines_undistorted_with": {"lambda": lam, "center_px": center.tolist(), "radius_scale_px": scale}}
 
 
 #: the random stream of line detection's RANSAC (the result is reproducible)
@@ -408,7 +434,7 @@ def _check_detection_regions(labels, photos: list) -> None:
         )
 
 
-def detect_lines(ws: Workspace, labels, photos: list, observations: np.ndarray):
+def detect_lines(ws: Workspace, labels, photos: list, observations: np.ndarray, undistort=None):
     """labels.json gives no lines: find them inside each image's polygon A
     (:mod:`recon.photos.lines`). Returns the labels with the lines and their estimated end-point
     noise, and the diagnostics entry: the segments per direction per image, the noise and
@@ -423,7 +449,7 @@ def detect_lines(ws: Workspace, labels, photos: list, observations: np.ndarray):
     _say("vanishing: no lines in labels.json, finding them with OpenCV's line segment detector inside polygon A ...")
     grays = [cv2.imread(os.path.join(ws.image_dir, n), cv2.IMREAD_GRAYSCALE) for n in photos]
     found = detect_vanishing_lines(grays, [labels.polygons[n]["A"] for n in photos], observations,
-                                   np.random.default_rng(LINE_DETECTION_SEED))
+                                   np.random.default_rng(LINE_DETECTION_SEED), undistort=undistort)
     lines = {photos[m]: segs for m, segs in found.lines.items()}
     diag = {
         "sigma_px": found.sigma_px,
@@ -568,7 +594,8 @@ def _observations_used(res, obs: np.ndarray, max_px: float = 4.0) -> np.ndarray:
     X = m.points
     depth = np.einsum("mij,nj->mni", m.rotations, X[:, :3])[..., 2] + m.translations[:, None, 2] * X[None, :, 3]
     with np.errstate(invalid="ignore"):
-        err = np.linalg.norm(distorted_projection(m.K, m.radial, m.rotations, m.translations, X) - u, axis=-1)
+        err = np.linalg.norm(distorted_projection(m.K, m.radial, m.rotations, m.translations, X,
+                                                  res.projective.undistorted if m.raw_pixels else None) - u, axis=-1)
         return np.isfinite(err) & (err < max(max_px, 4.0 * m.rms)) & (depth > 0)
 
 

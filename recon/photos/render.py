@@ -316,14 +316,15 @@ LINE_SIGMA_PX = 0.3
 
 
 def make_vanishing(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, jpeg: int = 92,
-                   facade: bool = False, draw_lines: bool = True) -> None:
+                   facade: bool = False, draw_lines: bool = True, k1: float = 0.0) -> None:
     """The ``vanishing`` scene: ``views`` photos of a printed box (a "building") on the table,
     seen corner-on so that its three edge directions converge. labels.json outlines the box (A)
     and, with ``draw_lines``, gives per image its visible edges grouped by direction (with
     ``LINE_SIGMA_PX`` of noise on the end points, said in ``line_sigma_px``), as a user would
     draw them; without, recon has to find the lines. ``facade``: the four walls carry windows
-    and floor bands (:func:`facade`), lines along the directions as on a real building. No lens
-    distortion (the scenario does not model it).
+    and floor bands (:func:`facade`), lines along the directions as on a real building. ``k1``:
+    the lens's radial distortion (0: none; the drawn end points are where the distorted image
+    shows the corners).
     """
     rng = np.random.default_rng(seed)
     W, H = size
@@ -343,7 +344,7 @@ def make_vanishing(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, j
                            0.55 + 0.08 * ((v % 2) * 2 - 1), roll=0.05 * (v - 1))
         poses.append((R, t))
         name = f"view{v + 1:02d}.jpg"
-        polys = _photograph(stage, os.path.join(img_dir, name), K, R, t, {"A": building}, size, 0.0, rng, jpeg)
+        polys = _photograph(stage, os.path.join(img_dir, name), K, R, t, {"A": building}, size, k1, rng, jpeg)
         cam = -R.T @ t
         visible = set()
         for face in FACES:
@@ -357,12 +358,12 @@ def make_vanishing(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, j
                 if (a, b) not in visible:
                     continue
                 x, _ = project(K, R, t, building[[a, b]])
-                x = x + rng.normal(0, LINE_SIGMA_PX, x.shape)
+                x = distort_points(x, K, k1) + rng.normal(0, LINE_SIGMA_PX, x.shape)
                 if (x >= 1).all() and (x[:, 0] <= W - 2).all() and (x[:, 1] <= H - 2).all():
                     segs.append(np.round(x.reshape(-1), 2).tolist())
             lines.append(segs)
         labels_images.append({"name": name, "polygons": polys, **({"lines": lines} if draw_lines else {})})
-    _write_scene(out, "vanishing", labels_images, K, size, None,
+    _write_scene(out, "vanishing", labels_images, K, size, k1 if k1 else None,
                  [(f"view{v + 1:02d}.jpg", R, t) for v, (R, t) in enumerate(poses)],
                  labels_extra={"line_sigma_px": LINE_SIGMA_PX} if draw_lines else None, building_corners=building)
 

@@ -9,8 +9,10 @@ correspondences 𝒳 = {V1, V2, V3, p4, p5} ↔ 𝒴 = {V1, V2, V3, p6, p7} (DES
 homography of five pairs fixes V1..V3, so it fixes the plane through them: the plane at
 infinity, whichever ordinary tracks are chosen (the engine's rule ``contains_points_at_infinity``).
 
-Lens distortion is not modelled in this scenario: a vanishing point far outside the image would
-be moved arbitrarily by a radial model. Undistort the photos first.
+Lens distortion: a radial model would move a vanishing point far outside the image arbitrarily,
+so the lines are undistorted instead (with λ of the tracks alone, about the image centre) and
+their vanishing points enter the engine as observations free of distortion
+(``stratified_reconstruction(undistorted=...)``); k1 is refined on the tracks.
 """
 
 from __future__ import annotations
@@ -81,11 +83,13 @@ def vanishing_point_covariance(segments: np.ndarray, point: np.ndarray,
     return np.linalg.inv(info)
 
 
-def vanishing_observations(labels: Labels, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
+def vanishing_observations(labels: Labels, names: list[str], undistort=None) -> tuple[np.ndarray, np.ndarray]:
     """(M, 3, 2) pixels of the three vanishing points in each image, NaN where the image has no
     lines for a direction, and their covariances (M, 3, 2, 2) (:func:`vanishing_point_covariance`,
     NaN where there is no point; end points off by ``labels.line_sigma_px``). A vanishing point at infinity in the image (parallel
-    segments) is refused: recon works with finite image points."""
+    segments) is refused: recon works with finite image points. ``undistort`` (pixels (..., 2)
+    -> (..., 2)), when given, takes the segments' end points out of the lens's distortion
+    first: a straight edge is straight between its undistorted end points."""
     obs = np.full((len(names), 3, 2), np.nan)
     cov = np.full((len(names), 3, 2, 2), np.nan)
     view = {n: m for m, n in enumerate(names)}
@@ -93,6 +97,8 @@ def vanishing_observations(labels: Labels, names: list[str]) -> tuple[np.ndarray
         for k, seg in enumerate(dirs):
             if len(seg) == 0:
                 continue
+            if undistort is not None:
+                seg = undistort(np.asarray(seg, float).reshape(-1, 2)).reshape(-1, 4)
             v = vanishing_point(seg)
             if abs(v[2]) < 1e-9:
                 raise ReconError(
