@@ -1,7 +1,9 @@
 """recon run on rendered scenes with ground truth, against COLMAP's own pipeline.
 
-Renders the block-and-box scene (recon.photos.render) at 1600×1200 with 3 and 5 views, and the
-moving-block scene (fixed cameras, before/after) with 2 and 3 cameras, runs
+Renders the block-and-box scene (recon.photos.render) at 1600×1200 with 3 and 5 views, the
+moving-block scene (fixed cameras, before/after) with 2 and 3 cameras, the building
+(vanishing, drawn lines), the facade (vanishing, lines found by recon) and the mirror scene
+(5 views), all with k1 = -0.06, runs
 the full pipeline (with COLMAP's reference) and prints a Markdown table: focal, principal point
 and distortion errors of recon and COLMAP against the truth (recon's principal point error also
 in units of its own 1 σ, from the metric adjustment's covariance), camera centre errors, and the time
@@ -20,6 +22,31 @@ from benchlib import emit_table
 from recon import ReconError
 from recon.photos.pipeline import run
 from recon.photos.render import make_block_box, make_mirror, make_moving, make_vanishing
+
+
+def scene_rows(views, rep: dict) -> list[str]:
+    """The table's rows of one scene's report.json: recon, COLMAP (principal point fixed at the
+    centre) and COLMAP with the principal point refined (its mapping's extra seconds)."""
+    g = rep["ground_truth"]
+    t = rep["timings"]
+    ours = t["recon_total"]
+    k1_true = (g["distortion"] or {}).get("k1", 0.0)
+    std = rep.get("K_std") or {}
+    sigma = g["recon"].get("principal_point_error_sigma")
+    rows = [f"| {views} | recon | {100 * g['recon']['focal_rel_error']:.2f} % | "
+            f"{g['recon']['principal_point_error_px']:.1f}" + (f" ({sigma:.1f} σ)" if sigma is not None else "")
+            + f" | {rep['distortion']['k1']:.4f} (true {k1_true}) | "
+            f"{100 * max(g['recon'].get('camera_center_rel_error', [float('nan')])):.3f} % | {ours:.1f} | "
+            + (f"{0.5 * (std['fu'] + std['fv']):.1f}, {std['u0']:.1f}, {std['v0']:.1f} |" if std else "– |")]
+    for who, label, seconds in (("colmap", "COLMAP", f"{t['colmap']:.1f}"),
+                                ("colmap_pp_refined", "COLMAP, pp refined", f"+{t.get('colmap_pp_refined', float('nan')):.1f}")):
+        c = g.get(who)
+        if c is None:
+            continue
+        rows.append(f"| {views} | {label} | {100 * c['focal_rel_error']:.2f} % | {c['principal_point_error_px']:.1f} | "
+                    f"{rep[who]['distortion'].get('k', float('nan')):.4f} | "
+                    f"{100 * max(c.get('camera_center_rel_error', [float('nan')])):.3f} % | {seconds} | |")
+    return rows
 
 
 def main():
@@ -48,22 +75,8 @@ def main():
             rows.append(f"| {views} | recon | refused: {e.reason} | | | | | |")
             print(rows[-1], flush=True)
             continue
-        g = rep["ground_truth"]
-        t = rep["timings"]
-        ours = t["recon_total"]
-        k1_true = (g["distortion"] or {}).get("k1", 0.0)
-        std = rep.get("K_std") or {}
-        sigma = g["recon"].get("principal_point_error_sigma")
-        rows.append(f"| {views} | recon | {100 * g['recon']['focal_rel_error']:.2f} % | "
-                    f"{g['recon']['principal_point_error_px']:.1f}" + (f" ({sigma:.1f} σ)" if sigma is not None else "")
-                    + f" | {rep['distortion']['k1']:.4f} (true {k1_true}) | "
-                    f"{100 * max(g['recon'].get('camera_center_rel_error', [float('nan')])):.3f} % | {ours:.1f} | "
-                    + (f"{0.5 * (std['fu'] + std['fv']):.1f}, {std['u0']:.1f}, {std['v0']:.1f} |" if std else "– |"))
-        c = g["colmap"]
-        rows.append(f"| {views} | COLMAP | {100 * c['focal_rel_error']:.2f} % | {c['principal_point_error_px']:.1f} | "
-                    f"{rep['colmap']['distortion'].get('k', float('nan')):.4f} | "
-                    f"{100 * max(c.get('camera_center_rel_error', [float('nan')])):.1f} % | {t['colmap']:.1f} | |")
-        print("\n".join(rows[-2:]), flush=True)
+        rows += scene_rows(views, rep)
+        print("\n".join(rows[-3:]), flush=True)
         os.makedirs(a.out, exist_ok=True)
         with open(os.path.join(a.out, f"photos_{str(views).replace(' ', '_')}views.json"), "w") as f:
             json.dump(rep, f, indent=1)

@@ -3,20 +3,26 @@
 When labels.json gives no ``lines``, recon finds them itself inside each image's polygon A:
 
 1. **Segments.** OpenCV's line segment detector (LSD); pieces inside the polygon (a little
-   dilated: the outline runs along the building's own edges) are merged where they lie on one
-   line, since LSD breaks an edge wherever texture crosses it.
+   dilated: the outline runs along the building's own edges), each moved onto the image's edge
+   (:func:`refine_to_edges`), then merged where they lie on one line (LSD breaks an edge
+   wherever texture crosses it).
 2. **Vanishing points per image.** Sequential RANSAC on pairs of segments, a hypothesis scored by
    the length of the segments whose line passes through it (end points within a tolerance);
-   the winner is refitted by least squares (:func:`recon.photos.vanishing.vanishing_point`) and
-   its segments removed before the next. A few more candidates than three are kept.
+   the best supported hypotheses are refitted (weighted least squares,
+   :func:`recon.photos.vanishing.vanishing_point`), the best after refitting is kept, fitted
+   again without what is 3 robust σ off, and its segments leave the search. A few more
+   candidates than three are kept; points inside the outline are dropped.
 3. **The same direction in every image.** A vanishing point is the image of a point at infinity,
    so the candidates of one direction in two images satisfy their epipolar constraint
-   ṽ_jᵀ F_ij ṽ_i = 0 (F from the tracks, OpenCV's USAC/MAGSAC). Candidates are chained across
-   the images by that constraint, weighed by the points' covariances, and the three chains with
-   the most segment length that are distinct in every image become directions 1..3.
+   ṽ_jᵀ F_ij ṽ_i = 0 (F from the tracks, OpenCV's USAC/MAGSAC). Every chain of one candidate
+   per image whose pairs all satisfy it (chi² with the points' covariances, and an angle test
+   in a nominal camera) is found by depth-first search, and the three chains with the most
+   segment length that are distinct in every image become directions 1..3.
 
-The end-point noise of the segments (``line_sigma_px``) is estimated from their residuals about
-the fitted vanishing points, pooled over all images and directions.
+The end-point noise of the segments (``line_sigma_px``) is estimated from their scatter about
+the fitted vanishing points, pooled over all images and directions, and scaled up by the
+points' epipolar residuals. With a lens, segments and tracks are undistorted (``undistort``)
+before any point is fitted.
 """
 
 from __future__ import annotations
