@@ -635,7 +635,10 @@ def affine_from_quasi_affine(
     # split between the two labelled regions), not an affine correspondence.
     i, j = correspondences[:, 0], correspondences[:, 1]
     finite_pair = ~inf[i] & ~inf[j]
-    same = finite_pair & (pair_reprojection_errors(np.eye(4), cams, obs_n[:, i], obs_n[:, j]) < thr)
+    # both points seen in two views or more (observations dropped as outliers can leave one
+    # side with none, and then anything "fits" one point)
+    both_seen = (np.isfinite(obs_n[:, i, 0]).sum(0) >= 2) & (np.isfinite(obs_n[:, j, 0]).sum(0) >= 2)
+    same = finite_pair & both_seen & (pair_reprojection_errors(np.eye(4), cams, obs_n[:, i], obs_n[:, j]) < thr)
     kept = np.flatnonzero(~same)
     correspondences = correspondences[kept]
     i, j = correspondences[:, 0], correspondences[:, 1]

@@ -239,14 +239,18 @@ def projective_reconstruction(
             "drop them or add observations.",
         )
     X = triangulate(cams, obs_n)  # all views, now that all are known
-    rms_init = reprojection_rms(cams, X, obs_n) / s
+    rms_init = reprojection_rms(cams, X[finite], obs_n[:, finite]) / s
     iterations = 0
     radial = 0.0
     outlier_mask = np.zeros((M, N), bool)
     if refine:
         # Cameras from a bundle adjustment of a seeded subset, then every point triangulated
         # with them: the metric bundle adjustment at the end is the estimate over all points.
-        sub = np.arange(N) if N <= max_ba_points else np.sort(rng.choice(N, max_ba_points, replace=False))
+        # points at infinity (vanishing points, intersections of lines far outside the image,
+        # tens of px off along their lines) are triangulated with the cameras, not adjusted with
+        # them, nor judged by the keypoints' noise
+        cand = np.flatnonzero(finite)
+        sub = cand if len(cand) <= max_ba_points else np.sort(rng.choice(cand, max_ba_points, replace=False))
         center_n = None if radial_center is None else np.asarray(radial_center, float) * s + T[:2, 2]
         for round_ in range(2 if reject_outliers else 1):
             cams, X_sub, res, radial = projective_bundle_adjustment(
@@ -261,7 +265,7 @@ def projective_reconstruction(
                 X = _retriangulate(cams, u, X, sub)
                 err = np.linalg.norm(project(cams, X) - u, axis=-1) / s
                 sigma = 1.4826 * np.nanmedian(err) / 1.1774  # median of a 2-D Gaussian norm
-                bad = seen & (err > max(3.0, 4.0 * sigma))
+                bad = seen & (err > max(3.0, 4.0 * sigma)) & finite[None]
                 obs_n[bad] = np.nan
                 seen = seen & ~bad
                 outlier_mask = bad
@@ -269,7 +273,7 @@ def projective_reconstruction(
             obs_n = undistort_radial(obs_n, radial, center_n, radial_scale * s, undistorted)
         X = _retriangulate(cams, obs_n, X, sub)
         iterations = res.iterations
-    rms = reprojection_rms(cams, X, obs_n) / s
+    rms = reprojection_rms(cams, X[finite], obs_n[:, finite]) / s  # the keypoints' (not the vanishing points')
     return ProjectiveReconstruction(
         cameras=cams,
         points=X,

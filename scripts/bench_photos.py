@@ -10,7 +10,7 @@ in units of its own 1 σ, from the metric adjustment's covariance), camera centr
 of recon's own stages against COLMAP's whole pipeline (extraction, matching, mapping) in the
 same run.
 
-    python scripts/bench_photos.py [--out out/bench]
+    python scripts/bench_photos.py [--out out/bench] [--scenes 3 facade-3 ...]
 """
 
 import argparse
@@ -49,14 +49,21 @@ def scene_rows(views, rep: dict) -> list[str]:
     return rows
 
 
+#: the scenes by name (--scenes): an int is the block + box with that many views
+SCENES = {"3": 3, "5": 5, "moving-2": "moving 2", "moving-3": "moving 3", "vanishing-3": "vanishing 3",
+          "facade-3": "facade 3", "mirror-5": "mirror 5"}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="out/bench")
+    ap.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES), metavar="SCENE",
+                    help=f"which scenes to run (default all: {', '.join(SCENES)})")
     a = ap.parse_args()
     rows = ["| views | who | focal err | principal point err px | k1 | max camera centre err (of spread) | seconds "
             "| recon's 1 σ: f, u0, v0 px |",
             "|---|---|---|---|---|---|---|---|"]
-    for views in (3, 5, "moving 2", "moving 3", "vanishing 3", "facade 3", "mirror 5"):
+    for views in (SCENES[name] for name in a.scenes):
         d = tempfile.mkdtemp()
         scene = os.path.join(d, "scene")
         if isinstance(views, str) and views.startswith("mirror"):  # a block and its mirror image

@@ -45,7 +45,8 @@ def main():
     labels = os.path.join(HERE, "..", "tests", "data", "sceaux_castle", "labels.json")
     K_nominal = np.loadtxt(os.path.join(images, "K.txt"))
     header = ("| Sceaux, 11 photos | intrinsics | fu, fv (vs K.txt / vs COLMAP) | principal point | k1 "
-              "| recon's 1 σ: f, u0, v0 px | max rotation diff from COLMAP | max centre diff (of extent) | points RMSE "
+              "| recon's 1 σ: f, u0, v0 px | max rotation diff from COLMAP (default / pp refined) "
+              "| max centre diff of extent (default / pp refined) | points RMSE (default / pp refined) "
               "| images | seconds |")
     rows = [header, "|---|---|---|---|---|---|---|---|---|---|---|"]
     d = tempfile.mkdtemp()
@@ -65,8 +66,13 @@ def main():
             print(rows[-1], flush=True)
             continue
         K, Kc = np.array(rep["K"]), np.array(rep["colmap"]["K"])
-        c = rep["comparison"]
+        c, cp = rep["comparison"], rep.get("comparison_pp_refined") or {}
         t = rep["timings"]
+
+        def both(key, scale=1.0, unit=" %", nd=2, reduce=max):
+            one = f"{scale * reduce(c[key]):.{nd}f}{unit}"
+            return one + (f" / {scale * reduce(cp[key]):.{nd}f}{unit}" if key in cp else "")
+
         fu, fv = K[0, 0], K[1, 1]
         def rel(f, g):
             return 100 * (f / g - 1)
@@ -75,14 +81,21 @@ def main():
             f"| recon | {model} | {fu:.0f} ({rel(fu, K_nominal[0, 0]):+.1f} % / {rel(fu, Kc[0, 0]):+.1f} %), "
             f"{fv:.0f} ({rel(fv, K_nominal[1, 1]):+.1f} % / {rel(fv, Kc[1, 1]):+.1f} %) | "
             f"({K[0, 2]:.0f}, {K[1, 2]:.0f}) | {rep['distortion']['k1']:.3f} | {std_text(rep)} | "
-            f"{max(c['rotation_deg']):.2f}° | "
-            f"{100 * max(c['center_rel']):.2f} % | {100 * c['point_rel_rmse']:.2f} % | {rep['num_images_used']} | "
+            f"{both('rotation_deg', unit='°')} | {both('center_rel', 100)} | "
+            f"{both('point_rel_rmse', 100, reduce=lambda x: x)} | {rep['num_images_used']} | "
             f"{t['recon_total']:.0f} |")
         if model == "general":
             rows.append(
                 f"| COLMAP | focal, k refined | {Kc[0, 0]:.0f} ({rel(Kc[0, 0], K_nominal[0, 0]):+.1f} % / –) | "
                 f"({Kc[0, 2]:.0f}, {Kc[1, 2]:.0f}) fixed | {rep['colmap']['distortion'].get('k', float('nan')):.3f} "
                 f"(SIMPLE_RADIAL k) | – | – | – | – | {rep['colmap']['num_images_registered']} | {t['colmap']:.0f} |")
+            if rep.get("colmap_pp_refined"):
+                Kp = np.array(rep["colmap_pp_refined"]["K"])
+                rows.append(
+                    f"| COLMAP | focal, k, principal point refined | {Kp[0, 0]:.0f} ({rel(Kp[0, 0], K_nominal[0, 0]):+.1f} % / "
+                    f"{rel(Kp[0, 0], Kc[0, 0]):+.1f} %) | ({Kp[0, 2]:.0f}, {Kp[1, 2]:.0f}) | "
+                    f"{rep['colmap_pp_refined']['distortion'].get('k', float('nan')):.3f} | – | – | – | – | "
+                    f"{rep['colmap_pp_refined']['num_images_registered']} | +{t.get('colmap_pp_refined', float('nan')):.0f} |")
         print("\n".join(rows[2:]), flush=True)
         os.makedirs(a.out, exist_ok=True)
         with open(os.path.join(a.out, f"real_sceaux_{model}.json"), "w") as f:

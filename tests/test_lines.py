@@ -188,3 +188,33 @@ def test_found_lines_are_in_the_report_in_the_labels_layout(facade, facade_out):
     parse_labels(labels)  # what the user can copy into labels.json to edit
     page = (facade_out / "report.html").read_text()
     assert page.count("(found by recon)") == len(labels["images"])
+
+
+def test_association_stays_fast_when_everything_agrees():
+    # ten images of six candidates each and no epipolar geometry to tell them apart: every chain
+    # is admissible (7¹⁰ of them); the beam search still returns three disjoint chains at once
+    import time
+
+    rng = np.random.default_rng(0)
+    candidates = [[(rng.uniform(-3000, 3000, 2), np.arange(5), float(rng.uniform(100, 1000)), np.eye(2))
+                   for _ in range(6)] for _ in range(10)]
+    t = time.perf_counter()
+    chains = associate(candidates, {}, np.array([400.0, 300.0]))
+    assert time.perf_counter() - t < 5.0
+    assert len(chains) == 3 and all(len(c) == 10 for c in chains)
+    for m in range(10):
+        assert len({c[m] for c in chains}) == 3
+        best3 = sorted(range(6), key=lambda k: -candidates[m][k][2])[:3]
+        assert {c[m] for c in chains} == set(best3)  # the strongest candidates, one per chain
+
+
+def test_ordinary_tracks_keep_off_the_corners():
+    from recon.photos.vanishing import ordinary_tracks
+
+    rng = np.random.default_rng(1)
+    obs = np.stack([rng.uniform([0, 0], [800, 600], (200, 2)) for _ in range(3)])
+    chosen = ordinary_tracks(obs, image_size=(800, 600))
+    assert len(set(chosen.tolist())) == 4
+    assert ((obs[:, chosen] >= [40, 30]) & (obs[:, chosen] <= [760, 570])).all()
+    anywhere = ordinary_tracks(obs)
+    assert not ((obs[:, anywhere] >= [40, 30]) & (obs[:, anywhere] <= [760, 570])).all()

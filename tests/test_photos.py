@@ -160,8 +160,14 @@ def test_stages_skip_when_current_and_redo_when_inputs_change(report, capsys):
     assert main(["reconstruct", str(scene)]) == 0
     assert "reconstruct: current" not in capsys.readouterr().err
     assert main(["export", str(scene)]) == 0
-    assert "export: PLY" in capsys.readouterr().err
-    assert json.loads((out / "report.json").read_text())["K"] == rep["K"]  # same data, same result
+    err = capsys.readouterr().err
+    assert "export: PLY" in err
+    redone = json.loads((out / "report.json").read_text())
+    assert redone["K"] == rep["K"]  # same data, same result
+    # the comparison was of the earlier reconstruction: left out until compare runs again
+    assert "comparison" not in redone and "older than the reconstruction" in err
+    assert main(["compare", str(scene)]) == 0 and main(["export", str(scene)]) == 0
+    assert json.loads((out / "report.json").read_text())["comparison"] == rep["comparison"]
 
 
 def test_stage_needs_its_input(tmp_path, scene):

@@ -11,13 +11,14 @@ When labels.json gives no ``lines``, recon finds them itself inside each image's
    the best supported hypotheses are refitted (weighted least squares,
    :func:`recon.photos.vanishing.vanishing_point`), the best after refitting is kept, fitted
    again without what is 3 robust σ off, and its segments leave the search. A few more
-   candidates than three are kept; points inside the outline are dropped.
+   candidates than three are kept; points inside the outline are dropped, and candidates
+   within half a degree of a stronger one are merged into it.
 3. **The same direction in every image.** A vanishing point is the image of a point at infinity,
    so the candidates of one direction in two images satisfy their epipolar constraint
-   ṽ_jᵀ F_ij ṽ_i = 0 (F from the tracks, OpenCV's USAC/MAGSAC). Every chain of one candidate
-   per image whose pairs all satisfy it (chi² with the points' covariances, and an angle test
-   in a nominal camera) is found by depth-first search, and the three chains with the most
-   segment length that are distinct in every image become directions 1..3.
+   ṽ_jᵀ F_ij ṽ_i = 0 (F from the tracks, OpenCV's USAC/MAGSAC). Three times, the chain of one
+   candidate per image whose pairs all satisfy it (chi² with the points' covariances, and an
+   angle test in a nominal camera) with the most segment length is found by a beam search over
+   the images, and its candidates leave the search: directions 1..3.
 
 The end-point noise of the segments (``line_sigma_px``) is estimated from their scatter about
 the fitted vanishing points, pooled over all images and directions, and scaled up by the
@@ -51,6 +52,12 @@ MERGE_TOL_PX = 0.6
 LOCAL_OPTIMIZATIONS = 8
 #: candidates kept per image
 CANDIDATES = 6
+#: partial chains kept by the beam search that joins one direction across the images
+BEAM = 64
+#: candidates of one image closer than this (degrees, nominal camera) are one direction
+DUPLICATE_DEG = 0.5
+#: directions closer than this (degrees, nominal camera) in one image are one direction twice
+DISTINCT_DEG = 10.0
 #: chi-square (1 dof) under which two images' candidates satisfy their epipolar constraint
 EPIPOLAR_CHI2 = 16.0
 
@@ -312,41 +319,38 @@ def _compatible(F: dict, i, a, j, b, centre) -> bool:
             and _epipolar_angle(F[(i, j)], a[0], b[0], centre) < EPIPOLAR_ANGLE_DEG)
 
 
-def associate(candidates: list, F: dict, centre: np.ndarray) -> list:
+def associate(candidates: list, F: dict, centre: np.ndarray, beam: int = BEAM) -> list:
     """Three directions from per-image candidates [[(v (2,), members, score, cov (2, 2)), ...]
-    per image]: every chain of at most one candidate per image, two images or more, whose
-    every pair satisfies the epipolar constraint (``centre`` (2,) the image centre, px, for the
-    slack), found by depth-first search; then greedily the three with the most score that are
-    distinct in every image. Returns [{image index: candidate index}] × 3. Raises ReconError
-    when fewer than three such directions are found."""
+    per image]. Three rounds: the chain of at most one candidate per image (two images or more)
+    whose every pair satisfies the epipolar constraint (``centre`` (2,) the image centre, px,
+    for the slack) and whose candidates have the most score, by a beam search over the images
+    (the ``beam`` best partial chains kept); its candidates then leave the search. Returns
+    [{image index: candidate index}] × 3. Raises ReconError when fewer than three such
+    directions are found."""
     M = len(candidates)
     ok = {}
     for i in range(M):
         for j in range(i + 1, M):
             ok[i, j] = np.array([[_compatible(F, i, a, j, b, centre) for b in candidates[j]]
                                  for a in candidates[i]], bool).reshape(len(candidates[i]), len(candidates[j]))
-    chains = []
-
-    def extend(m: int, chain: dict) -> None:
-        if m == M:
-            if len(chain) >= 2:
-                chains.append((sum(candidates[k][c][2] for k, c in chain.items()), dict(chain)))
-            return
-        extend(m + 1, chain)
-        for c in range(len(candidates[m])):
-            if all(ok[k, m][kc, c] for k, kc in chain.items()):
-                chain[m] = c
-                extend(m + 1, chain)
-                del chain[m]
-
-    extend(0, {})
-    chains.sort(key=lambda sc: -sc[0])
+    used = [set() for _ in range(M)]
     chosen = []
-    for _, c in chains:
-        if all(all(o.get(k) != v for k, v in c.items()) for o in chosen):
-            chosen.append(c)
-        if len(chosen) == 3:
+    for _ in range(3):
+        states = [(0.0, {})]
+        for m in range(M):
+            grown = list(states)
+            for score, chain in states:
+                for c in range(len(candidates[m])):
+                    if c not in used[m] and all(ok[k, m][kc, c] for k, kc in chain.items()):
+                        grown.append((score + candidates[m][c][2], {**chain, m: c}))
+            grown.sort(key=lambda sc: (-sc[0], -len(sc[1])))
+            states = [(0.0, {})] + [sc for sc in grown if sc[1]][: beam - 1]  # the empty chain stays
+        best = next((c for _, c in states if len(c) >= 2), None)
+        if best is None:
             break
+        chosen.append(best)
+        for m, c in best.items():
+            used[m].add(c)
     if len(chosen) < 3:
         raise ReconError(
             "vanishing_points_not_found",
@@ -355,6 +359,58 @@ def associate(candidates: list, F: dict, centre: np.ndarray) -> list:
             "a region whose edges run along the three directions.",
         )
     return chosen
+
+
+def _distinct(chains: list, cands: list, centre: np.ndarray) -> list:
+    """The chains without members that another, stronger chain's point in the same image is
+    within ``DISTINCT_DEG`` of (nominal camera): two directions of a building are tens of
+    degrees apart. Near an epipole (a camera moving along a facade) the epipolar test passes
+    almost anything, and a copy of a strong direction can join a weak chain there. Raises
+    ReconError when a direction is then left in fewer than two images."""
+    out = []
+    for chain in chains:
+        kept = {m: c for m, c in chain.items()
+                if all(m not in o or np.degrees(np.arccos(min(abs(_nominal_ray(cands[m][c][0], centre)
+                                                              @ _nominal_ray(cands[m][o[m]][0], centre)), 1.0)))
+                       >= DISTINCT_DEG for o in out)}
+        if len(kept) < 2:
+            raise ReconError(
+                "vanishing_points_not_found",
+                f"recon found {len(out)} distinct vanishing direction(s) across the images, not three (another "
+                "was a copy of one of them). Draw the lines in labels.json ('lines': two or more segments per "
+                "direction in each image), or photograph the three directions more obliquely.",
+            )
+        out.append(kept)
+    return out
+
+
+def _nominal_ray(v: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Unit ray (3,) of pixel v (2,) in a camera of focal 2 |centre| and principal point centre."""
+    r = np.r_[(v - centre) / (2.0 * np.linalg.norm(centre)), 1.0]
+    return r / np.linalg.norm(r)
+
+
+def _merge_duplicates(cands: list, seg: np.ndarray, tol_px: float, centre: np.ndarray) -> list:
+    """Candidates [(v (2,), members, score)] of one image with those within ``DUPLICATE_DEG`` of a
+    stronger one (nominal camera) merged into it: the union of their segments refitted. A group
+    of parallel edges that sequential RANSAC split (a lens, a stepped facade) is one direction."""
+    out = []
+    for v, members, score in sorted(cands, key=lambda c: -c[2]):
+        ray = _nominal_ray(v, centre)
+        for k, (w, wm, _) in enumerate(out):
+            if np.degrees(np.arccos(min(abs(ray @ _nominal_ray(w, centre)), 1.0))) < DUPLICATE_DEG:
+                union = np.union1d(wm, members)
+                p = vanishing_point(seg[union], weighted=True)
+                r = _residuals(seg[union], p[None])[0]
+                core = union[r < max(3.0 * 1.4826 * np.median(r), 0.25 * tol_px)]
+                if len(core) >= 3:
+                    p = vanishing_point(seg[core], weighted=True)
+                    if abs(p[2]) > 1e-9:
+                        out[k] = (p[:2] / p[2], core, float(_lengths(seg[core]).sum()))
+                break
+        else:
+            out.append((v, members, score))
+    return sorted(out, key=lambda c: -c[2])
 
 
 def detect_vanishing_lines(grays: list, polygons: list, observations: np.ndarray,
@@ -381,10 +437,11 @@ def detect_vanishing_lines(grays: list, polygons: list, observations: np.ndarray
         # lines meeting inside the outline radiate from a point of the object (texture), they
         # are not parallel edges seen in perspective
         cs = [c for c in cs if not _inside(poly, c[0][None], 0.0)[0]]
+        cs = _merge_duplicates(cs, seg, tol, np.array([grays[0].shape[1] / 2, grays[0].shape[0] / 2]))
         cands.append([(v, m, s, vanishing_point_covariance(seg[m], v, tol / 2)) for v, m, s in cs])
     h, w = grays[0].shape[:2]
     F = fundamental_matrices(observations)
-    chains = associate(cands, F, np.array([w / 2, h / 2]))
+    chains = _distinct(associate(cands, F, np.array([w / 2, h / 2])), cands, np.array([w / 2, h / 2]))
     # the end-point noise from the residuals about each fitted point (one dof per segment, two per point)
     r2, dof = 0.0, 0
     for chain in chains:

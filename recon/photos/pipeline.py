@@ -390,7 +390,7 @@ def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     points, cov = vanishing_observations(labels, photos, undistort)
     observations = np.concatenate([tracks.observations, points], axis=1)
     covariance = np.concatenate([np.full((M, N, 2, 2), np.nan), cov], axis=1)
-    p4, p5, p6, p7 = ordinary_tracks(tracks.observations)
+    p4, p5, p6, p7 = ordinary_tracks(tracks.observations, image_size=list_images(ws.image_dir, read=False)[2])
     v = N + np.arange(3)
     pairs = np.array([[v[0], v[0]], [v[1], v[1]], [v[2], v[2]], [p4, p6], [p5, p7]])
     at_infinity = np.zeros(N + 3, bool)
@@ -728,6 +728,11 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
         raise ReconError("missing_stage", f"{rec_path} does not exist; run `recon reconstruct` first.")
     cmp_path = ws.work_path("comparison.json")
     report_path = ws.path("report.json")
+    if os.path.exists(cmp_path) and not _current([cmp_path], [rec_path]):
+        # a comparison of an earlier reconstruction (recon run --no-colmap after a run with
+        # COLMAP): not this result's
+        _say("export: the comparison with COLMAP is older than the reconstruction; left out (run `recon compare`)")
+        os.remove(cmp_path)
     inputs = [rec_path] + ([cmp_path] if os.path.exists(cmp_path) else [])
     if not force and _current([report_path, ws.path("points.ply"), ws.path("model")], inputs):
         _say("export: current, skipped")

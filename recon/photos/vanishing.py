@@ -119,10 +119,22 @@ def vanishing_observations(labels: Labels, names: list[str], undistort=None) -> 
     return obs, cov
 
 
-def ordinary_tracks(observations: np.ndarray, k: int = 4) -> np.ndarray:
+def ordinary_tracks(observations: np.ndarray, k: int = 4, image_size: tuple | None = None,
+                    inner: float = 0.8) -> np.ndarray:
     """``k`` tracks (indices) for the ordinary points: among those seen in the most views, far
-    apart in the first image that sees them all (farthest-point sampling, deterministic)."""
+    apart in the first image that sees them all (farthest-point sampling, deterministic). With
+    ``image_size`` (width, height), tracks seen outside the central ``inner`` of the image (by
+    width and height) are left out while enough remain: farthest-point sampling otherwise goes
+    for the corners, where the lens bends most and a track is likeliest to be an outlier."""
     seen = np.isfinite(observations[..., 0])
+    if image_size is not None:
+        w, h = image_size
+        lo, hi = (1 - inner) / 2 * np.array([w, h]), (1 + inner) / 2 * np.array([w, h])
+        with np.errstate(invalid="ignore"):
+            out = (seen & ((observations < lo) | (observations > hi)).any(axis=-1)).any(axis=0)
+        central = seen & ~out[None]
+        if (central.sum(axis=0) == central.sum(axis=0).max()).sum() >= 4 * k:
+            seen = central
     count = seen.sum(axis=0)
     best = np.flatnonzero(count == count.max())
     if len(best) < k:
