@@ -635,18 +635,21 @@ def affine_from_quasi_affine(
     # split between the two labelled regions), not an affine correspondence.
     i, j = correspondences[:, 0], correspondences[:, 1]
     finite_pair = ~inf[i] & ~inf[j]
-    # both points seen in two views or more (observations dropped as outliers can leave one
-    # side with none, and then anything "fits" one point)
-    both_seen = (np.isfinite(obs_n[:, i, 0]).sum(0) >= 2) & (np.isfinite(obs_n[:, j, 0]).sum(0) >= 2)
-    same = finite_pair & both_seen & (pair_reprojection_errors(np.eye(4), cams, obs_n[:, i], obs_n[:, j]) < thr)
-    kept = np.flatnonzero(~same)
+    same = finite_pair & (pair_reprojection_errors(np.eye(4), cams, obs_n[:, i], obs_n[:, j]) < thr)
+    # a side seen in fewer than two views (its observations dropped as outliers) cannot tell a
+    # static point from a pair, nor place one: such pairs are left out too, and not counted as
+    # static points
+    unseen = (np.isfinite(obs_n[:, i, 0]).sum(0) < 2) | (np.isfinite(obs_n[:, j, 0]).sum(0) < 2)
+    same &= ~unseen
+    kept = np.flatnonzero(~same & ~unseen)
     correspondences = correspondences[kept]
     i, j = correspondences[:, 0], correspondences[:, 1]
     if len(correspondences) < 5:
         raise ReconError(
             "too_few_correspondences",
             f"{len(correspondences)} pairs are left once {int(same.sum())} pairs of one static point "
-            "(the same scene point in both regions) are removed; at least 5 are needed.",
+            f"(the same scene point in both regions) and {int(unseen.sum())} with a side seen in fewer than two "
+            "views are removed; at least 5 are needed.",
         )
     X, Y = rec.points[i], rec.points[j]
     if len(correspondences) > 5:
@@ -704,8 +707,9 @@ def affine_from_quasi_affine(
     X_a[inf, 3] = 0.0
     X_a[inf] = unit_rows(X_a[inf]) if inf.any() else X_a[inf]
     diag["num_inliers"] = int(inl.sum())
-    diag["num_correspondences"] = int(len(correspondences) + same.sum())
+    diag["num_correspondences"] = int(len(same))
     diag["num_same_point_pairs"] = int(same.sum())
+    diag["num_pairs_unseen"] = int(unseen.sum())
     out = AffineReconstruction(
         cameras=cams_a,
         points=X_a,
