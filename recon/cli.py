@@ -190,7 +190,8 @@ def build_parser() -> argparse.ArgumentParser:
         "run",
         help="photos + labels -> calibrated camera and metric point cloud (all stages)",
         description="Reconstruct a scene folder holding images/ (one fixed-zoom camera) and labels.json "
-        "(the two objects' outlines): COLMAP SIFT features and matches, automatic A/B point pairs, the "
+        "(the two objects' outlines): COLMAP SIFT features and matches, automatic A/B point pairs (for "
+        "the vanishing scenario: the drawn lines, or lines found inside polygon A when none are drawn), the "
         "stratified reconstruction, COLMAP's own reconstruction for comparison, and exports "
         "(OUT/points.ply, OUT/model/, OUT/model_text/, OUT/colmap/, OUT/report.json). Stages whose "
         "output is newer than their inputs are skipped.",
