@@ -423,6 +423,7 @@ def metric_bundle_adjustment(
     covariance: bool = False,
     observation_covariance: np.ndarray | None = None,
     undistorted: np.ndarray | None = None,
+    affine_model: str = "affine",
 ) -> tuple[MetricModel, LMResult]:
     """Metric bundle adjustment with one shared K and, optionally, the affine constraint.
 
@@ -457,6 +458,12 @@ def metric_bundle_adjustment(
     undistorted : (N,) bool, optional
         Columns observed free of distortion (vanishing points of undistorted lines): k1 does
         not apply to them.
+    affine_model : {"affine", "similarity", "rigid"}
+        "similarity": A is known to be a similarity (s Q, t with Q orthogonal: a copy, a
+        reflection or a rigid motion) and is adjusted as one, 7 parameters instead of 12,
+        started from the similarity nearest the given A (polar decomposition). "rigid": the
+        same with s = 1 (a rigid motion or a mirror reflection; the metric frame's own scale
+        does not change that), 6 parameters.
 
     Returns
     -------
@@ -505,7 +512,10 @@ def metric_bundle_adjustment(
     names = INTRINSICS_PARAMS[intrinsics]
     nk = len(names)
     nr = 1 if refine_radial else 0
-    na = 12 if use_affine else 0
+    if affine_model not in ("affine", "similarity", "rigid"):
+        raise ValueError(f"affine_model must be 'affine', 'similarity' or 'rigid', not {affine_model!r}")
+    similarity = use_affine and affine_model != "affine"
+    na = ({"similarity": 7, "rigid": 6}.get(affine_model, 12)) if use_affine else 0
     q = nk + nr + 6 + na
     p = nk + nr + 6 * (M - 1) + na
     slot_index = np.full((S, q), -1)
@@ -515,7 +525,7 @@ def metric_bundle_adjustment(
         if m > 0:
             slot_index[s, nk + nr : nk + nr + 6] = nk + nr + 6 * (m - 1) + np.arange(6)
         if use_affine and s >= M:
-            slot_index[s, nk + nr + 6 :] = nk + nr + 6 * (M - 1) + np.arange(12)
+            slot_index[s, nk + nr + 6 :] = nk + nr + 6 * (M - 1) + np.arange(na)
 
     def local_basis(X):
         Bp = orthogonal_complement(X)  # (nb, 4, 3)
@@ -579,7 +589,15 @@ def metric_bundle_adjustment(
         A[..., o : o + 3] = Jy @ (-skew(Y3))
         A[..., o + 3 : o + 6] = Jy * Xs[..., 3][..., None, None]
         # Camera 0's pose columns map to no parameter (slot_index -1): their values are unused.
-        if use_affine:
+        if similarity:  # Y3 = L X3 + t w with L = s Q: a rotation, a translation, log s
+            LX = X[:, :3] @ Aff[:3, :3].T
+            dY = np.zeros((nb, 3, na))
+            dY[:, :, :3] = -skew(LX)
+            dY[:, :, 3:6] = X[:, 3][:, None, None] * np.eye(3)
+            if na == 7:
+                dY[:, :, 6] = LX
+            A[M:, :, :, o + 6 :] = Jy[M:] @ np.einsum("sij,njk->snik", Rs[M:], dY)
+        elif use_affine:
             dy_da = np.einsum("sir,nc->snirc", Rs[M:], X).reshape(M, nb, 3, 12)
             A[M:, :, :, o + 6 :] = Jy[M:] @ dy_da
         Bp = local_basis(X)
@@ -601,7 +619,13 @@ def metric_bundle_adjustment(
         t = t.copy()
         R[1:] = rotation_from_axis_angle(dc[:, :3]) @ R[1:]
         t[1:] = t[1:] + dc[:, 3:]
-        if use_affine:
+        if similarity:
+            da = dtheta[o + 6 * (M - 1) :]
+            Aff = Aff.copy()
+            scale = np.exp(da[6]) if na == 7 else 1.0
+            Aff[:3, :3] = scale * rotation_from_axis_angle(da[None, :3])[0] @ Aff[:3, :3]
+            Aff[:3, 3] = Aff[:3, 3] + da[3:6]
+        elif use_affine:
             Aff = Aff.copy()
             Aff[:3] += dtheta[o + 6 * (M - 1) :].reshape(3, 4)
         Xn = unit_rows(X + np.einsum("ncd,nd->nc", local_basis(X), dX))
@@ -616,7 +640,8 @@ def metric_bundle_adjustment(
         float(model.radial),
         model.rotations.copy(),
         model.translations.copy(),
-        None if not use_affine else np.asarray(model.affine, float).copy(),
+        None if not use_affine else (_nearest_similarity(model.affine, rigid=na == 6) if similarity
+                                     else np.asarray(model.affine, float).copy()),
     )
     res = schur_levenberg_marquardt(
         evaluate, update, theta0, X0, slot_index, p, max_iterations=max_iterations, huber=huber,
@@ -637,6 +662,18 @@ def metric_bundle_adjustment(
         points=points,
     )
     return out, res
+
+
+def _nearest_similarity(A: np.ndarray, rigid: bool = False) -> np.ndarray:
+    """The similarity (4, 4) nearest an affine map A (4, 4): its linear part's polar factor Q
+    (orthogonal, a reflection where det < 0) times the mean singular value (1 when ``rigid``),
+    A's translation."""
+    A = np.asarray(A, float)
+    U, S, Vt = np.linalg.svd(A[:3, :3])
+    out = np.eye(4)
+    out[:3, :3] = (1.0 if rigid else S.mean()) * (U @ Vt)
+    out[:3, 3] = A[:3, 3]
+    return out
 
 
 def whitening_from_covariance(cov: np.ndarray) -> np.ndarray:

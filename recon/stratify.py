@@ -108,6 +108,7 @@ def stratified_reconstruction(
     reuse: StratifiedReconstruction | None = None,
     observation_covariance: np.ndarray | None = None,
     undistorted: np.ndarray | None = None,
+    rigid: bool = False,
 ) -> StratifiedReconstruction:
     """Metric reconstruction and K from images of two objects related by a 3-D affine map.
 
@@ -141,6 +142,10 @@ def stratified_reconstruction(
         mirror, moving): RANSAC then drops samples whose Ĥ cannot be one (see
         :func:`recon.affine.homography3d_ransac`). On a thin scene such as a facade, a wrong
         Ĥ that is right on the dominant plane gathers as large a consensus as the true one.
+        The metric adjustment then adjusts A as a similarity (7 parameters, not 12).
+    rigid : bool
+        With ``similarity``: A is a rigid motion or a mirror reflection (scale 1: moving,
+        mirror), and the metric adjustment holds its scale at 1 (6 parameters).
     huber : float, optional
         Huber threshold (px) for both bundle adjustments; None for plain least squares.
     observation_covariance : (M, N, 2, 2) float, optional
@@ -254,6 +259,7 @@ def stratified_reconstruction(
         aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
         obs_cov=_relative_covariance(obs_cov, proj.rms), raw=raw if distortion else None, proj=proj,
         warm=None if reuse is None else reuse.metric, undistorted=undistorted if distortion else None,
+        similarity="rigid" if similarity and rigid else similarity,
     )
     timings["metric"] = time.perf_counter() - t
     limit = max(METRIC_RMS_LIMIT_PX, METRIC_RMS_LIMIT_RATIO * proj.rms)
@@ -337,7 +343,7 @@ def _relative_covariance(cov: np.ndarray | None, keypoint_rms: float) -> np.ndar
 
 
 def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial, obs_cov=None, raw=None, proj=None,
-                  warm=None, undistorted=None):
+                  warm=None, undistorted=None, similarity=False):
     """The linear K and metric frame from the undistorted ``obs``, then (``refine``) the metric
     bundle adjustment. With ``raw`` (the observed pixels, outliers NaN) it adjusts on those,
     with the whole distortion as k1 about the principal point, started from the projective
@@ -391,6 +397,7 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
             model, raw if on_raw else obs, pairs=inl, at_infinity=inf, intrinsics=intrinsics,
             refine_radial=refine_radial, huber=huber, covariance=True, observation_covariance=obs_cov,
             undistorted=undistorted if on_raw else None,
+            affine_model="rigid" if similarity == "rigid" else ("similarity" if similarity else "affine"),
         )
         K, R, t, A, radial = out.K, out.rotations, out.translations, out.affine, out.radial
         X = out.points.copy()

@@ -302,3 +302,24 @@ class TestPureReflection:
         scene = random_scene(200, 6, rng=seed, scenario="reflection")
         res = stratified_reconstruction(noisy(scene, 0.5, seed), scene.correspondences, rng=0)
         assert np.abs(res.K - scene.K).max() < self.NOISY_K_TOL_PX
+
+
+@pytest.mark.parametrize("scenario, rigid", [("moving", True), ("mirror", True), ("similar", False)])
+def test_a_known_to_be_a_similarity_is_adjusted_as_one(scenario, rigid):
+    # 8 paper scenes with 1 px of noise: told that A is a similarity (rigid: of scale 1), the
+    # metric adjustment returns one (Aᵀ A = s² I, s = 1 when rigid), and K is on average at
+    # least as close to the truth as with a general affine A
+    err = {False: [], True: []}
+    for k in range(8):
+        scene = make_scene(scenario, rng=20 + k)
+        obs = noisy(scene, 1.0, seed=k)
+        for known in (False, True):
+            res = _run(scene, obs, similarity=known, rigid=rigid and known)
+            err[known].append(np.abs(res.K - scene.K).max())
+            if known:
+                L = res.metric.affine[:3, :3]
+                s2 = np.trace(L.T @ L) / 3
+                np.testing.assert_allclose(L.T @ L, s2 * np.eye(3), atol=1e-9 * max(s2, 1.0))
+                if rigid:
+                    assert abs(s2 - 1.0) < 1e-9
+    assert np.mean(err[True]) <= np.mean(err[False])

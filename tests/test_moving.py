@@ -14,12 +14,12 @@ from recon.photos.render import make_moving
 from .conftest import render_scene, run_scene
 
 #: 800×600, three fixed cameras (full K): what recon must reach. The weakest geometry of the
-#: suite: recon's own 1 σ is 5 and 13 px for (u0, v0), 2.3 % for f and 10 % for k1 here, so
-#: the bounds are 2-3 σ (and the error must agree with the σ recon reports).
-FOCAL_REL_TOL = 0.04
-PRINCIPAL_POINT_TOL_PX = 30.0
+#: suite; with A adjusted as a rigid motion recon gets 0.8 % and 1.2 px here (with a general
+#: affine A it was 3.1 % and 27 px, and these bounds were 4 % and 30 px)
+FOCAL_REL_TOL = 0.02
+PRINCIPAL_POINT_TOL_PX = 8.0
 PRINCIPAL_POINT_MAX_SIGMA = 4.0
-K1_REL_TOL = 0.3
+K1_REL_TOL = 0.15
 CAMERA_CENTER_REL_TOL = 0.01
 
 

@@ -288,7 +288,8 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
             undistorted=undistorted,  # vanishing points of undistorted lines: no lens model on them
             image_size=size, max_outlier_fraction=0.05, reject_outliers=True, at_infinity=inf if vanishing else None,
             planes=faces if len(faces) >= 4 else None,  # WH02 check on H_inf (Prop. 5)
-            similarity=labels.scenario in SIMILARITY_SCENARIOS, reuse=reuse, observation_covariance=cov,
+            similarity=labels.scenario in SIMILARITY_SCENARIOS, rigid=labels.scenario in RIGID_SCENARIOS,
+            reuse=reuse, observation_covariance=cov,
         )
 
     res, extra_diagnostics["attempts"] = _solve_with_restarts(solve, corr)
@@ -519,6 +520,7 @@ def _solve_with_restarts(solve, corr: np.ndarray):
 
 
 SIMILARITY_SCENARIOS = ("similar", "mirror", "moving")  # A is a similarity, reflection or rigid motion
+RIGID_SCENARIOS = ("mirror", "moving")  # and of scale 1: a mirror image, the object after it moved
 GUIDED_SCENARIOS = ("similar", "affine", "mirror")  # pairs from descriptors; a second round can add more
 GUIDED_BELOW = 300  # inlier pairs of the first round under which the second round runs
 
