@@ -259,7 +259,7 @@ def stratified_reconstruction(
         aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
         obs_cov=_relative_covariance(obs_cov, proj.rms), raw=raw if distortion else None, proj=proj,
         warm=None if reuse is None else reuse.metric, undistorted=undistorted if distortion else None,
-        similarity="rigid" if similarity and rigid else similarity,
+        affine_model=("rigid" if rigid else "similarity") if similarity else "affine",
     )
     timings["metric"] = time.perf_counter() - t
     limit = max(METRIC_RMS_LIMIT_PX, METRIC_RMS_LIMIT_RATIO * proj.rms)
@@ -343,7 +343,7 @@ def _relative_covariance(cov: np.ndarray | None, keypoint_rms: float) -> np.ndar
 
 
 def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial, obs_cov=None, raw=None, proj=None,
-                  warm=None, undistorted=None, similarity=False):
+                  warm=None, undistorted=None, affine_model="affine"):
     """The linear K and metric frame from the undistorted ``obs``, then (``refine``) the metric
     bundle adjustment. With ``raw`` (the observed pixels, outliers NaN) it adjusts on those,
     with the whole distortion as k1 about the principal point, started from the projective
@@ -396,8 +396,7 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
         out, res = metric_bundle_adjustment(
             model, raw if on_raw else obs, pairs=inl, at_infinity=inf, intrinsics=intrinsics,
             refine_radial=refine_radial, huber=huber, covariance=True, observation_covariance=obs_cov,
-            undistorted=undistorted if on_raw else None,
-            affine_model="rigid" if similarity == "rigid" else ("similarity" if similarity else "affine"),
+            undistorted=undistorted if on_raw else None, affine_model=affine_model,
         )
         K, R, t, A, radial = out.K, out.rotations, out.translations, out.affine, out.radial
         X = out.points.copy()

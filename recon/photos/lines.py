@@ -204,6 +204,13 @@ def _residuals(seg: np.ndarray, v: np.ndarray) -> np.ndarray:
     return a / norm
 
 
+def _robust_core(seg: np.ndarray, members: np.ndarray, v: np.ndarray, tol_px: float) -> np.ndarray:
+    """The members (indices into segments (S, 4)) whose lines pass within 3 robust σ of the
+    point v (3,) homogeneous (σ from their median residual; never under a quarter of tol_px)."""
+    r = _residuals(seg[members], v[None])[0]
+    return members[r < max(3.0 * 1.4826 * np.median(r), 0.25 * tol_px)]
+
+
 def vanishing_candidates(segments: np.ndarray, tol_px: float, rng: np.random.Generator,
                          count: int = CANDIDATES, samples: int = 600) -> list:
     """Up to ``count`` vanishing points of segments (S, 4), strongest first, by sequential RANSAC
@@ -213,6 +220,7 @@ def vanishing_candidates(segments: np.ndarray, tol_px: float, rng: np.random.Gen
     fitted to those within 3 robust σ of it."""
     seg = np.asarray(segments, float)
     length = _lengths(seg)
+    lines = np.cross(np.c_[seg[:, :2], np.ones(len(seg))], np.c_[seg[:, 2:], np.ones(len(seg))])
     free = np.ones(len(seg), bool)
     out = []
     while len(out) < count and free.sum() >= 3:
@@ -220,7 +228,6 @@ def vanishing_candidates(segments: np.ndarray, tol_px: float, rng: np.random.Gen
         p = length[idx] / length[idx].sum()
         pairs = rng.choice(idx, (samples, 2), p=p)
         pairs = pairs[pairs[:, 0] != pairs[:, 1]]
-        lines = np.cross(np.c_[seg[:, :2], np.ones(len(seg))], np.c_[seg[:, 2:], np.ones(len(seg))])
         v = np.cross(lines[pairs[:, 0]], lines[pairs[:, 1]])
         v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
         inl = _residuals(seg[idx], v) < tol_px
@@ -240,8 +247,7 @@ def vanishing_candidates(segments: np.ndarray, tol_px: float, rng: np.random.Gen
         free[members] = False  # all of them: none starts another candidate
         core, w = members, vanishing_point(seg[members], weighted=True)
         for _ in range(2):  # the final fit without what is off by more than 3 robust σ
-            r = _residuals(seg[members], w[None])[0]
-            keep = members[r < max(3.0 * 1.4826 * np.median(r), 0.25 * tol_px)]
+            keep = _robust_core(seg, members, w, tol_px)
             if len(keep) < 3:
                 break
             core, w = keep, vanishing_point(seg[keep], weighted=True)
@@ -298,8 +304,7 @@ EPIPOLAR_ANGLE_DEG = 5.0
 def _epipolar_angle(F: np.ndarray, vi: np.ndarray, vj: np.ndarray, centre: np.ndarray) -> float:
     """The larger of the two angles (degrees) of vi (2,) from vj's epipolar plane and of vj
     from vi's, as rays of a camera with focal length 2 |centre| and principal point centre."""
-    f = 2.0 * np.linalg.norm(centre)
-    T = np.array([[1 / f, 0, -centre[0] / f], [0, 1 / f, -centre[1] / f], [0, 0, 1.0]])
+    T = _nominal_camera(centre)
     Fn = np.linalg.inv(T).T @ F @ np.linalg.inv(T)
     ri, rj = T @ np.r_[vi, 1.0], T @ np.r_[vj, 1.0]
     ri, rj = ri / np.linalg.norm(ri), rj / np.linalg.norm(rj)
@@ -370,9 +375,8 @@ def _distinct(chains: list, cands: list, centre: np.ndarray) -> list:
     out = []
     for chain in chains:
         kept = {m: c for m, c in chain.items()
-                if all(m not in o or np.degrees(np.arccos(min(abs(_nominal_ray(cands[m][c][0], centre)
-                                                              @ _nominal_ray(cands[m][o[m]][0], centre)), 1.0)))
-                       >= DISTINCT_DEG for o in out)}
+                if all(m not in o or _nominal_angle_deg(cands[m][c][0], cands[m][o[m]][0], centre) >= DISTINCT_DEG
+                       for o in out)}
         if len(kept) < 2:
             raise ReconError(
                 "vanishing_points_not_found",
@@ -384,10 +388,18 @@ def _distinct(chains: list, cands: list, centre: np.ndarray) -> list:
     return out
 
 
-def _nominal_ray(v: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    """Unit ray (3,) of pixel v (2,) in a camera of focal 2 |centre| and principal point centre."""
-    r = np.r_[(v - centre) / (2.0 * np.linalg.norm(centre)), 1.0]
-    return r / np.linalg.norm(r)
+def _nominal_camera(centre: np.ndarray) -> np.ndarray:
+    """K⁻¹ (3, 3) of the nominal camera the angle tests use: focal 2 |centre| (about the image
+    diagonal), principal point ``centre`` (2,)."""
+    f = 2.0 * np.linalg.norm(centre)
+    return np.array([[1 / f, 0, -centre[0] / f], [0, 1 / f, -centre[1] / f], [0, 0, 1.0]])
+
+
+def _nominal_angle_deg(v: np.ndarray, w: np.ndarray, centre: np.ndarray) -> float:
+    """Angle (degrees) between the rays of pixels v and w (2,) in the nominal camera."""
+    rv, rw = (_nominal_camera(centre) @ np.r_[x, 1.0] for x in (v, w))
+    c = abs(rv @ rw) / (np.linalg.norm(rv) * np.linalg.norm(rw))
+    return float(np.degrees(np.arccos(min(c, 1.0))))
 
 
 def _merge_duplicates(cands: list, seg: np.ndarray, tol_px: float, centre: np.ndarray) -> list:
@@ -396,13 +408,10 @@ def _merge_duplicates(cands: list, seg: np.ndarray, tol_px: float, centre: np.nd
     of parallel edges that sequential RANSAC split (a lens, a stepped facade) is one direction."""
     out = []
     for v, members, score in sorted(cands, key=lambda c: -c[2]):
-        ray = _nominal_ray(v, centre)
         for k, (w, wm, _) in enumerate(out):
-            if np.degrees(np.arccos(min(abs(ray @ _nominal_ray(w, centre)), 1.0))) < DUPLICATE_DEG:
+            if _nominal_angle_deg(v, w, centre) < DUPLICATE_DEG:
                 union = np.union1d(wm, members)
-                p = vanishing_point(seg[union], weighted=True)
-                r = _residuals(seg[union], p[None])[0]
-                core = union[r < max(3.0 * 1.4826 * np.median(r), 0.25 * tol_px)]
+                core = _robust_core(seg, union, vanishing_point(seg[union], weighted=True), tol_px)
                 if len(core) >= 3:
                     p = vanishing_point(seg[core], weighted=True)
                     if abs(p[2]) > 1e-9:
@@ -424,8 +433,9 @@ def detect_vanishing_lines(grays: list, polygons: list, observations: np.ndarray
     distortion before the vanishing points are fitted; the segments returned are as found in
     the images, the points are undistorted.
     """
-    diag = float(np.hypot(*grays[0].shape[:2]))
-    tol = max(1.0, 5e-4 * diag)
+    h, w = grays[0].shape[:2]
+    centre = np.array([w / 2, h / 2])
+    tol = max(1.0, 5e-4 * float(np.hypot(h, w)))
     found = [detect_segments(g, p) for g, p in zip(grays, polygons)]
     if undistort is None:
         undistort = lambda x: x  # noqa: E731
@@ -437,11 +447,10 @@ def detect_vanishing_lines(grays: list, polygons: list, observations: np.ndarray
         # lines meeting inside the outline radiate from a point of the object (texture), they
         # are not parallel edges seen in perspective
         cs = [c for c in cs if not _inside(poly, c[0][None], 0.0)[0]]
-        cs = _merge_duplicates(cs, seg, tol, np.array([grays[0].shape[1] / 2, grays[0].shape[0] / 2]))
+        cs = _merge_duplicates(cs, seg, tol, centre)
         cands.append([(v, m, s, vanishing_point_covariance(seg[m], v, tol / 2)) for v, m, s in cs])
-    h, w = grays[0].shape[:2]
     F = fundamental_matrices(observations)
-    chains = _distinct(associate(cands, F, np.array([w / 2, h / 2])), cands, np.array([w / 2, h / 2]))
+    chains = _distinct(associate(cands, F, centre), cands, centre)
     # the end-point noise from the residuals about each fitted point (one dof per segment, two per point)
     r2, dof = 0.0, 0
     for chain in chains:

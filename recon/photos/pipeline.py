@@ -385,13 +385,14 @@ def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
 
     tracks = build_tracks(read_features(ws.work_path("database.db"), photos))
     M, N = tracks.observations.shape[:2]
-    undistort, diagnostics = _lens_of_tracks(tracks.observations, list_images(ws.image_dir, read=False)[2])
+    size = list_images(ws.image_dir, read=False)[2]
+    undistort, diagnostics = _lens_of_tracks(tracks.observations, size)
     if not labels.lines:
         labels, diagnostics["detected_lines"] = detect_lines(ws, labels, photos, tracks.observations, undistort)
     points, cov = vanishing_observations(labels, photos, undistort)
     observations = np.concatenate([tracks.observations, points], axis=1)
     covariance = np.concatenate([np.full((M, N, 2, 2), np.nan), cov], axis=1)
-    p4, p5, p6, p7 = ordinary_tracks(tracks.observations, image_size=list_images(ws.image_dir, read=False)[2])
+    p4, p5, p6, p7 = ordinary_tracks(tracks.observations, image_size=size)
     v = N + np.arange(3)
     pairs = np.array([[v[0], v[0]], [v[1], v[1]], [v[2], v[2]], [p4, p6], [p5, p7]])
     at_infinity = np.zeros(N + 3, bool)

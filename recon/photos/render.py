@@ -39,7 +39,7 @@ def texture(rng: np.random.Generator, size: int = 512) -> np.ndarray:
     return img
 
 
-def facade(rng: np.random.Generator, size: int = 512) -> np.ndarray:
+def facade_print(rng: np.random.Generator, size: int = 512) -> np.ndarray:
     """A building's face (size, size, 3) uint8: the non-repetitive print of :func:`texture` under
     a grid of framed windows and floor bands, whose edges run along the face's two axes (what
     line detection finds the vanishing points from on a real building). Window sizes and colours
@@ -322,7 +322,7 @@ def make_vanishing(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, j
     and, with ``draw_lines``, gives per image its visible edges grouped by direction (with
     ``LINE_SIGMA_PX`` of noise on the end points, said in ``line_sigma_px``), as a user would
     draw them; without, recon has to find the lines. ``facade``: the four walls carry windows
-    and floor bands (:func:`facade`), lines along the directions as on a real building. ``k1``:
+    and floor bands (:func:`facade_print`), lines along the directions as on a real building. ``k1``:
     the lens's radial distortion (0: none; the drawn end points are where the distorted image
     shows the corners).
     """
@@ -332,7 +332,7 @@ def make_vanishing(out: str, size=(1600, 1200), views: int = 3, seed: int = 0, j
     building = CUBE * np.array([0.55, 0.40, 0.32]) + np.array([-0.27, -0.20, 0.0])
     stage = _Stage(seed)
     if facade:
-        stage.prints = [globals()["facade"](np.random.default_rng([seed, 50 + f])) if f >= 2 else p
+        stage.prints = [facade_print(np.random.default_rng([seed, 50 + f])) if f >= 2 else p
                         for f, p in enumerate(stage.prints)]
     target = np.array([0.0, 0.0, 0.12])
     img_dir = os.path.join(out, "images")
