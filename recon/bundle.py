@@ -82,6 +82,11 @@ def _contiguous_runs(slot_index: np.ndarray) -> list[tuple[int, int, int, int]]:
     return runs
 
 
+#: the stall test's absolute floor (squared nominal pixels, summed over the last k steps): a
+#: cost lower by 0.01 moves the parameters by about 0.1 of their σ
+STALL_ABS = 1e-2
+
+
 def schur_levenberg_marquardt(
     evaluate: Callable,
     update: Callable,
@@ -118,8 +123,10 @@ def schur_levenberg_marquardt(
         Number of global parameters p.
     stall : (k, tol)
         With ``huber``, also stop when the last k accepted steps together lowered the cost
-        by less than ``tol`` of it: reweighted Huber converges linearly and would otherwise
-        creep on for many iterations of no statistical consequence.
+        by less than ``tol`` of it, or by less than ``STALL_ABS`` (squared nominal pixels:
+        parameters moving by a small fraction of their σ): reweighted Huber converges
+        linearly and would otherwise creep on for many iterations of no statistical
+        consequence.
     covariance : bool
         Also return the covariance of the global parameters: σ̂² S⁺, with S the Schur
         complement of the point blocks in the Gauss-Newton matrix at the solution (IRLS
@@ -188,7 +195,7 @@ def schur_levenberg_marquardt(
                 history.append(cost)
                 k, tol = stall
                 if rel < ftol or (huber is not None and len(history) > k
-                                  and history[-k - 1] - cost < tol * cost):
+                                  and history[-k - 1] - cost < max(tol * cost, STALL_ABS)):
                     converged = True
             else:
                 lam *= 4.0

@@ -69,7 +69,7 @@ def _cmd_stage(args) -> int:
 
     images, labels, out = _scene_paths(args)
     ws = pipeline.Workspace(images, labels, out, args.camera_model, args.intrinsics, args.verbose,
-                            args.matcher, args.overlap, args.vocab_tree)
+                            args.matcher, args.overlap, args.vocab_tree, not args.no_refine)
     path = getattr(pipeline, f"stage_{args.command}")(ws, args.force)
     print(f"{args.command}: {path}")
     return 0
@@ -81,7 +81,7 @@ def _cmd_run(args) -> int:
     images, labels, out = _scene_paths(args)
     report = run(images, labels, out, colmap=not args.no_colmap, camera_model=args.camera_model,
                  intrinsics=args.intrinsics, verbose=args.verbose, force=args.force,
-                 matcher=args.matcher, overlap=args.overlap, vocab_tree=args.vocab_tree)
+                 matcher=args.matcher, overlap=args.overlap, vocab_tree=args.vocab_tree, refine=not args.no_refine)
     K = np.array(report["K"])
     print(f"\nrecon: K = [[{K[0, 0]:.1f}, {K[0, 1]:.2f}, {K[0, 2]:.1f}], [0, {K[1, 1]:.1f}, {K[1, 2]:.1f}]]  "
           f"k1 = {report['distortion']['k1']:.4f}  rms = {report['reprojection_rms_px']:.3f} px  "
@@ -185,6 +185,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "(large sets; needs --vocab-tree)")
         r.add_argument("--overlap", type=_positive_int, default=10, help="sequential matching: neighbours per image (default 10)")
         r.add_argument("--vocab-tree", metavar="FILE", help="COLMAP vocabulary tree file for --matcher vocab_tree")
+        r.add_argument("--no-refine", action="store_true",
+                       help="use COLMAP's keypoints as they are: no sub-pixel alignment of the observations' "
+                       "patches, and no dropping of those that do not match their track (with --force to redo "
+                       "a current reconstruction)")
 
     r = sub.add_parser(
         "run",

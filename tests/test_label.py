@@ -135,8 +135,11 @@ def test_automatic_pairs_and_exclusions(report, scene, tmp_path):
     doc = json.loads((scene / "labels.json").read_text())
     pairs = _search(c, doc)
     assert len(pairs) >= 20
-    n_used = report[0]["diagnostics"]["guided_pairs"]["first_round_pairs"]
-    assert len(pairs) == n_used  # the scene has no manual pairs: the same pairs recon run started from
+    # the scene has no manual pairs: the same pairs recon run started from (before the refinement
+    # of the observations dropped the tracks whose patches do not match)
+    n_found = report[0]["diagnostics"]["refinement"]["num_pairs"]
+    assert len(pairs) == n_found
+    assert report[0]["diagnostics"]["guided_pairs"]["first_round_pairs"] <= n_found
     p = pairs[0]
     assert len(p["A"]) >= 2 and len(p["B"]) >= 2
     again = _search(c, {**doc, "excluded_pairs": [{"A": p["A"], "B": p["B"]}]})

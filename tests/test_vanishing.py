@@ -59,6 +59,10 @@ def test_vanishing_point_covariance_matches_the_spread_of_noisy_segments():
 #: the rendered building's lens (the other scenes' mild barrel distortion)
 K1 = -0.06
 K1_REL_TOL = 0.15
+#: the 800×600 building has few tracks: its k1 is known to about ±0.009 (15 %) from the
+#: adjustment's covariance, so the end-to-end check is in units of that σ (and a loose cap)
+K1_TOL_SIGMA = 2.5
+K1_REL_CAP = 0.3
 
 
 def test_engine_takes_vanishing_points_as_undistorted_observations():
@@ -101,7 +105,9 @@ def test_vanishing_against_ground_truth(building):
     assert abs(rep["K"][0][1]) < SKEW_TOL_PX
     assert max(g["camera_center_rel_error"]) < CAMERA_CENTER_REL_TOL
     # the lens is modelled: k1 from the tracks, the lines undistorted with the tracks' λ
-    assert abs(rep["distortion"]["k1"] / K1 - 1) < K1_REL_TOL
+    k1, k1_std = rep["distortion"]["k1"], rep["K_std"]["k1"]
+    assert abs(k1 - K1) < K1_TOL_SIGMA * k1_std and abs(k1 / K1 - 1) < K1_REL_CAP
+    assert k1_std < 0.25 * abs(K1)  # the σ itself is not a free pass
     assert rep["diagnostics"]["lines_undistorted_with"]["lambda"] > 0  # barrel: λ > 0 undistorts outwards
 
 

@@ -133,3 +133,22 @@ def read_features(database: str, names: list[str]) -> Features:
             i, j = view[a], view[b]
             matches[(i, j) if i < j else (j, i)] = m if i < j else m[:, ::-1]
     return Features(list(names), kps, desc, matches, size)
+
+
+def read_keypoint_frames(database: str, names: list[str]) -> list[np.ndarray]:
+    """Each photo's keypoint frames (K_m, 2, 2): COLMAP's affine shape (a11, a12; a21, a22), the
+    map from a unit patch to pixels (the keypoint's scale and orientation), in the order of
+    :func:`read_features`' keypoints."""
+    import pycolmap
+
+    with pycolmap.Database.open(database) as db:
+        images = {im.name: im for im in db.read_all_images()}
+        frames = []
+        for n in names:
+            kp = np.asarray(db.read_keypoints(images[n].image_id), float)
+            if kp.shape[1] == 6:
+                frames.append(kp[:, 2:6].reshape(-1, 2, 2))
+            else:  # (x, y, scale, orientation)
+                s, o = kp[:, 2], kp[:, 3]
+                frames.append(np.stack([s * np.cos(o), -s * np.sin(o), s * np.sin(o), s * np.cos(o)], 1).reshape(-1, 2, 2))
+    return frames

@@ -27,7 +27,7 @@ import os
 import shutil
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -46,7 +46,9 @@ def list_images(image_dir: str, *, read: bool = True):
     """Sorted image names, the images (BGR, or None when ``read`` is False) and their common size.
 
     A folder with ``before/`` and ``after/`` (the ``moving`` scenario) gives
-    ``before/NAME`` for every camera, then ``after/NAME`` (the same names in both).
+    ``before/NAME`` for every camera, then ``after/NAME`` (the same names in both). The photos
+    are decoded once while their files are unchanged (the stages of one run share them), so
+    the arrays are read-only.
     """
     import cv2
 
@@ -73,24 +75,38 @@ def list_images(image_dir: str, *, read: bool = True):
         names = photo_names(cams)
     if len(names) < 2:
         raise ReconError("too_few_images", f"{image_dir} holds {len(names)} image(s); recon needs at least 2.")
-    images, size = [], None
-    for n in names:
-        path = os.path.join(image_dir, n)
-        img = cv2.imread(path, cv2.IMREAD_COLOR)
-        if img is None:
-            raise ReconError("bad_image", f"{n} cannot be read as an image (corrupt or not an image file).")
-        if _truncated_jpeg(path):  # OpenCV decodes what there is and fills the rest with grey
-            raise ReconError("bad_image", f"{n} is a truncated JPEG (no end-of-image marker): copy it again "
-                                          "from the camera.")
-        s = (img.shape[1], img.shape[0])
-        if size is not None and s != size:
-            raise ReconError(
-                "mixed_image_sizes",
-                f"{n} is {s[0]}×{s[1]} but {names[0]} is {size[0]}×{size[1]}: one fixed-zoom camera, one size.",
-            )
-        size = s
-        images.append(img if read else None)
-    return names, images, size
+    paths = [os.path.join(image_dir, n) for n in names]
+    stamp = [(p, os.stat(p).st_mtime_ns, os.stat(p).st_size) for p in paths]
+    cached = _DECODED.get(os.path.abspath(image_dir))
+    if cached is None or cached[0] != stamp:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor() as pool:  # OpenCV decodes without the GIL
+            decoded = list(pool.map(lambda p: cv2.imread(p, cv2.IMREAD_COLOR), paths))
+        size = None
+        for n, path, img in zip(names, paths, decoded, strict=True):
+            if img is None:
+                raise ReconError("bad_image", f"{n} cannot be read as an image (corrupt or not an image file).")
+            if _truncated_jpeg(path):  # OpenCV decodes what there is and fills the rest with grey
+                raise ReconError("bad_image", f"{n} is a truncated JPEG (no end-of-image marker): copy it again "
+                                              "from the camera.")
+            s = (img.shape[1], img.shape[0])
+            if size is not None and s != size:
+                raise ReconError(
+                    "mixed_image_sizes",
+                    f"{n} is {s[0]}×{s[1]} but {names[0]} is {size[0]}×{size[1]}: one fixed-zoom camera, one size.",
+                )
+            size = s
+            img.setflags(write=False)  # shared by the stages of this process
+        _DECODED.clear()  # one scene's photos at a time
+        _DECODED[os.path.abspath(image_dir)] = (stamp, decoded, size)
+    _, decoded, size = _DECODED[os.path.abspath(image_dir)]
+    return names, (list(decoded) if read else [None] * len(names)), size
+
+
+#: the photos last decoded, {folder: (their (path, mtime, size) stamp, BGR images, size)}: the
+#: stages of one run read them once
+_DECODED: dict = {}
 
 
 def _truncated_jpeg(path: str, tail: int = 4096) -> bool:
@@ -123,6 +139,7 @@ class Workspace:
     matcher: str = "exhaustive"
     overlap: int = 10
     vocab_tree: str | None = None
+    refine: bool = True  # sub-pixel refinement of the observations (recon.photos.refine)
 
     def matching(self) -> str:
         """The matching settings, as the ``matched`` stamp records them."""
@@ -257,6 +274,8 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     _check_scenario(labels, photos)
     t = time.perf_counter()
     sc = scenario_inputs(ws, labels, photos)
+    if ws.refine:
+        sc = refined_inputs(ws, sc, photos)
     names, view_of = sc.names, sc.view_of
     track_obs, found_pairs, faces, keypoint = sc.observations, sc.pairs, sc.faces, sc.keypoint
     extra_diagnostics = dict(sc.diagnostics)
@@ -337,6 +356,7 @@ class ScenarioInputs:
     diagnostics: dict
     covariance: np.ndarray | None = None
     undistorted: np.ndarray | None = None
+    photo_keypoint: np.ndarray | None = None  # (P, N) per photo when photos are not views (moving)
 
 
 def _affine_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
@@ -372,7 +392,7 @@ def _moving_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     return ScenarioInputs(
         names, {n: m % len(names) for m, n in enumerate(photos)}, ms.observations, ms.pairs, ms.faces,
         ms.keypoint[: len(names)], np.zeros(ms.observations.shape[1], bool),
-        {"moved_planes": moved_planes(ms, [n.split("/", 1)[1] for n in names])},
+        {"moved_planes": moved_planes(ms, [n.split("/", 1)[1] for n in names])}, photo_keypoint=ms.keypoint,
     )
 
 
@@ -400,6 +420,50 @@ def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     keypoint = np.concatenate([tracks.keypoint, -np.ones((len(photos), 3), int)], axis=1)
     return ScenarioInputs(photos, {n: m for m, n in enumerate(photos)}, observations, pairs, [], keypoint,
                           at_infinity, diagnostics, covariance, undistorted=at_infinity)
+
+
+def refined_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> ScenarioInputs:
+    """The scenario's inputs with the keypoint observations refined by patch alignment
+    (:mod:`recon.photos.refine`; its counts in ``diagnostics["refinement"]``), and without the
+    columns left in fewer than two views. Photo p is a photo of view ``sc.view_of[photos[p]]``;
+    an observation's photo is the first of its view holding its column's keypoint."""
+    import cv2
+
+    from .colmap_db import read_keypoint_frames
+    from .refine import refine_observations
+
+    kp = sc.keypoint if sc.photo_keypoint is None else sc.photo_keypoint  # (P, N)
+    M, N = sc.observations.shape[:2]
+    photo = -np.ones((M, N), int)
+    for p in reversed(range(len(photos))):  # the first photo of a view wins
+        m = sc.view_of[photos[p]]
+        photo[m, kp[p] >= 0] = p
+    frames_of = read_keypoint_frames(ws.work_path("database.db"), photos)
+    frames = np.full((M, N, 2, 2), np.nan)
+    for m, n in zip(*np.nonzero(photo >= 0), strict=True):
+        frames[m, n] = frames_of[photo[m, n]][kp[photo[m, n], n]]
+    _, images, _ = list_images(ws.image_dir)
+    grey = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY).astype(np.float32) for im in images]
+    _say(f"reconstruct: refining {int((photo >= 0).sum())} observations by patch alignment ...")
+    # vanishing: its two ordinary pairs are chosen tracks, kept even where they do not align
+    ref = refine_observations(grey, photo, sc.observations, frames, sc.pairs, reject=not np.any(sc.at_infinity))
+    keep = np.isfinite(ref.observations[..., 0]).sum(axis=0) >= 2
+    keep |= np.asarray(sc.at_infinity, bool)  # (seen in one view, they are still directions)
+    new = np.cumsum(keep) - 1
+    new[~keep] = -1
+    pairs = new[np.asarray(sc.pairs, int).reshape(-1, 2)]
+    diagnostics = dict(sc.diagnostics, refinement=dict(ref.diagnostics(), num_tracks_dropped=int((~keep).sum())))
+
+    def cols(a):
+        return None if a is None else a[:, keep]
+
+    return replace(
+        sc, observations=ref.observations[:, keep], pairs=pairs[np.all(pairs >= 0, axis=1)],
+        faces=[f for f in (new[f][new[f] >= 0] for f in sc.faces) if len(f) >= 4], keypoint=cols(sc.keypoint),
+        at_infinity=np.asarray(sc.at_infinity)[keep], diagnostics=diagnostics, covariance=cols(sc.covariance),
+        undistorted=None if sc.undistorted is None else np.asarray(sc.undistorted)[keep],
+        photo_keypoint=cols(sc.photo_keypoint),
+    )
 
 
 def _lens_of_tracks(observations: np.ndarray, size: tuple):
@@ -817,7 +881,7 @@ def run(
     image_dir: str, labels_path: str, out: str, *, colmap: bool = True,
     camera_model: str = "SIMPLE_RADIAL", intrinsics: str | None = None, verbose: bool = False,
     ground_truth: str | None = None, force: bool = False, matcher: str = "exhaustive",
-    overlap: int = 10, vocab_tree: str | None = None,
+    overlap: int = 10, vocab_tree: str | None = None, refine: bool = True,
 ) -> dict:
     """All stages, skipping the current ones; returns the report (also OUT/report.json).
 
@@ -831,7 +895,7 @@ def run(
     from .colmap_db import check_matcher
 
     check_matcher(matcher, vocab_tree)  # before anything is written
-    ws = Workspace(image_dir, labels_path, out, camera_model, intrinsics, verbose, matcher, overlap, vocab_tree)
+    ws = Workspace(image_dir, labels_path, out, camera_model, intrinsics, verbose, matcher, overlap, vocab_tree, refine)
     _import_in_background("open3d")  # 0.6 s of imports (its web visualiser), needed by export only
     stage_features(ws, force)
     stage_match(ws, force)

@@ -1,0 +1,242 @@
+"""Sub-pixel refinement of the observations by patch alignment, before the engine sees them.
+
+SIFT puts the keypoints of one surface point in different photos a few tenths of a pixel
+apart, and the keypoints of a point of A and of its partner on B (a stretched or mirrored copy)
+up to a few pixels apart: the difference of Gaussians is not affine covariant. On the rendered
+scenes those errors, not the geometry, bound the principal point. Aligning image patches
+(OpenCV's ECC with an affine warp, :func:`cv2.findTransformECC`) measures the same offsets to a
+few hundredths of a pixel:
+
+1. **Tracks.** Each track's observation of the finest keypoint scale is its reference; every
+   other observation is moved to where its patch matches the reference's, the warp started
+   from the two keypoints' frames (scale and orientation). An observation whose patch does not
+   match (correlation under ``min_correlation``, or a move over ``max_shift_px``) is not of the
+   same point, and is dropped; one whose patch leaves the image is kept as it is.
+2. **Pairs.** For a pair (i on A, j on B), in one photo that sees both, B's observation is moved
+   to where its patch matches A's, the warp started from the local affine map between the
+   neighbouring pairs (it holds the stretch, the reflection of a mirror, the face's slant); then
+   B's other observations are aligned to that one. A pair that does not align is left as it was.
+
+Observations that are not keypoints (vanishing points, clicked pairs) are left as they are.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+#: ECC's stopping rule: 50 iterations or a warp update under 1e-4
+_CRITERIA = (3, 50, 1e-4)  # cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """observations (M, N, 2) refined pixels (NaN where dropped or unseen); refined (M, N) bool
+    observations moved by an alignment; rejected (M, N) bool observations dropped (their patch
+    did not match their track's reference); pairs_refined (P,) bool pairs whose B track was
+    aligned to A; seconds."""
+
+    observations: np.ndarray
+    refined: np.ndarray
+    rejected: np.ndarray
+    pairs_refined: np.ndarray
+    shift_px: np.ndarray
+    seconds: float
+
+    def diagnostics(self) -> dict:
+        """The counts for report.json."""
+        moved = self.shift_px[self.refined]
+        return {
+            "num_refined": int(self.refined.sum()), "num_rejected": int(self.rejected.sum()),
+            "num_pairs": int(len(self.pairs_refined)), "num_pairs_refined": int(self.pairs_refined.sum()),
+            "median_shift_px": float(np.median(moved)) if len(moved) else 0.0, "seconds": round(self.seconds, 2),
+        }
+
+
+def align_patches(references: list, x_reference: np.ndarray, targets: list, x_target: np.ndarray,
+                  target_from_reference: np.ndarray, half_size: np.ndarray, workers: int | None = None):
+    """Where in its target image each patch of a reference image is (ECC, affine warp).
+
+    Parameters
+    ----------
+    references, targets : list of K (H, W) float32
+        Grey images (the same array may appear many times, and as both).
+    x_reference, x_target : (K, 2)
+        Pixels (OpenCV convention); ``x_target`` is the starting guess.
+    target_from_reference : (K, 2, 2)
+        The local linear map from reference pixels to target pixels to start from.
+    half_size : (K,) int
+        Each patch is (2 half_size + 1)² reference pixels.
+    workers : int, optional
+        Threads (default: one per core).
+
+    Returns
+    -------
+    (K, 2) the aligned target pixels and (K,) the patches' correlation coefficients; NaN and
+    NaN where a patch leaves its image (nothing to compare), NaN and 0 where ECC does not
+    converge.
+    """
+    import cv2
+
+    xr, xt = np.asarray(x_reference, float).reshape(-1, 2), np.asarray(x_target, float).reshape(-1, 2)
+    L = np.asarray(target_from_reference, float).reshape(-1, 2, 2)
+    h = np.asarray(half_size, int).reshape(-1)
+    K = len(xr)
+    out, rho = np.full((K, 2), np.nan), np.full(K, np.nan)
+    if not K:
+        return out, rho
+    finite = np.all(np.isfinite(L), axis=(1, 2)) & np.all(np.isfinite(xr), axis=1) & np.all(np.isfinite(xt), axis=1)
+    L = np.where(finite[:, None, None], L, 0.0)
+    corner = np.round(np.nan_to_num(xr)).astype(int) - h[:, None]  # the template's top-left pixel
+    ext = np.ceil(np.abs(L).sum(axis=2).max(axis=1) * h).astype(int) + 6  # the warped patch plus room to move
+    origin = np.round(np.nan_to_num(xt)).astype(int) - ext[:, None]  # the window's top-left pixel
+    ref_size = np.array([im.shape[::-1] for im in references])
+    tgt_size = np.array([im.shape[::-1] for im in targets])
+    inside = finite & np.all(corner >= 0, axis=1) & np.all(corner + 2 * h[:, None] + 1 <= ref_size, axis=1)
+    inside &= np.all(origin >= 0, axis=1) & np.all(origin + 2 * ext[:, None] + 1 <= tgt_size, axis=1)
+    # warp: template pixel u -> window pixel L (u + corner - x_ref) + x_target - origin
+    warps = np.concatenate([L, (L @ (corner - xr)[..., None])[..., 0:1] + (xt - origin)[..., None]], axis=2)
+    warps = warps.astype(np.float32)
+
+    def one(k: int):
+        (x0, y0), (tx0, ty0), a, e = corner[k], origin[k], h[k], ext[k]
+        template = references[k][y0:y0 + 2 * a + 1, x0:x0 + 2 * a + 1]
+        window = targets[k][ty0:ty0 + 2 * e + 1, tx0:tx0 + 2 * e + 1]
+        try:
+            return cv2.findTransformECC(template, window, warps[k].copy(), cv2.MOTION_AFFINE, _CRITERIA, None, 1)
+        except cv2.error:  # not converged, or a flat patch
+            return 0.0, None
+
+    todo = np.flatnonzero(inside)
+    for k, (r, w) in zip(todo, _threaded(lambda i: one(todo[i]), len(todo), workers), strict=True):
+        rho[k] = r
+        if w is not None:
+            out[k] = w[:, :2] @ (xr[k] - corner[k]) + w[:, 2] + origin[k]
+    return out, rho
+
+
+def _half_size(scale):
+    """Patch half-sizes (pixels, int, like ``scale``) for keypoints of ``scale`` (σ of their
+    Gaussian, pixels)."""
+    return np.clip(np.round(3.0 * np.asarray(scale, float)), 7, 20).astype(int)
+
+
+def _threaded(task, count: int, workers: int | None) -> list:
+    """[task(0), ..., task(count - 1)] on ``workers`` threads (default: one per core), in a few
+    chunks each (OpenCV releases the GIL inside ECC; one future per task would cost more than
+    the task)."""
+    workers = workers or os.cpu_count() or 1
+    chunks = np.array_split(np.arange(count), 4 * workers) if count else []
+    with ThreadPoolExecutor(workers) as pool:
+        parts = pool.map(lambda ks: [task(int(k)) for k in ks], chunks)
+        return [out for part in parts for out in part]
+
+
+def refine_observations(
+    images: list, photo: np.ndarray, observations: np.ndarray, frames: np.ndarray, pairs: np.ndarray | None = None,
+    *, min_correlation: float = 0.9, max_shift_px: float = 3.0, pair_min_correlation: float = 0.9,
+    pair_max_shift_px: float = 4.0, min_neighbours: int = 6, neighbours: int = 12, reject: bool = True,
+    workers: int | None = None,
+) -> Refinement:
+    """Refine keypoint observations by patch alignment (see the module's text).
+
+    Parameters
+    ----------
+    images : list of (H, W) float32
+        Grey photos.
+    photo : (M, N) int
+        The photo (index into ``images``) of each observation; -1 for observations that are not
+        keypoints (left as they are).
+    observations : (M, N, 2)
+        Pixels, NaN unseen.
+    frames : (M, N, 2, 2)
+        Each keypoint's frame (its scale and orientation: the map from a unit patch to pixels,
+        COLMAP's a11..a22), NaN where ``photo`` is -1.
+    pairs : (P, 2) int, optional
+        Columns (i on A, j on B).
+    reject : bool
+        Drop the observations that do not align with their track's reference (else keep them
+        as they are).
+    workers : int, optional
+        Threads (default: one per core); the result does not depend on it.
+
+    Returns
+    -------
+    Refinement
+    """
+    import cv2
+
+    t0 = time.perf_counter()
+    obs = np.array(observations, float)
+    M, N = obs.shape[:2]
+    photo = np.asarray(photo, int)
+    is_kp = (photo >= 0) & np.isfinite(obs[..., 0])
+    scale = np.full((M, N), np.inf)
+    scale[is_kp] = np.sqrt(np.abs(np.linalg.det(frames[is_kp])))
+    refined = np.zeros((M, N), bool)
+    rejected = np.zeros((M, N), bool)
+    shift = np.zeros((M, N))
+
+    # 1. every track's observations onto its reference (the finest keypoint scale), as one
+    # list of alignments (column n, reference view r, view v)
+    ref_view = np.argmin(scale, axis=0)  # scale is inf where not a keypoint
+    v, n = np.nonzero(is_kp & (is_kp.sum(axis=0) >= 2)[None, :])
+    v, n = v[v != ref_view[n]], n[v != ref_view[n]]
+    r = ref_view[n]
+    x, rho = align_patches([images[k] for k in photo[r, n]], obs[r, n], [images[k] for k in photo[v, n]], obs[v, n],
+                           frames[v, n] @ np.linalg.inv(frames[r, n]), _half_size(scale[r, n]), workers)
+    moved = np.linalg.norm(x - obs[v, n], axis=1)
+    tried = ~np.isnan(rho)  # a patch off the image: kept as it is
+    ok = tried & (rho >= min_correlation) & (moved <= max_shift_px)
+    obs[v[ok], n[ok]], refined[v[ok], n[ok]], shift[v[ok], n[ok]] = x[ok], True, moved[ok]
+    if reject:
+        rejected[v[tried & ~ok], n[tried & ~ok]] = True
+    obs[rejected] = np.nan
+    is_kp &= ~rejected
+
+    # 2. each pair's B track onto its A point: in one view, through the local affine map of the
+    # neighbouring pairs; then B's other observations onto that one
+    pairs = np.zeros((0, 2), int) if pairs is None else np.asarray(pairs, int).reshape(-1, 2)
+    pairs_refined = np.zeros(len(pairs), bool)
+    uses = np.bincount(pairs[:, 1], minlength=N) if len(pairs) else np.zeros(N, int)
+    todo, view, start = [], [], []
+    for p, (i, j) in enumerate(pairs):
+        if i == j or uses[j] != 1:
+            continue  # a point paired with itself, or a B track shared by two pairs
+        both = np.flatnonzero(is_kp[:, i] & is_kp[:, j])
+        if not len(both):
+            continue
+        w = both[np.argmin(scale[both, j])]
+        seen = is_kp[w, pairs[:, 0]] & is_kp[w, pairs[:, 1]]
+        xa, xb = obs[w, pairs[seen, 0]], obs[w, pairs[seen, 1]]
+        near = np.argsort(np.linalg.norm(xa - obs[w, i], axis=1))[1:neighbours + 1]  # [0] is the pair
+        if len(near) < min_neighbours:
+            continue
+        affine, _ = cv2.estimateAffine2D(xa[near].astype(np.float32), xb[near].astype(np.float32), method=cv2.LMEDS)
+        if affine is not None:
+            todo.append(p), view.append(w), start.append(affine[:, :2])
+    todo, view = np.array(todo, int), np.array(view, int)
+    i, j = pairs[todo, 0], pairs[todo, 1]
+    xb, rho = align_patches([images[k] for k in photo[view, i]], obs[view, i], [images[k] for k in photo[view, j]],
+                            obs[view, j], np.array(start).reshape(-1, 2, 2), _half_size(scale[view, i]), workers)
+    good = (rho >= pair_min_correlation) & (np.linalg.norm(xb - obs[view, j], axis=1) <= pair_max_shift_px)
+    todo, view, i, j, xb = todo[good], view[good], i[good], j[good], xb[good]
+    # B's other observations onto its new one: (pair k, view w) alignments
+    k, w = np.nonzero(is_kp[:, j].T & (np.arange(M)[None, :] != view[:, None]))
+    jk, vk = j[k], view[k]
+    L = frames[w, jk] @ np.linalg.inv(frames[vk, jk])
+    guess = obs[w, jk] + (L @ (xb[k] - obs[vk, jk])[..., None])[..., 0]
+    xw, rho = align_patches([images[q] for q in photo[vk, jk]], xb[k], [images[q] for q in photo[w, jk]], guess, L,
+                            _half_size(scale[vk, jk]), workers)
+    fine = (rho >= min_correlation) & (np.linalg.norm(xw - obs[w, jk], axis=1) <= max_shift_px + pair_max_shift_px)
+    whole = np.bincount(k, weights=(~fine).astype(float), minlength=len(todo)) == 0  # B stays one point
+    mv, mj = np.r_[view[whole], w[whole[k]]], np.r_[j[whole], jk[whole[k]]]
+    new = np.concatenate([xb[whole], xw[whole[k]]]).reshape(-1, 2)
+    shift[mv, mj] = np.linalg.norm(new - np.asarray(observations, float)[mv, mj], axis=1)
+    obs[mv, mj], refined[mv, mj] = new, True
+    pairs_refined[todo[whole]] = True
+    return Refinement(obs, refined, rejected, pairs_refined, shift, time.perf_counter() - t0)

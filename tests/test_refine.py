@@ -1,0 +1,97 @@
+"""Sub-pixel refinement by patch alignment (recon.photos.refine) on seeded synthetic textures."""
+
+import cv2
+import numpy as np
+import pytest
+
+from recon.photos.refine import align_patches, refine_observations
+
+
+def _texture(rng, shape=(420, 640)):
+    """A float32 grey texture with detail at a few pixels, like a print."""
+    t = cv2.GaussianBlur(rng.normal(0, 1, shape).astype(np.float32), (0, 0), 1.6)
+    return cv2.normalize(t, None, 0, 255, cv2.NORM_MINMAX)
+
+
+def _warp(img, target_from_source, shape):
+    """img seen through the affine map (2, 3) from its pixels to the output's."""
+    return cv2.warpAffine(img, target_from_source.astype(np.float32), shape[::-1], flags=cv2.INTER_CUBIC,
+                          borderMode=cv2.BORDER_REFLECT)
+
+
+def _apply(W, x):
+    return x @ W[:, :2].T + W[:, 2]
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(7)
+
+
+def test_align_patches_recovers_an_affine_offset(rng):
+    img = _texture(rng)
+    W = np.array([[1.12, 0.18, 6.3], [-0.07, 0.95, -4.1]])
+    warped = _warp(img, W, img.shape)
+    x = np.array([300.0, 200.0])
+    start = _apply(W, x) + [0.9, -0.7]  # a keypoint about a pixel off
+    got, rho = align_patches([img], x, [warped], start, np.eye(2), [10])  # started from no stretch at all
+    assert rho[0] > 0.95
+    assert np.linalg.norm(got[0] - _apply(W, x)) < 0.05
+    # off the image: NaN (nothing compared), no exception
+    got, rho = align_patches([img], np.array([3.0, 3.0]), [warped], start, np.eye(2), [10])
+    assert np.isnan(got).all() and np.isnan(rho[0])
+
+
+def test_tracks_are_made_consistent_and_strays_dropped(rng):
+    img0 = _texture(rng)
+    W = np.array([[1.08, 0.12, 9.4], [-0.1, 1.02, 3.7]])  # view 1 sees the texture stretched
+    img1 = _warp(img0, W, img0.shape)
+    x0 = np.stack(np.meshgrid(np.linspace(80, 540, 8), np.linspace(80, 330, 5)), -1).reshape(-1, 2)
+    x1 = _apply(W, x0)
+    N = len(x0)
+    obs = np.stack([x0 + rng.normal(0, 0.3, x0.shape), x1 + rng.normal(0, 0.3, x0.shape)])
+    obs[1, 0] += [25.0, -18.0]  # not the same point: a wrong match
+    frames = np.empty((2, N, 2, 2))
+    frames[0] = 2.0 * np.eye(2)
+    frames[1] = 2.2 * np.eye(2)  # SIFT's frame: scale only, no shear
+    ref = refine_observations([img0, img1], np.array([[0] * N, [1] * N]), obs, frames)
+    # every surviving track now projects one texture point: x1 = W x0 to a few hundredths
+    err = np.linalg.norm(ref.observations[1] - _apply(W, ref.observations[0]), axis=1)
+    assert ref.rejected[1, 0] and np.isnan(err[0])
+    moved = ref.refined.any(axis=0)
+    assert moved.sum() >= N - 3  # the stray, and tracks whose patch leaves view 1 (kept as they were)
+    assert np.all(np.isfinite(err[1:]))
+    assert np.max(err[moved]) < 0.05, err[moved].max()
+    before = np.linalg.norm(obs[1] - _apply(W, obs[0]), axis=1)[1:]
+    assert np.median(before) > 0.25  # the test starts from keypoint-sized errors
+    assert ref.diagnostics()["num_rejected"] == ref.rejected.sum()
+
+
+def test_pairs_are_aligned_through_the_stretch_between_the_objects(rng):
+    # one photo holds A (left half) and B, a stretched, sheared copy of A (right half); a second
+    # photo is the first moved by a sub-pixel shift
+    tex = _texture(rng, (400, 300))
+    canvas = np.zeros((400, 700), np.float32)
+    canvas[:, :300] = tex
+    B_from_A = np.array([[1.25, 0.15, 330.0], [0.05, 0.9, 20.0]])
+    b = _warp(tex, B_from_A, (400, 700))
+    canvas[:, 340:] = b[:, 340:]
+    shift = np.array([[1, 0, 2.3], [0, 1, -1.6]])
+    img1 = _warp(canvas, shift, canvas.shape)
+    xa = np.stack(np.meshgrid(np.linspace(40, 250, 6), np.linspace(60, 300, 5)), -1).reshape(-1, 2)
+    xb = _apply(B_from_A, xa)
+    P = len(xa)
+    # columns: A points, then B points; B's keypoints are up to 1.5 px off their partner
+    obs0 = np.vstack([xa, xb + rng.uniform(-1.5, 1.5, xb.shape)])
+    obs = np.stack([obs0, _apply(shift, obs0)])
+    frames = np.broadcast_to(2.0 * np.eye(2), (2, 2 * P, 2, 2)).copy()
+    pairs = np.c_[np.arange(P), P + np.arange(P)]
+    ref = refine_observations([canvas, img1], np.array([[0] * 2 * P, [1] * 2 * P]), obs, frames, pairs)
+    assert ref.pairs_refined.sum() >= P - 3
+    for m, W in ((0, B_from_A), (1, None)):
+        A_pts = ref.observations[m, :P]
+        want = _apply(B_from_A, A_pts) if W is not None else _apply(shift, _apply(B_from_A, ref.observations[0, :P]))
+        err = np.linalg.norm(ref.observations[m, P:] - want, axis=1)[ref.pairs_refined]
+        assert np.max(err) < 0.15, (m, err.max())  # the test's own warps interpolate
+    before = np.linalg.norm(obs[0, P:] - xb, axis=1)
+    assert np.median(before) > 0.6
