@@ -188,7 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
         r.add_argument("--no-refine", action="store_true",
                        help="use COLMAP's keypoints as they are: no sub-pixel alignment of the observations' "
                        "patches, and no dropping of those that do not match their track (with --force to redo "
-                       "a current reconstruction)")
+                       "a current reconstruction; the vanishing scenario is never refined)")
 
     r = sub.add_parser(
         "run",

@@ -408,9 +408,29 @@ def infinite_homography_check(
         if len(pairs) < 4:
             out.append(float("nan"))
             continue
-        # measured in normalised image coordinates: in pixels the translation entries dominate
+        T0, Ti, span = _plane_span(pairs)
+        out.append(subspace_residual(Ti @ H @ np.linalg.inv(T0), span))
+    return out
+
+
+def _plane_span(pairs: list) -> tuple:
+    """The normalising transforms (3, 3) of views 0 and i and the rank-4 span of the planes'
+    homographies, for :func:`infinite_homography_check`; measured in normalised image
+    coordinates (in pixels the translation entries dominate). Remembered by the points' bytes:
+    a pipeline's second solve of the same photos (other pairs) asks again."""
+    import hashlib
+
+    key = hashlib.blake2b(b"".join(np.ascontiguousarray(a, float).tobytes() + b"|" for p in pairs for a in p),
+                          digest_size=16).digest()
+    if key not in _SPANS:
         T0 = normalizing_transform_2d(np.vstack([p[0] for p in pairs]))
         Ti = normalizing_transform_2d(np.vstack([p[1] for p in pairs]))
         Hs = [Ti @ Hp @ np.linalg.inv(T0) for Hp in refine_two_view_homographies([thin(p) for p in pairs])]
-        out.append(subspace_residual(Ti @ H @ np.linalg.inv(T0), rank4_subspace(Hs)))
-    return out
+        if len(_SPANS) >= 64:
+            _SPANS.clear()
+        _SPANS[key] = (T0, Ti, rank4_subspace(Hs))
+    return _SPANS[key]
+
+
+#: :func:`_plane_span`'s results by the points' digest
+_SPANS: dict = {}

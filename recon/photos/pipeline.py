@@ -274,7 +274,9 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     _check_scenario(labels, photos)
     t = time.perf_counter()
     sc = scenario_inputs(ws, labels, photos)
-    if ws.refine:
+    # vanishing: K comes from the vanishing points, and on the rendered buildings refining the
+    # tracks moved focal, principal point and k1 by 1-3 σ either way; not done there
+    if ws.refine and labels.scenario != "vanishing":
         sc = refined_inputs(ws, sc, photos)
     names, view_of = sc.names, sc.view_of
     track_obs, found_pairs, faces, keypoint = sc.observations, sc.pairs, sc.faces, sc.keypoint
@@ -445,20 +447,24 @@ def refined_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> ScenarioI
     _, images, _ = list_images(ws.image_dir)
     grey = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY).astype(np.float32) for im in images]
     _say(f"reconstruct: refining {int((photo >= 0).sum())} observations by patch alignment ...")
-    # vanishing: its two ordinary pairs are chosen tracks, kept even where they do not align
-    ref = refine_observations(grey, photo, sc.observations, frames, sc.pairs, reject=not np.any(sc.at_infinity))
-    keep = np.isfinite(ref.observations[..., 0]).sum(axis=0) >= 2
+    ref = refine_observations(grey, photo, sc.observations, frames, sc.pairs)
+    observations = ref.observations
+    keep = np.isfinite(observations[..., 0]).sum(axis=0) >= 2
     keep |= np.asarray(sc.at_infinity, bool)  # (seen in one view, they are still directions)
     new = np.cumsum(keep) - 1
     new[~keep] = -1
     pairs = new[np.asarray(sc.pairs, int).reshape(-1, 2)]
     diagnostics = dict(sc.diagnostics, refinement=dict(ref.diagnostics(), num_tracks_dropped=int((~keep).sum())))
+    d = diagnostics["refinement"]
+    _say(f"reconstruct: {d['num_refined']} observations aligned (median move {d['median_shift_px']:.2f} px), "
+         f"{d['num_rejected']} dropped as not matching their track, {d['num_pairs_refined']} of {d['num_pairs']} "
+         f"pairs aligned, in {d['seconds']:.1f} s")
 
     def cols(a):
         return None if a is None else a[:, keep]
 
     return replace(
-        sc, observations=ref.observations[:, keep], pairs=pairs[np.all(pairs >= 0, axis=1)],
+        sc, observations=observations[:, keep], pairs=pairs[np.all(pairs >= 0, axis=1)],
         faces=[f for f in (new[f][new[f] >= 0] for f in sc.faces) if len(f) >= 4], keypoint=cols(sc.keypoint),
         at_infinity=np.asarray(sc.at_infinity)[keep], diagnostics=diagnostics, covariance=cols(sc.covariance),
         undistorted=None if sc.undistorted is None else np.asarray(sc.undistorted)[keep],

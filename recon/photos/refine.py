@@ -139,7 +139,7 @@ def _threaded(task, count: int, workers: int | None) -> list:
 def refine_observations(
     images: list, photo: np.ndarray, observations: np.ndarray, frames: np.ndarray, pairs: np.ndarray | None = None,
     *, min_correlation: float = 0.9, max_shift_px: float = 3.0, pair_min_correlation: float = 0.9,
-    pair_max_shift_px: float = 4.0, min_neighbours: int = 6, neighbours: int = 12, reject: bool = True,
+    pair_max_shift_px: float = 4.0, min_neighbours: int = 6, neighbours: int = 12,
     workers: int | None = None,
 ) -> Refinement:
     """Refine keypoint observations by patch alignment (see the module's text).
@@ -158,9 +158,6 @@ def refine_observations(
         COLMAP's a11..a22), NaN where ``photo`` is -1.
     pairs : (P, 2) int, optional
         Columns (i on A, j on B).
-    reject : bool
-        Drop the observations that do not align with their track's reference (else keep them
-        as they are).
     workers : int, optional
         Threads (default: one per core); the result does not depend on it.
 
@@ -193,8 +190,7 @@ def refine_observations(
     tried = ~np.isnan(rho)  # a patch off the image: kept as it is
     ok = tried & (rho >= min_correlation) & (moved <= max_shift_px)
     obs[v[ok], n[ok]], refined[v[ok], n[ok]], shift[v[ok], n[ok]] = x[ok], True, moved[ok]
-    if reject:
-        rejected[v[tried & ~ok], n[tried & ~ok]] = True
+    rejected[v[tried & ~ok], n[tried & ~ok]] = True
     obs[rejected] = np.nan
     is_kp &= ~rejected
 
