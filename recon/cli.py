@@ -187,8 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
         r.add_argument("--vocab-tree", metavar="FILE", help="COLMAP vocabulary tree file for --matcher vocab_tree")
         r.add_argument("--no-refine", action="store_true",
                        help="use COLMAP's keypoints as they are: no sub-pixel alignment of the observations' "
-                       "patches, and no dropping of those that do not match their track (with --force to redo "
-                       "a current reconstruction; the vanishing scenario is never refined)")
+                       "patches, and no dropping of those that do not match their track (a reconstruction "
+                       "made the other way is redone; the vanishing scenario is never refined)")
 
     r = sub.add_parser(
         "run",

@@ -95,3 +95,27 @@ def test_pairs_are_aligned_through_the_stretch_between_the_objects(rng):
         assert np.max(err) < 0.15, (m, err.max())  # the test's own warps interpolate
     before = np.linalg.norm(obs[0, P:] - xb, axis=1)
     assert np.median(before) > 0.6
+
+
+def test_the_alignment_shows_in_the_run_and_switching_it_redoes_the_reconstruction(report, scene, tmp_path, capsys):
+    """On the rendered block + box the run reports its alignment; a workspace made with it is
+    not 'current' for a run without it (and is, once redone)."""
+    import json
+    import shutil
+
+    from recon.photos.pipeline import Workspace, stage_reconstruct
+
+    d = report[0]["diagnostics"]["refinement"]
+    # 800×600: 24 % of the aligned count dropped (1600×1200: 6 %), the small patches see more slant
+    assert d["num_refined"] > 500 and 0 < d["num_rejected"] < 0.35 * d["num_refined"]
+    # (pairs: 4 of 82 align at 800×600, 78 of 95 at 1600×1200; they are tested above)
+    assert d["median_shift_px"] < 1.0
+    out = tmp_path / "out"
+    shutil.copytree(report[1] / ".work", out / ".work")
+    ws = Workspace(str(scene / "images"), str(scene / "labels.json"), str(out), refine=False)
+    path = stage_reconstruct(ws)
+    assert "current, skipped" not in capsys.readouterr().err
+    z = np.load(path)
+    assert not bool(z["refined"]) and "refinement" not in json.loads(str(z["diagnostics"]))
+    stage_reconstruct(ws)
+    assert "current, skipped" in capsys.readouterr().err

@@ -175,6 +175,13 @@ def _current(outputs: list[str], inputs: list[str]) -> bool:
     return min(_mtime(p) for p in outputs) >= max(_mtime(p) for p in inputs)
 
 
+def _refined_as(reconstruction: str) -> bool | None:
+    """Whether the reconstruction in ``reconstruction`` (.npz) was made with the patch alignment
+    (``Workspace.refine``); None for one that does not say."""
+    with np.load(reconstruction) as z:
+        return bool(z["refined"]) if "refined" in z.files else None
+
+
 def _replace(tmp: str, final: str) -> None:
     """Move a finished file or folder into place, replacing an older one."""
     if os.path.isdir(final) and not os.path.islink(final):
@@ -266,7 +273,7 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     stamp = ws.work_path("matched")
     if not os.path.exists(stamp):
         raise ReconError("missing_stage", "No verified matches yet; run `recon match` first.")
-    if not force and _current([out], [stamp, ws.labels_path]):
+    if not force and _current([out], [stamp, ws.labels_path]) and _refined_as(out) == ws.refine:
         _say("reconstruct: current, skipped")
         return out
     photos, _, size = list_images(ws.image_dir, read=False)
@@ -331,6 +338,7 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
         rotations=res.metric.rotations, translations=res.metric.translations,
         observations=obs, correspondences=corr, inliers=res.affine.inliers,
         keypoint=keypoint, intrinsics_model=np.array(model), scenario=np.array(labels.scenario),
+        refined=np.array(bool(ws.refine)),
         diagnostics=np.array(json.dumps(diagnostics)),
     )
     _replace(tmp, out)
