@@ -108,7 +108,7 @@ def test_the_alignment_shows_in_the_run_and_switching_it_redoes_the_reconstructi
     d = report[0]["diagnostics"]["refinement"]
     # 800×600: 24 % of the aligned count dropped (1600×1200: 6 %), the small patches see more slant
     assert d["num_refined"] > 500 and 0 < d["num_rejected"] < 0.35 * d["num_refined"]
-    # (pairs: 4 of 82 align at 800×600, 78 of 95 at 1600×1200; they are tested above)
+    assert d["num_pairs_refined"] > 0.4 * d["num_pairs"]  # 51 of 82 (most A and B not seen in one view)
     assert d["median_shift_px"] < 1.0
     out = tmp_path / "out"
     shutil.copytree(report[1] / ".work", out / ".work")

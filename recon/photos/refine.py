@@ -12,10 +12,11 @@ few hundredths of a pixel:
    from the two keypoints' frames (scale and orientation). An observation whose patch does not
    match (correlation under ``min_correlation``, or a move over ``max_shift_px``) is not of the
    same point, and is dropped; one whose patch leaves the image is kept as it is.
-2. **Pairs.** For a pair (i on A, j on B), in one photo that sees both, B's observation is moved
-   to where its patch matches A's, the warp started from the local affine map between the
-   neighbouring pairs (it holds the stretch, the reflection of a mirror, the face's slant); then
-   B's other observations are aligned to that one. A pair that does not align is left as it was.
+2. **Pairs.** For a pair (i on A, j on B), B's observation in one view is moved to where its
+   patch matches A's (in the same view when one sees both, else in the two views most pairs
+   share), the warp started from the local affine map between the neighbouring pairs (it holds
+   the stretch, the reflection of a mirror, the face's slant, the change of view); then B's
+   other observations are aligned to that one. A pair that does not align is left as it was.
 
 Observations that are not keypoints (vanishing points, clicked pairs) are left as they are.
 """
@@ -199,26 +200,34 @@ def refine_observations(
     pairs = np.zeros((0, 2), int) if pairs is None else np.asarray(pairs, int).reshape(-1, 2)
     pairs_refined = np.zeros(len(pairs), bool)
     uses = np.bincount(pairs[:, 1], minlength=N) if len(pairs) else np.zeros(N, int)
-    todo, view, start = [], [], []
+    seen_a = is_kp[:, pairs[:, 0]].astype(float)  # (M, P): where each pair's A, B are seen
+    seen_b = is_kp[:, pairs[:, 1]].astype(float)
+    count = seen_a @ seen_b.T  # (M, M): pairs with A seen in view a and B in view b
+    todo, view_a, view, start = [], [], [], []
     for p, (i, j) in enumerate(pairs):
         if i == j or uses[j] != 1:
             continue  # a point paired with itself, or a B track shared by two pairs
-        both = np.flatnonzero(is_kp[:, i] & is_kp[:, j])
-        if not len(both):
+        va, vb = np.flatnonzero(is_kp[:, i]), np.flatnonzero(is_kp[:, j])
+        if not len(va) or not len(vb):
             continue
-        w = both[np.argmin(scale[both, j])]
-        seen = is_kp[w, pairs[:, 0]] & is_kp[w, pairs[:, 1]]
-        xa, xb = obs[w, pairs[seen, 0]], obs[w, pairs[seen, 1]]
-        near = np.argsort(np.linalg.norm(xa - obs[w, i], axis=1))[1:neighbours + 1]  # [0] is the pair
+        both = np.intersect1d(va, vb)
+        if len(both):  # A and B in one view: the one where B's keypoint is finest
+            a = b = both[np.argmin(scale[both, j])]
+        else:  # else the two views that see the most pairs
+            a, b = np.unravel_index(np.argmax(count[np.ix_(va, vb)]), (len(va), len(vb)))
+            a, b = va[a], vb[b]
+        seen = (seen_a[a] > 0) & (seen_b[b] > 0)
+        xa, xb = obs[a, pairs[seen, 0]], obs[b, pairs[seen, 1]]
+        near = np.argsort(np.linalg.norm(xa - obs[a, i], axis=1))[1:neighbours + 1]  # [0] is the pair
         if len(near) < min_neighbours:
             continue
         affine, _ = cv2.estimateAffine2D(xa[near].astype(np.float32), xb[near].astype(np.float32), method=cv2.LMEDS)
         if affine is not None:
-            todo.append(p), view.append(w), start.append(affine[:, :2])
-    todo, view = np.array(todo, int), np.array(view, int)
+            todo.append(p), view_a.append(a), view.append(b), start.append(affine[:, :2])
+    todo, view_a, view = np.array(todo, int), np.array(view_a, int), np.array(view, int)
     i, j = pairs[todo, 0], pairs[todo, 1]
-    xb, rho = align_patches([images[k] for k in photo[view, i]], obs[view, i], [images[k] for k in photo[view, j]],
-                            obs[view, j], np.array(start).reshape(-1, 2, 2), _half_size(scale[view, i]), workers)
+    xb, rho = align_patches([images[k] for k in photo[view_a, i]], obs[view_a, i], [images[k] for k in photo[view, j]],
+                            obs[view, j], np.array(start).reshape(-1, 2, 2), _half_size(scale[view_a, i]), workers)
     good = (rho >= pair_min_correlation) & (np.linalg.norm(xb - obs[view, j], axis=1) <= pair_max_shift_px)
     todo, view, i, j, xb = todo[good], view[good], i[good], j[good], xb[good]
     # B's other observations onto its new one: (pair k, view w) alignments
