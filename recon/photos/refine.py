@@ -39,7 +39,7 @@ class Refinement:
     """observations (M, N, 2) refined pixels (NaN where dropped or unseen); refined (M, N) bool
     observations moved by an alignment; rejected (M, N) bool observations dropped (their patch
     did not match their track's reference); pairs_refined (P,) bool pairs whose B track was
-    aligned to A; seconds."""
+    aligned to A; shift_px (M, N) how far each refined observation moved (pixels); seconds."""
 
     observations: np.ndarray
     refined: np.ndarray
