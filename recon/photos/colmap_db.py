@@ -104,6 +104,16 @@ def extract_and_match(image_dir: str, database: str, *, camera_model: str = "SIM
     match(database, verbose=verbose, multiple_models=multiple_models)
 
 
+def _images(db, database: str, names: list[str]) -> list:
+    """COLMAP's images (pycolmap.Image) of ``names`` in the open database ``db`` (at path
+    ``database``)."""
+    images = {im.name: im for im in db.read_all_images()}
+    missing = [n for n in names if n not in images]
+    if missing:
+        raise ReconError("missing_image", f"{missing[0]} has no features in {database}.")
+    return [images[n] for n in names]
+
+
 def read_features(database: str, names: list[str]) -> Features:
     """Keypoints (shifted by -0.5 to OpenCV's convention), descriptors and verified matches."""
     import pycolmap
@@ -111,15 +121,12 @@ def read_features(database: str, names: list[str]) -> Features:
     if not os.path.exists(database):
         raise ReconError("missing_database", f"{database} does not exist; run `recon features` first.")
     with pycolmap.Database.open(database) as db:
-        images = {im.name: im for im in db.read_all_images()}
-        missing = [n for n in names if n not in images]
-        if missing:
-            raise ReconError("missing_image", f"{missing[0]} has no features in {database}.")
-        ids = [images[n].image_id for n in names]
+        images = _images(db, database, names)
+        ids = [im.image_id for im in images]
         view = {image_id: v for v, image_id in enumerate(ids)}
         kps = [np.asarray(db.read_keypoints(i))[:, :2].astype(float) - 0.5 for i in ids]
         desc = [np.asarray(db.read_descriptors(i).data) for i in ids]
-        cam = db.read_camera(images[names[0]].camera_id)
+        cam = db.read_camera(images[0].camera_id)
         size = (int(cam.width), int(cam.height))
         pair_ids, tvgs = db.read_two_view_geometries()
         matches = {}
@@ -142,10 +149,9 @@ def read_keypoint_frames(database: str, names: list[str]) -> list[np.ndarray]:
     import pycolmap
 
     with pycolmap.Database.open(database) as db:
-        images = {im.name: im for im in db.read_all_images()}
         frames = []
-        for n in names:
-            kp = np.asarray(db.read_keypoints(images[n].image_id), float)
+        for im in _images(db, database, names):
+            kp = np.asarray(db.read_keypoints(im.image_id), float)
             if kp.shape[1] == 6:
                 frames.append(kp[:, 2:6].reshape(-1, 2, 2))
             else:  # (x, y, scale, orientation)

@@ -76,7 +76,7 @@ def list_images(image_dir: str, *, read: bool = True):
     if len(names) < 2:
         raise ReconError("too_few_images", f"{image_dir} holds {len(names)} image(s); recon needs at least 2.")
     paths = [os.path.join(image_dir, n) for n in names]
-    stamp = [(p, os.stat(p).st_mtime_ns, os.stat(p).st_size) for p in paths]
+    stamp = [(p, st.st_mtime_ns, st.st_size) for p, st in ((p, os.stat(p)) for p in paths)]
     cached = _DECODED.get(os.path.abspath(image_dir))
     if cached is None or cached[0] != stamp:
         from concurrent.futures import ThreadPoolExecutor
@@ -450,8 +450,9 @@ def refined_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> ScenarioI
         photo[m, kp[p] >= 0] = p
     frames_of = read_keypoint_frames(ws.work_path("database.db"), photos)
     frames = np.full((M, N, 2, 2), np.nan)
-    for m, n in zip(*np.nonzero(photo >= 0), strict=True):
-        frames[m, n] = frames_of[photo[m, n]][kp[photo[m, n], n]]
+    for p, of_photo in enumerate(frames_of):
+        m, n = np.nonzero(photo == p)
+        frames[m, n] = of_photo[kp[p, n]]
     _, images, _ = list_images(ws.image_dir)
     grey = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY).astype(np.float32) for im in images]
     _say(f"reconstruct: refining {int((photo >= 0).sum())} observations by patch alignment ...")

@@ -200,9 +200,8 @@ def refine_observations(
     pairs = np.zeros((0, 2), int) if pairs is None else np.asarray(pairs, int).reshape(-1, 2)
     pairs_refined = np.zeros(len(pairs), bool)
     uses = np.bincount(pairs[:, 1], minlength=N) if len(pairs) else np.zeros(N, int)
-    seen_a = is_kp[:, pairs[:, 0]].astype(float)  # (M, P): where each pair's A, B are seen
-    seen_b = is_kp[:, pairs[:, 1]].astype(float)
-    count = seen_a @ seen_b.T  # (M, M): pairs with A seen in view a and B in view b
+    seen_a, seen_b = is_kp[:, pairs[:, 0]], is_kp[:, pairs[:, 1]]  # (M, P): where each pair's A, B are seen
+    count = seen_a.astype(float) @ seen_b.T.astype(float)  # (M, M): pairs with A in view a and B in view b
     todo, view_a, view, start = [], [], [], []
     for p, (i, j) in enumerate(pairs):
         if i == j or uses[j] != 1:
@@ -216,7 +215,7 @@ def refine_observations(
         else:  # else the two views that see the most pairs
             a, b = np.unravel_index(np.argmax(count[np.ix_(va, vb)]), (len(va), len(vb)))
             a, b = va[a], vb[b]
-        seen = (seen_a[a] > 0) & (seen_b[b] > 0)
+        seen = seen_a[a] & seen_b[b]
         xa, xb = obs[a, pairs[seen, 0]], obs[b, pairs[seen, 1]]
         near = np.argsort(np.linalg.norm(xa - obs[a, i], axis=1))[1:neighbours + 1]  # [0] is the pair
         if len(near) < min_neighbours:
