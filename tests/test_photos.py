@@ -259,6 +259,23 @@ def test_alignment_with_colmap_ignores_a_few_wild_points():
     assert not agree[wild].any() and agree.sum() >= 480
 
 
+def test_alignment_with_colmap_ignores_a_point_far_out_on_recons_side():
+    """One of recon's points 5000× the scene's size away (a track of nearly parallel rays; seen
+    on Sceaux) collapsed the first fit's scale to 0.0006 and every camera read 11° off."""
+    from recon.photos.compare import robust_similarity
+    from recon.simulate import random_rotation
+
+    rng = np.random.default_rng(5)
+    src = rng.normal(size=(2000, 3))
+    Q = random_rotation(rng)
+    dst = 0.4 * src @ Q.T + np.array([3.0, 0.5, -1.0]) + rng.normal(0, 0.005, (2000, 3))
+    src[7] = [5000.0, -3000.0, 2000.0]
+    s, Qe, _, agree = robust_similarity(src, dst)
+    assert abs(s - 0.4) < 0.004
+    assert np.degrees(np.arccos(np.clip((np.trace(Qe @ Q.T) - 1) / 2, -1, 1))) < 0.1
+    assert not agree[7] and agree.sum() >= 1950
+
+
 def test_restarts_only_for_refusals_a_ransac_draw_can_cause():
     from recon.photos.pipeline import ATTEMPTS, _solve_with_restarts
 

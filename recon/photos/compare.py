@@ -21,11 +21,21 @@ def robust_similarity(src: np.ndarray, dst: np.ndarray, *, iterations: int = 10,
                       factor: float = 5.0) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
     """Umeyama on the points that agree: (s, Q, q, inliers (N,) bool) with dst ≈ s Q src + q.
 
-    Each round refits on the points whose residual is under ``factor`` times the median one, so
-    a few badly triangulated points (a track through the sky, a point near a camera's horizon)
-    do not drag the alignment of thousands. ``src``, ``dst`` (N, 3), N >= 3.
+    The first round fits the points within ``factor`` times the median distance from the
+    median point in both sets; each round refits on the points whose residual is under
+    ``factor`` times the median one, so a few badly triangulated points (a track through the
+    sky, a point near a camera's horizon) do not drag the alignment of thousands. Started from
+    all points, one point a thousand times the scene's size away would shrink the first fit's
+    scale to nothing, and the residuals of that fit could not tell it apart.
+    ``src``, ``dst`` (N, 3), N >= 3.
     """
-    keep = np.ones(len(src), bool)
+    def central(x):
+        d = np.linalg.norm(x - np.median(x, axis=0), axis=1)
+        return d <= factor * np.median(d)
+
+    keep = central(src) & central(dst)
+    if keep.sum() < 3:
+        keep = np.ones(len(src), bool)
     for _ in range(iterations):
         s, Q, q = similarity_from_points(src[keep], dst[keep])
         r = np.linalg.norm(dst - (s * src @ Q.T + q), axis=1)
