@@ -11,11 +11,11 @@ import logging
 
 import numpy as np
 
-from .bundle import projective_bundle_adjustment
+from .bundle import projection_jacobian, projective_bundle_adjustment, whitening_from_covariance
 from .errors import ReconError
 from .linalg import (
-    camera_centers, homogeneous, normalizing_transform_2d, null_vector, project, ransac, reprojection_rms, skew,
-    undistort_radial,
+    camera_centers, homogeneous, normalizing_transform_2d, null_vector, orthogonal_complement, project, ransac,
+    reprojection_rms, skew, undistort_radial, unit_rows,
 )
 from .types import ProjectiveReconstruction
 
@@ -91,6 +91,14 @@ def cameras_from_fundamental(F: np.ndarray) -> np.ndarray:
     return np.stack([np.eye(3, 4), P1])
 
 
+def fundamental_from_cameras(P1: np.ndarray, P2: np.ndarray) -> np.ndarray:
+    """F (3, 3), unit Frobenius norm, with x2ᵀ F x1 = 0 for cameras P1, P2 (3, 4):
+    F = [e2]ₓ P2 P1⁺, e2 = P2 C1 (H&Z Result 9.1)."""
+    C1 = null_vector(P1)
+    F = skew(P2 @ C1) @ P2 @ np.linalg.pinv(P1)
+    return F / np.linalg.norm(F)
+
+
 def triangulate(cameras: np.ndarray, observations: np.ndarray) -> np.ndarray:
     """Linear (DLT) triangulation of every point from the views that see it.
 
@@ -112,6 +120,30 @@ def triangulate(cameras: np.ndarray, observations: np.ndarray) -> np.ndarray:
     rows = np.concatenate([rows_u, rows_v], axis=0) * np.concatenate([seen, seen])[..., None]
     A = np.transpose(rows, (1, 0, 2))  # (N, 2M, 4)
     return np.linalg.svd(A, full_matrices=False)[2][:, -1, :]
+
+
+def weighted_triangulation(cameras: np.ndarray, observations: np.ndarray, covariance: np.ndarray,
+                           points: np.ndarray, iterations: int = 10) -> np.ndarray:
+    """Points (N, 4) that minimise the whitened reprojection error Σ_m |L_m (π(P_m X) - x_m)|²,
+    Lᵀ L the inverse of each observation's covariance (observations (M, N, 2), covariance
+    (M, N, 2, 2), both NaN where not seen; cameras (M, 3, 4)), by Gauss–Newton from ``points``
+    (N, 4), moved on the unit sphere. A vanishing point far outside the image is known to a few
+    px across its lines and to hundreds along them: the linear triangulation, which takes every
+    coordinate as equally good, is pulled along them; this one is not. Returns unit points."""
+    seen = np.all(np.isfinite(observations), axis=-1)
+    obs = np.where(seen[..., None], observations, 0.0)
+    L = np.where(seen[..., None, None], whitening_from_covariance(covariance), 0.0)  # (M, N, 2, 2)
+    X = unit_rows(np.asarray(points, float))
+    for _ in range(iterations):
+        x = np.einsum("mij,nj->mni", cameras, X)
+        r = np.einsum("mnij,mnj->mni", L, np.where(seen[..., None], x[..., :2] / x[..., 2:3] - obs, 0.0))
+        B = orthogonal_complement(X)  # (N, 4, 3)
+        J = np.einsum("mnij,mnjk,mkl,nlp->mnip", L, projection_jacobian(np.where(seen[..., None], x, 1.0)),
+                      cameras, B)  # (M, N, 2, 3)
+        H = np.einsum("mnip,mniq->npq", J, J) + 1e-9 * np.eye(3)
+        g = np.einsum("mnip,mni->np", J, r)
+        X = unit_rows(X - np.einsum("npq,nq->np", B, np.linalg.solve(H, g[..., None])[..., 0]))
+    return X
 
 
 def resection(points: np.ndarray, image_points: np.ndarray) -> np.ndarray:
@@ -139,6 +171,7 @@ def projective_reconstruction(
     radial_scale: float = 1.0,
     reject_outliers: bool = False,
     undistorted: np.ndarray | None = None,
+    covariance: np.ndarray | None = None,
 ) -> ProjectiveReconstruction:
     """Projective cameras and points from M >= 2 views with missing observations.
 
@@ -175,6 +208,9 @@ def projective_reconstruction(
     undistorted : (N,) bool, optional
         Columns observed free of lens distortion (vanishing points of undistorted lines): the
         radial model leaves them as they are.
+    covariance : (M, N, 2, 2), optional
+        Pixels²; NaN where an observation has nominal precision. The points at infinity with
+        covariances are triangulated by :func:`weighted_triangulation`.
 
     Returns
     -------
@@ -273,6 +309,12 @@ def projective_reconstruction(
             obs_n = undistort_radial(obs_n, radial, center_n, radial_scale * s, undistorted)
         X = _retriangulate(cams, obs_n, X, sub)
         iterations = res.iterations
+    if covariance is not None and not finite.all():
+        cov = np.asarray(covariance, float)
+        weighted = ~finite & np.all(np.isfinite(cov) | ~seen[..., None, None], axis=(0, 2, 3)) \
+            & np.isfinite(cov[..., 0, 0]).any(axis=0)
+        if weighted.any():
+            X[weighted] = weighted_triangulation(cams, obs_n[:, weighted], cov[:, weighted] * s**2, X[weighted])
     rms = reprojection_rms(cams, X[finite], obs_n[:, finite]) / s  # the keypoints' (not the vanishing points')
     return ProjectiveReconstruction(
         cameras=cams,

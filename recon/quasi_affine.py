@@ -155,10 +155,12 @@ def quasi_affine_from_projective(
     depths = projective_depths(rec.cameras, rec.points)
     cam_s, pt_s, violations = fix_signs(depths, seen)
     bad = np.any((cam_s[:, None] * pt_s[None, :] * depths <= 0) & seen, axis=0)
-    if max_outlier_fraction > 0:
-        bad |= ~inf & (seen.sum(axis=0) < 2)  # not reconstructed from two views: not trusted
     if violations and bad.sum() <= max_outlier_fraction * (~inf).sum():
         violations = 0
+    if max_outlier_fraction > 0:
+        # not reconstructed from two views (the projective stage dropped their other observations):
+        # not trusted, but not evidence of inconsistent data either
+        bad |= ~inf & (seen.sum(axis=0) < 2)
     if not violations:
         inf = inf | bad  # outliers: kept, but out of the inequalities
     if violations:

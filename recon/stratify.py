@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 
@@ -33,6 +34,10 @@ INTRINSICS_MODELS = ("general", "zero_skew", "square_pixels")
 METRIC_RMS_LIMIT_PX = 5.0  # a refined metric result worse than this (and 5x the projective RMS) is refused
 METRIC_RMS_LIMIT_RATIO = 5.0
 PLANE_SPAN_WARNING = 0.3
+#: with ``reject_outliers``, the metric adjustment is run again without the observations more than
+#: this many robust σ (and this many px) off: a cheirality outlier reprojects tens of px off, and
+#: a wrong two-view match a few, at the image's edge where it pulls on k1 and the principal point
+METRIC_OUTLIER_SIGMAS, METRIC_OUTLIER_FLOOR_PX = 4.0, 1.0
 SCALE_GAUGE = "camera 0 at the origin looking down +z, unit distance between the centres of cameras 0 and 1"
 
 
@@ -226,7 +231,7 @@ def stratified_reconstruction(
         proj = projective_reconstruction(
             obs, rng=rng, at_infinity=inf, huber=huber, radial_center=radial_center,
             radial_scale=radial_scale if radial_scale else 1.0, reject_outliers=reject_outliers,
-            undistorted=undistorted if distortion else None,
+            undistorted=undistorted if distortion else None, covariance=obs_cov,
         )
     raw = proj.without_outliers(obs)  # the observed pixels
     obs = proj.undistort(obs)
@@ -259,7 +264,7 @@ def stratified_reconstruction(
         aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
         obs_cov=_relative_covariance(obs_cov, proj.rms), raw=raw if distortion else None, proj=proj,
         warm=None if reuse is None else reuse.metric, undistorted=undistorted if distortion else None,
-        affine_model=("rigid" if rigid else "similarity") if similarity else "affine",
+        affine_model=("rigid" if rigid else "similarity") if similarity else "affine", reject_outliers=reject_outliers,
     )
     timings["metric"] = time.perf_counter() - t
     limit = max(METRIC_RMS_LIMIT_PX, METRIC_RMS_LIMIT_RATIO * proj.rms)
@@ -343,14 +348,17 @@ def _relative_covariance(cov: np.ndarray | None, keypoint_rms: float) -> np.ndar
 
 
 def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial, obs_cov=None, raw=None, proj=None,
-                  warm=None, undistorted=None, affine_model="affine"):
+                  warm=None, undistorted=None, affine_model="affine", reject_outliers=False):
     """The linear K and metric frame from the undistorted ``obs``, then (``refine``) the metric
     bundle adjustment. With ``raw`` (the observed pixels, outliers NaN) it adjusts on those,
     with the whole distortion as k1 about the principal point, started from the projective
     λ about the image centre (k1 ≈ -λ f² / scale²): a λ fixed about the image centre plus a
     k1 about the principal point cannot hold a lens's distortion exactly, and the misfit
     moves the principal point. ``warm``, an earlier metric result on the same observations,
-    is where the adjustment starts instead of the linear solution (which is still reported)."""
+    is where the adjustment starts instead of the linear solution (which is still reported).
+    ``reject_outliers``: the adjustment is run again, from where it ended, without the
+    observations of the finite points more than ``METRIC_OUTLIER_SIGMAS`` robust σ off (and
+    ``METRIC_OUTLIER_FLOOR_PX``), and without the points then left in fewer than two views."""
     T = aff.normalized_from_pixel
     pixel_from_normalized = np.linalg.inv(T)
     H_inf = aff.cameras[1:, :, :3]  # camera 0 is [I | 0]: these are the infinite homographies
@@ -373,13 +381,15 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
     K = K / K[2, 2]
     cams = K @ np.concatenate([R, t[:, :, None]], axis=2)
     diag["K_linear"] = K.tolist()
-    diag["rms_px_linear"] = reprojection_rms(cams, X, obs)
+    fin_cols = ~inf  # a vanishing point is known to hundreds of px along its lines: not judged in px
+    diag["rms_px_linear"] = reprojection_rms(cams, X[fin_cols], obs[:, fin_cols])
     inl = corr[aff.inliers]
     fin = ~inf[inl[:, 0]] & ~inf[inl[:, 1]]
     A = affine_map_from_points(X[inl[fin, 0]], X[inl[fin, 1]]) if fin.sum() >= 4 else None
     radial = 0.0
     diag["refined"] = False
     on_raw = bool(refine and raw is not None and refine_radial)
+    data = raw if on_raw else obs  # what the adjustment fits (outliers dropped below)
     if refine:
         k1 = 0.0
         if on_raw:
@@ -393,11 +403,31 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
                                 translations=warm.translations, points=unit_rows(Xw),
                                 affine=affine_map_from_points(Xw[inl[fin, 0]], Xw[inl[fin, 1]]))
             diag["started_from"] = "reused_metric"
-        out, res = metric_bundle_adjustment(
-            model, raw if on_raw else obs, pairs=inl, at_infinity=inf, intrinsics=intrinsics,
-            refine_radial=refine_radial, huber=huber, covariance=True, observation_covariance=obs_cov,
-            undistorted=undistorted if on_raw else None, affine_model=affine_model,
-        )
+
+        def adjust(start, data):
+            return metric_bundle_adjustment(
+                start, data, pairs=inl, at_infinity=inf, intrinsics=intrinsics,
+                refine_radial=refine_radial, huber=huber, covariance=True, observation_covariance=obs_cov,
+                undistorted=undistorted if on_raw else None, affine_model=affine_model,
+            )
+
+        out, res = adjust(model, data)
+        if reject_outliers:
+            err = np.linalg.norm(distorted_projection(out.K, out.radial, out.rotations, out.translations, out.points,
+                                                      undistorted if on_raw else None) - data, axis=-1)
+            seen = np.isfinite(err) & ~inf[None]
+            sigma = 1.4826 * float(np.median(err[seen])) / 1.1774  # median of a 2-D Gaussian norm
+            bad = seen & (err > max(METRIC_OUTLIER_FLOOR_PX, METRIC_OUTLIER_SIGMAS * sigma))
+            diag["outlier_observations"] = int(bad.sum())
+            if bad.any():
+                data = data.copy()
+                data[bad] = np.nan
+                few = ~inf & (np.isfinite(data[..., 0]).sum(axis=0) < 2)
+                data[:, few] = np.nan
+                diag["outlier_points"] = int(few.sum())
+                iterations = res.iterations
+                out, res = adjust(out, data)
+                res = dataclasses.replace(res, iterations=iterations + res.iterations)
         K, R, t, A, radial = out.K, out.rotations, out.translations, out.affine, out.radial
         X = out.points.copy()
         X[~inf] = X[~inf] / X[~inf, 3:]
@@ -406,8 +436,8 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
         diag["refined"] = True
         diag["iterations"] = res.iterations
         diag["intrinsics_std"] = intrinsics_std(res.covariance, intrinsics, refine_radial)
-    diag["rms_px"] = rms_px(distorted_projection(K, radial, R, t, X, undistorted if on_raw else None),
-                            raw if on_raw else obs)
+    diag["rms_px"] = rms_px(distorted_projection(K, radial, R, t, X[fin_cols], None if undistorted is None or not on_raw
+                                                 else undistorted[fin_cols]), data[:, fin_cols])
     diag["on_raw_pixels"] = on_raw
     diag["K"] = K.tolist()
     diag["radial"] = float(radial)

@@ -100,7 +100,9 @@ class MetricReconstruction:
     rotations (M, 3, 3) and translations (M, 3) (``cam_from_world``); points (N, 4)
     homogeneous, finite ones with last entry 1; affine (4, 4) the map Y = A X between the
     groups in this frame (None if not estimated); radial the k1 of the distortion model
-    (0 unless estimated); ``scale_gauge`` says how the similarity ambiguity was fixed.
+    (0 unless estimated); rms (px) the reprojection RMS of the finite points' observations (a
+    vanishing point, known to hundreds of px along its lines, is left out); ``scale_gauge``
+    says how the similarity ambiguity was fixed.
     ``raw_pixels``: the model (K, k1, poses, points) reprojects into the observed pixels, the
     whole lens distortion being k1 about the principal point; otherwise into the projective
     stratum's undistorted observations (see :meth:`StratifiedReconstruction.metric_observations`).

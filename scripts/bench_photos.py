@@ -51,7 +51,7 @@ def scene_rows(views, rep: dict) -> list[str]:
 
 #: the scenes by name (--scenes): an int is the block + box with that many views
 SCENES = {"3": 3, "5": 5, "moving-2": "moving 2", "moving-3": "moving 3", "vanishing-3": "vanishing 3",
-          "facade-3": "facade 3", "mirror-5": "mirror 5"}
+          "vanishing-5": "vanishing 5", "facade-3": "facade 3", "facade-5": "facade 5", "mirror-5": "mirror 5"}
 
 
 def main():

@@ -110,6 +110,46 @@ class TestScenarios:
         assert std["fu"] == std["fv"] > 0 and std["skew"] == 0.0 and std["u0"] > 0
         assert "intrinsics_std" not in _run(scene, intrinsics="square_pixels", refine=False).diagnostics["metric"]
 
+    def test_metric_adjustment_drops_what_the_projective_one_let_through(self):
+        """15 observations of one view moved 2.5 px (under the projective stage's 3 px floor) on
+        0.25 px noise: the metric stage finds most of them and K is as good as without them."""
+        scene = make_scene("affine", rng=11)
+        obs = noisy(scene, 0.25, seed=4)
+        clean = _run(scene, obs, huber=2.0, reject_outliers=True)
+        rng = np.random.default_rng(0)
+        cols = rng.choice(obs.shape[1], 15, replace=False)
+        d = rng.normal(size=(15, 2))
+        bad = obs.copy()
+        bad[2, cols] += 2.5 * d / np.linalg.norm(d, axis=1, keepdims=True)
+        kept = _run(scene, bad, huber=2.0, reject_outliers=False)
+        dropped = _run(scene, bad, huber=2.0, reject_outliers=True)
+        assert dropped.diagnostics["projective"]["outlier_observations"] < 5
+        assert dropped.diagnostics["metric"]["outlier_observations"] >= 12
+
+        def err(r):
+            return np.abs(r.K - scene.K).max()
+
+        assert err(dropped) < 1.25 * err(clean) + 0.1 < err(kept)
+
+    def test_far_vanishing_points_are_not_judged_in_pixels(self):
+        """Vanishing points 150 px off along their lines (their covariance says so): the metric
+        result is not refused for their pixel residuals, and K is right."""
+        scene = make_scene("vanishing", rng=0)
+        obs = noisy(scene, 0.3, seed=1)
+        inf = np.flatnonzero(scene.at_infinity)
+        M, N = obs.shape[:2]
+        cov = np.full((M, N, 2, 2), np.nan)
+        rng = np.random.default_rng(2)
+        for v in inf:
+            along = obs[:, v] - scene.K[:2, 2]
+            along /= np.linalg.norm(along, axis=1, keepdims=True)
+            across = np.c_[-along[:, 1], along[:, 0]]
+            cov[:, v] = 150.0**2 * np.einsum("mi,mj->mij", along, along) + 0.3**2 * np.einsum("mi,mj->mij", across, across)
+            obs[:, v] += 150.0 * rng.choice([-1.0, 1.0], (M, 1)) * along
+        res = _run(scene, obs, huber=2.0, reject_outliers=True, observation_covariance=cov)
+        assert res.diagnostics["metric"]["rms_px"] < 1.0
+        assert np.abs(res.K - scene.K).max() < 0.02 * scene.K[0, 0]
+
     def test_many_views_with_missing_data(self, multiview_scene):
         res = _run(multiview_scene, noisy(multiview_scene, 0.5))
         np.testing.assert_allclose(res.K, multiview_scene.K, atol=15)

@@ -131,6 +131,24 @@ def test_association_matches_directions_across_images_whatever_their_order():
         assert len(chain) == 3 and len(directions) == 1
 
 
+def test_epipolar_geometry_from_the_projective_cameras_covers_every_pair():
+    """F from a projective reconstruction's cameras (in its normalised frame) is, in pixels, the
+    cameras' own F for every pair, also for two views that share no track (a pair's own F
+    cannot be estimated there, and is far off where they share a few on one plane)."""
+    from recon.photos.lines import fundamental_matrices
+
+    K = np.array([[800.0, 0, 400], [0, 800, 300], [0, 0, 1]])
+    cams = [_camera(cv2.Rodrigues(np.array([0.9, 0.3 + az, 0.2]))[0], np.array([az, 0.0, 5.0]), K)
+            for az in (-0.6, 0.0, 0.6)]
+    T = np.array([[0.004, 0, -1.6], [0, 0.004, -1.2], [0, 0, 1]])
+    F = fundamental_matrices(np.zeros((3, 0, 2)), np.array([T @ P for P in cams]), T)
+    assert len(F) == 6
+    for (i, j), Fij in F.items():
+        G = _fundamental(cams[i], cams[j])
+        G = G / np.linalg.norm(G)
+        assert min(np.abs(Fij - G).max(), np.abs(Fij + G).max()) < 1e-9
+
+
 @pytest.fixture(scope="module")
 def facade_out(tmp_path_factory):
     out = tmp_path_factory.mktemp("facade") / "out"

@@ -317,3 +317,19 @@ def test_intrinsics_hint_only_for_a_general_k_unlike_a_camera():
     assert "square_pixels" in intrinsics_hint(sceaux, "general")
     assert intrinsics_hint(sceaux, "zero_skew") is None  # the user chose the model
     assert intrinsics_hint(demo, "general") is None
+
+
+def test_extraction_threads_balance_the_cores_within_memory():
+    from recon.photos.colmap_db import SIFT_BYTES_PER_MEGAPIXEL, extraction_threads
+
+    size, plenty = (1600, 1200), 1e12
+    # 3 photos on 2 cores: three threads share the cores (1.5 photos' time, not 2)
+    assert extraction_threads(3, size, cores=2, available_bytes=plenty) == 3
+    for m in range(1, 30):
+        for cores in (1, 2, 4, 8):
+            n = extraction_threads(m, size, cores=cores, available_bytes=plenty)
+            assert min(m, cores) <= n <= min(m, 2 * cores)
+    # memory for two threads only: never more, whatever the cores
+    two = 2.5 * SIFT_BYTES_PER_MEGAPIXEL * 1.92
+    assert extraction_threads(8, size, cores=8, available_bytes=two) == 2
+    assert extraction_threads(8, size, cores=8, available_bytes=0.0) == 1

@@ -23,6 +23,42 @@ def _chain(scene, rng=0):
 
 
 class TestProjective:
+    def test_fundamental_from_cameras_holds_for_their_projections(self, affine_scene):
+        from recon.projective import fundamental_from_cameras
+
+        cams = np.random.default_rng(2).normal(size=(2, 3, 4))
+        X = np.c_[np.random.default_rng(3).normal(size=(40, 3)), np.ones(40)]
+        x = np.einsum("mij,nj->mni", cams, X)
+        F = fundamental_from_cameras(cams[0], cams[1])
+        e = np.einsum("ni,ij,nj->n", x[1], F, x[0]) / (np.linalg.norm(x[0], axis=1) * np.linalg.norm(x[1], axis=1))
+        assert np.abs(e).max() < 1e-12 and abs(np.linalg.norm(F) - 1) < 1e-12
+        assert np.linalg.matrix_rank(F, tol=1e-9) == 2
+
+    def test_weighted_triangulation_of_a_vanishing_point_uses_its_covariance(self):
+        """A point at infinity seen with 150 px of noise along the line to the image centre and
+        1 px across: weighing by the covariance finds its direction several times better than
+        the linear triangulation, which takes both coordinates as equally good."""
+        from recon.projective import triangulate, weighted_triangulation
+
+        scene = make_scene("vanishing", rng=0)
+        cams = scene.K @ np.concatenate([scene.rotations, scene.translations[:, :, None]], axis=2)
+        v = np.flatnonzero(scene.at_infinity)[0]
+        X = scene.points[v] / np.linalg.norm(scene.points[v])
+        x = scene.observations[:, v]  # (M, 2)
+        along = (x - scene.K[:2, 2]) / np.linalg.norm(x - scene.K[:2, 2], axis=1, keepdims=True)
+        across = np.c_[-along[:, 1], along[:, 0]]
+        cov = 150.0**2 * np.einsum("mi,mj->mij", along, along) + np.einsum("mi,mj->mij", across, across)
+        rng = np.random.default_rng(7)
+        err = {"linear": [], "weighted": []}
+        for _ in range(40):
+            noisy_x = x + 150.0 * rng.normal(size=(len(x), 1)) * along + rng.normal(size=(len(x), 1)) * across
+            obs = noisy_x[:, None]
+            lin = triangulate(cams, obs)
+            wt = weighted_triangulation(cams, obs, cov[:, None], lin)
+            for name, Y in (("linear", lin[0]), ("weighted", wt[0])):
+                err[name].append(np.degrees(np.arccos(min(1.0, abs(Y @ X)))))
+        assert np.median(err["weighted"]) < 0.3 * np.median(err["linear"])
+
     def test_fundamental_rank_two_and_epipolar(self, affine_scene):
         x1, x2 = affine_scene.observations[0], affine_scene.observations[1]
         F = fundamental_from_points(x1, x2)
@@ -78,6 +114,33 @@ class TestQuasiAffine:
         with pytest.raises(ReconError) as e:
             quasi_affine_from_projective(replace(proj, cameras=cams), affine_scene.observations)
         assert e.value.reason == "cheirality_infeasible"
+
+    def test_points_left_in_one_view_are_untrusted_not_a_refusal(self, affine_scene):
+        """Two outlier points (in front of one camera, behind another) are within the 5 %
+        tolerated; a quarter of the others lose all but one observation (the projective stage
+        dropped them): those leave the inequalities too, but are not sign violations, so the
+        data are not refused."""
+        from dataclasses import replace
+
+        proj, _, _, _ = _chain(affine_scene)
+        obs = affine_scene.observations.copy()
+        N = obs.shape[1]
+        rng = np.random.default_rng(3)
+        X = proj.points.copy()
+        wrong = [0, 1]
+        for j in wrong:  # a point whose depths disagree in sign between the views
+            while True:
+                Y = rng.normal(size=4)
+                d = np.sign(proj.cameras[:, 2] @ Y)
+                if (d > 0).any() and (d < 0).any():
+                    X[j] = Y
+                    break
+        lost = rng.choice(np.arange(2, N), N // 4, replace=False)
+        obs[1:, lost] = np.nan
+        qa = quasi_affine_from_projective(replace(proj, points=X), obs, max_outlier_fraction=0.05)
+        assert set(lost.tolist()) | set(wrong) <= set(qa.outliers.tolist())
+        rest = np.setdiff1d(np.arange(N), np.r_[lost, wrong])
+        assert np.all(projective_depths(qa.cameras, qa.points)[:, rest] > 0)
 
 
 class TestAffine:

@@ -29,11 +29,57 @@ class Features:
     image_size: tuple[int, int]
 
 
+#: peak memory of one SIFT extraction thread per megapixel of photo (COLMAP upsamples by 2 first:
+#: about 550 MB per 1600×1200 photo measured here)
+SIFT_BYTES_PER_MEGAPIXEL = 290e6
+
+
+def extraction_threads(num_images: int, image_size: tuple[int, int], cores: int | None = None,
+                       available_bytes: float | None = None) -> int:
+    """Threads for :func:`extract` on ``num_images`` photos of ``image_size`` (width, height).
+
+    COLMAP extracts one photo per thread, so with as many threads as cores the last round runs
+    part-empty: 3 photos on 2 cores take two photos' time. Up to two threads per core share the
+    cores instead (3 photos on 2 cores: 1.5 photos' time). Among ``cores`` .. 2 ``cores``
+    threads (no more than the photos, nor than ``available_bytes`` of memory hold) the count
+    with the least modelled time is taken (full rounds of n photos at max(n, cores) / cores
+    each, then the rest likewise); ties go to fewer threads. ``cores`` and ``available_bytes``
+    default to this machine's."""
+    if cores is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if available_bytes is None:
+        available_bytes = _available_memory()
+    per_thread = SIFT_BYTES_PER_MEGAPIXEL * image_size[0] * image_size[1] / 1e6
+    top = max(1, min(2 * cores, num_images, int(available_bytes // per_thread)))
+    if top <= cores:
+        return top
+    def rounds(n):
+        rest = num_images % n
+        return (num_images // n) * max(n, cores) / cores + (max(rest, cores) / cores if rest else 0.0)
+
+    cost = {n: rounds(n) for n in range(cores, top + 1)}
+    return min(cost, key=lambda n: (cost[n], n))
+
+
+def _available_memory() -> float:
+    """Bytes of memory available (Linux /proc/meminfo; elsewhere taken as plenty)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return float("inf")
+
+
 def extract(
     image_dir: str, database: str, *, camera_model: str = "SIMPLE_RADIAL", max_features: int = 8192,
-    num_threads: int = 2, verbose: bool = False,
+    num_threads: int = -1, verbose: bool = False,
 ) -> None:
-    """SIFT features of every image into a COLMAP database, one camera shared by all images."""
+    """SIFT features of every image into a COLMAP database, one camera shared by all images.
+    ``num_threads``: COLMAP's extraction threads (-1, its default: one per core; recon passes
+    :func:`extraction_threads`)."""
     import pycolmap
 
     pycolmap.logging.minloglevel = 0 if verbose else 2

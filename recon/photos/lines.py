@@ -15,7 +15,9 @@ When labels.json gives no ``lines``, recon finds them itself inside each image's
    within half a degree of a stronger one are merged into it.
 3. **The same direction in every image.** A vanishing point is the image of a point at infinity,
    so the candidates of one direction in two images satisfy their epipolar constraint
-   ṽ_jᵀ F_ij ṽ_i = 0 (F from the tracks, OpenCV's USAC/MAGSAC). Three times, the chain of one
+   ṽ_jᵀ F_ij ṽ_i = 0 (F of every pair from the tracks' projective reconstruction, whose
+   cameras agree with one another; without one, each pair's own from OpenCV's USAC/MAGSAC).
+   Three times, the chain of one
    candidate per image whose pairs all satisfy it (chi² with the points' covariances, and an
    angle test in a nominal camera) with the most segment length is found by a beam search over
    the images, and its candidates leave the search: directions 1..3.
@@ -269,12 +271,28 @@ def _epipolar_chi2(F: np.ndarray, vi: np.ndarray, ci: np.ndarray, vj: np.ndarray
     return e * e / max(var, 1e-300)
 
 
-def fundamental_matrices(observations: np.ndarray) -> dict:
-    """{(i, j): F (3, 3) with x_jᵀ F x_i = 0} for image pairs sharing 16 or more tracks
-    (observations (M, N, 2) px, NaN where unseen), by OpenCV's USAC/MAGSAC."""
+def fundamental_matrices(observations: np.ndarray, cameras: np.ndarray | None = None,
+                         normalized_from_pixel: np.ndarray | None = None) -> dict:
+    """{(i, j): F (3, 3) with x_jᵀ F x_i = 0}.
+
+    With ``cameras`` (M, 3, 4), a projective reconstruction of the tracks mapping to the frame
+    ``normalized_from_pixel`` (3, 3) takes pixels to: F of every pair from them. They come from a
+    bundle adjustment over all views, so they agree with one another; a pair's own F can be
+    far off where the two views share few tracks, or tracks near one plane (a wall and the
+    ground, seen from far apart). Otherwise from the observations (M, N, 2) px (NaN where
+    unseen), for the pairs sharing 16 tracks or more, by OpenCV's USAC/MAGSAC."""
     M = observations.shape[0]
-    seen = np.isfinite(observations[..., 0])
     F = {}
+    if cameras is not None:
+        from ..projective import fundamental_from_cameras
+
+        T = np.eye(3) if normalized_from_pixel is None else np.asarray(normalized_from_pixel, float)
+        for i in range(M):
+            for j in range(i + 1, M):
+                Fij = T.T @ fundamental_from_cameras(cameras[i], cameras[j]) @ T
+                F[(i, j)], F[(j, i)] = Fij / np.linalg.norm(Fij), (Fij / np.linalg.norm(Fij)).T
+        return F
+    seen = np.isfinite(observations[..., 0])
     for i in range(M):
         for j in range(i + 1, M):
             both = seen[i] & seen[j]
@@ -423,7 +441,8 @@ def _merge_duplicates(cands: list, seg: np.ndarray, tol_px: float, centre: np.nd
 
 
 def detect_vanishing_lines(grays: list, polygons: list, observations: np.ndarray,
-                           rng: np.random.Generator, undistort=None) -> DetectedLines:
+                           rng: np.random.Generator, undistort=None, cameras: np.ndarray | None = None,
+                           normalized_from_pixel: np.ndarray | None = None) -> DetectedLines:
     """The three directions' segments in each image, found rather than drawn.
 
     grays: M grayscale images (H, W) uint8; polygons: M polygons A (V, 2) px (the region to look
@@ -431,7 +450,9 @@ def detect_vanishing_lines(grays: list, polygons: list, observations: np.ndarray
     The directions are numbered by total segment length, strongest first. ``undistort``
     (pixels (..., 2) -> (..., 2)), when given, takes segments and tracks out of the lens's
     distortion before the vanishing points are fitted; the segments returned are as found in
-    the images, the points are undistorted.
+    the images, the points are undistorted. ``cameras`` (M, 3, 4) and ``normalized_from_pixel``
+    (3, 3): a projective reconstruction of the (undistorted) tracks, whose epipolar geometry
+    the directions are then joined by (:func:`fundamental_matrices`).
     """
     h, w = grays[0].shape[:2]
     centre = np.array([w / 2, h / 2])
@@ -449,7 +470,7 @@ def detect_vanishing_lines(grays: list, polygons: list, observations: np.ndarray
         cs = [c for c in cs if not _inside(poly, c[0][None], 0.0)[0]]
         cs = _merge_duplicates(cs, seg, tol, centre)
         cands.append([(v, m, s, vanishing_point_covariance(seg[m], v, tol / 2)) for v, m, s in cs])
-    F = fundamental_matrices(observations)
+    F = fundamental_matrices(observations, cameras, normalized_from_pixel)
     chains = _distinct(associate(cands, F, centre), cands, centre)
     # the end-point noise from the residuals about each fitted point (one dof per segment, two per point)
     r2, dof = 0.0, 0

@@ -209,7 +209,7 @@ def _say(msg: str) -> None:
 
 def stage_features(ws: Workspace, force: bool = False) -> str:
     """SIFT features into ``.work/database.db``; returns its path."""
-    from .colmap_db import extract
+    from .colmap_db import extract, extraction_threads
 
     db = ws.work_path("database.db")
     done = ws.work_path("features.done")  # reading a COLMAP database touches it: stamps decide
@@ -222,7 +222,9 @@ def stage_features(ws: Workspace, force: bool = False) -> str:
     tmp = db + ".tmp"
     if os.path.exists(tmp):
         os.remove(tmp)
-    extract(ws.image_dir, tmp, camera_model=ws.camera_model, verbose=ws.verbose)
+    names, _, size = list_images(ws.image_dir, read=False)
+    extract(ws.image_dir, tmp, camera_model=ws.camera_model, verbose=ws.verbose,
+            num_threads=extraction_threads(len(names), size))
     _replace(tmp, db)
     with open(done, "w") as f:
         f.write("ok\n")
@@ -416,9 +418,10 @@ def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     tracks = build_tracks(read_features(ws.work_path("database.db"), photos))
     M, N = tracks.observations.shape[:2]
     size = list_images(ws.image_dir, read=False)[2]
-    undistort, diagnostics = _lens_of_tracks(tracks.observations, size)
+    undistort, diagnostics, proj = _lens_of_tracks(tracks.observations, size)
     if not labels.lines:
-        labels, diagnostics["detected_lines"] = detect_lines(ws, labels, photos, tracks.observations, undistort)
+        labels, diagnostics["detected_lines"] = detect_lines(ws, labels, photos, tracks.observations, undistort,
+                                                             proj)
     points, cov = vanishing_observations(labels, photos, undistort)
     observations = np.concatenate([tracks.observations, points], axis=1)
     covariance = np.concatenate([np.full((M, N, 2, 2), np.nan), cov], axis=1)
@@ -485,7 +488,8 @@ def _lens_of_tracks(observations: np.ndarray, size: tuple):
     """λ about the image centre from the tracks (M, N, 2) alone in images of ``size`` (width,
     height) (the projective bundle adjustment the engine runs), and a function undistorting pixels (..., 2) with it: the
     vanishing points are then intersections of undistorted lines, and the engine leaves them
-    undistorted. Returns (function, {"lines_undistorted_with": {...}})."""
+    undistorted. Returns (function, {"lines_undistorted_with": {...}}, the projective
+    reconstruction, whose cameras hold the views' epipolar geometry)."""
     from ..linalg import undistort_radial
     from ..projective import projective_reconstruction
     w, h = size
@@ -497,7 +501,8 @@ def _lens_of_tracks(observations: np.ndarray, size: tuple):
     def undistort(x: np.ndarray) -> np.ndarray:
         return undistort_radial(np.asarray(x, float), lam, center, scale)
 
-    return undistort, {"lines_undistorted_with": {"lambda": lam, "center_px": center.tolist(), "radius_scale_px": scale}}
+    return undistort, {"lines_undistorted_with": {"lambda": lam, "center_px": center.tolist(),
+                                                  "radius_scale_px": scale}}, proj
 
 
 #: the random stream of line detection's RANSAC (the result is reproducible)
@@ -515,11 +520,12 @@ def _check_detection_regions(labels, photos: list) -> None:
         )
 
 
-def detect_lines(ws: Workspace, labels, photos: list, observations: np.ndarray, undistort=None):
+def detect_lines(ws: Workspace, labels, photos: list, observations: np.ndarray, undistort=None, projective=None):
     """labels.json gives no lines: find them inside each image's polygon A
-    (:mod:`recon.photos.lines`). Returns the labels with the lines and their estimated end-point
-    noise, and the diagnostics entry: the segments per direction per image, the noise and
-    the vanishing points (px)."""
+    (:mod:`recon.photos.lines`); ``projective``, the tracks' projective reconstruction, gives
+    the epipolar geometry that joins the directions across the images. Returns the labels with
+    the lines and their estimated end-point noise, and the diagnostics entry: the segments per
+    direction per image, the noise and the vanishing points (px)."""
     import dataclasses
 
     import cv2
@@ -530,7 +536,9 @@ def detect_lines(ws: Workspace, labels, photos: list, observations: np.ndarray, 
     _say("vanishing: no lines in labels.json, finding them with OpenCV's line segment detector inside polygon A ...")
     grays = [cv2.imread(os.path.join(ws.image_dir, n), cv2.IMREAD_GRAYSCALE) for n in photos]
     found = detect_vanishing_lines(grays, [labels.polygons[n]["A"] for n in photos], observations,
-                                   np.random.default_rng(LINE_DETECTION_SEED), undistort=undistort)
+                                   np.random.default_rng(LINE_DETECTION_SEED), undistort=undistort,
+                                   cameras=None if projective is None else projective.cameras,
+                                   normalized_from_pixel=None if projective is None else projective.normalized_from_pixel)
     lines = {photos[m]: segs for m, segs in found.lines.items()}
     diag = {
         "sigma_px": found.sigma_px,

@@ -1,8 +1,8 @@
 """The ``vanishing`` scenario: three vanishing directions (a building's edges) and four tracks.
 
 The user draws two or more line segments along each of three directions in every image
-(``lines`` in labels.json), or leaves them out and recon finds them (:mod:`recon.photos.lines`). Each direction's vanishing point in an image is the least-squares
-intersection of its segments, with a covariance from the segments' lengths and distances (the
+(``lines`` in labels.json), or leaves them out and recon finds them (:mod:`recon.photos.lines`). Each direction's vanishing point in an image is the weighted least-squares
+intersection of its segments (each line weighed by its σ at the point), with a covariance from the segments' lengths and distances (the
 metric adjustment weighs it against the keypoints' noise). The three vanishing points V_1..V_3 are points at infinity seen in
 the images; with two pairs of ordinary tracks (p4 ↔ p6, p5 ↔ p7) they make the five
 correspondences 𝒳 = {V1, V2, V3, p4, p5} ↔ 𝒴 = {V1, V2, V3, p6, p7} (DESIGN.md §1). The 3-D
@@ -84,8 +84,8 @@ def vanishing_point_covariance(segments: np.ndarray, point: np.ndarray,
 
 
 def vanishing_observations(labels: Labels, names: list[str], undistort=None) -> tuple[np.ndarray, np.ndarray]:
-    """(M, 3, 2) pixels of the three vanishing points in each image, NaN where the image has no
-    lines for a direction, and their covariances (M, 3, 2, 2) (:func:`vanishing_point_covariance`,
+    """(M, 3, 2) pixels of the three vanishing points in each image (:func:`vanishing_point`,
+    weighted), NaN where the image has no lines for a direction, and their covariances (M, 3, 2, 2) (:func:`vanishing_point_covariance`,
     NaN where there is no point; end points off by ``labels.line_sigma_px``). A vanishing point at infinity in the image (parallel
     segments) is refused: recon works with finite image points. ``undistort`` (pixels (..., 2)
     -> (..., 2)), when given, takes the segments' end points out of the lens's distortion
@@ -99,7 +99,7 @@ def vanishing_observations(labels: Labels, names: list[str], undistort=None) -> 
                 continue
             if undistort is not None:
                 seg = undistort(np.asarray(seg, float).reshape(-1, 2)).reshape(-1, 4)
-            v = vanishing_point(seg)
+            v = vanishing_point(seg, weighted=True)
             if abs(v[2]) < 1e-9:
                 raise ReconError(
                     "vanishing_point_at_infinity",
