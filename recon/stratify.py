@@ -390,6 +390,7 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
     diag["refined"] = False
     on_raw = bool(refine and raw is not None and refine_radial)
     data = raw if on_raw else obs  # what the adjustment fits (outliers dropped below)
+    outliers = None
     if refine:
         k1 = 0.0
         if on_raw:
@@ -411,6 +412,9 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
                 undistorted=undistorted if on_raw else None, affine_model=affine_model,
             )
 
+        if reject_outliers and diag["started_from"] == "reused_metric" and warm.outliers is not None:
+            data = data.copy()  # the same observations: what the earlier fit left out stays out
+            data[warm.outliers] = np.nan
         out, res = adjust(model, data)
         if reject_outliers:
             err = np.linalg.norm(distorted_projection(out.K, out.radial, out.rotations, out.translations, out.points,
@@ -418,16 +422,17 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
             seen = np.isfinite(err) & ~inf[None]
             sigma = 1.4826 * float(np.median(err[seen])) / 1.1774  # median of a 2-D Gaussian norm
             bad = seen & (err > max(METRIC_OUTLIER_FLOOR_PX, METRIC_OUTLIER_SIGMAS * sigma))
-            diag["outlier_observations"] = int(bad.sum())
             if bad.any():
                 data = data.copy()
                 data[bad] = np.nan
                 few = ~inf & (np.isfinite(data[..., 0]).sum(axis=0) < 2)
                 data[:, few] = np.nan
-                diag["outlier_points"] = int(few.sum())
                 iterations = res.iterations
                 out, res = adjust(out, data)
                 res = dataclasses.replace(res, iterations=iterations + res.iterations)
+            outliers = np.isfinite((raw if on_raw else obs)[..., 0]) & ~np.isfinite(data[..., 0])
+            diag["outlier_observations"] = int(outliers.sum())
+            diag["outlier_points"] = int((outliers.any(axis=0) & ~np.isfinite(data[..., 0]).any(axis=0)).sum())
         K, R, t, A, radial = out.K, out.rotations, out.translations, out.affine, out.radial
         X = out.points.copy()
         X[~inf] = X[~inf] / X[~inf, 3:]
@@ -444,5 +449,6 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
     metric = MetricReconstruction(
         K=K, cameras=cams, rotations=R, translations=t, points=X, affine=A, radial=float(radial),
         rms=diag["rms_px"], scale_gauge=SCALE_GAUGE, raw_pixels=on_raw,
+        outliers=outliers,
     )
     return metric, diag

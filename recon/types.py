@@ -102,7 +102,8 @@ class MetricReconstruction:
     groups in this frame (None if not estimated); radial the k1 of the distortion model
     (0 unless estimated); rms (px) the reprojection RMS of the finite points' observations (a
     vanishing point, known to hundreds of px along its lines, is left out); ``scale_gauge``
-    says how the similarity ambiguity was fixed.
+    says how the similarity ambiguity was fixed; ``outliers`` (M, N) bool the observations the
+    metric adjustment left out (far off its first fit), or None.
     ``raw_pixels``: the model (K, k1, poses, points) reprojects into the observed pixels, the
     whole lens distortion being k1 about the principal point; otherwise into the projective
     stratum's undistorted observations (see :meth:`StratifiedReconstruction.metric_observations`).
@@ -118,6 +119,7 @@ class MetricReconstruction:
     rms: float
     scale_gauge: str
     raw_pixels: bool = False
+    outliers: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -141,8 +143,12 @@ class StratifiedReconstruction:
     def metric_observations(self, observations: np.ndarray) -> np.ndarray:
         """Observations (M, N, 2) as the metric model reprojects them (with
         :func:`recon.bundle.distorted_projection` of ``metric``): the outliers the projective
-        stratum rejected set to NaN, and its distortion removed unless the metric model holds
-        all of it (``metric.raw_pixels``)."""
+        stratum and the metric adjustment rejected set to NaN, and the projective distortion
+        removed unless the metric model holds all of it (``metric.raw_pixels``)."""
         if self.metric.raw_pixels:
-            return self.projective.without_outliers(observations)
-        return self.projective.undistort(observations)
+            out = self.projective.without_outliers(observations)
+        else:
+            out = self.projective.undistort(observations)
+        if self.metric.outliers is not None:
+            out[self.metric.outliers] = np.nan
+        return out

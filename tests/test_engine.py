@@ -125,6 +125,10 @@ class TestScenarios:
         dropped = _run(scene, bad, huber=2.0, reject_outliers=True)
         assert dropped.diagnostics["projective"]["outlier_observations"] < 5
         assert dropped.diagnostics["metric"]["outlier_observations"] >= 12
+        mask = dropped.metric.outliers
+        assert mask[2, cols].sum() >= 12 and mask.sum() == dropped.diagnostics["metric"]["outlier_observations"]
+        assert np.isnan(dropped.metric_observations(bad)[mask]).all()
+        assert kept.metric.outliers is None
 
         def err(r):
             return np.abs(r.K - scene.K).max()
