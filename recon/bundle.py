@@ -50,16 +50,22 @@ def _robust_weights(r: np.ndarray, mask: np.ndarray, huber: float | None) -> tup
     return w, float(cost.sum())
 
 
-def _whitened(evaluate: Callable, L: np.ndarray) -> Callable:
-    """``evaluate`` with each observation's residual (2,) and Jacobian rows multiplied by L (S, N, 2, 2)."""
+def _whiten(group: tuple, L: np.ndarray, jac: bool) -> tuple:
+    """(r, A, B, mask) with each observation's residual (2,) and Jacobian rows multiplied by L
+    (S, N, 2, 2)."""
+    r, A, B, mask = group
+    r = np.einsum("snij,snj->sni", L, r)
+    if jac:
+        A = L @ A
+        B = L @ B
+    return r, A, B, mask
+
+
+def _whitened_groups(evaluate: Callable, Ls: list) -> Callable:
+    """A grouped ``evaluate`` with each group's residuals and Jacobians whitened by its L."""
 
     def whitened(theta, points, jac):
-        r, A, B, mask = evaluate(theta, points, jac)
-        r = np.einsum("snij,snj->sni", L, r)
-        if jac:
-            A = L @ A
-            B = L @ B
-        return r, A, B, mask
+        return [_whiten(g, L, jac) for g, L in zip(evaluate(theta, points, jac), Ls)]
 
     return whitened
 
@@ -119,6 +125,9 @@ def schur_levenberg_marquardt(
         Point blocks, opaque to this function apart from their count.
     slot_index : (S, q) int
         Global index of each local column of A; -1 for a column that slot does not have.
+        Or a list of such arrays, one per group of slots: ``evaluate`` then returns a list of
+        (r, A, B, mask), group g's arrays (S_g, N_g, ...) covering the first N_g points only
+        (points seen in few slots first: a slot need not carry the points it never sees).
     num_params : int
         Number of global parameters p.
     stall : (k, tol)
@@ -133,7 +142,7 @@ def schur_levenberg_marquardt(
         weights included) and σ̂² the cost over its degrees of freedom. The pseudo-inverse
         leaves the gauge freedoms out; parameters they do not touch (the intrinsics) are
         unaffected by them.
-    whitening : (S, N, 2, 2), optional
+    whitening : (S, N, 2, 2), optional (a list of (S_g, N_g, 2, 2) with groups)
         L per observation with Lᵀ L its information relative to a nominal observation (the
         identity): residuals and Jacobians are multiplied by it, so the cost and ``huber`` are
         in nominal units.
@@ -142,22 +151,45 @@ def schur_levenberg_marquardt(
     -------
     LMResult
     """
-    S, q = slot_index.shape
     p = num_params
+    grouped = isinstance(slot_index, (list, tuple))
+    slot_indices = list(slot_index) if grouped else [slot_index]
+    single = evaluate
+    ev = evaluate if grouped else (lambda th, X, jac: [single(th, X, jac)])
     if whitening is not None:
-        evaluate = _whitened(evaluate, np.asarray(whitening, float))
-    idx = np.where(slot_index < 0, p, slot_index)  # dummy column p, dropped before the solve
-    runs = _contiguous_runs(slot_index)
+        ev = _whitened_groups(ev, [np.asarray(L, float) for L in (whitening if grouped else [whitening])])
+    idxs = [np.where(si < 0, p, si) for si in slot_indices]  # dummy column p, dropped before the solve
+    runs = [_contiguous_runs(si) for si in slot_indices]
+
+    def weighted(groups):
+        out = [_robust_weights(g[0], g[3], huber) for g in groups]
+        return [w for w, _ in out], float(sum(c for _, c in out))
+
+    def normal_equations(groups, ws):
+        """The groups' normal equations summed; group g's blocks are the first N_g points."""
+        N, d = len(points), groups[0][2].shape[-1]
+        Ug, gag = np.zeros((p, p)), np.zeros(p)
+        V, gb, Wg = np.zeros((N, d, d)), np.zeros((N, d)), np.zeros((N, p, d))
+        for (r_, A_, B_, _), w_, idx, run in zip(groups, ws, idxs, runs):
+            U1, g1, V1, gb1, W1 = _normal_equations(r_, A_, B_, w_, idx, run, p)
+            n = len(V1)
+            Ug += U1
+            gag += g1
+            V[:n] += V1
+            gb[:n] += gb1
+            Wg[:n] += W1
+        return Ug, gag, V, gb, Wg
+
     lam = 1e-3
-    r, A, B, mask = evaluate(theta, points, True)
-    w, cost = _robust_weights(r, mask, huber)
+    groups = ev(theta, points, True)
+    w, cost = weighted(groups)
     initial_cost = cost
     history = [cost]
     converged = False
     it = 0
     while it < max_iterations:
         it += 1
-        Ug, gag, V, gb, Wg = _normal_equations(r, A, B, w, idx, runs, p)
+        Ug, gag, V, gb, Wg = normal_equations(groups, w)
         N, d = V.shape[0], V.shape[-1]
         diagV = np.einsum("nii->ni", V)
         scaleV = max(float(diagV.mean()), 1e-12)
@@ -183,8 +215,7 @@ def schur_levenberg_marquardt(
                 continue
             dpoints = -(Vinv @ (gb + (dtheta @ Wf).reshape(N, d))[..., None])[..., 0]
             theta_new, points_new = update(theta, points, dtheta, dpoints)
-            r_new, _, _, mask_new = evaluate(theta_new, points_new, False)
-            _, cost_new = _robust_weights(r_new, mask_new, huber)
+            _, cost_new = weighted(ev(theta_new, points_new, False))
             log.debug("LM it %d lambda %.3g cost %.6g -> %.6g", it, lam, cost, cost_new)
             if np.isfinite(cost_new) and cost_new < cost:
                 accepted = True
@@ -205,18 +236,18 @@ def schur_levenberg_marquardt(
                     break
         if converged or not accepted:
             break
-        r, A, B, mask = evaluate(theta, points, True)
-        w, cost = _robust_weights(r, mask, huber)
+        groups = ev(theta, points, True)
+        w, cost = weighted(groups)
     cov = None
     if covariance:
-        r, A, B, mask = evaluate(theta, points, True)
-        w, cost = _robust_weights(r, mask, huber)
-        Ug, _, V, _, Wg = _normal_equations(r, A, B, w, idx, runs, p)
+        groups = ev(theta, points, True)
+        w, cost = weighted(groups)
+        Ug, _, V, _, Wg = normal_equations(groups, w)
         Vinv = np.linalg.pinv(V)  # a point seen once has a singular block: it carries no information
         N, d = V.shape[0], V.shape[-1]
         Yg = np.transpose(Wg @ Vinv, (1, 0, 2)).reshape(p, N * d)
         reduced = Ug - Yg @ np.transpose(Wg, (1, 0, 2)).reshape(p, N * d).T
-        dof = max(2 * int(mask.sum()) - p - d * N, 1)
+        dof = max(2 * sum(int(g[3].sum()) for g in groups) - p - d * N, 1)
         # Jacobi scaling first: pixels, radians and unit-sphere steps differ by orders of magnitude,
         # and the cut-off must only drop the gauge directions.
         D = 1.0 / np.sqrt(np.maximum(np.diag(reduced), 1e-300))
@@ -490,31 +521,28 @@ def metric_bundle_adjustment(
     use_affine = len(merged) >= 5
     if not use_affine:
         merged = merged[:0]
-    # Point blocks: every column that is not a Y of a merged pair.
+    # Point blocks: every column that is not a Y of a merged pair, the merged X columns first.
+    # Two groups of slots: the M views of every block, and (with A) the M views of the Y
+    # points through A, which only the first P blocks (the merged pairs) have.
     is_y = np.zeros(N, bool)
     is_y[merged[:, 1]] = True
-    block_cols = np.flatnonzero(~is_y)
+    rest = np.flatnonzero(~is_y)
+    rest = rest[~np.isin(rest, merged[:, 0])]
+    block_cols = np.concatenate([merged[:, 0], rest]).astype(int)
     col_to_block = -np.ones(N, int)
     col_to_block[block_cols] = np.arange(len(block_cols))
-    nb = len(block_cols)
-    S = 2 * M if use_affine else M
-    obs = np.full((S, nb, 2), np.nan)
-    obs[:M] = observations[:, block_cols]
-    if use_affine:
-        obs[M:, col_to_block[merged[:, 0]]] = observations[:, merged[:, 1]]
-    mask = np.all(np.isfinite(obs), axis=-1)
-    obs = np.where(mask[..., None], obs, 0.0)
+    nb, P = len(block_cols), len(merged)
+    obs = [observations[:, block_cols]] + ([observations[:, merged[:, 1]]] if use_affine else [])
+    masks = [np.all(np.isfinite(o), axis=-1) for o in obs]
+    obs = [np.where(m[..., None], o, 0.0) for o, m in zip(obs, masks)]
     block_inf = inf[block_cols]
-    pinhole = np.zeros((S, nb, 1), bool)  # the slots k1 leaves alone (Y slots are never such)
+    pinhole = np.zeros((M, nb, 1), bool)  # the observations k1 leaves alone (Y points are never such)
     if undistorted is not None:
-        pinhole[:M, :, 0] = np.asarray(undistorted, bool)[block_cols][None]
+        pinhole[:, :, 0] = np.asarray(undistorted, bool)[block_cols][None]
     L = None
     if observation_covariance is not None:
         Lobs = whitening_from_covariance(observation_covariance)
-        L = np.broadcast_to(np.eye(2), (S, nb, 2, 2)).copy()
-        L[:M] = Lobs[:, block_cols]
-        if use_affine:
-            L[M:, col_to_block[merged[:, 0]]] = Lobs[:, merged[:, 1]]
+        L = [Lobs[:, block_cols]] + ([Lobs[:, merged[:, 1]]] if use_affine else [])
 
     names = INTRINSICS_PARAMS[intrinsics]
     nk = len(names)
@@ -525,14 +553,14 @@ def metric_bundle_adjustment(
     na = ({"similarity": 7, "rigid": 6}.get(affine_model, 12)) if use_affine else 0
     q = nk + nr + 6 + na
     p = nk + nr + 6 * (M - 1) + na
-    slot_index = np.full((S, q), -1)
-    for s in range(S):
-        m = s % M
-        slot_index[s, : nk + nr] = np.arange(nk + nr)
-        if m > 0:
-            slot_index[s, nk + nr : nk + nr + 6] = nk + nr + 6 * (m - 1) + np.arange(6)
-        if use_affine and s >= M:
-            slot_index[s, nk + nr + 6 :] = nk + nr + 6 * (M - 1) + np.arange(na)
+    slot_index = [np.full((M, q), -1) for _ in obs]
+    for g, si in enumerate(slot_index):
+        for m in range(M):
+            si[m, : nk + nr] = np.arange(nk + nr)
+            if m > 0:
+                si[m, nk + nr : nk + nr + 6] = nk + nr + 6 * (m - 1) + np.arange(6)
+            if g == 1:
+                si[m, nk + nr + 6 :] = nk + nr + 6 * (M - 1) + np.arange(na)
 
     def local_basis(X):
         Bp = orthogonal_complement(X)  # (nb, 4, 3)
@@ -547,36 +575,32 @@ def metric_bundle_adjustment(
         k, radial, R, t, Aff = theta
         return intrinsics_matrix(k, intrinsics), radial, R, t, Aff
 
-    def evaluate(theta, X, jac):
-        K, k1, R, t, Aff = unpack(theta)
-        views = np.arange(S) % M
-        Xs = np.broadcast_to(X, (S, nb, 4)).copy()
-        if use_affine:
-            Xs[M:] = X @ Aff.T
-        Rs, ts = R[views], t[views]
-        Y3 = Xs[..., :3] @ np.swapaxes(Rs, 1, 2)
-        y = Y3 + ts[:, None, :] * Xs[..., 3:4]
+    def project_group(g, K, k1, R, t, Aff, X, jac):
+        """r, A, B, ok (M, n, ...) of group g: every block seen directly (g = 0), or the first P
+        blocks' Y = A X (g = 1)."""
+        Xg = X if g == 0 else X[:P] @ Aff.T
+        n_g = len(Xg)
+        Y3 = Xg[None, :, :3] @ np.swapaxes(R, 1, 2)  # (M, n, 3)
+        y = Y3 + t[:, None, :] * Xg[None, :, 3:4]
         with np.errstate(divide="ignore", invalid="ignore"):
-            n = y[..., :2] / y[..., 2:3]
-        rho = np.sum(n**2, axis=-1, keepdims=True)
-        k1s = np.where(pinhole, 0.0, k1)  # (S, nb, 1)
-        dist = n * (1.0 + k1s * rho)
+            nrm = y[..., :2] / y[..., 2:3]
+        rho = np.sum(nrm**2, axis=-1, keepdims=True)
+        k1s = np.where(pinhole[:, :n_g], 0.0, k1) if g == 0 else np.full((M, n_g, 1), k1)
+        dist = nrm * (1.0 + k1s * rho)
         Kd = K[:2, :2]
-        pix = dist @ Kd.T + K[:2, 2]
-        r = pix - obs
-        ok = mask & np.isfinite(r).all(-1)  # no depth test: it would let points hide behind cameras
+        r = dist @ Kd.T + K[:2, 2] - obs[g]
+        ok = masks[g] & np.isfinite(r).all(-1)  # no depth test: it would let points hide behind cameras
         r = np.where(ok[..., None], r, 0.0)
         if not jac:
             return r, None, None, ok
-        ysafe = np.where(ok[..., None], y, 1.0)
-        Jn = projection_jacobian(ysafe)  # dn/dy (S, nb, 2, 3)
-        ns = np.where(ok[..., None], n, 0.0)
+        Jn = projection_jacobian(np.where(ok[..., None], y, 1.0))  # dn/dy (M, n, 2, 3)
+        ns = np.where(ok[..., None], nrm, 0.0)
         rs = np.sum(ns**2, axis=-1)
         k1m = k1s[..., 0]
         Jd = (1.0 + k1m * rs)[..., None, None] * np.eye(2) + 2.0 * k1m[..., None, None] * ns[..., :, None] * ns[..., None, :]
-        Jy = Kd @ Jd @ Jn  # dpix/dy (S, nb, 2, 3)
+        Jy = Kd @ Jd @ Jn  # dpix/dy (M, n, 2, 3)
         ds = np.where(ok[..., None], dist, 0.0)
-        A = np.zeros((S, nb, 2, q))
+        A = np.zeros((M, n_g, 2, q))
         d1, d2 = ds[..., 0], ds[..., 1]
         one = np.ones_like(d1)
         if intrinsics == "general":
@@ -591,29 +615,33 @@ def metric_bundle_adjustment(
             if entry is not None:
                 A[..., entry[1], c] = entry[0]
         if refine_radial:
-            A[..., nk] = np.where(pinhole, 0.0, ns * rs[..., None]) @ Kd.T
+            A[..., nk] = np.where(pinhole[:, :n_g] if g == 0 else False, 0.0, ns * rs[..., None]) @ Kd.T
         o = nk + nr
         A[..., o : o + 3] = Jy @ (-skew(Y3))
-        A[..., o + 3 : o + 6] = Jy * Xs[..., 3][..., None, None]
+        A[..., o + 3 : o + 6] = Jy * Xg[None, :, 3][..., None, None]
         # Camera 0's pose columns map to no parameter (slot_index -1): their values are unused.
-        if similarity:  # Y3 = L X3 + t w with L = s Q: a rotation, a translation, log s
-            LX = X[:, :3] @ Aff[:3, :3].T
-            dY = np.zeros((nb, 3, na))
+        Xp = X[:n_g]
+        if g == 1 and similarity:  # Y3 = L X3 + t w with L = s Q: a rotation, a translation, log s
+            LX = Xp[:, :3] @ Aff[:3, :3].T
+            dY = np.zeros((n_g, 3, na))
             dY[:, :, :3] = -skew(LX)
-            dY[:, :, 3:6] = X[:, 3][:, None, None] * np.eye(3)
+            dY[:, :, 3:6] = Xp[:, 3][:, None, None] * np.eye(3)
             if na == 7:
                 dY[:, :, 6] = LX
-            A[M:, :, :, o + 6 :] = Jy[M:] @ np.einsum("sij,njk->snik", Rs[M:], dY)
-        elif use_affine:
-            dy_da = np.einsum("sir,nc->snirc", Rs[M:], X).reshape(M, nb, 3, 12)
-            A[M:, :, :, o + 6 :] = Jy[M:] @ dy_da
-        Bp = local_basis(X)
-        T = np.broadcast_to(np.eye(4), (S, 4, 4)).copy()
-        if use_affine:
-            T[M:] = Aff
-        RtT = np.concatenate([Rs, ts[:, :, None]], axis=2) @ T  # (S, 3, 4)
-        B = Jy @ (RtT[:, None] @ Bp[None])  # (S, nb, 2, 3)
+            A[..., o + 6 :] = Jy @ np.einsum("sij,njk->snik", R, dY)
+        elif g == 1:
+            dy_da = np.einsum("sir,nc->snirc", R, Xp).reshape(M, n_g, 3, 12)
+            A[..., o + 6 :] = Jy @ dy_da
+        Bp = local_basis(X)[:n_g]
+        RtT = np.concatenate([R, t[:, :, None]], axis=2)  # (M, 3, 4)
+        if g == 1:
+            RtT = RtT @ Aff
+        B = Jy @ (RtT[:, None] @ Bp[None])  # (M, n, 2, 3)
         return r, A, B, ok
+
+    def evaluate(theta, X, jac):
+        K, k1, R, t, Aff = unpack(theta)
+        return [project_group(g, K, k1, R, t, Aff, X, jac) for g in range(len(obs))]
 
     def update(theta, X, dtheta, dX):
         k, k1, R, t, Aff = theta

@@ -7,7 +7,6 @@ from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
-from matplotlib.path import Path
 
 from ..errors import ReconError
 from .colmap_db import Features
@@ -18,8 +17,24 @@ log = logging.getLogger(__name__)
 
 
 def inside(polygon: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(N,) bool: which points (N, 2) lie inside the polygon (V, 2)."""
-    return Path(polygon).contains_points(points)
+    """(N,) bool: which points (N, 2) px lie inside the polygon (V, 2) px: the polygon is filled
+    into a mask over its bounding box (OpenCV, 1/16 px vertices) and each point looks up its
+    nearest pixel, so a point within a pixel of the outline may fall either way (the user's
+    outline is no more precise). NaN points are outside. Vectorised: tens of thousands
+    of keypoints per photo cost milliseconds."""
+    poly = np.asarray(polygon, float).reshape(-1, 2)
+    pts = np.asarray(points, float).reshape(-1, 2)
+    lo = np.floor(poly.min(axis=0)) - 1
+    w, h = (np.ceil(poly.max(axis=0)) + 2 - lo).astype(int)
+    mask = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(mask, [np.round((poly - lo) * 16).astype(np.int32).reshape(-1, 1, 2)], 1, cv2.LINE_8, shift=4)
+    with np.errstate(invalid="ignore"):
+        q = np.round(pts - lo)
+        ok = np.isfinite(q).all(axis=1) & (q >= 0).all(axis=1) & (q[:, 0] < w) & (q[:, 1] < h)
+    out = np.zeros(len(pts), bool)
+    qi = q[ok].astype(int)
+    out[ok] = mask[qi[:, 1], qi[:, 0]] > 0
+    return out
 
 
 def split_cross_object_matches(features: Features, labels: Labels) -> tuple[Features, list]:

@@ -218,6 +218,7 @@ def stage_features(ws: Workspace, force: bool = False) -> str:
         return db
     _say("features: COLMAP SIFT ...")
     os.makedirs(ws.work, exist_ok=True)
+    import pycolmap  # noqa: F401  loaded before the clock starts, as it is for COLMAP's own stage
     t = time.perf_counter()
     tmp = db + ".tmp"
     if os.path.exists(tmp):
