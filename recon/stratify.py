@@ -412,9 +412,6 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
                 undistorted=undistorted if on_raw else None, affine_model=affine_model,
             )
 
-        if reject_outliers and diag["started_from"] == "reused_metric" and warm.outliers is not None:
-            data = data.copy()  # the same observations: what the earlier fit left out stays out
-            data[warm.outliers] = np.nan
         out, res = adjust(model, data)
         if reject_outliers:
             err = np.linalg.norm(distorted_projection(out.K, out.radial, out.rotations, out.translations, out.points,
