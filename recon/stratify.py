@@ -179,7 +179,10 @@ def stratified_reconstruction(
         ``diagnostics["quasi_affine"]["outliers"]``. 0 (the default) refuses any.
     reject_outliers : bool
         Drop observations far from their projective reprojection (see
-        :func:`recon.projective.projective_reconstruction`) before the later strata.
+        :func:`recon.projective.projective_reconstruction`) before the later strata, and run
+        the metric bundle adjustment again without those far off its first fit (more than
+        ``METRIC_OUTLIER_SIGMAS`` robust σ and ``METRIC_OUTLIER_FLOOR_PX``); they are
+        ``metric.outliers`` and ``diagnostics["metric"]["outlier_observations"]``.
     image_size : (width, height), optional
         Pixels; the centre of the distortion is ((width - 1) / 2, (height - 1) / 2).
     planes : list of int arrays, optional
