@@ -180,7 +180,7 @@ def schur_levenberg_marquardt(
             Wg[:n] += W1
         return Ug, gag, V, gb, Wg
 
-    lam = 1e-3
+    lam, nu = 1e-3, 2.0
     groups = ev(theta, points, True)
     w, cost = weighted(groups)
     initial_cost = cost
@@ -216,20 +216,27 @@ def schur_levenberg_marquardt(
             dpoints = -(Vinv @ (gb + (dtheta @ Wf).reshape(N, d))[..., None])[..., 0]
             theta_new, points_new = update(theta, points, dtheta, dpoints)
             _, cost_new = weighted(ev(theta_new, points_new, False))
+            # the decrease the damped Gauss-Newton model predicts for the squared residuals
+            damping = lam * (dtheta @ ((diagU + 1e-9 * scaleU) * dtheta)
+                             + np.sum((diagV + 1e-9 * scaleV) * dpoints**2))
+            predicted = -(dtheta @ gag + np.sum(dpoints * gb)) + damping
             log.debug("LM it %d lambda %.3g cost %.6g -> %.6g", it, lam, cost, cost_new)
             if np.isfinite(cost_new) and cost_new < cost:
                 accepted = True
                 rel = (cost - cost_new) / max(cost, 1e-300)
+                gain = (cost - cost_new) / max(predicted, 1e-300)  # Nielsen's update of λ
+                lam = max(lam * max(1.0 / 3.0, 1.0 - (2.0 * min(gain, 1.0) - 1.0) ** 3), 1e-12)
+                nu = 2.0
                 theta, points = theta_new, points_new
                 cost = cost_new
-                lam = max(lam / 3.0, 1e-12)
                 history.append(cost)
                 k, tol = stall
                 if rel < ftol or (huber is not None and len(history) > k
                                   and history[-k - 1] - cost < max(tol * cost, STALL_ABS)):
                     converged = True
             else:
-                lam *= 4.0
+                lam *= nu
+                nu *= 2.0
                 it += 1
                 if lam > 1e12 or it >= max_iterations:
                     converged = lam > 1e12
