@@ -154,8 +154,7 @@ def schur_levenberg_marquardt(
     p = num_params
     grouped = isinstance(slot_index, (list, tuple))
     slot_indices = list(slot_index) if grouped else [slot_index]
-    single = evaluate
-    ev = evaluate if grouped else (lambda th, X, jac: [single(th, X, jac)])
+    ev = evaluate if grouped else (lambda th, X, jac: [evaluate(th, X, jac)])
     if whitening is not None:
         ev = _whitened_groups(ev, [np.asarray(L, float) for L in (whitening if grouped else [whitening])])
     idxs = [np.where(si < 0, p, si) for si in slot_indices]  # dummy column p, dropped before the solve
@@ -538,14 +537,14 @@ def metric_bundle_adjustment(
     block_cols = np.concatenate([merged[:, 0], rest]).astype(int)
     col_to_block = -np.ones(N, int)
     col_to_block[block_cols] = np.arange(len(block_cols))
-    nb, P = len(block_cols), len(merged)
+    P = len(merged)
     obs = [observations[:, block_cols]] + ([observations[:, merged[:, 1]]] if use_affine else [])
     masks = [np.all(np.isfinite(o), axis=-1) for o in obs]
     obs = [np.where(m[..., None], o, 0.0) for o, m in zip(obs, masks)]
     block_inf = inf[block_cols]
-    pinhole = np.zeros((M, nb, 1), bool)  # the observations k1 leaves alone (Y points are never such)
+    pinhole = [np.zeros(o.shape[:2] + (1,), bool) for o in obs]  # what k1 leaves alone (never a Y point)
     if undistorted is not None:
-        pinhole[:, :, 0] = np.asarray(undistorted, bool)[block_cols][None]
+        pinhole[0][:, :, 0] = np.asarray(undistorted, bool)[block_cols][None]
     L = None
     if observation_covariance is not None:
         Lobs = whitening_from_covariance(observation_covariance)
@@ -582,9 +581,9 @@ def metric_bundle_adjustment(
         k, radial, R, t, Aff = theta
         return intrinsics_matrix(k, intrinsics), radial, R, t, Aff
 
-    def project_group(g, K, k1, R, t, Aff, X, jac):
+    def project_group(g, K, k1, R, t, Aff, X, Bp):
         """r, A, B, ok (M, n, ...) of group g: every block seen directly (g = 0), or the first P
-        blocks' Y = A X (g = 1)."""
+        blocks' Y = A X (g = 1); A and B None without the blocks' local bases Bp (nb, 4, 3)."""
         Xg = X if g == 0 else X[:P] @ Aff.T
         n_g = len(Xg)
         Y3 = Xg[None, :, :3] @ np.swapaxes(R, 1, 2)  # (M, n, 3)
@@ -592,13 +591,13 @@ def metric_bundle_adjustment(
         with np.errstate(divide="ignore", invalid="ignore"):
             nrm = y[..., :2] / y[..., 2:3]
         rho = np.sum(nrm**2, axis=-1, keepdims=True)
-        k1s = np.where(pinhole[:, :n_g], 0.0, k1) if g == 0 else np.full((M, n_g, 1), k1)
+        k1s = np.where(pinhole[g], 0.0, k1)
         dist = nrm * (1.0 + k1s * rho)
         Kd = K[:2, :2]
         r = dist @ Kd.T + K[:2, 2] - obs[g]
         ok = masks[g] & np.isfinite(r).all(-1)  # no depth test: it would let points hide behind cameras
         r = np.where(ok[..., None], r, 0.0)
-        if not jac:
+        if Bp is None:
             return r, None, None, ok
         Jn = projection_jacobian(np.where(ok[..., None], y, 1.0))  # dn/dy (M, n, 2, 3)
         ns = np.where(ok[..., None], nrm, 0.0)
@@ -622,7 +621,7 @@ def metric_bundle_adjustment(
             if entry is not None:
                 A[..., entry[1], c] = entry[0]
         if refine_radial:
-            A[..., nk] = np.where(pinhole[:, :n_g] if g == 0 else False, 0.0, ns * rs[..., None]) @ Kd.T
+            A[..., nk] = np.where(pinhole[g], 0.0, ns * rs[..., None]) @ Kd.T
         o = nk + nr
         A[..., o : o + 3] = Jy @ (-skew(Y3))
         A[..., o + 3 : o + 6] = Jy * Xg[None, :, 3][..., None, None]
@@ -639,16 +638,16 @@ def metric_bundle_adjustment(
         elif g == 1:
             dy_da = np.einsum("sir,nc->snirc", R, Xp).reshape(M, n_g, 3, 12)
             A[..., o + 6 :] = Jy @ dy_da
-        Bp = local_basis(X)[:n_g]
         RtT = np.concatenate([R, t[:, :, None]], axis=2)  # (M, 3, 4)
         if g == 1:
             RtT = RtT @ Aff
-        B = Jy @ (RtT[:, None] @ Bp[None])  # (M, n, 2, 3)
+        B = Jy @ (RtT[:, None] @ Bp[None, :n_g])  # (M, n, 2, 3)
         return r, A, B, ok
 
     def evaluate(theta, X, jac):
         K, k1, R, t, Aff = unpack(theta)
-        return [project_group(g, K, k1, R, t, Aff, X, jac) for g in range(len(obs))]
+        Bp = local_basis(X) if jac else None
+        return [project_group(g, K, k1, R, t, Aff, X, Bp) for g in range(len(obs))]
 
     def update(theta, X, dtheta, dX):
         k, k1, R, t, Aff = theta

@@ -367,7 +367,7 @@ def find_moving_planes(pairs, *, threshold: float = 2.0) -> list[int]:
 
 
 def infinite_homography_check(
-    infinite: np.ndarray, observations: np.ndarray, planes, *, min_points: int = 12
+    infinite: np.ndarray, observations: np.ndarray, planes, *, spans: list | None = None, min_points: int = 12
 ) -> list[float]:
     """Distance of each infinite homography from the span of the planes' homographies.
 
@@ -387,6 +387,9 @@ def infinite_homography_check(
     planes : list of (n_p,) int arrays
         Columns of ``observations`` that lie on one plane each; at least 4 planes (their
         normals not all parallel to one plane) make the span 4-D.
+    spans : list, optional
+        :func:`plane_spans` of these observations and planes, computed before (a second solve
+        of the same photos with other pairs); computed here otherwise.
     min_points : int
         A plane counts for a view pair when this many of its points are seen in both. A
         homography from 4 or 5 points tilts the span: on the block-and-box sample one view
@@ -397,8 +400,21 @@ def infinite_homography_check(
     list of M - 1 residuals (:func:`subspace_residual`, 0 = in the span); NaN for a view that
     sees fewer than 4 usable planes.
     """
-    out = []
-    for i, H in enumerate(infinite, start=1):
+    if spans is None:
+        spans = plane_spans(observations, planes, len(infinite) + 1, min_points=min_points)
+    return [float("nan") if sp is None else subspace_residual(sp[1] @ H @ np.linalg.inv(sp[0]), sp[2])
+            for H, sp in zip(infinite, spans[1:], strict=True)]
+
+
+def plane_spans(observations: np.ndarray, planes, num_views: int, *, min_points: int = 12) -> list:
+    """For views i = 1..M-1 (index 0: None): the normalising transforms (3, 3) of views 0 and i
+    and the rank-4 span of the planes' homographies between them (:func:`rank4_subspace`, in
+    normalised image coordinates: in pixels the translation entries dominate), or None for a
+    view with fewer than 4 planes of ``min_points`` points seen in both. Observations (M, N, 2)
+    px, planes as for :func:`infinite_homography_check`. From the images alone: a second solve
+    of the same photos passes them back (``spans``)."""
+    out = [None]
+    for i in range(1, num_views):
         pairs = []
         for cols in planes:
             cols = np.asarray(cols, int)
@@ -406,31 +422,10 @@ def infinite_homography_check(
             if seen.sum() >= min_points:
                 pairs.append((observations[0, cols[seen]], observations[i, cols[seen]]))
         if len(pairs) < 4:
-            out.append(float("nan"))
+            out.append(None)
             continue
-        T0, Ti, span = _plane_span(pairs)
-        out.append(subspace_residual(Ti @ H @ np.linalg.inv(T0), span))
-    return out
-
-
-def _plane_span(pairs: list) -> tuple:
-    """The normalising transforms (3, 3) of views 0 and i and the rank-4 span of the planes'
-    homographies, for :func:`infinite_homography_check`; measured in normalised image
-    coordinates (in pixels the translation entries dominate). Remembered by the points' bytes:
-    a pipeline's second solve of the same photos (other pairs) asks again."""
-    import hashlib
-
-    key = hashlib.blake2b(b"".join(np.ascontiguousarray(a, float).tobytes() + b"|" for p in pairs for a in p),
-                          digest_size=16).digest()
-    if key not in _SPANS:
         T0 = normalizing_transform_2d(np.vstack([p[0] for p in pairs]))
         Ti = normalizing_transform_2d(np.vstack([p[1] for p in pairs]))
         Hs = [Ti @ Hp @ np.linalg.inv(T0) for Hp in refine_two_view_homographies([thin(p) for p in pairs])]
-        if len(_SPANS) >= 64:
-            _SPANS.clear()
-        _SPANS[key] = (T0, Ti, rank4_subspace(Hs))
-    return _SPANS[key]
-
-
-#: :func:`_plane_span`'s results by the points' digest
-_SPANS: dict = {}
+        out.append((T0, Ti, rank4_subspace(Hs)))
+    return out

@@ -11,7 +11,7 @@ import numpy as np
 from .affine import affine_from_quasi_affine
 from .bundle import INTRINSICS_PARAMS, MetricModel, distorted_projection, metric_bundle_adjustment
 from .errors import ReconError
-from .homography import infinite_homography_check
+from .homography import infinite_homography_check, plane_spans
 from .linalg import reprojection_rms, rms_px, unit_rows
 from .metric import (
     affine_map_from_points,
@@ -141,7 +141,8 @@ def stratified_reconstruction(
         An earlier result on the same observations with the same projective options: its
         projective and quasi-affine strata are taken as they are (the pairs do not enter them),
         and only the affine and metric strata run, on this call's ``correspondences``; the
-        metric adjustment starts from its metric result (``diagnostics["metric"]["started_from"]``).
+        metric adjustment starts from its metric result (``diagnostics["metric"]["started_from"]``),
+        and the WH02 check takes its ``plane_spans`` (the same ``planes``).
     similarity : bool
         A is known to be a similarity, a reflection or a rigid motion (scenarios similar,
         mirror, moving): RANSAC then drops samples whose Ĥ cannot be one (see
@@ -250,10 +251,13 @@ def stratified_reconstruction(
         qa, obs, corr, at_infinity=inf, rng=rng, pair_threshold=pair_threshold,
         intrinsics=intrinsics, similarity=similarity,
     )
+    spans = None
     if planes is not None and len(planes) >= 4:
         T = aff.normalized_from_pixel
         H_inf = np.linalg.inv(T) @ aff.cameras[1:, :, :3] @ T  # in pixels
-        residuals = infinite_homography_check(H_inf, obs, planes)
+        spans = reuse.plane_spans if reuse is not None and reuse.plane_spans is not None else \
+            plane_spans(obs, planes, len(obs))  # of the same observations when reused
+        residuals = infinite_homography_check(H_inf, obs, planes, spans=spans)
         aff_diag["infinite_homography_in_plane_span"] = residuals
         if np.nanmax(residuals) > PLANE_SPAN_WARNING:
             log.warning(
@@ -305,7 +309,7 @@ def stratified_reconstruction(
     }
     return StratifiedReconstruction(
         K=metric.K, cameras=metric.cameras, points=metric.points, diagnostics=diagnostics,
-        projective=proj, quasi_affine=qa, affine=aff, metric=metric,
+        projective=proj, quasi_affine=qa, affine=aff, metric=metric, plane_spans=spans,
     )
 
 

@@ -128,7 +128,9 @@ class StratifiedReconstruction:
 
     K (3, 3); cameras (M, 3, 4) metric, camera 0 = K [I | 0]; points (N, 4) homogeneous
     metric points (finite ones with last entry 1); diagnostics a JSON-ready dict (see
-    :func:`recon.stratified_reconstruction`); plus each stratum's own result.
+    :func:`recon.stratified_reconstruction`); plus each stratum's own result, and the planes'
+    homography spans of the WH02 check (:func:`recon.homography.plane_spans`, None without
+    planes), which a solve that reuses this one takes as they are.
     """
 
     K: np.ndarray
@@ -139,6 +141,7 @@ class StratifiedReconstruction:
     quasi_affine: QuasiAffineReconstruction
     affine: AffineReconstruction
     metric: MetricReconstruction
+    plane_spans: list | None = None
 
     def metric_observations(self, observations: np.ndarray) -> np.ndarray:
         """Observations (M, N, 2) as the metric model reprojects them (with

@@ -53,6 +53,7 @@ def extraction_threads(num_images: int, image_size: tuple[int, int], cores: int 
     top = max(1, min(2 * cores, num_images, int(available_bytes // per_thread)))
     if top <= cores:
         return top
+
     def rounds(n):
         rest = num_images % n
         return (num_images // n) * max(n, cores) / cores + (max(rest, cores) / cores if rest else 0.0)

@@ -290,7 +290,8 @@ def fundamental_matrices(observations: np.ndarray, cameras: np.ndarray | None = 
         for i in range(M):
             for j in range(i + 1, M):
                 Fij = T.T @ fundamental_from_cameras(cameras[i], cameras[j]) @ T
-                F[(i, j)], F[(j, i)] = Fij / np.linalg.norm(Fij), (Fij / np.linalg.norm(Fij)).T
+                Fij /= np.linalg.norm(Fij)
+                F[(i, j)], F[(j, i)] = Fij, Fij.T
         return F
     seen = np.isfinite(observations[..., 0])
     for i in range(M):
