@@ -414,6 +414,14 @@ INTRINSICS_PARAMS = {
 }
 
 
+def free_intrinsics(model: str, fixed_principal_point: bool = False) -> tuple[str, ...]:
+    """The intrinsics the metric adjustment estimates under ``model``
+    (:data:`INTRINSICS_PARAMS`, less u0 and v0 when the principal point is known), in the
+    order of its parameters and covariance rows."""
+    names = INTRINSICS_PARAMS[model]
+    return tuple(n for n in names if not (fixed_principal_point and n in ("u0", "v0")))
+
+
 def intrinsics_vector(K: np.ndarray, model: str) -> np.ndarray:
     """Parameters of K (3, 3) under an intrinsics model -> (n,)."""
     fu, s, u0, fv, v0 = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
@@ -468,6 +476,7 @@ def metric_bundle_adjustment(
     observation_covariance: np.ndarray | None = None,
     undistorted: np.ndarray | None = None,
     affine_model: str = "affine",
+    principal_point: np.ndarray | None = None,
 ) -> tuple[MetricModel, LMResult]:
     """Metric bundle adjustment with one shared K and, optionally, the affine constraint.
 
@@ -494,7 +503,7 @@ def metric_bundle_adjustment(
         Huber threshold in pixels.
     covariance : bool
         Also return the covariance of the global parameters in ``LMResult.covariance``; its
-        first rows are the intrinsics (``INTRINSICS_PARAMS[intrinsics]``, then k1 with
+        first rows are the intrinsics (``free_intrinsics(intrinsics, ...)``, then k1 with
         ``refine_radial``), in pixels.
     observation_covariance : (M, N, 2, 2), optional
         Covariance of each observation relative to a nominal one (the identity, used where not
@@ -508,6 +517,9 @@ def metric_bundle_adjustment(
         started from the similarity nearest the given A (polar decomposition). "rigid": the
         same with s = 1 (a rigid motion or a mirror reflection; the metric frame's own scale
         does not change that), 6 parameters.
+    principal_point : (2,), optional
+        A known principal point (pixels): u0 and v0 are held there, and are not parameters
+        (nor rows of the covariance, see :func:`free_intrinsics`).
 
     Returns
     -------
@@ -552,21 +564,25 @@ def metric_bundle_adjustment(
 
     names = INTRINSICS_PARAMS[intrinsics]
     nk = len(names)
+    free = np.array([names.index(n) for n in free_intrinsics(intrinsics, principal_point is not None)], int)
+    nf = len(free)  # the intrinsics that are parameters; the local columns keep all nk
     nr = 1 if refine_radial else 0
     if affine_model not in ("affine", "similarity", "rigid"):
         raise ValueError(f"affine_model must be 'affine', 'similarity' or 'rigid', not {affine_model!r}")
     similarity = use_affine and affine_model != "affine"
     na = ({"similarity": 7, "rigid": 6}.get(affine_model, 12)) if use_affine else 0
     q = nk + nr + 6 + na
-    p = nk + nr + 6 * (M - 1) + na
+    p = nf + nr + 6 * (M - 1) + na
     slot_index = [np.full((M, q), -1) for _ in obs]
     for g, si in enumerate(slot_index):
         for m in range(M):
-            si[m, : nk + nr] = np.arange(nk + nr)
+            si[m, free] = np.arange(nf)  # a fixed intrinsic's column maps to no parameter
+            if refine_radial:
+                si[m, nk] = nf
             if m > 0:
-                si[m, nk + nr : nk + nr + 6] = nk + nr + 6 * (m - 1) + np.arange(6)
+                si[m, nk + nr : nk + nr + 6] = nf + nr + 6 * (m - 1) + np.arange(6)
             if g == 1:
-                si[m, nk + nr + 6 :] = nk + nr + 6 * (M - 1) + np.arange(na)
+                si[m, nk + nr + 6 :] = nf + nr + 6 * (M - 1) + np.arange(na)
 
     def local_basis(X):
         Bp = orthogonal_complement(X)  # (nb, 4, 3)
@@ -651,10 +667,11 @@ def metric_bundle_adjustment(
 
     def update(theta, X, dtheta, dX):
         k, k1, R, t, Aff = theta
-        k = k + dtheta[:nk]
+        k = k.copy()
+        k[free] += dtheta[:nf]
         if refine_radial:
-            k1 = k1 + dtheta[nk]
-        o = nk + nr
+            k1 = k1 + dtheta[nf]
+        o = nf + nr
         dc = dtheta[o : o + 6 * (M - 1)].reshape(M - 1, 6)
         R = R.copy()
         t = t.copy()
@@ -676,8 +693,11 @@ def metric_bundle_adjustment(
     if block_inf.any():
         X0[block_inf, 3] = 0.0
         X0 = unit_rows(X0)
+    k0 = intrinsics_vector(model.K, intrinsics)
+    if principal_point is not None:
+        k0[[names.index("u0"), names.index("v0")]] = np.asarray(principal_point, float)
     theta0 = (
-        intrinsics_vector(model.K, intrinsics),
+        k0,
         float(model.radial),
         model.rotations.copy(),
         model.translations.copy(),

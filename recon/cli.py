@@ -69,7 +69,7 @@ def _cmd_stage(args) -> int:
 
     images, labels, out = _scene_paths(args)
     ws = pipeline.Workspace(images, labels, out, args.camera_model, args.intrinsics, args.verbose,
-                            args.matcher, args.overlap, args.vocab_tree, not args.no_refine)
+                            args.matcher, args.overlap, args.vocab_tree, not args.no_refine, args.principal_point)
     path = getattr(pipeline, f"stage_{args.command}")(ws, args.force)
     print(f"{args.command}: {path}")
     return 0
@@ -81,7 +81,8 @@ def _cmd_run(args) -> int:
     images, labels, out = _scene_paths(args)
     report = run(images, labels, out, colmap=not args.no_colmap, camera_model=args.camera_model,
                  intrinsics=args.intrinsics, verbose=args.verbose, force=args.force,
-                 matcher=args.matcher, overlap=args.overlap, vocab_tree=args.vocab_tree, refine=not args.no_refine)
+                 matcher=args.matcher, overlap=args.overlap, vocab_tree=args.vocab_tree, refine=not args.no_refine,
+                 principal_point=args.principal_point)
     K = np.array(report["K"])
     print(f"\nrecon: K = [[{K[0, 0]:.1f}, {K[0, 1]:.2f}, {K[0, 2]:.1f}], [0, {K[1, 1]:.1f}, {K[1, 2]:.1f}]]  "
           f"k1 = {report['distortion']['k1']:.4f}  rms = {report['reprojection_rms_px']:.3f} px  "
@@ -90,6 +91,9 @@ def _cmd_run(args) -> int:
     if std:
         print(f"  1 σ from the adjustment: fu ± {std['fu']:.1f}, fv ± {std['fv']:.1f}, u0 ± {std['u0']:.1f}, "
               f"v0 ± {std['v0']:.1f}, skew ± {std['skew']:.2f}" + (f", k1 ± {std['k1']:.4f}" if "k1" in std else ""))
+    if report.get("principal_point_fixed"):
+        u, v = report["principal_point_fixed"]
+        print(f"  principal point held at ({u:.1f}, {v:.1f}) (--principal-point), not estimated")
     hint = report.get("diagnostics", {}).get("intrinsics_hint")
     if hint:
         print(f"note: {hint}")
@@ -178,6 +182,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="COLMAP camera model for feature extraction and the reference (default SIMPLE_RADIAL)")
         r.add_argument("--intrinsics", choices=("general", "zero_skew", "square_pixels"),
                        help="recon's intrinsics model (default: general from 3 views, square_pixels from 2)")
+        r.add_argument("--principal-point", metavar="centre|U,V",
+                       help="hold the principal point known instead of estimating it: 'centre' (the image centre, "
+                       "what COLMAP's default self-calibration assumes) or pixels 'U,V' (default: estimated)")
         r.add_argument("--force", action="store_true", help="redo stages even when their output is current")
         r.add_argument("--matcher", choices=("exhaustive", "sequential", "vocab_tree"), default="exhaustive",
                        help="which image pairs COLMAP matches: every pair (default; small sets), each with the "

@@ -17,26 +17,36 @@ from .linalg import nearest_rotation
 _SYM = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
 
 
-def _basis(intrinsics: str) -> list[np.ndarray]:
+def _basis(intrinsics: str, principal_point=None) -> list[np.ndarray]:
+    """Basis of ω under an intrinsics model; with a known ``principal_point`` (2,) c,
+    ω = C⁻ᵀ ω₀ C⁻¹ with C = [[1, 0, c_x], [0, 1, c_y], [0, 0, 1]] and ω₀ free of its (0, 2) and
+    (1, 2) entries (the IAC of K with its principal point at the origin)."""
     E = []
     for a, b in _SYM:
         B = np.zeros((3, 3))
         B[a, b] = B[b, a] = 1.0
         E.append(B)
     if intrinsics == "general":
-        return E
-    if intrinsics == "zero_skew":  # ω_12 = 0  <=>  s = 0
-        return [E[0], E[2], E[3], E[4], E[5]]
-    if intrinsics == "square_pixels":  # and ω_11 = ω_22  <=>  f_u = f_v
-        return [E[0] + E[3], E[2], E[4], E[5]]
-    raise ReconError(
-        "bad_intrinsics_model",
-        f"intrinsics={intrinsics!r} is not one of 'general', 'zero_skew', 'square_pixels'.",
-    )
+        basis = E
+    elif intrinsics == "zero_skew":  # ω_12 = 0  <=>  s = 0
+        basis = [E[0], E[2], E[3], E[4], E[5]]
+    elif intrinsics == "square_pixels":  # and ω_11 = ω_22  <=>  f_u = f_v
+        basis = [E[0] + E[3], E[2], E[4], E[5]]
+    else:
+        raise ReconError(
+            "bad_intrinsics_model",
+            f"intrinsics={intrinsics!r} is not one of 'general', 'zero_skew', 'square_pixels'.",
+        )
+    if principal_point is None:
+        return basis
+    C_inv = np.eye(3)
+    C_inv[:2, 2] = -np.asarray(principal_point, float)
+    centred = [B for B in basis if B[0, 2] == 0 and B[1, 2] == 0]
+    return [C_inv.T @ B @ C_inv for B in centred]
 
 
 def iac_from_infinite_homographies(
-    homographies: np.ndarray, intrinsics: str = "general"
+    homographies: np.ndarray, intrinsics: str = "general", principal_point: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Linear least-squares image of the absolute conic.
 
@@ -45,13 +55,16 @@ def iac_from_infinite_homographies(
     homographies : (K, 3, 3)
         Infinite homographies H^{0i} (any scale; each is scaled to det 1 here).
     intrinsics : {"general", "zero_skew", "square_pixels"}
+    principal_point : (2,), optional
+        A known principal point, in the homographies' frame: ω then has the principal point
+        exactly there (one or two fewer unknowns than the model alone).
 
     Returns
     -------
     omega (3, 3) symmetric, with positive trace (not necessarily positive definite);
     singular values (n,) of the stacked system, smallest last.
     """
-    basis = _basis(intrinsics)
+    basis = _basis(intrinsics, principal_point)
     rows = []
     for H in homographies:
         d = np.linalg.det(H)

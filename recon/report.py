@@ -97,7 +97,8 @@ def write_report_html(path: str, report: dict, images: list[np.ndarray], names: 
     """
     K = np.array(report["K"])
     cols = ["", "f_u", "f_v", "u_0", "v_0", "skew", "k1 (OpenCV)"]
-    rows = [["recon", *(_fmt(v, 1) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2])), _fmt(K[0, 1], 3),
+    held = " (principal point held)" if report.get("principal_point_fixed") else ""
+    rows = [["recon" + held, *(_fmt(v, 1) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2])), _fmt(K[0, 1], 3),
              _fmt(report["distortion"]["k1"], 4)]]
     std = report.get("K_std")
     if std:

@@ -9,7 +9,7 @@ import time
 import numpy as np
 
 from .affine import affine_from_quasi_affine
-from .bundle import INTRINSICS_PARAMS, MetricModel, distorted_projection, metric_bundle_adjustment
+from .bundle import MetricModel, distorted_projection, free_intrinsics, metric_bundle_adjustment
 from .errors import ReconError
 from .homography import infinite_homography_check, plane_spans
 from .linalg import reprojection_rms, rms_px, unit_rows
@@ -114,6 +114,7 @@ def stratified_reconstruction(
     observation_covariance: np.ndarray | None = None,
     undistorted: np.ndarray | None = None,
     rigid: bool = False,
+    principal_point: tuple[float, float] | None = None,
 ) -> StratifiedReconstruction:
     """Metric reconstruction and K from images of two objects related by a 3-D affine map.
 
@@ -186,6 +187,10 @@ def stratified_reconstruction(
         ``metric.outliers`` and ``diagnostics["metric"]["outlier_observations"]``.
     image_size : (width, height), optional
         Pixels; the centre of the distortion is ((width - 1) / 2, (height - 1) / 2).
+    principal_point : (u0, v0), optional
+        A known principal point (pixels), such as the image centre that COLMAP's default
+        self-calibration assumes: the linear K is solved with it (one or two unknowns fewer)
+        and the metric adjustment holds it there. None (the default) estimates it.
     planes : list of int arrays, optional
         Columns of ``observations`` known to lie on one plane each (faces of the objects). With
         4 or more, ``diagnostics["affine"]["infinite_homography_in_plane_span"]`` gives, per
@@ -213,6 +218,7 @@ def stratified_reconstruction(
     """
     obs, corr, inf = _validate(observations, correspondences, intrinsics, at_infinity)
     obs_cov = _validate_covariance(observation_covariance, obs)
+    pp = _principal_point(principal_point)
     if undistorted is not None:
         undistorted = np.asarray(undistorted, bool)
         if undistorted.shape != (obs.shape[1],):
@@ -272,6 +278,7 @@ def stratified_reconstruction(
         obs_cov=_relative_covariance(obs_cov, proj.rms), raw=raw if distortion else None, proj=proj,
         warm=None if reuse is None else reuse.metric, undistorted=undistorted if distortion else None,
         affine_model=("rigid" if rigid else "similarity") if similarity else "affine", reject_outliers=reject_outliers,
+        principal_point=pp,
     )
     timings["metric"] = time.perf_counter() - t
     limit = max(METRIC_RMS_LIMIT_PX, METRIC_RMS_LIMIT_RATIO * proj.rms)
@@ -313,18 +320,18 @@ def stratified_reconstruction(
     )
 
 
-def intrinsics_std(covariance: np.ndarray, intrinsics: str, radial: bool) -> dict:
+def intrinsics_std(covariance: np.ndarray, intrinsics: str, radial: bool, fixed_principal_point: bool = False) -> dict:
     """Standard deviations {fu, fv, u0, v0, skew[, k1]} (pixels; k1 unitless) from the metric
-    adjustment's covariance (p, p), whose first rows are the intrinsics of the model
-    (:data:`recon.bundle.INTRINSICS_PARAMS`): a parameter the model fixes has 0, and under
+    adjustment's covariance (p, p), whose first rows are the intrinsics it estimates
+    (:func:`recon.bundle.free_intrinsics`): a parameter the model fixes has 0, and under
     square pixels fu and fv share the std of f. This is the precision the images allow,
     assuming independent errors of the size the residuals show; correlated keypoint errors
     (systematic misplacement) come on top."""
-    names = INTRINSICS_PARAMS[intrinsics] + (("k1",) if radial else ())
+    names = free_intrinsics(intrinsics, fixed_principal_point) + (("k1",) if radial else ())
     std = np.sqrt(np.clip(np.diag(covariance)[: len(names)], 0.0, None))
     got = dict(zip(names, std.tolist(), strict=True))
-    out = {"fu": got.get("fu", got.get("f")), "fv": got.get("fv", got.get("f")), "u0": got["u0"],
-           "v0": got["v0"], "skew": got.get("s", 0.0)}
+    out = {"fu": got.get("fu", got.get("f")), "fv": got.get("fv", got.get("f")), "u0": got.get("u0", 0.0),
+           "v0": got.get("v0", 0.0), "skew": got.get("s", 0.0)}
     if radial:
         out["k1"] = got["k1"]
     return out
@@ -354,8 +361,22 @@ def _relative_covariance(cov: np.ndarray | None, keypoint_rms: float) -> np.ndar
     return cov / var
 
 
+def _principal_point(principal_point) -> np.ndarray | None:
+    """``principal_point`` as a finite (2,) array, or None."""
+    if principal_point is None:
+        return None
+    try:
+        c = np.asarray(principal_point, float)
+    except (TypeError, ValueError):
+        c = np.full(0, np.nan)
+    if c.shape != (2,) or not np.all(np.isfinite(c)):
+        raise ReconError("bad_argument", f"principal_point must be two finite pixel coordinates (u0, v0), "
+                                         f"not {principal_point!r}.")
+    return c
+
+
 def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial, obs_cov=None, raw=None, proj=None,
-                  warm=None, undistorted=None, affine_model="affine", reject_outliers=False):
+                  warm=None, undistorted=None, affine_model="affine", reject_outliers=False, principal_point=None):
     """The linear K and metric frame from the undistorted ``obs``, then (``refine``) the metric
     bundle adjustment. With ``raw`` (the observed pixels, outliers NaN) it adjusts on those,
     with the whole distortion as k1 about the principal point, started from the projective
@@ -365,11 +386,16 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
     is where the adjustment starts instead of the linear solution (which is still reported).
     ``reject_outliers``: the adjustment is run again, from where it ended, without the
     observations of the finite points more than ``METRIC_OUTLIER_SIGMAS`` robust σ off (and
-    ``METRIC_OUTLIER_FLOOR_PX``), and without the points then left in fewer than two views."""
+    ``METRIC_OUTLIER_FLOOR_PX``), and without the points then left in fewer than two views.
+    ``principal_point`` (2,) pixels, when known, is held in both the linear K and the adjustment."""
     T = aff.normalized_from_pixel
     pixel_from_normalized = np.linalg.inv(T)
     H_inf = aff.cameras[1:, :, :3]  # camera 0 is [I | 0]: these are the infinite homographies
-    omega, sv = iac_from_infinite_homographies(H_inf, intrinsics)
+    c_n = None
+    if principal_point is not None:  # in the normalised frame of the cameras
+        c = T @ np.append(principal_point, 1.0)
+        c_n = c[:2] / c[2]
+    omega, sv = iac_from_infinite_homographies(H_inf, intrinsics, c_n)
     eig = np.linalg.eigvalsh(omega)
     positive = bool(eig.min() > 0)
     diag = {
@@ -417,6 +443,7 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
                 start, data, pairs=inl, at_infinity=inf, intrinsics=intrinsics,
                 refine_radial=refine_radial, huber=huber, covariance=True, observation_covariance=obs_cov,
                 undistorted=undistorted if on_raw else None, affine_model=affine_model,
+                principal_point=principal_point,
             )
 
         out, res = adjust(model, data)
@@ -444,10 +471,12 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
         cams = K @ np.concatenate([R, t[:, :, None]], axis=2)
         diag["refined"] = True
         diag["iterations"] = res.iterations
-        diag["intrinsics_std"] = intrinsics_std(res.covariance, intrinsics, refine_radial)
+        diag["intrinsics_std"] = intrinsics_std(res.covariance, intrinsics, refine_radial,
+                                                principal_point is not None)
     diag["rms_px"] = rms_px(distorted_projection(K, radial, R, t, X[fin_cols], None if undistorted is None or not on_raw
                                                  else undistorted[fin_cols]), data[:, fin_cols])
     diag["on_raw_pixels"] = on_raw
+    diag["principal_point_fixed"] = None if principal_point is None else principal_point.tolist()
     diag["K"] = K.tolist()
     diag["radial"] = float(radial)
     metric = MetricReconstruction(

@@ -2,7 +2,9 @@
 
 The 11 Sceaux photos (2832×2128, one fixed zoom) with the labels in
 ``tests/data/sceaux_castle/labels.json`` (left and right halves of the facade), run once with
-each intrinsics model recon offers. Prints a Markdown table: focal length against K.txt (a
+each intrinsics model recon offers, and once more with square pixels and the principal point
+held at the image centre (``--principal-point centre``: COLMAP's default camera model, so that
+the difference from COLMAP's default run is the method's alone). Prints a Markdown table: focal length against K.txt (a
 nominal K) and against COLMAP's self-calibration, principal point, camera rotation and centre
 differences from COLMAP after a similarity alignment, and the time of recon's own stages
 against COLMAP's whole pipeline (extraction, matching, mapping) in the same run. The photos
@@ -51,8 +53,10 @@ def main():
     rows = [header, "|---|---|---|---|---|---|---|---|---|---|---|"]
     d = tempfile.mkdtemp()
     first = os.path.join(d, "general")
-    for model in ("general", "square_pixels"):
-        out = os.path.join(d, model)
+    for model, pp in (("general", None), ("square_pixels", None), ("square_pixels", "centre")):
+        name = model + ("_pp_centre" if pp else "")
+        label = model + (", principal point at the centre" if pp else "")
+        out = os.path.join(d, name)
         if model != "general" and os.path.isdir(first):  # the same features, matches and COLMAP run
             shutil.copytree(first, out)
             for name in ("reconstruction.npz", "comparison.json"):
@@ -60,9 +64,9 @@ def main():
                 if os.path.exists(p):
                     os.remove(p)
         try:
-            rep = run(images, labels, out, intrinsics=model)
+            rep = run(images, labels, out, intrinsics=model, principal_point=pp)
         except ReconError as e:
-            rows.append(f"| recon | {model} | refused: {e.reason} | | | | | | | | |")
+            rows.append(f"| recon | {label} | refused: {e.reason} | | | | | | | | |")
             print(rows[-1], flush=True)
             continue
         K, Kc = np.array(rep["K"]), np.array(rep["colmap"]["K"])
@@ -78,9 +82,9 @@ def main():
             return 100 * (f / g - 1)
 
         rows.append(
-            f"| recon | {model} | {fu:.0f} ({rel(fu, K_nominal[0, 0]):+.1f} % / {rel(fu, Kc[0, 0]):+.1f} %), "
+            f"| recon | {label} | {fu:.0f} ({rel(fu, K_nominal[0, 0]):+.1f} % / {rel(fu, Kc[0, 0]):+.1f} %), "
             f"{fv:.0f} ({rel(fv, K_nominal[1, 1]):+.1f} % / {rel(fv, Kc[1, 1]):+.1f} %) | "
-            f"({K[0, 2]:.0f}, {K[1, 2]:.0f}) | {rep['distortion']['k1']:.3f} | {std_text(rep)} | "
+            f"({K[0, 2]:.0f}, {K[1, 2]:.0f}){' held' if pp else ''} | {rep['distortion']['k1']:.3f} | {std_text(rep)} | "
             f"{both('rotation_deg', unit='°')} | {both('center_rel', 100)} | "
             f"{both('point_rel_rmse', 100, reduce=lambda x: x)} | {rep['num_images_used']} | "
             f"{t['recon_total']:.0f} |")
@@ -98,7 +102,7 @@ def main():
                     f"{rep['colmap_pp_refined']['num_images_registered']} | +{t.get('colmap_pp_refined', float('nan')):.0f} |")
         print("\n".join(rows[2:]), flush=True)
         os.makedirs(a.out, exist_ok=True)
-        with open(os.path.join(a.out, f"real_sceaux_{model}.json"), "w") as f:
+        with open(os.path.join(a.out, f"real_sceaux_{name}.json"), "w") as f:
             json.dump(rep, f, indent=1)
     emit_table(rows, a.out, "real.md")
     shutil.rmtree(d, ignore_errors=True)

@@ -167,6 +167,40 @@ class TestScenarios:
         np.testing.assert_allclose(res.K, K, atol=1e-5)
 
 
+class TestKnownPrincipalPoint:
+    """``principal_point``: a known principal point held in the linear K and the adjustment."""
+
+    @pytest.mark.parametrize("model,views", [("general", 3), ("zero_skew", 2), ("square_pixels", 2)])
+    @pytest.mark.parametrize("refine", [False, True])
+    def test_exact_data_give_exact_k(self, model, views, refine):
+        K = np.array([[1000.0, 0, 530], [0, 1000, 370], [0, 0, 1]])
+        scene = random_scene(200, views, rng=4, K=K, scenario="similar")
+        res = _run(scene, intrinsics=model, refine=refine, principal_point=(530.0, 370.0))
+        np.testing.assert_allclose(res.K, K, atol=1e-5)
+
+    def test_the_given_point_is_held_and_has_no_std(self):
+        scene = make_scene("affine", rng=11)  # principal point (512, 384)
+        obs = noisy(scene, 0.5, seed=2)
+        free = _run(scene, obs)
+        held = _run(scene, obs, principal_point=(512.0, 384.0))
+        wrong = _run(scene, obs, principal_point=(532.0, 384.0))
+        np.testing.assert_allclose(held.K[:2, 2], [512, 384], atol=1e-9)
+        np.testing.assert_allclose(wrong.K[:2, 2], [532, 384], atol=1e-9)
+        std_free, std_held = (r.diagnostics["metric"]["intrinsics_std"] for r in (free, held))
+        assert std_held["u0"] == std_held["v0"] == 0.0 and std_free["u0"] > 0
+        # knowing two parameters can only sharpen the focal length
+        assert std_held["fu"] < std_free["fu"] and std_held["fv"] < std_free["fv"]
+        assert abs(held.K[0, 0] - 1000) < 4 * std_held["fu"] + 1
+        assert held.diagnostics["metric"]["principal_point_fixed"] == [512.0, 384.0]
+        assert free.diagnostics["metric"]["principal_point_fixed"] is None
+
+    @pytest.mark.parametrize("bad", [(1.0,), (np.nan, 2.0), "centre"])
+    def test_bad_principal_point(self, affine_scene, bad):
+        with pytest.raises(ReconError) as e:
+            _run(affine_scene, principal_point=bad)
+        assert e.value.reason == "bad_argument"
+
+
 class TestRefusals:
     def test_bad_shape(self, affine_scene):
         with pytest.raises(ReconError) as e:

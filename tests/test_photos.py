@@ -170,6 +170,36 @@ def test_stages_skip_when_current_and_redo_when_inputs_change(report, capsys):
     assert json.loads((out / "report.json").read_text())["comparison"] == rep["comparison"]
 
 
+def test_known_principal_point_is_held_and_a_changed_setting_redoes_the_stage(report, tmp_path, capsys):
+    """--principal-point centre: the reconstruction is redone (not skipped as current), K's
+    principal point is the image centre exactly, and the report says it was held."""
+    rep, out = report
+    d = tmp_path / "scene"
+    shutil.copytree(out.parent / "images", d / "images")
+    shutil.copy(out.parent / "labels.json", d / "labels.json")
+    shutil.copytree(out, d / "out")
+    assert main(["reconstruct", str(d), "--principal-point", "centre"]) == 0
+    assert "reconstruct: current" not in capsys.readouterr().err
+    assert main(["export", str(d), "--principal-point", "centre"]) == 0
+    held = json.loads((d / "out" / "report.json").read_text())
+    w, h = 800, 600
+    assert held["principal_point_fixed"] == [(w - 1) / 2, (h - 1) / 2] == held["principal_point"]
+    assert held["K_std"]["u0"] == held["K_std"]["v0"] == 0.0
+    # the rendered principal point is (408.5, 294.5): held 9 px off, the focal length stays within 1 %
+    assert abs(held["K"][0][0] / rep["ground_truth"]["K"][0][0] - 1) < 0.01
+    assert main(["reconstruct", str(d)]) == 0  # estimated again: the setting changed back
+    assert "reconstruct: current" not in capsys.readouterr().err
+    assert rep["principal_point_fixed"] is None
+
+
+def test_bad_principal_point_is_refused_before_anything_is_written(scene, tmp_path):
+    with pytest.raises(ReconError) as e:
+        run(str(scene / "images"), str(scene / "labels.json"), str(tmp_path / "out"), colmap=False,
+            principal_point="9000,1")
+    assert e.value.reason == "bad_argument" and "9000,1" in e.value.message
+    assert not (tmp_path / "out").exists()
+
+
 def test_stage_needs_its_input(tmp_path, scene):
     d = _copy_scene(scene, tmp_path)
     assert main(["match", str(d)]) == 2

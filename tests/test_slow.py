@@ -42,7 +42,9 @@ def test_sceaux_mirror_agrees_with_colmap_and_nominal_K(tmp_path):
     Rotations are compared with COLMAP's second reference, the principal point refined too:
     recon estimates the principal point, and COLMAP's default run holds it at the image
     centre, about 70 px from where both recon and COLMAP-refined put it (1.4° of rotation at
-    f = 2970). Against the default run the bound is 2°; positions are within 2 % of both."""
+    f = 2970). Against the default run the bound is 2°; positions are within 2 % of both. With
+    the principal point held at the centre too (``--principal-point centre``, COLMAP's default
+    camera model) recon's cameras are within 1° of COLMAP's default run."""
     import os
 
     import numpy as np
@@ -72,3 +74,15 @@ def test_sceaux_mirror_agrees_with_colmap_and_nominal_K(tmp_path):
     pp, pp_colmap = np.array(rep["K"])[:2, 2], np.array(rep["colmap_pp_refined"]["K"])[:2, 2]
     assert np.linalg.norm(pp - pp_colmap) < 0.01 * f
     assert rep["diagnostics"]["guided_pairs"]["used"]
+
+    # COLMAP's default camera model (the principal point at the image centre): the same
+    # features, matches and COLMAP runs; only recon's reconstruction is redone
+    import shutil
+
+    shutil.copytree(tmp_path / "out", tmp_path / "centre")
+    held = run(SCEAUX, labels_path, str(tmp_path / "centre"), intrinsics="square_pixels", principal_point="centre")
+    assert held["num_images_used"] == 11
+    np.testing.assert_allclose(held["principal_point"], [(size[0] - 1) / 2, (size[1] - 1) / 2])
+    assert abs(np.array(held["K"])[0, 0] / f_colmap - 1) < 0.01
+    assert max(held["comparison"]["rotation_deg"]) < 1.0
+    assert max(held["comparison"]["center_rel"]) < 0.02

@@ -140,6 +140,11 @@ class Workspace:
     overlap: int = 10
     vocab_tree: str | None = None
     refine: bool = True  # sub-pixel refinement of the observations (recon.photos.refine)
+    principal_point: str | None = None  # known principal point: "centre" or "U,V" (pixels); None estimates it
+
+    def reconstruction_settings(self) -> str:
+        """What, besides its inputs, makes a reconstruction: one changed redoes the stage."""
+        return f"refine={self.refine} intrinsics={self.intrinsics} principal_point={self.principal_point}"
 
     def matching(self) -> str:
         """The matching settings, as the ``matched`` stamp records them."""
@@ -175,11 +180,30 @@ def _current(outputs: list[str], inputs: list[str]) -> bool:
     return min(_mtime(p) for p in outputs) >= max(_mtime(p) for p in inputs)
 
 
-def _refined_as(reconstruction: str) -> bool | None:
-    """Whether the reconstruction in ``reconstruction`` (.npz) was made with the patch alignment
-    (``Workspace.refine``); None for one that does not say."""
+def _made_with(reconstruction: str) -> str | None:
+    """The :meth:`Workspace.reconstruction_settings` the reconstruction in ``reconstruction``
+    (.npz) was made with; None for one that does not say."""
     with np.load(reconstruction) as z:
-        return bool(z["refined"]) if "refined" in z.files else None
+        return str(z["settings"]) if "settings" in z.files else None
+
+
+def principal_point_pixels(spec: str | None, size: tuple[int, int]) -> tuple[float, float] | None:
+    """A known principal point from ``--principal-point``: "centre" (COLMAP's default
+    assumption, ((width - 1) / 2, (height - 1) / 2) in recon's pixel convention) or "U,V"
+    in pixels inside the image of ``size`` (width, height); None for None."""
+    if spec is None:
+        return None
+    w, h = size
+    if str(spec).strip().lower() in ("centre", "center"):
+        return (w - 1) / 2.0, (h - 1) / 2.0
+    try:
+        u, v = (float(x) for x in str(spec).split(","))
+    except ValueError:
+        u = v = float("nan")
+    if not (0 <= u <= w - 1 and 0 <= v <= h - 1):
+        raise ReconError("bad_argument", f"--principal-point {spec!r} is neither 'centre' nor 'U,V' pixels inside "
+                                         f"the {w}x{h} images (for example 'centre' or '{w // 2},{h // 2}').")
+    return u, v
 
 
 def _replace(tmp: str, final: str) -> None:
@@ -276,10 +300,11 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     stamp = ws.work_path("matched")
     if not os.path.exists(stamp):
         raise ReconError("missing_stage", "No verified matches yet; run `recon match` first.")
-    if not force and _current([out], [stamp, ws.labels_path]) and _refined_as(out) == ws.refine:
+    if not force and _current([out], [stamp, ws.labels_path]) and _made_with(out) == ws.reconstruction_settings():
         _say("reconstruct: current, skipped")
         return out
     photos, _, size = list_images(ws.image_dir, read=False)
+    principal_point = principal_point_pixels(ws.principal_point, size)
     labels = load_labels(ws.labels_path, {n: size for n in photos})
     _check_scenario(labels, photos)
     t = time.perf_counter()
@@ -320,7 +345,7 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
             image_size=size, max_outlier_fraction=0.05, reject_outliers=True, at_infinity=inf if vanishing else None,
             planes=faces if len(faces) >= 4 else None,  # WH02 check on H_inf (Prop. 5)
             similarity=labels.scenario in SIMILARITY_SCENARIOS, rigid=labels.scenario in RIGID_SCENARIOS,
-            reuse=reuse, observation_covariance=cov,
+            reuse=reuse, observation_covariance=cov, principal_point=principal_point,
         )
 
     res, extra_diagnostics["attempts"] = _solve_with_restarts(solve, corr)
@@ -341,7 +366,7 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
         rotations=res.metric.rotations, translations=res.metric.translations,
         observations=obs, correspondences=corr, inliers=res.affine.inliers,
         keypoint=keypoint, intrinsics_model=np.array(model), scenario=np.array(labels.scenario),
-        refined=np.array(bool(ws.refine)),
+        refined=np.array(bool(ws.refine)), settings=np.array(ws.reconstruction_settings()),
         diagnostics=np.array(json.dumps(diagnostics)),
     )
     _replace(tmp, out)
@@ -865,6 +890,7 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
         "distortion": {"model": "OPENCV (k1, k2)" + ("" if d.get("metric_on_raw_pixels") else ", fitted to recon's model"),
                        "k1": k1, "k2": k2, **{k: v for k, v in d.items() if k != "model"}, "recon_model": d["model"]},
         "principal_point": K[:2, 2].tolist(),
+        "principal_point_fixed": diagnostics["metric"].get("principal_point_fixed"),  # None: estimated
         "num_images_used": len(names),
         "num_points": int(keep.sum()),
         "num_points_reconstructed": int(points.shape[0]),
@@ -905,7 +931,7 @@ def run(
     image_dir: str, labels_path: str, out: str, *, colmap: bool = True,
     camera_model: str = "SIMPLE_RADIAL", intrinsics: str | None = None, verbose: bool = False,
     ground_truth: str | None = None, force: bool = False, matcher: str = "exhaustive",
-    overlap: int = 10, vocab_tree: str | None = None, refine: bool = True,
+    overlap: int = 10, vocab_tree: str | None = None, refine: bool = True, principal_point: str | None = None,
 ) -> dict:
     """All stages, skipping the current ones; returns the report (also OUT/report.json).
 
@@ -919,7 +945,9 @@ def run(
     from .colmap_db import check_matcher
 
     check_matcher(matcher, vocab_tree)  # before anything is written
-    ws = Workspace(image_dir, labels_path, out, camera_model, intrinsics, verbose, matcher, overlap, vocab_tree, refine)
+    principal_point_pixels(principal_point, size)
+    ws = Workspace(image_dir, labels_path, out, camera_model, intrinsics, verbose, matcher, overlap, vocab_tree, refine,
+                   principal_point)
     _import_in_background("open3d")  # 0.6 s of imports (its web visualiser), needed by export only
     stage_features(ws, force)
     stage_match(ws, force)
