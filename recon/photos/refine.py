@@ -166,8 +166,6 @@ def refine_observations(
     -------
     Refinement
     """
-    import cv2
-
     t0 = time.perf_counter()
     obs = np.array(observations, float)
     M, N = obs.shape[:2]
@@ -176,11 +174,22 @@ def refine_observations(
     scale = np.full((M, N), np.inf)
     scale[is_kp] = np.sqrt(np.abs(np.linalg.det(frames[is_kp])))
     refined = np.zeros((M, N), bool)
-    rejected = np.zeros((M, N), bool)
     shift = np.zeros((M, N))
+    rejected = _align_tracks(images, photo, obs, frames, scale, is_kp, refined, shift, min_correlation,
+                             max_shift_px, workers)
+    is_kp &= ~rejected
+    pairs = np.zeros((0, 2), int) if pairs is None else np.asarray(pairs, int).reshape(-1, 2)
+    pairs_refined = _align_pairs(images, photo, obs, frames, scale, is_kp, refined, shift, pairs,
+                                 np.asarray(observations, float), min_correlation, max_shift_px,
+                                 pair_min_correlation, pair_max_shift_px, min_neighbours, neighbours, workers)
+    return Refinement(obs, refined, rejected, pairs_refined, shift, time.perf_counter() - t0)
 
-    # 1. every track's observations onto its reference (the finest keypoint scale), as one
-    # list of alignments (column n, reference view r, view v)
+
+def _align_tracks(images, photo, obs, frames, scale, is_kp, refined, shift, min_correlation, max_shift_px,
+                  workers) -> np.ndarray:
+    """Step 1: every track's observations onto its reference (the finest keypoint scale), as one
+    list of alignments (column n, reference view r, view v). Updates ``obs`` (M, N, 2) (NaN
+    where rejected), ``refined`` and ``shift`` (M, N) in place; returns the rejected (M, N)."""
     ref_view = np.argmin(scale, axis=0)  # scale is inf where not a keypoint
     v, n = np.nonzero(is_kp & (is_kp.sum(axis=0) >= 2)[None, :])
     v, n = v[v != ref_view[n]], n[v != ref_view[n]]
@@ -191,14 +200,21 @@ def refine_observations(
     tried = ~np.isnan(rho)  # a patch off the image: kept as it is
     ok = tried & (rho >= min_correlation) & (moved <= max_shift_px)
     obs[v[ok], n[ok]], refined[v[ok], n[ok]], shift[v[ok], n[ok]] = x[ok], True, moved[ok]
+    rejected = np.zeros(obs.shape[:2], bool)
     rejected[v[tried & ~ok], n[tried & ~ok]] = True
     obs[rejected] = np.nan
-    is_kp &= ~rejected
+    return rejected
 
-    # 2. each pair's B track onto its A point: in one view, through the local affine map of the
-    # neighbouring pairs; then B's other observations onto that one
-    pairs = np.zeros((0, 2), int) if pairs is None else np.asarray(pairs, int).reshape(-1, 2)
-    pairs_refined = np.zeros(len(pairs), bool)
+
+def _pair_starts(obs, scale, is_kp, pairs, min_neighbours, neighbours):
+    """For each pair (i, j) that can be aligned: the view of its A point, the view of its B point
+    and the starting warp (2, 2) from A's patch to B's, the local affine map of the neighbouring
+    pairs seen in those two views (OpenCV, least median of squares). A and B in one view: the
+    one where B's keypoint is finest; else the two views that see the most pairs. Returns
+    (pair indices (K,), A views (K,), B views (K,), warps (K, 2, 2))."""
+    import cv2
+
+    N = obs.shape[1]
     uses = np.bincount(pairs[:, 1], minlength=N) if len(pairs) else np.zeros(N, int)
     seen_a, seen_b = is_kp[:, pairs[:, 0]], is_kp[:, pairs[:, 1]]  # (M, P): where each pair's A, B are seen
     count = seen_a.astype(float) @ seen_b.T.astype(float)  # (M, M): pairs with A in view a and B in view b
@@ -210,9 +226,9 @@ def refine_observations(
         if not len(va) or not len(vb):
             continue
         both = np.intersect1d(va, vb)
-        if len(both):  # A and B in one view: the one where B's keypoint is finest
+        if len(both):
             a = b = both[np.argmin(scale[both, j])]
-        else:  # else the two views that see the most pairs
+        else:
             a, b = np.unravel_index(np.argmax(count[np.ix_(va, vb)]), (len(va), len(vb)))
             a, b = va[a], vb[b]
         seen = seen_a[a] & seen_b[b]
@@ -223,10 +239,22 @@ def refine_observations(
         affine, _ = cv2.estimateAffine2D(xa[near].astype(np.float32), xb[near].astype(np.float32), method=cv2.LMEDS)
         if affine is not None:
             todo.append(p), view_a.append(a), view.append(b), start.append(affine[:, :2])
-    todo, view_a, view = np.array(todo, int), np.array(view_a, int), np.array(view, int)
+    return np.array(todo, int), np.array(view_a, int), np.array(view, int), np.array(start).reshape(-1, 2, 2)
+
+
+def _align_pairs(images, photo, obs, frames, scale, is_kp, refined, shift, pairs, original, min_correlation,
+                 max_shift_px, pair_min_correlation, pair_max_shift_px, min_neighbours, neighbours,
+                 workers) -> np.ndarray:
+    """Step 2: each pair's B track onto its A point, in one view through the local affine map of
+    the neighbouring pairs (:func:`_pair_starts`); then B's other observations onto that one,
+    all or none. Updates ``obs``, ``refined`` and ``shift`` (against ``original``, the
+    observations before step 1) in place; returns the pairs (P,) aligned."""
+    M = obs.shape[0]
+    pairs_refined = np.zeros(len(pairs), bool)
+    todo, view_a, view, start = _pair_starts(obs, scale, is_kp, pairs, min_neighbours, neighbours)
     i, j = pairs[todo, 0], pairs[todo, 1]
     xb, rho = align_patches([images[k] for k in photo[view_a, i]], obs[view_a, i], [images[k] for k in photo[view, j]],
-                            obs[view, j], np.array(start).reshape(-1, 2, 2), _half_size(scale[view_a, i]), workers)
+                            obs[view, j], start, _half_size(scale[view_a, i]), workers)
     good = (rho >= pair_min_correlation) & (np.linalg.norm(xb - obs[view, j], axis=1) <= pair_max_shift_px)
     todo, view, i, j, xb = todo[good], view[good], i[good], j[good], xb[good]
     # B's other observations onto its new one: (pair k, view w) alignments
@@ -240,7 +268,7 @@ def refine_observations(
     whole = np.bincount(k, weights=(~fine).astype(float), minlength=len(todo)) == 0  # B stays one point
     mv, mj = np.r_[view[whole], w[whole[k]]], np.r_[j[whole], jk[whole[k]]]
     new = np.concatenate([xb[whole], xw[whole[k]]]).reshape(-1, 2)
-    shift[mv, mj] = np.linalg.norm(new - np.asarray(observations, float)[mv, mj], axis=1)
+    shift[mv, mj] = np.linalg.norm(new - original[mv, mj], axis=1)
     obs[mv, mj], refined[mv, mj] = new, True
     pairs_refined[todo[whole]] = True
-    return Refinement(obs, refined, rejected, pairs_refined, shift, time.perf_counter() - t0)
+    return pairs_refined
