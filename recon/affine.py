@@ -652,6 +652,16 @@ def affine_from_quasi_affine(
             "views are removed; at least 5 are needed.",
         )
     X, Y = rec.points[i], rec.points[j]
+    fin = ~inf[i] & ~inf[j]
+    for name, cols in (("first (A)", i[fin]), ("second (B)", j[fin])):
+        if _coplanar_in_images(obs_n[:, cols], thr):  # every pair on one plane: no sample can do
+            raise ReconError(
+                "coplanar_group",
+                f"All {int(fin.sum())} pairs' points of the {name} group lie on one plane (one homography "
+                "maps them between the images): a planar object such as a chessboard or a wall does not "
+                "determine the 3-D map between the groups. Photograph an object with depth, or add pairs on "
+                "another face of it.",
+            )
     if len(correspondences) > 5:
         H, inl = homography3d_ransac(X, Y, cams, obs_n[:, i], obs_n[:, j], thr, rng, frame_points=rec.points,
                                      similarity=similarity)

@@ -35,6 +35,18 @@ def noisy(scene, sigma, seed=0):
     return scene.observations + rng.normal(0.0, sigma, scene.observations.shape)
 
 
+def real_data() -> str:
+    """The real photo sets: $RECON_REAL_DATA, else ../shared/data/real beside the repo."""
+    import os
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    for d in (os.environ.get("RECON_REAL_DATA"), os.path.join(here, "..", "..", "shared", "data", "real"),
+              "/work/shared/data/real"):
+        if d and os.path.isdir(d):
+            return d
+    return os.path.join(here, "..", "..", "shared", "data", "real")
+
+
 def render_scene(tmp_path_factory, name: str, make, *args):
     """A scene rendered by ``make(folder, *args)`` (a :mod:`recon.photos.render` maker) into a
     fresh temporary folder ``name``."""

@@ -140,6 +140,42 @@ class TestRefusals:
         assert "view02.jpg" in capsys.readouterr().err
 
 
+def test_a_planar_object_is_refused_with_the_reason(tmp_path, capsys):
+    """The real chessboard set as a ``moving`` scene (the stereo rig fixed, the board moved
+    between two shots, its corners clicked as manual pairs): a planar object does not determine
+    the 3-D map between the groups, and recon says so (exit code 2, nothing written)."""
+    import cv2
+
+    from .conftest import real_data
+
+    src = os.path.join(real_data(), "opencv_stereo_chessboard")
+    if not os.path.isdir(src):
+        pytest.skip(f"{src} is not on this machine")
+    d = tmp_path / "board"
+    labels = {"version": 1, "scenario": "moving", "images": [], "pairs": []}
+    corners = {}
+    for phase, shot, group in (("before", "01", "A"), ("after", "02", "B")):
+        os.makedirs(d / "images" / phase)
+        for cam, side in (("cam1", "left"), ("cam2", "right")):
+            name = f"{phase}/{cam}.jpg"
+            shutil.copy(os.path.join(src, f"{side}{shot}.jpg"), d / "images" / name)
+            grey = cv2.imread(str(d / "images" / name), cv2.IMREAD_GRAYSCALE)
+            found, c = cv2.findChessboardCorners(grey, (9, 6))
+            assert found
+            c = c.reshape(-1, 2)
+            hull = cv2.convexHull(c).reshape(-1, 2)
+            hull = np.clip(hull.mean(0) + 1.15 * (hull - hull.mean(0)), 1, [grey.shape[1] - 2, grey.shape[0] - 2])
+            labels["images"].append({"name": name, "polygons": {group: hull.round(1).tolist()}})
+            corners[(phase, cam)] = c
+    labels["pairs"] = [{g: {f"{ph}/{cam}.jpg": corners[(ph, cam)][k].round(2).tolist() for cam in ("cam1", "cam2")}
+                        for g, ph in (("A", "before"), ("B", "after"))} for k in range(0, 54, 3)]
+    (d / "labels.json").write_text(json.dumps(labels))
+    assert main(["run", str(d), "--no-colmap"]) == 2
+    err = capsys.readouterr().err
+    assert "[coplanar_group]" in err and "planar object" in err
+    assert not (d / "out" / "report.json").exists() and not (d / "out" / "points.ply").exists()
+
+
 def test_labels_schema_validates_the_sample():
     here = os.path.dirname(__file__)
     labels = load_labels(os.path.join(here, "..", "sample_data", "block_box", "labels.json"))

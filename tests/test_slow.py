@@ -4,6 +4,8 @@ import pytest
 
 from recon.simulate import run_simulation
 
+from .conftest import real_data
+
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["affine", "moving"])
@@ -16,19 +18,7 @@ def test_no_failures_and_no_skew_bias_at_1_5_px(scenario):
         assert abs(L["intrinsics"][k]["mean"] - truth) < 2.0
 
 
-def _real_data() -> str:
-    """The real photo sets: $RECON_REAL_DATA, else ../shared/data/real beside the repo."""
-    import os
-
-    here = os.path.dirname(os.path.abspath(__file__))
-    for d in (os.environ.get("RECON_REAL_DATA"), os.path.join(here, "..", "..", "shared", "data", "real"),
-              "/work/shared/data/real"):
-        if d and os.path.isdir(d):
-            return d
-    return os.path.join(here, "..", "..", "shared", "data", "real")
-
-
-SCEAUX = __import__("os").path.join(_real_data(), "sceaux_castle", "images")
+SCEAUX = __import__("os").path.join(real_data(), "sceaux_castle", "images")
 
 
 @pytest.mark.slow
