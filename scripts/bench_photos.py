@@ -10,12 +10,17 @@ in units of its own 1 σ, from the metric adjustment's covariance), camera centr
 of recon's own stages against COLMAP's whole pipeline (extraction, matching, mapping) in the
 same run.
 
-    python scripts/bench_photos.py [--out out/bench] [--scenes 3 facade-3 ...]
+    python scripts/bench_photos.py [--out out/bench] [--scenes 3 facade-3 ...] [--repeat N]
+
+With ``--repeat N`` every scene runs N times (each run in a fresh workspace, recon and COLMAP
+timed in that run): the table is the first run's, and the ratio of recon's time to COLMAP's
+is printed for every run with their median (``speed.md``), this machine being noisy.
 """
 
 import argparse
 import json
 import os
+import statistics
 import tempfile
 
 from benchlib import emit_table
@@ -59,7 +64,12 @@ def main():
     ap.add_argument("--out", default="out/bench")
     ap.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES), metavar="SCENE",
                     help=f"which scenes to run (default all: {', '.join(SCENES)})")
+    ap.add_argument("--repeat", type=int, default=1, metavar="N",
+                    help="runs of every scene, for the spread of the speed ratio (default 1)")
     a = ap.parse_args()
+    if a.repeat < 1:
+        ap.error("--repeat must be at least 1")
+    speed = ["| scene | recon s / COLMAP s per run | median ratio |", "|---|---|---|"]
     rows = ["| views | who | focal err | principal point err px | k1 | max camera centre err (of spread) | seconds "
             "| recon's 1 σ: f, u0, v0 px |",
             "|---|---|---|---|---|---|---|---|"]
@@ -77,17 +87,27 @@ def main():
         else:
             make_block_box(scene, (1600, 1200), views, 0)
         try:
-            rep = run(os.path.join(scene, "images"), os.path.join(scene, "labels.json"), os.path.join(d, "out"))
+            reps = [run(os.path.join(scene, "images"), os.path.join(scene, "labels.json"), os.path.join(d, f"out{k}"))
+                    for k in range(a.repeat)]
         except ReconError as e:
             rows.append(f"| {views} | recon | refused: {e.reason} | | | | | |")
             print(rows[-1], flush=True)
             continue
+        rep = reps[0]
+        times = [(r["timings"]["recon_total"], r["timings"]["colmap"]) for r in reps]
+        ratios = [ours / theirs for ours, theirs in times]
+        speed.append(f"| {views} | " + ", ".join(f"{o:.1f} / {c:.1f} ({o / c:.2f}×)" for o, c in times)
+                     + f" | {statistics.median(ratios):.2f}× |")
+        if a.repeat > 1:
+            print(speed[-1], flush=True)
         rows += scene_rows(views, rep)
         print("\n".join(rows[-3:]), flush=True)
         os.makedirs(a.out, exist_ok=True)
         with open(os.path.join(a.out, f"photos_{str(views).replace(' ', '_')}views.json"), "w") as f:
             json.dump(rep, f, indent=1)
     emit_table(rows, a.out, "photos.md")
+    if a.repeat > 1:
+        emit_table(speed, a.out, "speed.md")
 
 
 if __name__ == "__main__":
