@@ -59,8 +59,8 @@ def main():
         out = os.path.join(d, name)
         if model != "general" and os.path.isdir(first):  # the same features, matches and COLMAP run
             shutil.copytree(first, out)
-            for name in ("reconstruction.npz", "comparison.json"):
-                p = os.path.join(out, ".work", name)
+            for stale in ("reconstruction.npz", "comparison.json"):
+                p = os.path.join(out, ".work", stale)
                 if os.path.exists(p):
                     os.remove(p)
         try:
