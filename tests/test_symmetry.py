@@ -6,7 +6,7 @@ import pytest
 from recon import ReconError, stratified_reconstruction
 from recon.affine import homography3d_ransac, pair_reprojection_errors
 from recon.photos.pairs import guided_pairs
-from recon.photos.symmetry import fit_symmetry_homology, harmonic_homology, transfer
+from recon.photos.symmetry import fit_symmetry_homology, harmonic_homologies, harmonic_homology, transfer
 from recon.simulate import random_scene
 
 #: transfer error (px) that counts as exact for a homology fitted on exact pairs
@@ -39,6 +39,20 @@ def test_harmonic_homology_is_the_involution_of_the_pairs():
     HH = H @ H
     assert np.allclose(HH / HH[2, 2], np.eye(3), atol=1e-9)
     assert np.max(np.linalg.norm(transfer(H, axis) - axis, axis=1)) < EXACT_PX  # the axis is fixed
+
+
+def test_a_batch_of_homologies_fits_every_sample_and_flags_the_degenerate_ones():
+    """harmonic_homologies on 200 random two-pair samples of the facade, with repeated pairs
+    among them: each fitted one maps the whole facade (exact data), the repeats are flagged."""
+    rng = np.random.default_rng(2)
+    xa, xb, _ = _facade(rng)
+    s = np.array([rng.choice(len(xa), 2, replace=False) for _ in range(200)])
+    s[::7, 1] = s[::7, 0]  # one pair twice: the lines coincide
+    H, ok = harmonic_homologies(xa[s], xb[s])
+    assert np.array_equal(ok, s[:, 0] != s[:, 1])
+    for Hk in H[ok]:
+        assert np.max(np.linalg.norm(transfer(Hk, xa) - xb, axis=1)) < EXACT_PX
+    assert np.all(np.isnan(H[~ok]))
 
 
 def test_harmonic_homology_refuses_one_repeated_pair():

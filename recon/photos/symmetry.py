@@ -32,27 +32,42 @@ log = logging.getLogger(__name__)
 MAX_DESCRIPTOR_DISTANCE = 0.6  # of the descriptor's norm: SIFT vectors this far apart are not alike
 
 
+def harmonic_homologies(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The harmonic homologies H (B, 3, 3) with H x_bk ≃ y_bk for B two-pair samples x (B, 2, 2)
+    ↔ y (B, 2, 2) pixels, and ok (B,) bool: False where the two lines x_k y_k coincide or the
+    pairs do not determine an axis (H is then NaN).
+
+    The centre v is where the lines x_k y_k meet; on each line v = a x_k + b y_k
+    (homogeneous), and a x_k − b y_k, its harmonic conjugate, is a point of the axis."""
+    h = np.concatenate([np.asarray(x, float), np.ones(np.shape(x)[:-1] + (1,))], axis=-1)  # (B, 2, 3)
+    g = np.concatenate([np.asarray(y, float), np.ones(np.shape(y)[:-1] + (1,))], axis=-1)
+    lines = np.cross(h, g)  # (B, 2, 3)
+    v = np.cross(lines[:, 0], lines[:, 1])  # (B, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # v × g = a (h × g) and v × h = b (g × h): a and b without a least-squares solve
+        a = np.einsum("bki,bki->bk", np.cross(v[:, None], g), lines) / np.einsum("bki,bki->bk", lines, lines)
+        b = -np.einsum("bki,bki->bk", np.cross(v[:, None], h), lines) / np.einsum("bki,bki->bk", lines, lines)
+        axis_points = a[..., None] * h - b[..., None] * g
+        axis = np.cross(axis_points[:, 0], axis_points[:, 1])  # (B, 3)
+        den = np.einsum("bi,bi->b", v, axis)
+        scale = np.linalg.norm(v, axis=1) * np.linalg.norm(axis, axis=1)
+        ok = np.isfinite(den) & np.isfinite(scale) & (scale > 0) & (np.abs(den) >= 1e-12 * scale)
+        H = np.eye(3) - 2.0 * v[:, :, None] * axis[:, None, :] / den[:, None, None]
+    H[~ok] = np.nan
+    return H, ok
+
+
 def harmonic_homology(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """The harmonic homology H (3, 3) with H x_k ≃ y_k for two pairs x (2, 2) ↔ y (2, 2) pixels.
+    """The harmonic homology H (3, 3) with H x_k ≃ y_k for two pairs x (2, 2) ↔ y (2, 2) pixels
+    (:func:`harmonic_homologies` of one sample).
 
     Raises ReconError (``degenerate_homology``) when the two lines x_k y_k coincide or the pairs
     do not determine an axis.
     """
-    h = np.c_[np.asarray(x, float), np.ones(2)]
-    g = np.c_[np.asarray(y, float), np.ones(2)]
-    lines = np.cross(h, g)
-    v = np.cross(lines[0], lines[1])
-    axis_points = []
-    for p, q in zip(h, g, strict=True):
-        # v = a p + b q on the line p q; the harmonic conjugate of v is a p - b q
-        (a, b), *_ = np.linalg.lstsq(np.c_[p, q], v, rcond=None)
-        axis_points.append(a * p - b * q)
-    axis = np.cross(axis_points[0], axis_points[1])
-    den = float(v @ axis)
-    scale = np.linalg.norm(v) * np.linalg.norm(axis)
-    if not np.isfinite(den) or scale == 0 or abs(den) < 1e-12 * scale:
+    H, ok = harmonic_homologies(np.asarray(x, float)[None], np.asarray(y, float)[None])
+    if not ok[0]:
         raise ReconError("degenerate_homology", "The two pairs do not determine a harmonic homology.")
-    return np.eye(3) - 2.0 * np.outer(v, axis) / den
+    return H[0]
 
 
 def transfer(H: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -66,17 +81,26 @@ def _polygon_area(P: np.ndarray) -> float:
     return 0.5 * abs(float(P[:, 0] @ np.roll(P[:, 1], -1) - P[:, 1] @ np.roll(P[:, 0], -1)))
 
 
-def _plausible(H: np.ndarray, poly_a: np.ndarray, poly_b: np.ndarray) -> bool:
-    """H keeps A's polygon finite, of comparable area to B's, centred inside B's."""
-    p = np.c_[poly_a, np.ones(len(poly_a))] @ H.T
-    if np.any(p[:, 2] * p[0, 2] <= 0):
-        return False
-    T = p[:, :2] / p[:, 2:]
-    ratio = _polygon_area(T) / max(_polygon_area(poly_b), 1e-9)
-    if not 1 / 3 < ratio < 3:
-        return False
-    c = T.mean(axis=0)
-    return cv2.pointPolygonTest(poly_b.astype(np.float32), (float(c[0]), float(c[1])), False) >= 0
+def _plausible(H: np.ndarray, poly_a: np.ndarray, poly_b: np.ndarray) -> np.ndarray:
+    """(B,) bool for homographies H (B, 3, 3): each keeps A's polygon finite, of comparable area
+    to B's, centred inside B's."""
+    p = np.einsum("pj,bij->bpi", np.c_[poly_a, np.ones(len(poly_a))], H)  # (B, P, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ok = np.all(p[:, :, 2] * p[:, :1, 2] > 0, axis=1)
+        T = p[..., :2] / p[..., 2:]
+        area = 0.5 * np.abs(np.einsum("bp,bp->b", T[..., 0], np.roll(T[..., 1], -1, axis=1))
+                            - np.einsum("bp,bp->b", T[..., 1], np.roll(T[..., 0], -1, axis=1)))
+        ratio = area / max(_polygon_area(poly_b), 1e-9)
+    ok &= (1 / 3 < ratio) & (ratio < 3)
+    c = T.mean(axis=1)
+    poly = poly_b.astype(np.float32)
+    for k in np.flatnonzero(ok):
+        ok[k] = cv2.pointPolygonTest(poly, (float(c[k, 0]), float(c[k, 1])), False) >= 0
+    return ok
+
+
+#: RANSAC hypotheses evaluated together (the samples are drawn in the same order as one by one)
+BATCH = 128
 
 
 def fit_symmetry_homology(xa: np.ndarray, xb: np.ndarray, poly_a: np.ndarray, poly_b: np.ndarray, *,
@@ -102,23 +126,41 @@ def fit_symmetry_homology(xa: np.ndarray, xb: np.ndarray, poly_a: np.ndarray, po
     if K < 2:
         raise ReconError("no_symmetry", "Fewer than two seed matches between A and the mirrored B.")
     ids, ca, cb = candidates if candidates is not None else (np.arange(K), xa, xb)
+    _, key = np.unique(ids, return_inverse=True)
+    ca_h = np.c_[ca, np.ones(len(ca))]
     best, best_H, needed, it = 0, None, iterations, 0
     while it < min(needed, iterations):
-        it += 1
-        s = rng.choice(K, 2, replace=False)
-        try:
-            H = harmonic_homology(xa[s], xb[s])
-        except ReconError:
-            continue
-        if not _plausible(H, poly_a, poly_b):
-            continue
-        err = np.linalg.norm(transfer(H, ca) - cb, axis=1)
-        score = len(np.unique(ids[err < threshold]))
-        if score > best:
-            best, best_H = score, H
-            # adaptive stop: the share of seeds that agree, as an inlier ratio of 2-seed samples
-            agree = np.mean(np.linalg.norm(transfer(H, xa) - xb, axis=1) < threshold)
-            needed = ransac_iterations(max(agree, 1.0 / K), 2, confidence)
+        # a batch of the next samples, drawn from a copy of the stream: the stream itself then
+        # gives up exactly the samples the one-by-one loop would have drawn
+        state = rng.bit_generator.state
+        count = min(BATCH, min(needed, iterations) - it)
+        s = np.array([rng.choice(K, 2, replace=False) for _ in range(count)])
+        rng.bit_generator.state = state
+        H, ok = harmonic_homologies(xa[s], xb[s])
+        ok[ok] = _plausible(H[ok], poly_a, poly_b)
+        score = np.zeros(count, int)
+        if ok.any():
+            p = np.matmul(ca_h, np.swapaxes(H[ok], 1, 2))  # (B', L, 3)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                w = 1.0 / p[..., 2]
+                near = (p[..., 0] * w - cb[:, 0]) ** 2 + (p[..., 1] * w - cb[:, 1]) ** 2 < threshold**2  # (B', L)
+            hit = np.zeros((len(near), key.max() + 1 if len(key) else 0), bool)
+            rows, cols = np.nonzero(near)
+            hit[rows, key[cols]] = True
+            score[ok] = hit.sum(axis=1)
+        used = 0
+        for k in range(count):  # the one-by-one loop's bookkeeping over the batch
+            if it >= min(needed, iterations):
+                break
+            it += 1
+            used += 1
+            if ok[k] and score[k] > best:
+                best, best_H = int(score[k]), H[k]
+                # adaptive stop: the share of seeds that agree, as an inlier ratio of 2-seed samples
+                agree = np.mean(np.linalg.norm(transfer(best_H, xa) - xb, axis=1) < threshold)
+                needed = ransac_iterations(max(agree, 1.0 / K), 2, confidence)
+        for _ in range(used):
+            rng.choice(K, 2, replace=False)
     if best_H is None:
         raise ReconError("no_symmetry", "No mirror symmetry maps polygon A onto polygon B in this image.")
     return best_H, best
