@@ -6,7 +6,12 @@ import pytest
 from recon import ReconError, stratified_reconstruction
 from recon.affine import homography3d_ransac, pair_reprojection_errors
 from recon.photos.pairs import guided_pairs
-from recon.photos.symmetry import fit_symmetry_homology, harmonic_homologies, harmonic_homology, transfer
+from recon.photos.symmetry import (
+    fit_symmetry_homology,
+    harmonic_homologies,
+    harmonic_homology,
+    transfer,
+)
 from recon.simulate import random_scene
 
 #: transfer error (px) that counts as exact for a homology fitted on exact pairs
