@@ -652,16 +652,7 @@ def affine_from_quasi_affine(
             "views are removed; at least 5 are needed.",
         )
     X, Y = rec.points[i], rec.points[j]
-    fin = ~inf[i] & ~inf[j]
-    for name, cols in (("first (A)", i[fin]), ("second (B)", j[fin])):
-        if _coplanar_in_images(obs_n[:, cols], thr):  # every pair on one plane: no sample can do
-            raise ReconError(
-                "coplanar_group",
-                f"All {int(fin.sum())} pairs' points of the {name} group lie on one plane (one homography "
-                "maps them between the images): a planar object such as a chessboard or a wall does not "
-                "determine the 3-D map between the groups. Photograph an object with depth, or add pairs on "
-                "another face of it.",
-            )
+    _refuse_coplanar_group(obs_n, i, j, ~inf[i] & ~inf[j], thr)  # all on one plane: no sample can do
     if len(correspondences) > 5:
         H, inl = homography3d_ransac(X, Y, cams, obs_n[:, i], obs_n[:, j], thr, rng, frame_points=rec.points,
                                      similarity=similarity)
@@ -675,14 +666,7 @@ def affine_from_quasi_affine(
         )
     fin_pairs = inl & ~inf[i] & ~inf[j]
     _check_not_coplanar(X[fin_pairs], Y[fin_pairs])
-    for name, cols in (("first (A)", i[fin_pairs]), ("second (B)", j[fin_pairs])):
-        if _coplanar_in_images(obs_n[:, cols], thr):
-            raise ReconError(
-                "coplanar_group",
-                f"The {name} group's paired points lie on one plane (one homography maps them between "
-                "the images), so the 3-D homography between the groups is not determined; add pairs "
-                "on another face of the object.",
-            )
+    _refuse_coplanar_group(obs_n, i, j, fin_pairs, thr)  # the inliers alone
     if inl.sum() > 5:
         # The plane at infinity needs a good Ĥ, not the last digit: refine on at most
         # max_refine_pairs inliers (the metric bundle adjustment later uses every pair).
@@ -730,6 +714,20 @@ def affine_from_quasi_affine(
         inliers=np.isin(np.arange(len(same)), kept[inl]),
     )
     return out, diag
+
+
+def _refuse_coplanar_group(obs_n: np.ndarray, i: np.ndarray, j: np.ndarray, use: np.ndarray, threshold: float) -> None:
+    """Raise ``coplanar_group`` when the pairs ``use`` (P,) bool of (i, j) have either group's
+    points on one plane in the images (:func:`_coplanar_in_images` of obs_n (M, N, 2))."""
+    for name, cols in (("first (A)", i[use]), ("second (B)", j[use])):
+        if _coplanar_in_images(obs_n[:, cols], threshold):
+            raise ReconError(
+                "coplanar_group",
+                f"The {int(use.sum())} pairs' points of the {name} group lie on one plane (one homography "
+                "maps them between the images): a planar object such as a chessboard or a wall does not "
+                "determine the 3-D map between the groups. Photograph an object with depth, or add pairs on "
+                "another face of it.",
+            )
 
 
 def _coplanar_in_images(obs: np.ndarray, threshold: float, *, min_points: int = 8,

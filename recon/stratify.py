@@ -423,6 +423,8 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
     diag["refined"] = False
     on_raw = bool(refine and raw is not None and refine_radial)
     data = raw if on_raw else obs  # what the adjustment fits (outliers dropped below)
+    observed = data
+    und = undistorted if on_raw else None  # the columns k1 leaves alone
     outliers = None
     if refine:
         k1 = 0.0
@@ -442,14 +444,14 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
             return metric_bundle_adjustment(
                 start, data, pairs=inl, at_infinity=inf, intrinsics=intrinsics,
                 refine_radial=refine_radial, huber=huber, covariance=True, observation_covariance=obs_cov,
-                undistorted=undistorted if on_raw else None, affine_model=affine_model,
+                undistorted=und, affine_model=affine_model,
                 principal_point=principal_point,
             )
 
         out, res = adjust(model, data)
         if reject_outliers:
             err = np.linalg.norm(distorted_projection(out.K, out.radial, out.rotations, out.translations, out.points,
-                                                      undistorted if on_raw else None) - data, axis=-1)
+                                                      und) - data, axis=-1)
             seen = np.isfinite(err) & ~inf[None]
             sigma = 1.4826 * float(np.median(err[seen])) / 1.1774  # median of a 2-D Gaussian norm
             bad = seen & (err > max(METRIC_OUTLIER_FLOOR_PX, METRIC_OUTLIER_SIGMAS * sigma))
@@ -461,7 +463,7 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
                 iterations = res.iterations
                 out, res = adjust(out, data)
                 res = dataclasses.replace(res, iterations=iterations + res.iterations)
-            outliers = np.isfinite((raw if on_raw else obs)[..., 0]) & ~np.isfinite(data[..., 0])
+            outliers = np.isfinite(observed[..., 0]) & ~np.isfinite(data[..., 0])
             diag["outlier_observations"] = int(outliers.sum())
             diag["outlier_points"] = int((outliers.any(axis=0) & ~np.isfinite(data[..., 0]).any(axis=0)).sum())
         K, R, t, A, radial = out.K, out.rotations, out.translations, out.affine, out.radial
@@ -473,8 +475,8 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
         diag["iterations"] = res.iterations
         diag["intrinsics_std"] = intrinsics_std(res.covariance, intrinsics, refine_radial,
                                                 principal_point is not None)
-    diag["rms_px"] = rms_px(distorted_projection(K, radial, R, t, X[fin_cols], None if undistorted is None or not on_raw
-                                                 else undistorted[fin_cols]), data[:, fin_cols])
+    diag["rms_px"] = rms_px(distorted_projection(K, radial, R, t, X[fin_cols], None if und is None else und[fin_cols]),
+                            data[:, fin_cols])
     diag["on_raw_pixels"] = on_raw
     diag["principal_point_fixed"] = None if principal_point is None else principal_point.tolist()
     diag["K"] = K.tolist()

@@ -77,8 +77,10 @@ def transfer(H: np.ndarray, points: np.ndarray) -> np.ndarray:
         return p[:, :2] / p[:, 2:]
 
 
-def _polygon_area(P: np.ndarray) -> float:
-    return 0.5 * abs(float(P[:, 0] @ np.roll(P[:, 1], -1) - P[:, 1] @ np.roll(P[:, 0], -1)))
+def _polygon_area(P: np.ndarray) -> np.ndarray:
+    """Areas (...) of polygons P (..., V, 2) (the shoelace formula)."""
+    x, y = P[..., 0], P[..., 1]
+    return 0.5 * np.abs(np.sum(x * np.roll(y, -1, axis=-1) - y * np.roll(x, -1, axis=-1), axis=-1))
 
 
 def _plausible(H: np.ndarray, poly_a: np.ndarray, poly_b: np.ndarray) -> np.ndarray:
@@ -88,9 +90,7 @@ def _plausible(H: np.ndarray, poly_a: np.ndarray, poly_b: np.ndarray) -> np.ndar
     with np.errstate(divide="ignore", invalid="ignore"):
         ok = np.all(p[:, :, 2] * p[:, :1, 2] > 0, axis=1)
         T = p[..., :2] / p[..., 2:]
-        area = 0.5 * np.abs(np.einsum("bp,bp->b", T[..., 0], np.roll(T[..., 1], -1, axis=1))
-                            - np.einsum("bp,bp->b", T[..., 1], np.roll(T[..., 0], -1, axis=1)))
-        ratio = area / max(_polygon_area(poly_b), 1e-9)
+        ratio = _polygon_area(T) / max(float(_polygon_area(poly_b)), 1e-9)
     ok &= (1 / 3 < ratio) & (ratio < 3)
     c = T.mean(axis=1)
     poly = poly_b.astype(np.float32)
