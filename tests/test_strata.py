@@ -119,21 +119,27 @@ class TestQuasiAffine:
         """Two outlier points (in front of one camera, behind another) are within the 5 %
         tolerated; a quarter of the others lose all but one observation (the projective stage
         dropped them): those leave the inequalities too, but are not sign violations, so the
-        data are not refused."""
+        data are not refused.
+
+        The outliers are made in the true metric scene, where "behind a camera" is geometry,
+        and carried into the projective frame by the 4×4 map between the two. Their raw
+        projective depth signs would say nothing: each camera and point of a projective
+        reconstruction has an arbitrary sign (whatever the SVD returned)."""
         from dataclasses import replace
 
         proj, _, _, _ = _chain(affine_scene)
         obs = affine_scene.observations.copy()
         N = obs.shape[1]
         rng = np.random.default_rng(3)
+        proj_from_world = homography3d_dlt(affine_scene.points, proj.points)
         X = proj.points.copy()
         wrong = [0, 1]
-        for j in wrong:  # a point whose depths disagree in sign between the views
+        for j in wrong:  # in front of some true cameras and behind others
             while True:
-                Y = rng.normal(size=4)
-                d = np.sign(proj.cameras[:, 2] @ Y)
-                if (d > 0).any() and (d < 0).any():
-                    X[j] = Y
+                Y = np.r_[rng.normal(0.0, 5.0, 3), 1.0]
+                depth = (affine_scene.rotations @ Y[:3] + affine_scene.translations)[:, 2]
+                if (depth > 0).any() and (depth < 0).any():
+                    X[j] = proj_from_world @ Y
                     break
         lost = rng.choice(np.arange(2, N), N // 4, replace=False)
         obs[1:, lost] = np.nan
@@ -141,6 +147,25 @@ class TestQuasiAffine:
         assert set(lost.tolist()) | set(wrong) <= set(qa.outliers.tolist())
         rest = np.setdiff1d(np.arange(N), np.r_[lost, wrong])
         assert np.all(projective_depths(qa.cameras, qa.points)[:, rest] > 0)
+
+    def test_outliers_do_not_depend_on_the_sign_of_cameras_and_points(self, affine_scene):
+        """The quasi-affine stratum is the same whichever sign each projective camera and
+        point has (the SVD's choice): flipping them leaves the same outliers and a
+        reconstruction in front of every camera."""
+        from dataclasses import replace
+
+        proj, _, _, _ = _chain(affine_scene)
+        obs = affine_scene.observations
+        base = quasi_affine_from_projective(proj, obs)
+        rng = np.random.default_rng(11)
+        for _ in range(3):
+            cam_sign = rng.choice([-1.0, 1.0], size=len(proj.cameras))
+            point_sign = rng.choice([-1.0, 1.0], size=len(proj.points))
+            flipped = replace(proj, cameras=proj.cameras * cam_sign[:, None, None],
+                              points=proj.points * point_sign[:, None])
+            qa = quasi_affine_from_projective(flipped, obs)
+            assert qa.outliers.tolist() == base.outliers.tolist()
+            assert np.all(projective_depths(qa.cameras, qa.points) > 0)
 
 
 class TestAffine:
