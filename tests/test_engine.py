@@ -52,12 +52,17 @@ class TestScenarios:
         np.testing.assert_allclose(X * s, Xt, atol=1e-8)
 
     def test_noisy_accuracy(self):
+        # 1 px of noise: every entry of K within 4 of its own reported σ (a two-sided 6e-5
+        # chance each if the σ is right, which test_intrinsics_std_matches_the_spread_of_the_errors
+        # checks), and the RMS of 2-D residuals near sqrt(2) px (minus the parameters' share)
         scene = make_scene("affine", rng=11)
         res = _run(scene, noisy(scene, 1.0, seed=4))
-        K = res.K
-        assert abs(K[0, 0] - 1000) < 10 and abs(K[1, 1] - 1000) < 10
-        assert abs(K[0, 2] - 512) < 10 and abs(K[1, 2] - 384) < 10
-        assert res.diagnostics["metric"]["rms_px"] < 1.45
+        std = res.diagnostics["metric"]["intrinsics_std"]
+        err = (res.K - scene.K)[[0, 1, 0, 1, 0], [0, 1, 2, 2, 1]]
+        sigma = np.array([std["fu"], std["fv"], std["u0"], std["v0"], std["skew"]])
+        assert np.all(np.abs(err) < 4.0 * sigma), (err, sigma)
+        assert np.all(sigma < 3.0)  # 225 points in 3 views pin K to a few px at 1 px noise
+        assert 1.0 < res.diagnostics["metric"]["rms_px"] < 1.45
 
     def test_refinement_removes_error_of_linear_chain(self):
         errs_lin, errs_ref = [], []
@@ -353,8 +358,9 @@ class TestPureReflection:
     """A plane mirror: A is a pure reflection, eigenvalue 1 of Ĥᵀ has a 3-D eigenspace holding
     the plane at infinity. With 4+ views it is searched there with the modulus constraint."""
 
-    #: K error (max abs entry, px; f = 1000) at 0.5 px noise, 6 views, 200 points
-    NOISY_K_TOL_PX = 15.0
+    #: K's entries at 0.5 px noise (6 views, 200 points), in units of their own reported σ
+    #: (4-7 px on f, 3-4 px on the principal point here): a two-sided 6e-5 chance each
+    NOISY_K_TOL_SIGMA = 4.0
 
     def test_three_views_are_refused(self):
         from recon.simulate import random_scene
@@ -379,7 +385,11 @@ class TestPureReflection:
 
         scene = random_scene(200, 6, rng=seed, scenario="reflection")
         res = stratified_reconstruction(noisy(scene, 0.5, seed), scene.correspondences, rng=0)
-        assert np.abs(res.K - scene.K).max() < self.NOISY_K_TOL_PX
+        std = res.diagnostics["metric"]["intrinsics_std"]
+        err = (res.K - scene.K)[[0, 1, 0, 1, 0], [0, 1, 2, 2, 1]]
+        sigma = np.array([std["fu"], std["fv"], std["u0"], std["v0"], std["skew"]])
+        assert np.all(np.abs(err) < self.NOISY_K_TOL_SIGMA * sigma), (err, sigma)
+        assert np.all(sigma[:4] < 0.01 * scene.K[0, 0])  # and the σ itself is not a free pass
 
 
 @pytest.mark.parametrize("scenario, rigid", [("moving", True), ("mirror", True), ("similar", False)])

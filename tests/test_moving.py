@@ -49,9 +49,12 @@ def test_moving_against_ground_truth(moving_report):
     assert g["principal_point_error_sigma"] < PRINCIPAL_POINT_MAX_SIGMA
     assert g["k1_rel_error"] < K1_REL_TOL
     assert max(g["camera_center_rel_error"]) < CAMERA_CENTER_REL_TOL
-    # the motion the pairs give is rigid: in the metric frame its linear part is a rotation
-    rule = rep["diagnostics"]["affine"]["rule"]
-    assert rule in ("defective_double_eigenvalue", "modulus_constraint", "common_conic")
+    # a rigid motion: Ĥ has the defective double eigenvalue of DESIGN.md's lemma (noise splits it
+    # into a close pair), and the plane at infinity is the least singular vector there
+    affine = rep["diagnostics"]["affine"]
+    assert affine["rule"] == "defective_double_eigenvalue"
+    moduli = sorted(abs(complex(*e)) for e in affine["eigenvalues"])
+    assert moduli[-1] / moduli[0] - 1 < 0.05  # a similarity's equal moduli (noise: a few 1e-3)
 
 
 def test_moving_exports_open(moving_report):

@@ -260,9 +260,11 @@ def test_infinite_homography_span_check_reported(report):
     rep, _ = report
     span = rep["diagnostics"]["affine"]["infinite_homography_in_plane_span"]
     assert len(span) == rep["num_images_used"] - 1
-    finite = [v for v in span if v == v]
-    # well below the 0.85+ of homographies the cameras do not support (see test_engine)
-    assert finite and min(finite) < 0.2
+    finite = [v for v in span if v == v]  # NaN: a view that does not share 4 faces with view 0
+    # every view's H^{0i} in the span: the faces the rendered photos give put it 0.02-0.11 from
+    # it (1.5 px-noise synthetic faces: under 1e-3), homographies the cameras do not support
+    # 0.85+ (test_engine); 0.2 separates the two
+    assert len(finite) >= 1 and all(v < 0.2 for v in finite), span
 
 
 def test_sequential_matching_redoes_the_match_stage(report, tmp_path, capsys):

@@ -13,9 +13,14 @@ def test_no_failures_and_no_skew_bias_at_1_5_px(scenario):
     summary = run_simulation([1.5], trials=100, seed=0, scenario=scenario)
     (L,) = summary["levels"]
     assert L["failures"] == 0, L["failure_reasons"]
-    assert abs(L["intrinsics"]["s"]["mean"] - 0.1) < 2.0
-    for k, truth in (("fu", 1000), ("fv", 1000), ("u0", 512), ("v0", 384)):
-        assert abs(L["intrinsics"][k]["mean"] - truth) < 2.0
+    # no bias: each mean within 4 standard errors of the truth (std / sqrt(trials), the std of
+    # the trials themselves, which equals that of the ML estimate: the bundle adjustment from
+    # the ground truth gives the same spread, scripts/bench_simulation.py); at 1.5 px that is
+    # about 1.3 px on the skew and 0.7-1.4 px on f and the principal point
+    n = L["trials"] - L["failures"]
+    for k, truth in (("fu", 1000), ("fv", 1000), ("u0", 512), ("v0", 384), ("s", 0.1)):
+        mean, std = L["intrinsics"][k]["mean"], L["intrinsics"][k]["std"]
+        assert abs(mean - truth) < 4.0 * std / n**0.5, (k, mean, std)
 
 
 SCEAUX = __import__("os").path.join(real_data(), "sceaux_castle", "images")

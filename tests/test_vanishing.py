@@ -20,7 +20,7 @@ from .conftest import render_scene
 FOCAL_REL_TOL = 0.02
 PRINCIPAL_POINT_TOL_PX = 9.0
 PRINCIPAL_POINT_TOL_SIGMA = 3.0
-SKEW_TOL_PX = 25.0
+SKEW_TOL_SIGMA = 4.0
 CAMERA_CENTER_REL_TOL = 0.05
 
 
@@ -102,7 +102,7 @@ def test_vanishing_against_ground_truth(building):
     assert g["focal_rel_error"] < FOCAL_REL_TOL
     assert g["principal_point_error_px"] < PRINCIPAL_POINT_TOL_PX
     assert g["principal_point_error_sigma"] < PRINCIPAL_POINT_TOL_SIGMA
-    assert abs(rep["K"][0][1]) < SKEW_TOL_PX
+    assert abs(rep["K"][0][1]) < SKEW_TOL_SIGMA * rep["K_std"]["skew"]  # the truth has none
     assert max(g["camera_center_rel_error"]) < CAMERA_CENTER_REL_TOL
     # the lens is modelled: k1 from the tracks, the lines undistorted with the tracks' λ
     k1, k1_std = rep["distortion"]["k1"], rep["K_std"]["k1"]
