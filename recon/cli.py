@@ -54,8 +54,6 @@ def _cmd_simulate(args) -> int:
 
 
 def _scene_paths(args):
-    import os
-
     if args.scene is None and (args.images is None or args.labels is None):
         raise ReconError("bad_arguments", "Give SCENE_DIR (holding images/ and labels.json), or --images and --labels.")
     images = args.images or os.path.join(args.scene, "images")
@@ -64,25 +62,36 @@ def _scene_paths(args):
     return images, labels, out
 
 
+def _workspace(args):
+    """The workspace of ``recon run`` and of each stage, from the scene options."""
+    from .photos.workspace import Workspace
+
+    images, labels, out = _scene_paths(args)
+    return Workspace(image_dir=images, labels_path=labels, out=out, camera_model=args.camera_model,
+                     intrinsics=args.intrinsics, verbose=args.verbose, matcher=args.matcher, overlap=args.overlap,
+                     vocab_tree=args.vocab_tree, refine=not args.no_refine, principal_point=args.principal_point)
+
+
 def _cmd_stage(args) -> int:
     from .photos import pipeline
 
-    images, labels, out = _scene_paths(args)
-    ws = pipeline.Workspace(images, labels, out, args.camera_model, args.intrinsics, args.verbose,
-                            args.matcher, args.overlap, args.vocab_tree, not args.no_refine, args.principal_point)
+    ws = _workspace(args)
     path = getattr(pipeline, f"stage_{args.command}")(ws, args.force)
     print(f"{args.command}: {path}")
     return 0
 
 
 def _cmd_run(args) -> int:
-    from .photos.pipeline import run
+    from .photos.pipeline import run_workspace
 
-    images, labels, out = _scene_paths(args)
-    report = run(images, labels, out, colmap=not args.no_colmap, camera_model=args.camera_model,
-                 intrinsics=args.intrinsics, verbose=args.verbose, force=args.force,
-                 matcher=args.matcher, overlap=args.overlap, vocab_tree=args.vocab_tree, refine=not args.no_refine,
-                 principal_point=args.principal_point)
+    ws = _workspace(args)
+    report = run_workspace(ws, colmap=not args.no_colmap, force=args.force)
+    _print_summary(report, ws.out)
+    return 0
+
+
+def _print_summary(report: dict, out: str) -> None:
+    """recon's K, its precision, COLMAP's and the ground truth's, as `recon run` ends."""
     K = np.array(report["K"])
     print(f"\nrecon: K = [[{K[0, 0]:.1f}, {K[0, 1]:.2f}, {K[0, 2]:.1f}], [0, {K[1, 1]:.1f}, {K[1, 2]:.1f}]]  "
           f"k1 = {report['distortion']['k1']:.4f}  rms = {report['reprojection_rms_px']:.3f} px  "
@@ -122,7 +131,6 @@ def _cmd_run(args) -> int:
                 print(f"vs ground truth, {who}: focal {100 * g[who]['focal_rel_error']:.2f} %, principal point "
                       f"{g[who]['principal_point_error_px']:.1f} px{pp_sigma}{extra}")
     print(f"results in {out}/ (points.ply, model/, model_text/, report.json, report.html" + (", colmap/)" if "colmap" in report else ")"))
-    return 0
 
 
 def _cmd_label(args) -> int:
@@ -142,9 +150,19 @@ def _write_json_atomic(path: str, data: dict) -> None:
     os.replace(tmp, path)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from .simulate import NOISE_LEVELS, SCENARIOS
+#: the stages, each a subcommand of its own: what it makes
+STAGE_HELP = {
+    "features": "COLMAP SIFT features into OUT/.work/database.db",
+    "match": "verified matching in the workspace database (--matcher exhaustive|sequential|vocab_tree)",
+    "reconstruct": "tracks, A/B pairs and the stratified reconstruction (OUT/.work/reconstruction.npz)",
+    "colmap": "COLMAP's own default pipeline into OUT/colmap/ (the reference), and again with the "
+              "principal point refined into OUT/colmap/pp_refined/",
+    "compare": "recon against COLMAP (OUT/.work/comparison.json)",
+    "export": "OUT/points.ply, OUT/model/, OUT/model_text/, OUT/report.json",
+}
 
+
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="recon",
         description="Calibrated camera and metric 3-D points from uncalibrated photographs of two "
@@ -152,6 +170,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--verbose", "-v", action="store_true", help="log what each stage does")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_simulate(sub)
+    _add_run(sub)
+    _add_label(sub)
+    for name, text in STAGE_HELP.items():
+        _add_stage(sub, name, text)
+    return p
+
+
+def _add_simulate(sub) -> None:
+    from .simulate import NOISE_LEVELS, SCENARIOS
+
     s = sub.add_parser(
         "simulate",
         help="reproduce the paper's simulation (DESIGN.md §6)",
@@ -173,30 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plots", metavar="DIR", help="write PNG plots of std against noise")
     s.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_simulate)
-    def scene_arguments(r):
-        r.add_argument("scene", nargs="?", metavar="SCENE_DIR", help="folder with images/ and labels.json")
-        r.add_argument("--out", help="output folder and workspace (default: SCENE_DIR/out)")
-        r.add_argument("--images", metavar="DIR", help="image folder, instead of SCENE_DIR/images")
-        r.add_argument("--labels", metavar="FILE", help="labels file, instead of SCENE_DIR/labels.json")
-        r.add_argument("--camera-model", default="SIMPLE_RADIAL",
-                       help="COLMAP camera model for feature extraction and the reference (default SIMPLE_RADIAL)")
-        r.add_argument("--intrinsics", choices=("general", "zero_skew", "square_pixels"),
-                       help="recon's intrinsics model (default: general from 3 views, square_pixels from 2)")
-        r.add_argument("--principal-point", metavar="centre|U,V",
-                       help="hold the principal point known instead of estimating it: 'centre' (the image centre, "
-                       "what COLMAP's default self-calibration assumes) or pixels 'U,V' (default: estimated)")
-        r.add_argument("--force", action="store_true", help="redo stages even when their output is current")
-        r.add_argument("--matcher", choices=("exhaustive", "sequential", "vocab_tree"), default="exhaustive",
-                       help="which image pairs COLMAP matches: every pair (default; small sets), each with the "
-                       "next --overlap in name order (sequences), or the most similar by a vocabulary tree "
-                       "(large sets; needs --vocab-tree)")
-        r.add_argument("--overlap", type=_positive_int, default=10, help="sequential matching: neighbours per image (default 10)")
-        r.add_argument("--vocab-tree", metavar="FILE", help="COLMAP vocabulary tree file for --matcher vocab_tree")
-        r.add_argument("--no-refine", action="store_true",
-                       help="use COLMAP's keypoints as they are: no sub-pixel alignment of the observations' "
-                       "patches, and no dropping of those that do not match their track (a reconstruction "
-                       "made the other way is redone; the vanishing scenario is never refined)")
 
+
+def _add_run(sub) -> None:
     r = sub.add_parser(
         "run",
         help="photos + labels -> calibrated camera and metric point cloud (all stages)",
@@ -207,18 +215,12 @@ def build_parser() -> argparse.ArgumentParser:
         "(OUT/points.ply, OUT/model/, OUT/model_text/, OUT/colmap/, OUT/report.json). Stages whose "
         "output is newer than their inputs are skipped.",
     )
-    scene_arguments(r)
+    _scene_arguments(r)
     r.add_argument("--no-colmap", action="store_true", help="skip COLMAP's reference reconstruction")
     r.set_defaults(func=_cmd_run)
-    helps = {
-        "features": "COLMAP SIFT features into OUT/.work/database.db",
-        "match": "verified matching in the workspace database (--matcher exhaustive|sequential|vocab_tree)",
-        "reconstruct": "tracks, A/B pairs and the stratified reconstruction (OUT/.work/reconstruction.npz)",
-        "colmap": "COLMAP's own default pipeline into OUT/colmap/ (the reference), and again with the "
-                  "principal point refined into OUT/colmap/pp_refined/",
-        "compare": "recon against COLMAP (OUT/.work/comparison.json)",
-        "export": "OUT/points.ply, OUT/model/, OUT/model_text/, OUT/report.json",
-    }
+
+
+def _add_label(sub) -> None:
     lb = sub.add_parser(
         "label",
         help="outline objects A and B in the browser and save labels.json",
@@ -235,12 +237,39 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default: a free one)")
     lb.add_argument("--no-browser", action="store_true", help="print the address only; do not open a browser")
     lb.set_defaults(func=_cmd_label)
-    for name, text in helps.items():
-        st = sub.add_parser(name, help=f"stage: {text}", description=f"One stage of `recon run`: {text}. "
-                            "Skipped when its output is newer than its inputs (unless --force).")
-        scene_arguments(st)
-        st.set_defaults(func=_cmd_stage)
-    return p
+
+
+def _add_stage(sub, name: str, text: str) -> None:
+    st = sub.add_parser(name, help=f"stage: {text}", description=f"One stage of `recon run`: {text}. "
+                        "Skipped when its output is newer than its inputs (unless --force).")
+    _scene_arguments(st)
+    st.set_defaults(func=_cmd_stage)
+
+
+def _scene_arguments(r) -> None:
+    """The options of ``recon run`` and of every stage: the scene, the workspace's settings."""
+    r.add_argument("scene", nargs="?", metavar="SCENE_DIR", help="folder with images/ and labels.json")
+    r.add_argument("--out", help="output folder and workspace (default: SCENE_DIR/out)")
+    r.add_argument("--images", metavar="DIR", help="image folder, instead of SCENE_DIR/images")
+    r.add_argument("--labels", metavar="FILE", help="labels file, instead of SCENE_DIR/labels.json")
+    r.add_argument("--camera-model", default="SIMPLE_RADIAL",
+                   help="COLMAP camera model for feature extraction and the reference (default SIMPLE_RADIAL)")
+    r.add_argument("--intrinsics", choices=("general", "zero_skew", "square_pixels"),
+                   help="recon's intrinsics model (default: general from 3 views, square_pixels from 2)")
+    r.add_argument("--principal-point", metavar="centre|U,V",
+                   help="hold the principal point known instead of estimating it: 'centre' (the image centre, "
+                   "what COLMAP's default self-calibration assumes) or pixels 'U,V' (default: estimated)")
+    r.add_argument("--force", action="store_true", help="redo stages even when their output is current")
+    r.add_argument("--matcher", choices=("exhaustive", "sequential", "vocab_tree"), default="exhaustive",
+                   help="which image pairs COLMAP matches: every pair (default; small sets), each with the "
+                   "next --overlap in name order (sequences), or the most similar by a vocabulary tree "
+                   "(large sets; needs --vocab-tree)")
+    r.add_argument("--overlap", type=_positive_int, default=10, help="sequential matching: neighbours per image (default 10)")
+    r.add_argument("--vocab-tree", metavar="FILE", help="COLMAP vocabulary tree file for --matcher vocab_tree")
+    r.add_argument("--no-refine", action="store_true",
+                   help="use COLMAP's keypoints as they are: no sub-pixel alignment of the observations' "
+                   "patches, and no dropping of those that do not match their track (a reconstruction "
+                   "made the other way is redone; the vanishing scenario is never refined)")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from recon import ReconError
-from recon.photos.pipeline import list_images, run
+from recon.photos.images import list_images
+from recon.photos.pipeline import run
 from recon.photos.render import make_moving
 
 from .conftest import render_scene, run_scene
@@ -71,11 +72,12 @@ def test_static_points_inside_a_rough_outline_are_not_paired(moving_report, movi
     from recon.photos.colmap_db import read_features
     from recon.photos.labels import load_labels
     from recon.photos.moving import moving_scene as scene_of
-    from recon.photos.pipeline import Workspace
+    from recon.photos.workspace import Workspace
 
     names, _, size = list_images(str(moving_scene / "images"), read=False)
     labels = load_labels(str(moving_scene / "labels.json"), {n: size for n in names})
-    ws = Workspace(str(moving_scene / "images"), str(moving_scene / "labels.json"), str(moving_scene / "out"))
+    ws = Workspace(image_dir=str(moving_scene / "images"), labels_path=str(moving_scene / "labels.json"),
+                   out=str(moving_scene / "out"))
     ms = scene_of(read_features(ws.work_path("database.db"), names), labels)
     assert ms.static.sum() > 20  # table and wall points tracked before and after, found in place
     # pairs join different points: the after point moved in every camera that sees both

@@ -296,13 +296,13 @@ def test_vocab_tree_needs_a_tree_file(scene, tmp_path):
 
 
 def test_ground_truth_without_distortion_reports_absolute_k1_error(tmp_path):
-    from recon.photos.pipeline import _against_ground_truth
+    from recon.photos.report import against_ground_truth
 
     gt = {"K": [[1000, 0, 500], [0, 1000, 400], [0, 0, 1]], "distortion": {"k1": 0.0},
           "cameras": [{"name": "a.jpg", "cam_from_world_R": np.eye(3).tolist(), "cam_from_world_t": [0, 0, 0]}]}
     (tmp_path / "gt.json").write_text(json.dumps(gt))
     report = {"K": [[1010, 0, 503], [0, 1010, 404], [0, 0, 1]], "distortion": {"k1": 0.002}}
-    out = _against_ground_truth(str(tmp_path / "gt.json"), report, ["a.jpg"], np.eye(3)[None], np.zeros((1, 3)))
+    out = against_ground_truth(str(tmp_path / "gt.json"), report, ["a.jpg"], np.eye(3)[None], np.zeros((1, 3)))
     assert abs(out["recon"]["focal_rel_error"] - 0.01) < 1e-12
     assert abs(out["recon"]["principal_point_error_px"] - 5.0) < 1e-12
     assert out["recon"]["k1_abs_error"] == 0.002 and "k1_rel_error" not in out["recon"]
@@ -343,7 +343,7 @@ def test_alignment_with_colmap_ignores_a_point_far_out_on_recons_side():
 
 
 def test_restarts_only_for_refusals_a_ransac_draw_can_cause():
-    from recon.photos.pipeline import ATTEMPTS, _solve_with_restarts
+    from recon.photos.solve import ATTEMPTS, solve_with_restarts
 
     seeds = []
 
@@ -353,7 +353,7 @@ def test_restarts_only_for_refusals_a_ransac_draw_can_cause():
             raise ReconError("metric_upgrade_failed", "wrong plane")
         return "result"
 
-    assert _solve_with_restarts(flaky, None) == ("result", ["metric_upgrade_failed", "solved"])
+    assert solve_with_restarts(flaky, None) == ("result", ["metric_upgrade_failed", "solved"])
     assert seeds == [0, 1]
 
     def refuses(corr, seed):
@@ -362,7 +362,7 @@ def test_restarts_only_for_refusals_a_ransac_draw_can_cause():
 
     seeds.clear()
     with pytest.raises(ReconError) as e:
-        _solve_with_restarts(refuses, None)
+        solve_with_restarts(refuses, None)
     assert e.value.reason == "planar_motion" and seeds == list(range(ATTEMPTS))  # the first refusal
 
     def bad_input(corr, seed):
@@ -371,12 +371,12 @@ def test_restarts_only_for_refusals_a_ransac_draw_can_cause():
 
     seeds.clear()
     with pytest.raises(ReconError) as e:
-        _solve_with_restarts(bad_input, None)
+        solve_with_restarts(bad_input, None)
     assert e.value.reason == "bad_index" and seeds == [0]
 
 
 def test_intrinsics_hint_only_for_a_general_k_unlike_a_camera():
-    from recon.photos.pipeline import intrinsics_hint
+    from recon.photos.solve import intrinsics_hint
 
     sceaux = np.array([[2974.1, -3.6, 1461.8], [0, 3018.3, 1057.0], [0, 0, 1]])  # fv/fu = 1.015
     demo = np.array([[1500.0, -0.14, 815.5], [0, 1500.26, 586.4], [0, 0, 1]])

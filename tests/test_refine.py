@@ -103,7 +103,8 @@ def test_the_alignment_shows_in_the_run_and_switching_it_redoes_the_reconstructi
     import json
     import shutil
 
-    from recon.photos.pipeline import Workspace, stage_reconstruct
+    from recon.photos.pipeline import stage_reconstruct
+    from recon.photos.workspace import Workspace
 
     d = report[0]["diagnostics"]["refinement"]
     # 800×600: 24 % of the aligned count dropped (1600×1200: 6 %), the small patches see more slant
@@ -112,7 +113,7 @@ def test_the_alignment_shows_in_the_run_and_switching_it_redoes_the_reconstructi
     assert d["median_shift_px"] < 1.0
     out = tmp_path / "out"
     shutil.copytree(report[1] / ".work", out / ".work")
-    ws = Workspace(str(scene / "images"), str(scene / "labels.json"), str(out), refine=False)
+    ws = Workspace(image_dir=str(scene / "images"), labels_path=str(scene / "labels.json"), out=str(out), refine=False)
     path = stage_reconstruct(ws)
     assert "current, skipped" not in capsys.readouterr().err
     z = np.load(path)

@@ -48,7 +48,7 @@ class Scene:
 def open_scene(scene_dir: str | None, images: str | None = None, labels: str | None = None,
                out: str | None = None) -> Scene:
     """Check the scene's images and say where its labels go; raises ReconError on bad input."""
-    from ..photos.pipeline import list_images
+    from ..photos.images import list_images
 
     if scene_dir is None and images is None:
         raise ReconError("missing_images", "Give a scene folder (holding images/) or --images DIR.")
@@ -117,6 +117,20 @@ class _Jobs:
             return dict(j) if j is not None else None
 
 
+def _matched_workspace(scene: Scene, progress):
+    """The scene's workspace (``recon run``'s defaults) with its ``features`` and ``match``
+    stages run or reused, saying so through ``progress``."""
+    from ..photos.pipeline import stage_features, stage_match
+    from ..photos.workspace import Workspace
+
+    ws = Workspace(image_dir=scene.image_dir, labels_path=scene.labels_path, out=scene.out)
+    progress("COLMAP SIFT features")
+    stage_features(ws)
+    progress("verified matching")
+    stage_match(ws)
+    return ws
+
+
 def find_lines(scene: Scene, labels, progress=lambda message: None) -> dict:
     """The lines ``recon reconstruct`` would find for the vanishing scenario (drawn lines
     ignored; polygon A in every image is the region), as the page draws them.
@@ -131,14 +145,10 @@ def find_lines(scene: Scene, labels, progress=lambda message: None) -> dict:
     import dataclasses
 
     from ..photos.colmap_db import read_features
-    from ..photos.pipeline import Workspace, detect_lines, stage_features, stage_match
+    from ..photos.scenarios import detect_lines
     from ..photos.tracks import build_tracks
 
-    ws = Workspace(scene.image_dir, scene.labels_path, scene.out)
-    progress("COLMAP SIFT features")
-    stage_features(ws)
-    progress("verified matching")
-    stage_match(ws)
+    ws = _matched_workspace(scene, progress)
     progress("line segments and vanishing points")
     photos = list(scene.names)
     tracks = build_tracks(read_features(ws.work_path("database.db"), photos))
@@ -157,13 +167,9 @@ def find_pairs(scene: Scene, labels, progress=lambda message: None) -> list[dict
     list of {"tracks": [i, j], "A": {image: [x, y]}, "B": {image: [x, y]}}: where track i (on A)
     and track j (on B) are seen.
     """
-    from ..photos.pipeline import Workspace, scenario_inputs, stage_features, stage_match
+    from ..photos.scenarios import scenario_inputs
 
-    ws = Workspace(scene.image_dir, scene.labels_path, scene.out)
-    progress("COLMAP SIFT features")
-    stage_features(ws)
-    progress("verified matching")
-    stage_match(ws)
+    ws = _matched_workspace(scene, progress)
     progress("A/B pairs")
     if labels.scenario == "vanishing":
         return []  # no A/B pairs: vanishing points and four tracks (see find_lines)

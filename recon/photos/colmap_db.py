@@ -151,6 +151,18 @@ def extract_and_match(image_dir: str, database: str, *, camera_model: str = "SIM
     match(database, verbose=verbose, multiple_models=multiple_models)
 
 
+def clear_matches(database: str) -> None:
+    """Remove every match and two-view geometry from ``database``, keeping its features."""
+    import pycolmap
+
+    db = pycolmap.Database.open(database)
+    try:
+        db.clear_matches()
+        db.clear_two_view_geometries()
+    finally:
+        db.close()
+
+
 def _images(db, database: str, names: list[str]) -> list:
     """COLMAP's images (pycolmap.Image) of ``names`` in the open database ``db`` (at path
     ``database``)."""

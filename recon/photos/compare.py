@@ -121,3 +121,38 @@ def compare_with_colmap(
         imgs.append(im.name)
     out.update({"images": imgs, "rotation_deg": rot, "center_rel": cen})
     return out
+
+
+def against_colmap(model, rec, track_of: list[np.ndarray] | None) -> tuple[dict, dict]:
+    """COLMAP's ``model`` (a pycolmap.Reconstruction) summarised for report.json, and recon's
+    result ``rec`` (the arrays of ``.work/reconstruction.npz``) compared with it
+    (:func:`compare_with_colmap`; empty without ``track_of``, see :func:`track_of_keypoints`)."""
+    model.update_point_3d_errors()
+    Kc, dc = colmap_intrinsics(model.cameras[next(iter(model.cameras))])
+    summary = {
+        "K": Kc.tolist(), "distortion": dc, "num_images_registered": int(model.num_reg_images()),
+        "num_points": int(model.num_points3D()),
+        "reprojection_rms_px": float(model.compute_mean_reprojection_error()),
+        "cameras": {im.name: np.asarray(im.cam_from_world().matrix()).tolist() for im in model.images.values()},
+    }
+    names = [str(n) for n in rec["names"]]
+    comparison = ({} if track_of is None else
+                  compare_with_colmap(rec["points"], rec["rotations"], rec["translations"], names, track_of, model))
+    return summary, comparison
+
+
+def track_of_keypoints(features, observations: np.ndarray, tol: float = 0.5) -> list[np.ndarray]:
+    """Per view, keypoint index of ``features`` (a :class:`recon.photos.colmap_db.Features`) ->
+    recon track id observed within ``tol`` px (-1 none). ``observations`` (M, N, 2) pixels."""
+    from scipy.spatial import cKDTree
+
+    out = []
+    for m, kp in enumerate(features.keypoints):
+        seen = np.flatnonzero(np.isfinite(observations[m, :, 0]))
+        tof = -np.ones(len(kp), int)
+        if len(seen) and len(kp):
+            d, j = cKDTree(observations[m, seen]).query(kp, distance_upper_bound=tol)
+            ok = np.isfinite(d)
+            tof[ok] = seen[j[ok]]
+        out.append(tof)
+    return out

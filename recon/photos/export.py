@@ -1,10 +1,80 @@
-"""Exports: a coloured PLY through Open3D, and recon's result as a COLMAP model."""
+"""Exports: a coloured PLY through Open3D, and recon's result as a COLMAP model.
+
+:func:`exported_model` chooses what the exports hold from the saved reconstruction;
+:func:`write_exports` writes points.ply, model/ and model_text/. A new export format is a
+writer here called from :func:`write_exports` (and its file name in the export stage's list).
+"""
 
 from __future__ import annotations
+
+import os
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..linalg import undistort_radial
+
+#: what :func:`write_exports` writes into its folder
+EXPORTS = ("points.ply", "model", "model_text")
+
+
+@dataclass(frozen=True)
+class ExportedModel:
+    """recon's result as the exports hold it: views ``names`` (M,) of ``size`` (width, height);
+    ``K`` (3, 3); ``distortion`` OpenCV's (k1, k2); ``rotations`` (M, 3, 3) and ``translations``
+    (M, 3) cam_from_world; ``keep`` (N,) bool the reconstructed points exported (finite, seen by
+    two or more of the observations used); ``used`` (M, N) bool the observations recon's
+    result explains; ``points`` (N', 4), ``observations`` (M, N', 2) (NaN where unseen or not
+    used) and ``colors`` (N', 3) uint8 of the exported points."""
+
+    names: list
+    size: tuple
+    K: np.ndarray
+    distortion: tuple[float, float]
+    rotations: np.ndarray
+    translations: np.ndarray
+    keep: np.ndarray
+    used: np.ndarray
+    points: np.ndarray
+    observations: np.ndarray
+    colors: np.ndarray
+
+
+def exported_model(rec, images: list[np.ndarray]) -> ExportedModel:
+    """The exports of ``rec`` (the arrays of ``.work/reconstruction.npz``, keys as
+    :func:`recon.photos.solve.save_solution` writes them), coloured from ``images`` (BGR, one
+    per view)."""
+    import json
+
+    names = [str(n) for n in rec["names"]]
+    size = tuple(int(v) for v in rec["size"])
+    K, points, obs = rec["K"], rec["points"], rec["observations"]
+    distortion = opencv_k1_k2(K, size, json.loads(str(rec["diagnostics"]))["distortion"])
+    used = rec["used"] if "used" in rec.files else np.isfinite(obs[..., 0])
+    keep = (np.abs(points[:, 3]) > 1e-12) & (used.sum(axis=0) >= 2)
+    obs_kept = np.where(used[..., None], obs, np.nan)[:, keep]
+    return ExportedModel(names, size, K, distortion, rec["rotations"], rec["translations"], keep, used,
+                         points[keep], obs_kept, point_colors(images, obs_kept))
+
+
+def opencv_k1_k2(K: np.ndarray, size, d: dict) -> tuple[float, float]:
+    """OpenCV's (k1, k2) of recon's lens model ``d`` (the ``distortion`` diagnostics) for K (3, 3)
+    and images of ``size`` (width, height)."""
+    if d.get("metric_on_raw_pixels"):  # recon's model is OpenCV's with k2 = 0
+        return float(d["metric_k1"]), 0.0
+    return opencv_distortion(K, size, d["projective_lambda"], d["center_px"], d["radius_scale_px"], d["metric_k1"])
+
+
+def write_exports(folder: str, model: ExportedModel) -> None:
+    """:data:`EXPORTS` of ``model`` into ``folder``: points.ply (Open3D), model/ (COLMAP binary)
+    and model_text/ (COLMAP text)."""
+    p = model.points
+    write_ply(os.path.join(folder, "points.ply"), p[:, :3] / p[:, 3:], model.colors)
+    rec = to_colmap_model(model.K, model.rotations, model.translations, p, model.names, model.size,
+                          model.observations, model.colors, model.distortion)
+    for sub, binary in (("model", True), ("model_text", False)):
+        os.makedirs(os.path.join(folder, sub))
+        (rec.write if binary else rec.write_text)(os.path.join(folder, sub))
 
 
 def point_colors(images: list[np.ndarray], observations: np.ndarray) -> np.ndarray:

@@ -10,7 +10,9 @@ import numpy as np
 
 from ..errors import ReconError
 from .colmap_db import Features
+from .descriptors import ratio_matches
 from .labels import Labels
+from .symmetry import symmetry_votes
 from .tracks import Tracks
 
 log = logging.getLogger(__name__)
@@ -94,22 +96,14 @@ def correspondences_from_polygons(
     that is a fraction of the polygons' keypoints, and the matching is that much faster. Wrong pairs are left for the engine's
     RANSAC over the 3-D homography.
     """
-    N = tracks.keypoint.shape[1]
-    in_a = np.zeros(N, bool)
-    in_b = np.zeros(N, bool)
-    track_of = []  # per view: keypoint index -> track id (-1 untracked)
-    region = {}  # (view, "A"|"B") -> keypoint indices inside the polygon
-    for m, name in enumerate(features.names):
-        t_of = -np.ones(len(features.keypoints[m]), int)
-        tracked = np.flatnonzero(tracks.keypoint[m] >= 0)
-        t_of[tracks.keypoint[m, tracked]] = tracked
-        track_of.append(t_of)
-        for g, flags in (("A", in_a), ("B", in_b)):
-            poly = labels.polygons.get(name, {}).get(g)
-            if poly is not None:
-                kp = np.flatnonzero(inside(poly, features.keypoints[m]))
-                region[(m, g)] = kp[t_of[kp] >= 0] if tracked_only else kp
-                flags[t_of[kp][t_of[kp] >= 0]] = True
+    in_a, in_b, track_of, region = _object_regions(features, tracks, labels, tracked_only)
+    if not in_a.any() or not in_b.any():
+        group = "A" if not in_a.any() else "B"
+        raise ReconError(
+            "no_features_in_polygon",
+            f"No tracked feature lies inside polygon {group} in any image: outline the object more "
+            "generously or photograph it with more texture.",
+        )
     usable = ~(in_a & in_b)  # a track inside both polygons pairs nothing
     votes: dict[tuple[int, int], int] = {}
     groups: list[np.ndarray] = []
@@ -130,30 +124,36 @@ def correspondences_from_polygons(
                                max_faces=max_faces, usable=usable)
     for i, ka, j, kb in cross_matches:
         _add_votes(track_of[i][ka], track_of[j][kb], votes, usable)
-    if not in_a.any() or not in_b.any():
-        group = "A" if not in_a.any() else "B"
-        raise ReconError(
-            "no_features_in_polygon",
-            f"No tracked feature lies inside polygon {group} in any image: outline the object more "
-            "generously or photograph it with more texture.",
-        )
-    return AffinePairs(_one_to_one(votes), _distinct_groups(groups))
+    return AffinePairs(_one_to_one(votes), distinct_groups(groups))
 
 
-def ratio_matches(da: np.ndarray, db: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest neighbours of descriptors da (K, D) among db (L, D) that pass Lowe's ratio test
-    (exact, OpenCV's brute-force L2 matcher: on this machine as fast as a BLAS distance matrix,
-    and deterministic where FLANN is not).
+def _object_regions(features: Features, tracks: Tracks, labels: Labels, tracked_only: bool):
+    """Where the objects are, per view, in keypoints and in tracks.
 
     Returns
     -------
-    (qa, qb) int arrays (P,): da[qa[k]] matches db[qb[k]].
+    in_a, in_b : (N,) bool, tracks inside A's (B's) polygon in some labelled view
+    track_of : per view, keypoint index -> track id (-1 untracked)
+    region : {(view, "A"|"B"): keypoint indices inside the polygon (tracked ones only with
+        ``tracked_only``)}
     """
-    if len(db) < 2 or not len(da):
-        return np.zeros(0, int), np.zeros(0, int)
-    good = [m[0] for m in cv2.BFMatcher(cv2.NORM_L2).knnMatch(da, db, k=2)
-            if len(m) == 2 and m[0].distance <= ratio * m[1].distance]
-    return np.array([g.queryIdx for g in good], int), np.array([g.trainIdx for g in good], int)
+    N = tracks.keypoint.shape[1]
+    in_a = np.zeros(N, bool)
+    in_b = np.zeros(N, bool)
+    track_of = []
+    region = {}
+    for m, name in enumerate(features.names):
+        t_of = -np.ones(len(features.keypoints[m]), int)
+        tracked = np.flatnonzero(tracks.keypoint[m] >= 0)
+        t_of[tracks.keypoint[m, tracked]] = tracked
+        track_of.append(t_of)
+        for g, flags in (("A", in_a), ("B", in_b)):
+            poly = labels.polygons.get(name, {}).get(g)
+            if poly is not None:
+                kp = np.flatnonzero(inside(poly, features.keypoints[m]))
+                region[(m, g)] = kp[t_of[kp] >= 0] if tracked_only else kp
+                flags[t_of[kp][t_of[kp] >= 0]] = True
+    return in_a, in_b, track_of, region
 
 
 def _one_to_one(votes: dict) -> np.ndarray:
@@ -169,7 +169,7 @@ def _one_to_one(votes: dict) -> np.ndarray:
     return np.array(out, int).reshape(-1, 2)
 
 
-def _distinct_groups(groups: list[np.ndarray], max_groups: int = 12) -> list[np.ndarray]:
+def distinct_groups(groups: list[np.ndarray], max_groups: int = 12) -> list[np.ndarray]:
     """The largest groups, dropping any that shares half its tracks with a larger one kept."""
     kept: list[np.ndarray] = []
     for g in sorted(groups, key=len, reverse=True):
@@ -292,7 +292,7 @@ def object_faces(observations: np.ndarray, names: list, labels: Labels, *, thres
     groups = []
     for i in range(1, len(names)):
         groups += _faces_of_pair(observations, seen, objects, 0, i, threshold, min_points, max_faces)
-    return _distinct_groups(groups, max_groups=4 * max_faces)
+    return distinct_groups(groups, max_groups=4 * max_faces)
 
 
 def _faces_of_pair(observations, seen, objects, i, j, threshold, min_points, max_faces) -> list[np.ndarray]:
@@ -394,8 +394,6 @@ def mirror_pairs(images: list, names: list, tracks: Tracks, labels: Labels, *, r
     -------
     (AffinePairs, diagnostics {"symmetry": per-image counts, "cross_image_votes", "symmetry_votes"})
     """
-    from .symmetry import symmetry_votes
-
     regions = mirrored_regions(images, names, tracks.observations, labels, min_keypoints=min_face_matches,
                                track_px=track_px)
     votes: dict[tuple[int, int], int] = {}
@@ -414,7 +412,7 @@ def mirror_pairs(images: list, names: list, tracks: Tracks, labels: Labels, *, r
         diag["symmetry_votes"] = int(sum(sym.values()))
         for key, n in sym.items():
             votes[key] = votes.get(key, 0) + n
-    return AffinePairs(_one_to_one(votes), _distinct_groups(groups)), diag
+    return AffinePairs(_one_to_one(votes), distinct_groups(groups)), diag
 
 
 def guided_pairs(result, observations: np.ndarray, in_a: np.ndarray, in_b: np.ndarray, *, tol: float = 3.0,

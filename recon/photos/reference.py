@@ -9,6 +9,9 @@ from ..errors import ReconError
 
 log = logging.getLogger(__name__)
 
+#: COLMAP's second reference, the principal point refined too: OUT/colmap/<this>/
+PP_REFINED = "pp_refined"
+
 
 def colmap_reconstruction(
     database: str, image_dir: str, out_dir: str, *, refine_principal_point: bool = False,

@@ -26,6 +26,7 @@ import numpy as np
 
 from ..errors import ReconError
 from ..linalg import ransac_iterations
+from .descriptors import ratio_matches
 
 log = logging.getLogger(__name__)
 
@@ -186,8 +187,6 @@ def symmetry_votes(regions: dict, labels, names: list, *, rng: int | np.random.G
     (votes, diagnostics {image name: {"seeds", "agreeing": [per homology], "pairs"}})
     """
     from scipy.spatial import cKDTree
-
-    from .pairs import ratio_matches
 
     rng = np.random.default_rng(rng)
     votes: dict[tuple[int, int], int] = {}

@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import html
 import json
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -86,15 +87,49 @@ def _scene_3d(points: np.ndarray, colors: np.ndarray, centers: np.ndarray, names
     return pio.to_html(fig, include_plotlyjs=True, full_html=False, div_id="scene3d", validate=False)
 
 
-def write_report_html(path: str, report: dict, images: list[np.ndarray], names: list[str],
-                      labels, observations: np.ndarray, correspondences: np.ndarray,
-                      inliers: np.ndarray, points: np.ndarray, colors: np.ndarray,
-                      rotations: np.ndarray, translations: np.ndarray) -> None:
-    """Write report.html (see the module docstring).
+@dataclass(frozen=True)
+class PageScene:
+    """What the page draws besides report.json: ``images`` BGR (H, W, 3), one per view ``names``
+    (M,); ``observations`` (M, N, 2) the reconstruction's observations and ``pairs_used`` (P, 2)
+    the A/B pairs it kept (drawn on the thumbnails); ``points`` (N', 4) and ``colors`` (N', 3)
+    uint8 the exported points; ``rotations`` (M, 3, 3), ``translations`` (M, 3) cam_from_world."""
 
-    observations (M, N, 2); correspondences (P, 2) and inliers (P,) the pairs and those used;
-    points (N, 4); colors (N, 3) uint8; rotations (M, 3, 3) and translations (M, 3) cam_from_world.
-    """
+    images: list
+    names: list
+    observations: np.ndarray
+    pairs_used: np.ndarray
+    points: np.ndarray
+    colors: np.ndarray
+    rotations: np.ndarray
+    translations: np.ndarray
+
+
+def write_report_html(path: str, report: dict, labels, scene: PageScene) -> None:
+    """Write report.html (see the module docstring) of ``report`` (report.json as a dict), the
+    run's ``labels`` and ``scene``."""
+    gt = report.get("ground_truth")
+    gt_html = _ground_truth_table(gt) if gt else ""
+    centers = -np.einsum("mji,mj->mi", scene.rotations, scene.translations)
+    fin = np.abs(scene.points[:, 3]) > 1e-12
+    page = _PAGE.format(
+        scenario=html.escape(report["scenario"]), intrinsics_model=html.escape(report["intrinsics_model"]),
+        num_images_used=report["num_images_used"], num_points=report["num_points"],
+        num_correspondences_used=report["num_correspondences_used"],
+        num_correspondences=report["num_correspondences"], rms=f"{report['reprojection_rms_px']:.3f}",
+        scale_gauge=html.escape(report["scale_gauge"]), k_table=_camera_table(report),
+        ground_truth="<h2>Against the ground truth</h2>" + gt_html if gt_html else "",
+        comparison=_comparison(report.get("comparison", {})),
+        scene=_scene_3d(scene.points[fin, :3] / scene.points[fin, 3:], scene.colors[fin], centers, scene.names),
+        thumbnails="".join(_thumbnails(report, labels, scene)), strata=_strata(report["diagnostics"]),
+        timings=_table([[k, _fmt(v, 2)] for k, v in report.get("timings", {}).items()], ["stage", "seconds"]),
+        data=html.escape(json.dumps({k: report[k] for k in ("K", "distortion")})),
+    )
+    with open(path, "w") as f:
+        f.write(page)
+
+
+def _camera_table(report: dict) -> str:
+    """K and k1 of recon (and its 1 σ), of COLMAP's references and of the ground truth."""
     K = np.array(report["K"])
     cols = ["", "f_u", "f_v", "u_0", "v_0", "skew", "k1 (OpenCV)"]
     held = " (principal point held)" if report.get("principal_point_fixed") else ""
@@ -114,34 +149,41 @@ def write_report_html(path: str, report: dict, images: list[np.ndarray], names: 
         Kg = np.array(gt["K"])
         rows.append(["ground truth", *(_fmt(v, 1) for v in (Kg[0, 0], Kg[1, 1], Kg[0, 2], Kg[1, 2])),
                      _fmt(Kg[0, 1], 3), _fmt((gt.get("distortion") or {}).get("k1"), 4)])
-    k_table = _table(rows, cols, "k-table")
+    return _table(rows, cols, "k-table")
 
-    comp = report.get("comparison", {})
+
+def _comparison(comp: dict) -> str:
+    """recon's cameras (and points) against COLMAP's, per image."""
     comp_rows = [[n, _fmt(r, 3), _fmt(100 * c, 2) + " %"]
                  for n, r, c in zip(comp.get("images", []), comp.get("rotation_deg", []), comp.get("center_rel", []), strict=False)]
     comp_html = _table(comp_rows, ["image", "rotation difference (deg)", "centre difference (of scene spread)"])
     if "point_rel_rmse" in comp:
         comp_html += f"<p>Points of common tracks ({comp['num_common_points']}): RMSE {100 * comp['point_rel_rmse']:.2f} % of the scene spread, after a similarity alignment.</p>"
-    gt_html = ""
-    if gt:
-        gt_rows = []
-        for who in WHO:
-            if who in gt:
-                g = gt[who]
-                cc = g.get("camera_center_rel_error")
-                gt_rows.append([WHO[who], _fmt(100 * g["focal_rel_error"], 3) + " %", _fmt(g["principal_point_error_px"], 1),
-                                _fmt(100 * max(cc), 3) + " %" if cc else "–"])
-        gt_html = _table(gt_rows, ["", "focal error", "principal point error (px)", "max camera centre error"])
+    return comp_html
 
-    view = {n: m for m, n in enumerate(names)}
+
+def _ground_truth_table(gt: dict) -> str:
+    """Focal, principal point and camera centre errors of each reconstruction against the truth."""
+    gt_rows = []
+    for who in WHO:
+        if who in gt:
+            g = gt[who]
+            cc = g.get("camera_center_rel_error")
+            gt_rows.append([WHO[who], _fmt(100 * g["focal_rel_error"], 3) + " %", _fmt(g["principal_point_error_px"], 1),
+                            _fmt(100 * max(cc), 3) + " %" if cc else "–"])
+    return _table(gt_rows, ["", "focal error", "principal point error (px)", "max camera centre error"])
+
+
+def _thumbnails(report: dict, labels, scene: PageScene) -> list[str]:
+    """One figure per view: the photo with A, B, the pairs used and the vanishing lines."""
+    view = {n: m for m, n in enumerate(scene.names)}
     found_lines = report.get("diagnostics", {}).get("detected_lines", {}).get("lines", {})
-    used = correspondences[inliers] if len(correspondences) else correspondences
     thumbs = []
-    for name, img in zip(names, images, strict=True):
+    for name, img in zip(scene.names, scene.images, strict=True):
         m = view[name]
         lines = []
-        for i, j in used:
-            a, b = observations[m, i], observations[m, j]
+        for i, j in scene.pairs_used:
+            a, b = scene.observations[m, i], scene.observations[m, j]
             if np.isfinite(a).all() and np.isfinite(b).all():
                 lines.append((a, b))
         polys = {k: v.tolist() for k, v in labels.polygons.get(name, {}).items()}
@@ -152,12 +194,11 @@ def write_report_html(path: str, report: dict, images: list[np.ndarray], names: 
             what += f", segments per direction {counts} ({'found by recon' if found_lines else 'drawn'})"
         thumbs.append(f'<figure><img src="{_thumbnail(img, polys, lines, segments=segs)}" alt="{html.escape(name)}">'
                       f"<figcaption>{html.escape(name)}: {what}</figcaption></figure>")
+    return thumbs
 
-    centers = -np.einsum("mji,mj->mi", rotations, translations)
-    fin = np.abs(points[:, 3]) > 1e-12
-    scene = _scene_3d(points[fin, :3] / points[fin, 3:], colors[fin], centers, names)
 
-    diag = report["diagnostics"]
+def _strata(diag: dict) -> str:
+    """Each stratum's diagnostics, the eigenvalues of Ĥ_Pᵀ and the plane at infinity's candidates."""
     aff = diag["affine"]
     eig_rows = [[_fmt(re, 4), _fmt(im, 4)] for re, im in aff["eigenvalues"]]
     cand_rows = [[_fmt(c["eigenvalue"], 4), c["kind"], _fmt(c["modulus_residual"], 4),
@@ -172,9 +213,12 @@ def write_report_html(path: str, report: dict, images: list[np.ndarray], names: 
         ["metric", f"linear RMS {diag['metric']['rms_px_linear']:.2f} px; refined RMS {diag['metric']['rms_px']:.3f} px; "
                    f"conic positive definite: {diag['metric']['conic_positive_definite']}"],
     ], ["stratum", "diagnostics"])
-    timing_rows = [[k, _fmt(v, 2)] for k, v in report.get("timings", {}).items()]
+    return (f"{strata}\n<h3>Eigenvalues of Ĥ<sub>P</sub>ᵀ (real, imaginary)</h3>{_table(eig_rows, ['real', 'imaginary'])}\n"
+            "<h3>Candidates for the plane at infinity</h3>"
+            f"{_table(cand_rows, ['eigenvalue', 'kind', 'modulus residual', 'σ₃/σ₁', ''])}")
 
-    page = f"""<!doctype html>
+
+_PAGE = """<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>recon report</title>
 <style>
 body {{ font-family: system-ui, sans-serif; margin: 1.5em; color: #222; max-width: 1300px; }}
@@ -184,22 +228,18 @@ figure {{ display: inline-block; margin: 4px; }} figcaption {{ font-size: 0.85em
 .note {{ color: #555; font-size: 0.9em; }}
 </style></head><body>
 <h1>recon report</h1>
-<p>Scenario <b>{html.escape(report['scenario'])}</b>, intrinsics model <b>{html.escape(report['intrinsics_model'])}</b>;
-{report['num_images_used']} images, {report['num_points']} points, {report['num_correspondences_used']} of
-{report['num_correspondences']} A/B pairs used; reprojection RMS {report['reprojection_rms_px']:.3f} px.
-Frame: {html.escape(report['scale_gauge'])}.</p>
+<p>Scenario <b>{scenario}</b>, intrinsics model <b>{intrinsics_model}</b>;
+{num_images_used} images, {num_points} points, {num_correspondences_used} of
+{num_correspondences} A/B pairs used; reprojection RMS {rms} px.
+Frame: {scale_gauge}.</p>
 <h2>Camera</h2>{k_table}
 <p class="note">Pixel convention: OpenCV's (the centre of the top-left pixel is (0, 0)); COLMAP's principal point converted.</p>
-{"<h2>Against the ground truth</h2>" + gt_html if gt_html else ""}
-<h2>Against COLMAP (after a similarity alignment)</h2>{comp_html}
+{ground_truth}
+<h2>Against COLMAP (after a similarity alignment)</h2>{comparison}
 <h2>Metric point cloud and cameras</h2>{scene}
-<h2>Images: object A (red), object B (blue), pairs used (green)</h2>{''.join(thumbs)}
+<h2>Images: object A (red), object B (blue), pairs used (green)</h2>{thumbnails}
 <h2>Strata</h2>{strata}
-<h3>Eigenvalues of Ĥ<sub>P</sub>ᵀ (real, imaginary)</h3>{_table(eig_rows, ["real", "imaginary"])}
-<h3>Candidates for the plane at infinity</h3>{_table(cand_rows, ["eigenvalue", "kind", "modulus residual", "σ₃/σ₁", ""])}
-<h2>Timings (s)</h2>{_table(timing_rows, ["stage", "seconds"])}
-<script type="application/json" id="report-data">{html.escape(json.dumps({k: report[k] for k in ("K", "distortion")}))}</script>
+<h2>Timings (s)</h2>{timings}
+<script type="application/json" id="report-data">{data}</script>
 </body></html>
 """
-    with open(path, "w") as f:
-        f.write(page)

@@ -1,0 +1,305 @@
+"""Per scenario, the engine's inputs from a scene: observations, A/B pairs, planar faces.
+
+Each scenario turns the workspace's verified matches and the labels into one
+:class:`ScenarioInputs`; a new scenario is a function here, an entry in
+:data:`SCENARIO_INPUTS` and in :data:`SUPPORTED_SCENARIOS` (and, if A is a similarity or a
+rigid motion, in :data:`SIMILARITY_SCENARIOS` / :data:`RIGID_SCENARIOS`).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..errors import ReconError
+from .images import is_before_after, list_images
+from .workspace import Workspace, say
+
+SUPPORTED_SCENARIOS = ("similar", "affine", "mirror", "moving", "vanishing")
+SIMILARITY_SCENARIOS = ("similar", "mirror", "moving")  # A is a similarity, reflection or rigid motion
+RIGID_SCENARIOS = ("mirror", "moving")  # and of scale 1: a mirror image, the object after it moved
+
+#: the random stream of line detection's RANSAC (the result is reproducible)
+LINE_DETECTION_SEED = 0
+
+
+@dataclass(frozen=True)
+class ScenarioInputs:
+    """What the engine gets from a scene, whatever the scenario: view ``names`` (M,) and
+    ``view_of`` {photo name: view index}; ``observations`` (M, N, 2) pixels (NaN unseen);
+    ``pairs`` (P, 2) columns (i on A, j on B); ``faces`` column index arrays on one plane each;
+    ``keypoint`` (M, N) keypoint of each column (-1 none); ``at_infinity`` (N,) bool;
+    ``diagnostics`` extra entries for report.json; ``covariance`` (M, N, 2, 2) pixels² of the
+    observations less certain than a keypoint (NaN for keypoints), or None; ``undistorted``
+    (N,) bool columns observed free of lens distortion (vanishing points), or None."""
+
+    names: list
+    view_of: dict
+    observations: np.ndarray
+    pairs: np.ndarray
+    faces: list
+    keypoint: np.ndarray
+    at_infinity: np.ndarray
+    diagnostics: dict
+    covariance: np.ndarray | None = None
+    undistorted: np.ndarray | None = None
+    photo_keypoint: np.ndarray | None = None  # (P, N) per photo when photos are not views (moving)
+
+
+def check_scenario(labels, photos: list[str] | None = None) -> None:
+    """Refuse labels whose scenario the photos' layout (``photos`` (P,) names) or lines do not
+    fit, or that ``recon run`` does not handle."""
+    if photos is not None and (labels.scenario == "moving") != is_before_after(photos):
+        raise ReconError(
+            "bad_layout",
+            "The moving scenario takes images/before/ and images/after/ (the same file names, one "
+            "per fixed camera); other scenarios take the photos directly in images/."
+            if labels.scenario == "moving" else
+            f"images/ holds before/ and after/ (the moving scenario) but labels.json says {labels.scenario!r}.",
+        )
+    if photos is not None and labels.scenario == "vanishing":
+        from .vanishing import vanishing_observations
+
+        if labels.lines:
+            vanishing_observations(labels, photos)  # refuses missing or parallel lines up front
+        else:
+            _check_detection_regions(labels, photos)
+    if labels.scenario not in SUPPORTED_SCENARIOS:
+        raise ReconError(
+            "unsupported_scenario",
+            f"recon run handles the scenarios {SUPPORTED_SCENARIOS} so far; {labels.scenario!r} works "
+            "through the library (recon.stratified_reconstruction) with your own correspondences.",
+        )
+
+
+def scenario_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
+    """The engine's inputs for the labels' scenario, from the workspace's verified matches."""
+    return SCENARIO_INPUTS.get(labels.scenario, _affine_inputs)(ws, labels, photos)
+
+
+def scene_pairs(ws: Workspace, labels, names: list, *, search: bool = True):
+    """Tracks of the scene and the automatic A/B pairs, after the user's exclusions.
+
+    Reads the verified matches of the workspace database (``recon match``). Matches joining A in
+    one image to B in another are not scene matches: they leave the tracks and vote for pairs.
+    With ``search=False`` (mirror: ordinary descriptors give no mirror pairs) only the tracks
+    and the objects' faces are made.
+
+    Returns
+    -------
+    (Tracks, AffinePairs)
+    """
+    from .colmap_db import read_features
+    from .pairs import (AffinePairs, correspondences_from_polygons, distinct_groups, drop_excluded,
+                        object_faces, split_cross_object_matches)
+    from .tracks import build_tracks
+
+    features = read_features(ws.work_path("database.db"), names)
+    scene_features, cross = split_cross_object_matches(features, labels)
+    tracks = build_tracks(scene_features)
+    found = (correspondences_from_polygons(scene_features, tracks, labels, cross_matches=cross) if search
+             else AffinePairs(np.zeros((0, 2), int), []))
+    # faces of each object between views (joint rank-4 homographies) and of the A/B search
+    faces = distinct_groups(object_faces(tracks.observations, names, labels) + list(found.faces), 16)
+    found = replace(found, faces=faces)
+    return tracks, drop_excluded(found, tracks.observations, names, labels.excluded)
+
+
+def _views_are_photos(photos: list) -> dict:
+    return {n: m for m, n in enumerate(photos)}
+
+
+def _affine_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
+    """similar / affine: the tracks and the automatic A/B pairs."""
+    tracks, found = scene_pairs(ws, labels, photos)
+    return ScenarioInputs(photos, _views_are_photos(photos), tracks.observations, found.pairs,
+                          list(found.faces), tracks.keypoint, np.zeros(tracks.observations.shape[1], bool), {})
+
+
+def _mirror_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
+    """mirror: the tracks and A/B pairs from mirrored descriptors only. Ordinary A/B matches are
+    not mirror correspondences: on a symmetric facade they join each window to its translate
+    and outvote the mirrored ones."""
+    from .pairs import drop_excluded, mirror_pairs
+
+    tracks, found = scene_pairs(ws, labels, photos, search=False)
+    _, images, _ = list_images(ws.image_dir)
+    mirrored, diag = mirror_pairs(images, photos, tracks, labels)
+    mirrored = drop_excluded(mirrored, tracks.observations, photos, labels.excluded)
+    return ScenarioInputs(photos, _views_are_photos(photos), tracks.observations, mirrored.pairs,
+                          list(found.faces) + list(mirrored.faces), tracks.keypoint,
+                          np.zeros(tracks.observations.shape[1], bool), {"mirror_pairs": diag})
+
+
+def _moving_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
+    """moving: one view per camera (named by its before photo), static points merged, the pairs
+    from before to after, and WH02's check of the static/moved split."""
+    from .colmap_db import read_features
+    from .moving import moved_planes, moving_scene
+
+    ms = moving_scene(read_features(ws.work_path("database.db"), photos), labels)
+    names = photos[: len(photos) // 2]
+    return ScenarioInputs(
+        names, {n: m % len(names) for m, n in enumerate(photos)}, ms.observations, ms.pairs, ms.faces,
+        ms.keypoint[: len(names)], np.zeros(ms.observations.shape[1], bool),
+        {"moved_planes": moved_planes(ms, [n.split("/", 1)[1] for n in names])}, photo_keypoint=ms.keypoint,
+    )
+
+
+def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
+    """vanishing: the tracks plus three vanishing points (points at infinity) from the drawn
+    lines; X = {V1, V2, V3, p4, p5}, Y = {V1, V2, V3, p6, p7} with four well-spread tracks."""
+    from .colmap_db import read_features
+    from .tracks import build_tracks
+    from .vanishing import ordinary_tracks, vanishing_observations
+
+    tracks = build_tracks(read_features(ws.work_path("database.db"), photos))
+    M, N = tracks.observations.shape[:2]
+    size = list_images(ws.image_dir, read=False)[2]
+    undistort, diagnostics, proj = _lens_of_tracks(tracks.observations, size)
+    if not labels.lines:
+        labels, diagnostics["detected_lines"] = detect_lines(ws, labels, photos, tracks.observations, undistort,
+                                                             proj)
+    points, cov = vanishing_observations(labels, photos, undistort)
+    observations = np.concatenate([tracks.observations, points], axis=1)
+    covariance = np.concatenate([np.full((M, N, 2, 2), np.nan), cov], axis=1)
+    p4, p5, p6, p7 = ordinary_tracks(tracks.observations, image_size=size)
+    v = N + np.arange(3)
+    pairs = np.array([[v[0], v[0]], [v[1], v[1]], [v[2], v[2]], [p4, p6], [p5, p7]])
+    at_infinity = np.zeros(N + 3, bool)
+    at_infinity[v] = True
+    keypoint = np.concatenate([tracks.keypoint, -np.ones((len(photos), 3), int)], axis=1)
+    return ScenarioInputs(photos, _views_are_photos(photos), observations, pairs, [], keypoint,
+                          at_infinity, diagnostics, covariance, undistorted=at_infinity)
+
+
+#: scenario -> how its photos and labels become the engine's inputs (similar/affine: the default)
+SCENARIO_INPUTS = {"mirror": _mirror_inputs, "moving": _moving_inputs, "vanishing": _vanishing_inputs}
+
+
+def _lens_of_tracks(observations: np.ndarray, size: tuple):
+    """λ about the image centre from the tracks (M, N, 2) alone in images of ``size`` (width,
+    height) (the projective bundle adjustment the engine runs), and a function undistorting
+    pixels (..., 2) with it: the vanishing points are then intersections of undistorted lines,
+    and the engine leaves them undistorted. Returns (function, {"lines_undistorted_with":
+    {...}}, the projective reconstruction, whose cameras hold the views' epipolar geometry)."""
+    from ..linalg import undistort_radial
+    from ..projective import projective_reconstruction
+    w, h = size
+    center, scale = np.array([(w - 1) / 2.0, (h - 1) / 2.0]), 0.5 * float(np.hypot(w, h))
+    proj = projective_reconstruction(observations, rng=np.random.default_rng(0), huber=2.0, radial_center=center,
+                                     radial_scale=scale, reject_outliers=True)
+    lam = float(proj.radial)
+
+    def undistort(x: np.ndarray) -> np.ndarray:
+        return undistort_radial(np.asarray(x, float), lam, center, scale)
+
+    return undistort, {"lines_undistorted_with": {"lambda": lam, "center_px": center.tolist(),
+                                                  "radius_scale_px": scale}}, proj
+
+
+def _check_detection_regions(labels, photos: list) -> None:
+    """Without drawn lines every image needs polygon A, the region to find them in."""
+    missing = [n for n in photos if "A" not in labels.polygons.get(n, {})]
+    if missing:
+        raise ReconError(
+            "too_few_lines",
+            f"labels.json has no lines and no polygon A in {', '.join(missing[:3])}: draw the lines (two or more "
+            "segments per direction), or outline the building (A) in every image so that recon can find them.",
+        )
+
+
+def detect_lines(ws: Workspace, labels, photos: list, observations: np.ndarray, undistort=None, projective=None):
+    """labels.json gives no lines: find them inside each image's polygon A
+    (:mod:`recon.photos.lines`); ``projective``, the tracks' projective reconstruction, gives
+    the epipolar geometry that joins the directions across the images. Returns the labels with
+    the lines and their estimated end-point noise, and the diagnostics entry: the segments per
+    direction per image, the noise and the vanishing points (px)."""
+    import cv2
+
+    from .lines import detect_vanishing_lines
+
+    _check_detection_regions(labels, photos)
+    say("vanishing: no lines in labels.json, finding them with OpenCV's line segment detector inside polygon A ...")
+    grays = [cv2.imread(os.path.join(ws.image_dir, n), cv2.IMREAD_GRAYSCALE) for n in photos]
+    found = detect_vanishing_lines(grays, [labels.polygons[n]["A"] for n in photos], observations,
+                                   np.random.default_rng(LINE_DETECTION_SEED), undistort=undistort,
+                                   cameras=None if projective is None else projective.cameras,
+                                   normalized_from_pixel=None if projective is None else projective.normalized_from_pixel)
+    lines = {photos[m]: segs for m, segs in found.lines.items()}
+    diag = {
+        "sigma_px": found.sigma_px,
+        "sigma_scatter_px": found.sigma_scatter_px,
+        "covariance_scale": found.covariance_scale,
+        "segments": {n: [len(s) for s in lines[n]] for n in photos},
+        "vanishing_points_px": {n: found.points[m].tolist() for m, n in enumerate(photos)},
+        "lines": {n: [np.round(s, 2).tolist() for s in lines[n]] for n in photos},
+    }
+    say("vanishing: " + ", ".join(f"{n}: {'/'.join(str(c) for c in diag['segments'][n])}" for n in photos)
+        + f" segments per direction; end-point noise {found.sigma_px:.2f} px")
+    return replace(labels, lines=lines, line_sigma_px=found.sigma_px), diag
+
+
+def refined_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> ScenarioInputs:
+    """The scenario's inputs with the keypoint observations refined by patch alignment
+    (:mod:`recon.photos.refine`; its counts in ``diagnostics["refinement"]``), and without the
+    columns left in fewer than two views. Photo p is a photo of view ``sc.view_of[photos[p]]``;
+    an observation's photo is the first of its view holding its column's keypoint."""
+    import cv2
+
+    from .refine import refine_observations
+
+    photo, frames = _keypoint_frames(ws, sc, photos)
+    _, images, _ = list_images(ws.image_dir)
+    grey = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY).astype(np.float32) for im in images]
+    say(f"reconstruct: refining {int((photo >= 0).sum())} observations by patch alignment ...")
+    ref = refine_observations(grey, photo, sc.observations, frames, sc.pairs)
+    keep = np.isfinite(ref.observations[..., 0]).sum(axis=0) >= 2
+    keep |= np.asarray(sc.at_infinity, bool)  # (seen in one view, they are still directions)
+    diagnostics = dict(sc.diagnostics, refinement=dict(ref.diagnostics(), num_tracks_dropped=int((~keep).sum())))
+    d = diagnostics["refinement"]
+    say(f"reconstruct: {d['num_refined']} observations aligned (median move {d['median_shift_px']:.2f} px), "
+        f"{d['num_rejected']} dropped as not matching their track, {d['num_pairs_refined']} of {d['num_pairs']} "
+        f"pairs aligned, in {d['seconds']:.1f} s")
+    return _keep_columns(replace(sc, observations=ref.observations, diagnostics=diagnostics), keep)
+
+
+def _keypoint_frames(ws: Workspace, sc: ScenarioInputs, photos: list):
+    """The photo each observation is refined in ((M, N) int, -1 none: the first photo of its
+    view holding its column's keypoint) and that keypoint's affine frame ((M, N, 2, 2), NaN
+    none)."""
+    from .colmap_db import read_keypoint_frames
+
+    kp = sc.keypoint if sc.photo_keypoint is None else sc.photo_keypoint  # (P, N)
+    M, N = sc.observations.shape[:2]
+    photo = -np.ones((M, N), int)
+    for p in reversed(range(len(photos))):  # the first photo of a view wins
+        m = sc.view_of[photos[p]]
+        photo[m, kp[p] >= 0] = p
+    frames_of = read_keypoint_frames(ws.work_path("database.db"), photos)
+    frames = np.full((M, N, 2, 2), np.nan)
+    for p, of_photo in enumerate(frames_of):
+        m, n = np.nonzero(photo == p)
+        frames[m, n] = of_photo[kp[p, n]]
+    return photo, frames
+
+
+def _keep_columns(sc: ScenarioInputs, keep: np.ndarray) -> ScenarioInputs:
+    """``sc`` with only the columns ``keep`` (N,) bool: the pairs and faces renumbered, those
+    that lose a column (faces: fall under four) dropped."""
+    new = np.cumsum(keep) - 1
+    new[~keep] = -1
+    pairs = new[np.asarray(sc.pairs, int).reshape(-1, 2)]
+
+    def cols(a):
+        return None if a is None else a[:, keep]
+
+    return replace(
+        sc, observations=sc.observations[:, keep], pairs=pairs[np.all(pairs >= 0, axis=1)],
+        faces=[f for f in (new[f][new[f] >= 0] for f in sc.faces) if len(f) >= 4], keypoint=cols(sc.keypoint),
+        at_infinity=np.asarray(sc.at_infinity)[keep], covariance=cols(sc.covariance),
+        undistorted=None if sc.undistorted is None else np.asarray(sc.undistorted)[keep],
+        photo_keypoint=cols(sc.photo_keypoint),
+    )

@@ -1,0 +1,288 @@
+"""The reconstruct stage's solve: the scene's inputs through the engine, and what is saved.
+
+:func:`solve_scene` appends the manual pairs, runs :func:`recon.stratified_reconstruction` with
+RANSAC restarts (:func:`solve_with_restarts`) and, where the pairs come from descriptors, a
+second round with the pairs the first solution predicts (:func:`guided_round`);
+:func:`save_solution` writes ``.work/reconstruction.npz``, which the compare and export stages
+read.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ReconError
+from ..stratify import stratified_reconstruction
+from .scenarios import RIGID_SCENARIOS, SIMILARITY_SCENARIOS, ScenarioInputs
+from .workspace import say
+
+ATTEMPTS = 3  # random streams tried when the engine refuses for a reason a RANSAC draw can cause
+RETRY_REASONS = ("metric_upgrade_failed", "planar_motion", "plane_at_infinity_ambiguous",
+                 "plane_at_infinity_undetermined", "conic_not_positive_definite", "no_acceptable_model",
+                 "coplanar_group", "too_few_correspondences")
+GUIDED_SCENARIOS = ("similar", "affine", "mirror")  # pairs from descriptors; a second round can add more
+GUIDED_BELOW = 300  # inlier pairs of the first round under which the second round runs
+#: fewest A/B pairs the engine is given (its 3-D homography needs five)
+MIN_PAIRS = 5
+
+
+@dataclass(frozen=True)
+class EngineInputs:
+    """A scene's :class:`ScenarioInputs` as the engine takes them, with the manual pairs: each
+    manual pair's two points are two new columns at the end. ``observations`` (M, N, 2) pixels
+    (NaN unseen); ``pairs`` (P, 2) columns (i on A, j on B), the last ``num_manual`` the manual
+    ones; ``covariance`` (M, N, 2, 2) or None; ``at_infinity`` (N,) bool; ``undistorted`` (N,)
+    bool or None."""
+
+    observations: np.ndarray
+    pairs: np.ndarray
+    num_manual: int
+    covariance: np.ndarray | None
+    at_infinity: np.ndarray
+    undistorted: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class Solution:
+    """What the reconstruct stage saves: the engine's ``result`` (a
+    :class:`recon.StratifiedReconstruction`) for views ``names`` (M,) of ``size`` (width,
+    height); the ``observations`` (M, N, 2) and ``correspondences`` (P, 2) it was solved from;
+    ``keypoint`` (M, N0) keypoint of each scene column (-1 none); ``used`` (M, N) bool the
+    observations the result explains; ``diagnostics`` for report.json."""
+
+    result: object
+    names: list
+    size: tuple
+    scenario: str
+    intrinsics_model: str
+    observations: np.ndarray
+    correspondences: np.ndarray
+    keypoint: np.ndarray
+    used: np.ndarray
+    diagnostics: dict
+
+
+def solve_scene(sc: ScenarioInputs, labels, size: tuple, *, intrinsics: str | None = None,
+                principal_point: tuple[float, float] | None = None) -> Solution:
+    """The stratified reconstruction of a scene's inputs ``sc`` (views of ``size`` (width,
+    height)), with the manual pairs of ``labels``; ``intrinsics`` the model (default general
+    from 3 views, square_pixels from 2), ``principal_point`` (u, v) px held fixed, or None."""
+    inp = engine_inputs(sc, labels)
+    say(f"reconstruct: {sc.observations.shape[1]} tracks, {len(inp.pairs)} A/B pairs, stratified ...")
+    model = intrinsics or ("general" if len(sc.names) >= 3 else "square_pixels")
+    solve = _solver(inp, sc.faces, labels.scenario, size, model, principal_point)
+    extra = dict(sc.diagnostics)
+    res, extra["attempts"] = solve_with_restarts(solve, inp.pairs)
+    corr = inp.pairs
+    if labels.scenario in GUIDED_SCENARIOS:
+        res, corr, extra["guided_pairs"] = guided_round(res, solve, inp.observations, corr, inp.num_manual,
+                                                        sc.names, labels)
+    hint = intrinsics_hint(res.K, model)
+    if hint:
+        say(f"reconstruct: {hint}")
+        extra["intrinsics_hint"] = hint
+    diagnostics = dict(res.diagnostics, faces={  # the planar faces the span check used
+        "num_faces": len(sc.faces), "face_sizes": [int(len(f)) for f in sc.faces]},
+        pure_translation=pure_translation(res, inp.observations, sc.faces, sc.names), **extra)
+    return Solution(res, sc.names, size, labels.scenario, model, inp.observations, corr, sc.keypoint,
+                    observations_used(res, inp.observations), diagnostics)
+
+
+def engine_inputs(sc: ScenarioInputs, labels) -> EngineInputs:
+    """``sc`` with the manual pairs of ``labels`` appended (their columns padded in the
+    covariance, at_infinity and undistorted flags); refuses fewer than ``MIN_PAIRS`` pairs."""
+    obs, manual = manual_pairs(labels, sc.view_of, sc.observations)
+    corr = np.vstack([sc.pairs, manual]).astype(int)
+    cov = None
+    if sc.covariance is not None:  # the manual pairs' columns are clicks: as precise as keypoints
+        cov = np.full(obs.shape[:2] + (2, 2), np.nan)
+        cov[:, : sc.covariance.shape[1]] = sc.covariance
+    inf = np.zeros(obs.shape[1], bool)
+    inf[: len(sc.at_infinity)] = sc.at_infinity
+    undistorted = None
+    if sc.undistorted is not None:
+        undistorted = np.zeros(obs.shape[1], bool)
+        undistorted[: len(sc.undistorted)] = sc.undistorted
+    if len(corr) < MIN_PAIRS:
+        raise ReconError(
+            "too_few_correspondences",
+            f"Only {len(corr)} point pairs were found between objects A and B; outline both objects in "
+            "more images, photograph them with more texture, or click manual pairs.",
+        )
+    return EngineInputs(obs, corr, len(manual), cov, inf, undistorted)
+
+
+def manual_pairs(labels, view: dict, observations: np.ndarray):
+    """Append each manual pair's two points as new tracks; return observations (M, N + 2Q, 2)
+    and their pairs (Q, 2). ``view`` {image name: view index}; ``observations`` (M, N, 2)."""
+    cols, pairs = [], []
+    M, N = observations.shape[:2]
+    for a_clicks, b_clicks in labels.pairs:
+        new = []
+        for clicks in (a_clicks, b_clicks):
+            col = np.full((M, 2), np.nan)
+            for name, xy in clicks.items():
+                if name not in view:
+                    raise ReconError("bad_labels", f"labels.json: a manual pair names image {name!r}, not in images/.")
+                col[view[name]] = xy
+            new.append(N + len(cols))
+            cols.append(col)
+        pairs.append(new)
+    if not cols:
+        return observations, np.zeros((0, 2), int)
+    return np.concatenate([observations, np.stack(cols, axis=1)], axis=1), np.array(pairs, int)
+
+
+def _solver(inp: EngineInputs, faces: list, scenario: str, size: tuple, model: str, principal_point):
+    """``solve(pairs, seed=0, reuse=None)``: the engine on ``inp``'s observations with the
+    given pairs (P, 2), random stream and strata to reuse, as this scenario needs it."""
+    vanishing = scenario == "vanishing"
+
+    def solve(pairs, seed=0, reuse=None):
+        return stratified_reconstruction(
+            inp.observations, pairs, intrinsics=model, rng=seed, huber=2.0, refine_radial=True, distortion=True,
+            undistorted=inp.undistorted,  # vanishing points of undistorted lines: no lens model on them
+            image_size=size, max_outlier_fraction=0.05, reject_outliers=True,
+            at_infinity=inp.at_infinity if vanishing else None,
+            planes=faces if len(faces) >= 4 else None,  # WH02 check on H_inf (Prop. 5)
+            similarity=scenario in SIMILARITY_SCENARIOS, rigid=scenario in RIGID_SCENARIOS,
+            reuse=reuse, observation_covariance=inp.covariance, principal_point=principal_point,
+        )
+
+    return solve
+
+
+def solve_with_restarts(solve, corr: np.ndarray):
+    """``solve(corr, seed)`` for seeds 0, 1, ... until one is not refused for one of
+    ``RETRY_REASONS`` (RANSAC restarts: on a thin scene one random stream in three can settle on
+    a wrong 3-D homography that the engine's checks then refuse). Raises the first refusal when
+    every attempt is refused. Returns (result, [reason refused or "solved" per attempt])."""
+    tried, first = [], None
+    for seed in range(ATTEMPTS):
+        try:
+            res = solve(corr, seed)
+        except ReconError as e:
+            if e.reason not in RETRY_REASONS:
+                raise
+            first = first or e
+            tried.append(e.reason)
+            if seed + 1 < ATTEMPTS:
+                say(f"reconstruct: refused ({e.reason}) with random stream {seed}, trying another ...")
+            continue
+        return res, [*tried, "solved"]
+    raise first
+
+
+def guided_round(res, solve, obs: np.ndarray, corr: np.ndarray, num_manual: int, names: list, labels):
+    """A second solve with the pairs the first one predicts (:func:`recon.photos.pairs.guided_pairs`).
+
+    Runs when the first round kept fewer than ``GUIDED_BELOW`` pairs; the second result is kept
+    when it succeeds and keeps more pairs. Manual pairs (the last ``num_manual`` rows of ``corr``
+    (P, 2)) stay in. Returns (result, its correspondences (P', 2), diagnostics).
+    """
+    first = int(res.affine.inliers.sum())
+    diag = {"first_round_pairs": int(len(corr)), "first_round_inliers": first, "used": False}
+    if first >= GUIDED_BELOW:
+        return res, corr, diag
+    guided = _predicted_pairs(res, obs, names, labels)
+    diag["pairs"] = int(len(guided))
+    if len(guided) <= first:
+        return res, corr, diag
+    say(f"reconstruct: {len(guided)} pairs predicted by the first solution ({first} kept), solving again ...")
+    pairs = np.vstack([guided, corr[len(corr) - num_manual:]]).astype(int)
+    try:
+        second = solve(pairs, reuse=res)  # the same projective and quasi-affine strata
+    except ReconError as e:
+        diag["refused"] = e.reason
+        return res, corr, diag
+    diag["inliers"] = int(second.affine.inliers.sum())
+    if diag["inliers"] <= first:
+        return res, corr, diag
+    diag["used"] = True
+    return second, pairs, diag
+
+
+def _predicted_pairs(res, obs: np.ndarray, names: list, labels) -> np.ndarray:
+    """(P, 2) pairs of tracks only in A and only in B that ``res``'s affine map joins, less the
+    user's exclusions."""
+    from .pairs import AffinePairs, drop_excluded, guided_pairs, tracks_in_polygon
+
+    in_a = tracks_in_polygon(obs, names, labels, "A")
+    in_b = tracks_in_polygon(obs, names, labels, "B")
+    guided = guided_pairs(res, obs, in_a & ~in_b, in_b & ~in_a)
+    return drop_excluded(AffinePairs(guided, []), obs, names, labels.excluded).pairs
+
+
+def intrinsics_hint(K: np.ndarray, model: str, *, aspect_tol: float = 5e-3, skew_tol: float = 2e-3) -> str | None:
+    """A sentence for the user when a general K (3, 3) looks unconstrained: digital cameras have
+    square pixels and no skew, so fv/fu off 1 by more than ``aspect_tol`` or |s|/fu above
+    ``skew_tol`` says the views do not pin those parameters down (e.g. rotations about one axis
+    only: photos taken walking along a facade). None when K looks like a camera's."""
+    if model != "general":
+        return None
+    aspect, skew = K[1, 1] / K[0, 0], K[0, 1] / K[0, 0]
+    if abs(aspect - 1) <= aspect_tol and abs(skew) <= skew_tol:
+        return None
+    return (f"the general K has fv/fu = {aspect:.4f} and skew/fu = {skew:.2g}, where a camera has 1 and 0: "
+            "these views probably do not fix the aspect ratio (rotations about one axis only). Run again with "
+            "--intrinsics square_pixels (or zero_skew) unless the pixels are known not to be square.")
+
+
+def pure_translation(res, obs: np.ndarray, faces: list, names: list, max_rotation_deg: float = 0.5,
+                     min_points: int = 8) -> list[dict]:
+    """WH02 standard homographies (σ) of the faces between view 0 and every view that differs
+    from it by a pure translation (rotation under ``max_rotation_deg``); empty when none does.
+    ``obs`` (M, N, 2) pixels; ``faces`` column index arrays."""
+    from ..homography import pure_translation_homographies
+
+    u = res.projective.undistort(obs)
+    out = []
+    for i in range(1, len(names)):
+        R = res.metric.rotations[i] @ res.metric.rotations[0].T
+        angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+        if angle >= max_rotation_deg:
+            continue
+        pairs = []
+        for f in faces:
+            seen = f[np.isfinite(u[0, f, 0]) & np.isfinite(u[i, f, 0])]
+            if len(seen) >= min_points:
+                pairs.append((u[0, seen], u[i, seen]))
+        try:
+            planes = pure_translation_homographies(pairs)
+        except ReconError as e:
+            planes = [{"error": e.message}]
+        out.append({"views": [names[0], names[i]], "rotation_deg": angle, "planes": planes})
+    return out
+
+
+def observations_used(res, obs: np.ndarray, max_px: float = 4.0) -> np.ndarray:
+    """(M, N) bool: observations the result explains: not rejected as outliers by the engine,
+    in front of the camera, and reprojected within ``max_px`` (or 4 RMS) by recon's final model.
+    ``obs`` (M, N, 2) pixels."""
+    from ..bundle import distorted_projection
+
+    m = res.metric
+    u = res.metric_observations(obs)
+    X = m.points
+    depth = np.einsum("mij,nj->mni", m.rotations, X[:, :3])[..., 2] + m.translations[:, None, 2] * X[None, :, 3]
+    with np.errstate(invalid="ignore"):
+        err = np.linalg.norm(distorted_projection(m.K, m.radial, m.rotations, m.translations, X,
+                                                  res.projective.undistorted if m.raw_pixels else None) - u, axis=-1)
+        return np.isfinite(err) & (err < max(max_px, 4.0 * m.rms)) & (depth > 0)
+
+
+def save_solution(path: str, sol: Solution, *, refined: bool, settings: str) -> None:
+    """Write ``sol`` to ``path`` (.npz; the caller moves it into place): the keys the compare
+    and export stages read, ``refined`` and the workspace ``settings`` it was made with."""
+    res = sol.result
+    np.savez(
+        path, names=np.array(sol.names), size=np.array(sol.size), K=res.K, points=res.points, used=sol.used,
+        rotations=res.metric.rotations, translations=res.metric.translations,
+        observations=sol.observations, correspondences=sol.correspondences, inliers=res.affine.inliers,
+        keypoint=sol.keypoint, intrinsics_model=np.array(sol.intrinsics_model), scenario=np.array(sol.scenario),
+        refined=np.array(bool(refined)), settings=np.array(settings),
+        diagnostics=np.array(json.dumps(sol.diagnostics)),
+    )
