@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from recon import ReconError
-from recon.photos.lines import associate, merge_collinear, refine_to_edges, vanishing_candidates
+from recon.photos.lines import BEAM, Candidate, associate, rays_fundamental, vanishing_candidates
 from recon.photos.pipeline import run
-from recon.photos.vanishing import vanishing_point_covariance
+from recon.photos.segments import merge_collinear, refine_to_edges
+from recon.photos.vanishing import direction_covariance, nominal_frame, vanishing_point_covariance
 
 FACADE = Path(__file__).resolve().parents[1] / "sample_data" / "facade"
 
@@ -76,7 +77,7 @@ def test_candidates_find_three_directions_among_clutter():
     th = rng.uniform(0, np.pi, 40)
     clutter = np.c_[a, a + rng.uniform(40, 120, (40, 1)) * np.c_[np.cos(th), np.sin(th)]]
     seg = np.vstack([_segments_towards(v, rng, 25) for v in truth] + [clutter])
-    found = vanishing_candidates(seg, tol_px=1.0, rng=np.random.default_rng(0))[:3]
+    found = [(h[:2] / h[2], m) for h, m, _ in vanishing_candidates(seg, tol_px=1.0, rng=np.random.default_rng(0))[:3]]
     for v in truth:
         # the nearest of the three strongest, within 4 σ of its covariance (its lines' noise)
         c = min(found, key=lambda c: np.linalg.norm(c[0] - v))
@@ -84,6 +85,13 @@ def test_candidates_find_three_directions_among_clutter():
         C = vanishing_point_covariance(seg[c[1]], c[0], 0.15)
         assert np.sqrt(e @ np.linalg.solve(C, e)) < 4.0
         assert len(c[1]) >= 20  # most of its 25 segments, few of the clutter
+
+
+def _candidate(v, seg, frame, score):
+    """A Candidate at pixel v (2,) with the covariance of segments (S, 4) towards it (0.3 px)."""
+    r = frame @ np.r_[v, 1.0]
+    r /= np.linalg.norm(r)
+    return Candidate(r, direction_covariance(seg, r, frame, 0.3), np.arange(len(seg)), score)
 
 
 def _camera(R, t, K):
@@ -114,6 +122,7 @@ def test_association_matches_directions_across_images_whatever_their_order():
             if i != j:
                 F[(i, j)] = _fundamental(cams[i], cams[j])
     orders = [[0, 1, 2], [2, 0, 1], [1, 2, 0]]
+    frame = nominal_frame(np.array([400.0, 300.0]))
     candidates = []
     for m, P in enumerate(cams):
         cands = []
@@ -121,11 +130,12 @@ def test_association_matches_directions_across_images_whatever_their_order():
             h = P @ np.r_[dirs[k], 0]
             v = h[:2] / h[2]
             seg = _segments_towards(v, rng, 12)
-            cands.append((v + rng.normal(0, 1, 2), np.arange(12), 1000.0 - 10 * k, vanishing_point_covariance(seg, v, 0.3)))
+            cands.append(_candidate(v + rng.normal(0, 1, 2), seg, frame, 1000.0 - 10 * k))
         false = np.array([rng.uniform(-2000, 2000), rng.uniform(-2000, 2000)])
-        cands.append((false, np.arange(5), 300.0, np.eye(2) * 4.0))
+        cands.append(_candidate(false, _segments_towards(false, rng, 5), frame, 300.0))
         candidates.append(cands)
-    chains = associate(candidates, F, np.array([400.0, 300.0]))
+    chains = associate(candidates, rays_fundamental(F, frame)).chains
+    assert len(chains) == 3
     for chain in chains:
         directions = {orders[m][c] for m, c in chain.items()}
         assert len(chain) == 3 and len(directions) == 1
@@ -208,21 +218,22 @@ def test_found_lines_are_in_the_report_in_the_labels_layout(facade, facade_out):
     assert page.count("(found by recon)") == len(labels["images"])
 
 
-def test_association_stays_fast_when_everything_agrees():
+def test_association_is_a_beam_search_when_everything_agrees():
     # ten images of six candidates each and no epipolar geometry to tell them apart: every chain
-    # is admissible (7¹⁰ of them); the beam search still returns three disjoint chains at once
-    import time
-
+    # is admissible (7¹⁰ of them); the beam search scores at most rounds × images × beam ×
+    # candidates of them (a search that tried them all would score 2.8e8), and still returns
+    # three disjoint chains, of the strongest candidates
     rng = np.random.default_rng(0)
-    candidates = [[(rng.uniform(-3000, 3000, 2), np.arange(5), float(rng.uniform(100, 1000)), np.eye(2))
-                   for _ in range(6)] for _ in range(10)]
-    t = time.perf_counter()
-    chains = associate(candidates, {}, np.array([400.0, 300.0]))
-    assert time.perf_counter() - t < 5.0
+    frame = nominal_frame(np.array([400.0, 300.0]))
+    candidates = [[_candidate(rng.uniform(-3000, 3000, 2), _segments_towards(rng.uniform(-3000, 3000, 2), rng, 5),
+                              frame, float(rng.uniform(100, 1000))) for _ in range(6)] for _ in range(10)]
+    found = associate(candidates, {})
+    assert 0 < found.scored <= 3 * 10 * BEAM * 6
+    chains = found.chains
     assert len(chains) == 3 and all(len(c) == 10 for c in chains)
     for m in range(10):
         assert len({c[m] for c in chains}) == 3
-        best3 = sorted(range(6), key=lambda k: -candidates[m][k][2])[:3]
+        best3 = sorted(range(6), key=lambda k: -candidates[m][k].score)[:3]
         assert {c[m] for c in chains} == set(best3)  # the strongest candidates, one per chain
 
 

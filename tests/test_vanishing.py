@@ -11,7 +11,8 @@ import pytest
 from recon import ReconError
 from recon.photos.pipeline import run
 from recon.photos.render import make_vanishing
-from recon.photos.vanishing import vanishing_point, vanishing_point_covariance
+from recon.photos.vanishing import (direction_covariance, direction_of_segments, nominal_frame, pixel_from_direction,
+                                    segment_frame, vanishing_point, vanishing_point_covariance)
 
 from .conftest import render_scene
 
@@ -54,6 +55,80 @@ def test_vanishing_point_covariance_matches_the_spread_of_noisy_segments():
     w_pred, w_meas = np.linalg.eigvalsh(predicted), np.linalg.eigvalsh(measured)
     np.testing.assert_allclose(np.sqrt(w_meas), np.sqrt(w_pred), rtol=0.1)
     assert np.sqrt(w_pred[1]) > 20 * np.sqrt(w_pred[0])  # long along the lines, short across
+
+
+def _towards(v, starts, length=300.0):
+    """Segments (S, 4) from the points ``starts`` (S, 2) towards the homogeneous point v (3,)."""
+    d = v[:2] - starts * v[2]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.c_[starts, starts + length * d]
+
+
+def test_parallel_segments_meet_at_infinity_without_a_division():
+    # segments parallel in the image: their point is at infinity (third coordinate zero within
+    # its σ), it has a finite covariance, and no pixel is made of it
+    rng = np.random.default_rng(3)
+    starts = np.array([[100.0, 200.0], [150.0, 420.0], [80.0, 330.0], [120.0, 520.0]])
+    seg = _towards(np.array([1.0, 0.2, 0.0]), starts) + rng.normal(0, 0.3, (4, 4))
+    T = nominal_frame(np.array([400.0, 300.0]))
+    v = direction_of_segments(seg, T)
+    C = direction_covariance(seg, v, T, 0.3)
+    assert np.all(np.isfinite(C)) and abs(v[2]) < 3 * np.sqrt(C[2, 2])
+    p, Cp = pixel_from_direction(v, C, T)
+    assert np.isnan(p).all() and np.isnan(Cp).all()
+
+
+def test_homogeneous_covariance_matches_the_spread_near_infinity():
+    # four segments towards a point 40 000 px out (a facade seen nearly face-on), 0.5 px end-point
+    # noise: the rank-2 covariance of the unit point against 3000 noisy draws (both axes within 10 %)
+    rng = np.random.default_rng(8)
+    T = nominal_frame(np.array([400.0, 300.0]))
+    truth = np.array([40000.0, 900.0, 1.0])
+    seg = _towards(truth, np.array([[100.0, 150.0], [120.0, 450.0], [60.0, 300.0], [200.0, 560.0]]), 500.0)
+    v0 = T @ truth
+    v0 /= np.linalg.norm(v0)
+    predicted = direction_covariance(seg, v0, T, 0.5)
+    draws = []
+    for _ in range(3000):
+        v = direction_of_segments(seg + rng.normal(0, 0.5, seg.shape), T)
+        draws.append(v * np.sign(v @ v0))
+    measured = np.cov(np.array(draws).T)
+    E = np.linalg.svd(np.eye(3) - np.outer(v0, v0))[0][:, :2]  # the tangent plane at the point
+    np.testing.assert_allclose(np.sqrt(np.linalg.eigvalsh(E.T @ measured @ E)),
+                               np.sqrt(np.linalg.eigvalsh(E.T @ predicted @ E)), rtol=0.1)
+    # finite within its precision: a pixel, with the covariance the pixel formula gives
+    p, Cp = pixel_from_direction(v0, predicted, T)
+    np.testing.assert_allclose(p, truth[:2], rtol=1e-9)
+    np.testing.assert_allclose(Cp, vanishing_point_covariance(seg, truth[:2], 0.5), rtol=1e-6)
+
+
+def test_drawn_lines_parallel_in_one_image_are_left_out_there():
+    from recon.photos.labels import Labels
+    from recon.photos.vanishing import observations_from_lines
+
+    rng = np.random.default_rng(2)
+    starts = np.array([[100.0, 200.0], [150.0, 420.0], [80.0, 330.0]])
+
+    def direction(v):
+        return _towards(np.asarray(v, float), starts) + rng.normal(0, 0.2, (3, 4))
+
+    far, up, side = [3000.0, 250.0, 1.0], [380.0, -5000.0, 1.0], [-2000.0, 300.0, 1.0]
+    lines = {"a.jpg": [direction(far), direction(up), direction(side)],
+             "b.jpg": [direction([1.0, 0.05, 0.0]), direction(up), direction(side)],  # face-on: parallel
+             "c.jpg": [direction(far), direction(up), np.zeros((0, 4))]}
+    obs = observations_from_lines(Labels("vanishing", {}, lines=lines), ["a.jpg", "b.jpg", "c.jpg"])
+    assert obs.at_infinity[1, 0] and np.isnan(obs.points[1, 0]).all()
+    assert np.isfinite(obs.points[[0, 2], 0]).all() and np.isfinite(obs.points[:, 1]).all()
+    assert np.isnan(obs.points[2, 2]).all() and not obs.at_infinity[2, 2]
+    # with direction 1 parallel in c.jpg too it is left in one image: refused, saying where and why
+    lines["c.jpg"][0] = direction([1.0, 0.05, 0.0])
+    lines["a.jpg"][2] = np.zeros((0, 4))
+    with pytest.raises(ReconError) as e:
+        observations_from_lines(Labels("vanishing", {}, lines=lines), ["a.jpg", "b.jpg", "c.jpg"])
+    assert e.value.reason == "too_few_lines"
+    msg = e.value.message
+    assert "Direction 1 has a vanishing point in 1 image(s) (a.jpg)" in msg
+    assert "b.jpg (3 segments, parallel within their precision)" in msg and "c.jpg (3 segments" in msg
 
 
 #: the rendered building's lens (the other scenes' mild barrel distortion)

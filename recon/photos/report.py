@@ -47,20 +47,26 @@ def report_json(rec, model: ExportedModel, comparison: dict | None = None) -> di
 
 
 def against_ground_truth(path: str, report: dict, names, rotations, translations) -> dict:
-    """K, principal point and camera centres of recon (and COLMAP) against ground_truth.json.
+    """K, principal point, camera centres and rotations of recon (and COLMAP) against
+    ground_truth.json.
 
     Camera centre errors are after a similarity alignment of the centres, over the RMS spread of
-    the true centres. ``names`` (M,) recon's views; ``rotations`` (M, 3, 3), ``translations``
-    (M, 3) recon's cam_from_world.
+    the true centres; rotation errors (degrees) after the rotation that best aligns the two
+    worlds (the chordal mean of R_trueᵀ R over the views), so that they do not depend on how
+    well the centres fix the alignment (a camera walking along a line leaves its roll free).
+    ``names`` (M,) recon's views; ``rotations`` (M, 3, 3), ``translations`` (M, 3) recon's
+    cam_from_world.
     """
     with open(path) as f:
         gt = json.load(f)
     K = np.array(gt["K"])
     C_true = {c["name"]: -np.array(c["cam_from_world_R"]).T @ np.array(c["cam_from_world_t"]) for c in gt["cameras"]}
+    R_true = {c["name"]: np.array(c["cam_from_world_R"]) for c in gt["cameras"]}
     out = {"K": gt["K"], "distortion": gt.get("distortion")}
-    Ks, centres = _cameras_of_each(report, names, rotations, translations)
+    Ks, centres, Rs = _cameras_of_each(report, names, rotations, translations)
     for who, Kx in Ks.items():
         out[who] = _errors_of(Kx, centres[who], K, C_true, names)
+        out[who].update(_rotation_errors(Rs[who], R_true, names))
     std = report.get("K_std")
     if std and std["u0"] > 0 and std["v0"] > 0:
         out["recon"].update(_errors_in_sigma(Ks["recon"], K, std))
@@ -72,19 +78,35 @@ def against_ground_truth(path: str, report: dict, names, rotations, translations
     return out
 
 
-def _cameras_of_each(report: dict, names, rotations, translations) -> tuple[dict, dict]:
-    """{who: K (3, 3)} and {who: {image: camera centre (3,)}} of recon and of the COLMAP
-    references in ``report``."""
+def _cameras_of_each(report: dict, names, rotations, translations) -> tuple[dict, dict, dict]:
+    """{who: K (3, 3)}, {who: {image: camera centre (3,)}} and {who: {image: cam_from_world
+    rotation (3, 3)}} of recon and of the COLMAP references in ``report``."""
     centres = {"recon": {n: -rotations[m].T @ translations[m] for m, n in enumerate(names)}}
+    Rs = {"recon": {n: np.asarray(rotations[m]) for m, n in enumerate(names)}}
     Ks = {"recon": np.array(report["K"])}
     for who in ("colmap", "colmap_pp_refined"):
         if who in report:
             Ks[who] = np.array(report[who]["K"])
-            centres[who] = {}
+            centres[who], Rs[who] = {}, {}
             for name, P in report[who].get("cameras", {}).items():
                 P = np.array(P)
                 centres[who][name] = -P[:, :3].T @ P[:, 3]
-    return Ks, centres
+                Rs[who][name] = P[:, :3]
+    return Ks, centres, Rs
+
+
+def _rotation_errors(R: dict, R_true: dict, names) -> dict:
+    """{"rotation_error_deg": [per common view]} of rotations R {image: (3, 3)} against R_true,
+    after the best rotation between the worlds; empty with fewer than two common views."""
+    from ..linalg import nearest_rotation
+
+    common = [n for n in names if n in R and n in R_true]
+    if len(common) < 2:
+        return {}
+    G = [R_true[n].T @ R[n] for n in common]  # true world from this world, per view
+    mean = nearest_rotation(sum(G))
+    cos = [(np.trace(g.T @ mean) - 1) / 2 for g in G]
+    return {"rotation_error_deg": [float(np.degrees(np.arccos(np.clip(c, -1, 1)))) for c in cos]}
 
 
 def _errors_of(Kx: np.ndarray, centres: dict, K: np.ndarray, C_true: dict, names) -> dict:

@@ -165,7 +165,8 @@ def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     points, cov = vanishing_observations(labels, photos, undistort)
     observations = np.concatenate([tracks.observations, points], axis=1)
     covariance = np.concatenate([np.full((M, N, 2, 2), np.nan), cov], axis=1)
-    p4, p5, p6, p7 = ordinary_tracks(tracks.observations, image_size=size)
+    # from the observations the projective adjustment kept: an outlier track loses its views there
+    p4, p5, p6, p7 = ordinary_tracks(proj.without_outliers(tracks.observations), image_size=size)
     v = N + np.arange(3)
     pairs = np.array([[v[0], v[0]], [v[1], v[1]], [v[2], v[2]], [p4, p6], [p5, p7]])
     at_infinity = np.zeros(N + 3, bool)
@@ -213,27 +214,35 @@ def _check_detection_regions(labels, photos: list) -> None:
 
 def detect_lines(ws: Workspace, labels, photos: list, observations: np.ndarray, undistort=None, projective=None):
     """labels.json gives no lines: find them inside each image's polygon A
-    (:mod:`recon.photos.lines`); ``projective``, the tracks' projective reconstruction, gives
-    the epipolar geometry that joins the directions across the images. Returns the labels with
-    the lines and their estimated end-point noise, and the diagnostics entry: the segments per
-    direction per image, the noise and the vanishing points (px)."""
+    (:mod:`recon.photos.directions`); ``projective``, the tracks' projective reconstruction
+    (made here with ``undistort`` when not given), joins the directions across the images and
+    decides which three can be the plane at infinity. Returns the labels with the lines and
+    their estimated end-point noise, and the diagnostics entry: the segments per direction per
+    image, the noise and the vanishing points (px)."""
     import cv2
 
-    from .lines import detect_vanishing_lines
+    from .directions import detect_vanishing_lines
 
     _check_detection_regions(labels, photos)
+    if projective is None:
+        undistort, _, projective = _lens_of_tracks(observations, list_images(ws.image_dir, read=False)[2])
     say("vanishing: no lines in labels.json, finding them with OpenCV's line segment detector inside polygon A ...")
-    grays = [cv2.imread(os.path.join(ws.image_dir, n), cv2.IMREAD_GRAYSCALE) for n in photos]
+    names, images, _ = list_images(ws.image_dir)  # decoded once per run
+    grays = [cv2.cvtColor(images[names.index(n)], cv2.COLOR_BGR2GRAY) for n in photos]
+    seen = np.isfinite(projective.without_outliers(observations)[..., 0])
     found = detect_vanishing_lines(grays, [labels.polygons[n]["A"] for n in photos], observations,
                                    np.random.default_rng(LINE_DETECTION_SEED), undistort=undistort,
-                                   cameras=None if projective is None else projective.cameras,
-                                   normalized_from_pixel=None if projective is None else projective.normalized_from_pixel)
+                                   cameras=projective.cameras, normalized_from_pixel=projective.normalized_from_pixel,
+                                   points=projective.points, seen=seen, names=photos)
+    del grays
     lines = {photos[m]: segs for m, segs in found.lines.items()}
     diag = {
         "sigma_px": found.sigma_px,
         "sigma_scatter_px": found.sigma_scatter_px,
         "covariance_scale": found.covariance_scale,
         "segments": {n: [len(s) for s in lines[n]] for n in photos},
+        "support": {n: found.support[m].tolist() for m, n in enumerate(photos)},
+        "directions": found.directions,
         "vanishing_points_px": {n: found.points[m].tolist() for m, n in enumerate(photos)},
         "lines": {n: [np.round(s, 2).tolist() for s in lines[n]] for n in photos},
     }
