@@ -69,7 +69,8 @@ def _workspace(args):
     images, labels, out = _scene_paths(args)
     return Workspace(image_dir=images, labels_path=labels, out=out, camera_model=args.camera_model,
                      intrinsics=args.intrinsics, verbose=args.verbose, matcher=args.matcher, overlap=args.overlap,
-                     vocab_tree=args.vocab_tree, refine=not args.no_refine, principal_point=args.principal_point)
+                     vocab_tree=args.vocab_tree, refine=not args.no_refine, principal_point=args.principal_point,
+                     accept_implausible=args.accept_implausible)
 
 
 def _cmd_stage(args) -> int:
@@ -106,7 +107,11 @@ def _print_summary(report: dict, out: str) -> None:
     hint = report.get("diagnostics", {}).get("intrinsics_hint")
     if hint:
         print(f"note: {hint}")
-    if "colmap" in report:
+    for warning in report.get("warnings", []):
+        print(f"WARNING: {warning}")
+    if "error" in report.get("colmap", {}):
+        print(f"COLMAP: its reference failed ({report['colmap']['error']}): no comparison")
+    elif "colmap" in report:
         Kc = np.array(report["colmap"]["K"])
         print(f"COLMAP: K = [[{Kc[0, 0]:.1f}, 0, {Kc[0, 2]:.1f}], [0, {Kc[1, 1]:.1f}, {Kc[1, 2]:.1f}]]  "
               f"{report['colmap']['distortion']}  ({report['colmap']['num_images_registered']} images)")
@@ -130,7 +135,8 @@ def _print_summary(report: dict, out: str) -> None:
                 pp_sigma = f" ({sigma:.1f} σ)" if sigma is not None else ""
                 print(f"vs ground truth, {who}: focal {100 * g[who]['focal_rel_error']:.2f} %, principal point "
                       f"{g[who]['principal_point_error_px']:.1f} px{pp_sigma}{extra}")
-    print(f"results in {out}/ (points.ply, model/, model_text/, report.json, report.html" + (", colmap/)" if "colmap" in report else ")"))
+    with_colmap = "K" in report.get("colmap", {})
+    print(f"results in {out}/ (points.ply, model/, model_text/, report.json, report.html" + (", colmap/)" if with_colmap else ")"))
 
 
 def _cmd_label(args) -> int:
@@ -168,7 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Calibrated camera and metric 3-D points from uncalibrated photographs of two "
         "objects related by a 3-D affine map (stratified reconstruction, Zhang, Wu & Hu 2005).",
     )
-    p.add_argument("--verbose", "-v", action="store_true", help="log what each stage does")
+    _verbose_argument(p, default=False)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_simulate(sub)
     _add_run(sub)
@@ -176,6 +182,13 @@ def build_parser() -> argparse.ArgumentParser:
     for name, text in STAGE_HELP.items():
         _add_stage(sub, name, text)
     return p
+
+
+def _verbose_argument(parser, default=argparse.SUPPRESS) -> None:
+    """-v/--verbose, on the top-level parser and on every subcommand (before or after it: the
+    subcommand's copy leaves the top-level value alone unless given)."""
+    parser.add_argument("--verbose", "-v", action="store_true", default=default,
+                        help="log what each stage does, and print the traceback of an internal error")
 
 
 def _add_simulate(sub) -> None:
@@ -201,6 +214,7 @@ def _add_simulate(sub) -> None:
     s.add_argument("--json", metavar="PATH", help="write the summary as JSON")
     s.add_argument("--plots", metavar="DIR", help="write PNG plots of std against noise")
     s.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    _verbose_argument(s)
     s.set_defaults(func=_cmd_simulate)
 
 
@@ -217,6 +231,7 @@ def _add_run(sub) -> None:
     )
     _scene_arguments(r)
     r.add_argument("--no-colmap", action="store_true", help="skip COLMAP's reference reconstruction")
+    _verbose_argument(r)
     r.set_defaults(func=_cmd_run)
 
 
@@ -236,6 +251,7 @@ def _add_label(sub) -> None:
     lb.add_argument("--out", help="workspace of the automatic pair search (default: SCENE_DIR/out)")
     lb.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default: a free one)")
     lb.add_argument("--no-browser", action="store_true", help="print the address only; do not open a browser")
+    _verbose_argument(lb)
     lb.set_defaults(func=_cmd_label)
 
 
@@ -243,6 +259,7 @@ def _add_stage(sub, name: str, text: str) -> None:
     st = sub.add_parser(name, help=f"stage: {text}", description=f"One stage of `recon run`: {text}. "
                         "Skipped when its output is newer than its inputs (unless --force).")
     _scene_arguments(st)
+    _verbose_argument(st)
     st.set_defaults(func=_cmd_stage)
 
 
@@ -270,9 +287,16 @@ def _scene_arguments(r) -> None:
                    help="use COLMAP's keypoints as they are: no sub-pixel alignment of the observations' "
                    "patches, and no dropping of those that do not match their track (a reconstruction "
                    "made the other way is redone; the vanishing scenario is never refined)")
+    r.add_argument("--accept-implausible", action="store_true",
+                   help="write a result that fails the self-check (a K no real camera has, too few agreeing "
+                   "pairs, a metric model far worse than the projective one, ...) instead of refusing it; "
+                   "report.json and report.html then carry the warnings")
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command. Exit codes: 0 done, 2 refused (a :class:`ReconError`: bad input or
+    degenerate geometry, with what to change), 1 an internal error (a bug: one line, the
+    traceback with -v), 130 interrupted."""
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
@@ -282,6 +306,18 @@ def main(argv: list[str] | None = None) -> int:
     except ReconError as e:
         print(f"recon: error: {e.message} [{e.reason}]", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("recon: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001  never a traceback for the user: one line, the rest with -v
+        where = getattr(e, "recon_stage", args.command)
+        print(f"recon: internal error in stage {where}: {type(e).__name__}: {e}; rerun with -v for the traceback",
+              file=sys.stderr)
+        if args.verbose:
+            import traceback
+
+            traceback.print_exc()
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -41,7 +41,7 @@ from .labels import load_labels
 from .scenarios import check_scenario, refined_inputs, scenario_inputs
 from .solve import save_solution, solve_scene
 from .workspace import (Workspace, current, made_with, principal_point_pixels, record_time, replace_atomic, say,
-                        timings)
+                        stage, timings)
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +51,7 @@ STAGES = ("features", "match", "reconstruct", "colmap", "compare", "export")
 UNREFINED_SCENARIOS = ("vanishing",)
 
 
+@stage("features")
 def stage_features(ws: Workspace, force: bool = False) -> str:
     """SIFT features into ``.work/database.db``; returns its path."""
     from .colmap_db import extract, extraction_threads
@@ -77,6 +78,7 @@ def stage_features(ws: Workspace, force: bool = False) -> str:
     return db
 
 
+@stage("match")
 def stage_match(ws: Workspace, force: bool = False) -> str:
     """Exhaustive verified matching in the database (several models per pair)."""
     from .colmap_db import clear_matches, match
@@ -103,6 +105,7 @@ def stage_match(ws: Workspace, force: bool = False) -> str:
     return db
 
 
+@stage("reconstruct")
 def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     """Tracks, A/B pairs and the stratified reconstruction into ``.work/reconstruction.npz``."""
     out = ws.work_path("reconstruction.npz")
@@ -120,7 +123,8 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     sc = scenario_inputs(ws, labels, photos)
     if ws.refine and labels.scenario not in UNREFINED_SCENARIOS:
         sc = refined_inputs(ws, sc, photos)
-    solution = solve_scene(sc, labels, size, intrinsics=ws.intrinsics, principal_point=principal_point)
+    solution = solve_scene(sc, labels, size, intrinsics=ws.intrinsics, principal_point=principal_point,
+                           accept_implausible=ws.accept_implausible)
     tmp = out + ".tmp.npz"
     save_solution(tmp, solution, refined=ws.refine, settings=ws.reconstruction_settings())
     replace_atomic(tmp, out)
@@ -128,6 +132,7 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     return out
 
 
+@stage("colmap")
 def stage_colmap(ws: Workspace, force: bool = False) -> str:
     """COLMAP's own default pipeline (own database) into ``colmap/``: the reference."""
     from .colmap_db import extract_and_match
@@ -137,6 +142,8 @@ def stage_colmap(ws: Workspace, force: bool = False) -> str:
     if not force and current([os.path.join(final, "images.bin")], ws.image_files()):
         say("colmap: current, skipped")
         return final
+    if os.path.exists(ws.work_path(COLMAP_ERROR)):
+        os.remove(ws.work_path(COLMAP_ERROR))
     say("colmap: COLMAP's own pipeline (reference) ...")
     t = time.perf_counter()
     os.makedirs(ws.work, exist_ok=True)
@@ -168,6 +175,7 @@ def stage_colmap(ws: Workspace, force: bool = False) -> str:
     return final
 
 
+@stage("compare")
 def stage_compare(ws: Workspace, force: bool = False) -> str:
     """recon against COLMAP into ``.work/comparison.json``."""
     import pycolmap
@@ -178,9 +186,9 @@ def stage_compare(ws: Workspace, force: bool = False) -> str:
 
     out = ws.work_path("comparison.json")
     rec_path, ref_path = ws.work_path("reconstruction.npz"), ws.path("colmap")
-    for p, stage in ((rec_path, "reconstruct"), (ref_path, "colmap")):
+    for p, maker in ((rec_path, "reconstruct"), (ref_path, "colmap")):
         if not os.path.exists(p):
-            raise ReconError("missing_stage", f"{p} does not exist; run `recon {stage}` first.")
+            raise ReconError("missing_stage", f"{p} does not exist; run `recon {maker}` first.")
     if not force and current([out], [rec_path, os.path.join(ref_path, "images.bin")]):
         say("compare: current, skipped")
         return out
@@ -204,10 +212,14 @@ def stage_compare(ws: Workspace, force: bool = False) -> str:
     return out
 
 
+#: why COLMAP's reference (or the comparison with it) failed in the last run, for the report
+COLMAP_ERROR = "colmap_error.json"
+
 #: what the export stage writes into OUT/, report.json last: its presence says the export is done
 EXPORTED = ("points.ply", "model", "model_text", "report.html", "report.json")
 
 
+@stage("export")
 def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = None) -> str:
     """points.ply (Open3D), model/ and model_text/ (COLMAP), report.html and report.json."""
     from .export import exported_model, write_exports
@@ -223,7 +235,7 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
         # COLMAP): not this result's
         say("export: the comparison with COLMAP is older than the reconstruction; left out (run `recon compare`)")
         os.remove(cmp_path)
-    inputs = [rec_path] + ([cmp_path] if os.path.exists(cmp_path) else [])
+    inputs = [rec_path] + [p for p in (cmp_path, ws.work_path(COLMAP_ERROR)) if os.path.exists(p)]
     if not force and current([report_path, ws.path("points.ply"), ws.path("model")], inputs):
         say("export: current, skipped")
         return report_path
@@ -233,11 +245,20 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
     photos, all_images, _ = list_images(ws.image_dir)
     images = [all_images[photos.index(str(n))] for n in rec["names"]]  # one per view
     model = exported_model(rec, images)
+    if not model.keep.any():
+        raise ReconError(
+            "no_points",
+            "The reconstruction has no point that two of its observations explain, so there is nothing to "
+            "export: the result does not fit the images. Check the labels and pairs, or add views.",
+        )
     tmp = ws.work_path("export.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     os.makedirs(tmp)
     write_exports(tmp, model)
-    report = report_json(rec, model, json.load(open(cmp_path)) if os.path.exists(cmp_path) else None)
+    comparison = json.load(open(cmp_path)) if os.path.exists(cmp_path) else None
+    if comparison is None and os.path.exists(ws.work_path(COLMAP_ERROR)):
+        comparison = {"colmap": json.load(open(ws.work_path(COLMAP_ERROR)))}
+    report = report_json(rec, model, comparison)
     report["timings"] = _timings_with_export(ws, time.perf_counter() - t)
     gt_path = ground_truth or os.path.join(os.path.dirname(os.path.abspath(ws.labels_path)), "ground_truth.json")
     if os.path.exists(gt_path):
@@ -301,11 +322,28 @@ def run_workspace(ws: Workspace, *, colmap: bool = True, ground_truth: str | Non
     stage_match(ws, force)
     stage_reconstruct(ws, force)
     if colmap:
-        stage_colmap(ws, force)
-        stage_compare(ws, force)
+        _reference(ws, force)
     path = stage_export(ws, force, ground_truth)
     with open(path) as f:
         return json.load(f)
+
+
+def _reference(ws: Workspace, force: bool) -> None:
+    """COLMAP's reference and the comparison with it. Their failure (too few images registered,
+    or an error inside COLMAP) does not cost the user recon's result: the reason is kept in
+    ``.work/colmap_error.json`` and the report says the comparison is missing and why."""
+    try:
+        stage_colmap(ws, force)
+        stage_compare(ws, force)
+    except Exception as e:  # noqa: BLE001  whatever COLMAP raises, recon's own result stands
+        reason = e.message if isinstance(e, ReconError) else f"{type(e).__name__}: {e}"
+        say(f"colmap: the reference failed ({reason}); recon's result is written without the comparison")
+        log.info("COLMAP's reference failed", exc_info=True)
+        if os.path.exists(ws.work_path("comparison.json")):
+            os.remove(ws.work_path("comparison.json"))
+        with open(ws.work_path(COLMAP_ERROR) + ".tmp", "w") as f:
+            json.dump({"error": reason}, f)
+        replace_atomic(ws.work_path(COLMAP_ERROR) + ".tmp", ws.work_path(COLMAP_ERROR))
 
 
 def check_inputs(ws: Workspace) -> None:

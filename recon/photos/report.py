@@ -41,6 +41,10 @@ def report_json(rec, model: ExportedModel, comparison: dict | None = None) -> di
     }
     if "intrinsics_std" in diagnostics["metric"]:  # the precision the images allow (1 σ)
         report["K_std"] = diagnostics["metric"]["intrinsics_std"]
+    if "self_check" in diagnostics:  # every check, passed or not (recon.selfcheck)
+        report["self_check"] = diagnostics["self_check"]
+    if diagnostics.get("warnings"):
+        report["warnings"] = diagnostics["warnings"]
     if comparison:
         report.update(comparison)
     return report
@@ -78,7 +82,7 @@ def _cameras_of_each(report: dict, names, rotations, translations) -> tuple[dict
     centres = {"recon": {n: -rotations[m].T @ translations[m] for m, n in enumerate(names)}}
     Ks = {"recon": np.array(report["K"])}
     for who in ("colmap", "colmap_pp_refined"):
-        if who in report:
+        if "K" in report.get(who, {}):  # not when COLMAP's reference failed ({"error": ...})
             Ks[who] = np.array(report[who]["K"])
             centres[who] = {}
             for name, P in report[who].get("cameras", {}).items():

@@ -118,7 +118,8 @@ def write_report_html(path: str, report: dict, labels, scene: PageScene) -> None
         num_correspondences=report["num_correspondences"], rms=f"{report['reprojection_rms_px']:.3f}",
         scale_gauge=html.escape(report["scale_gauge"]), k_table=_camera_table(report),
         ground_truth="<h2>Against the ground truth</h2>" + gt_html if gt_html else "",
-        comparison=_comparison(report.get("comparison", {})),
+        comparison=_comparison(report.get("comparison", {}), report.get("colmap", {}).get("error")),
+        self_check=_self_check(report), warnings=_warnings(report),
         scene=_scene_3d(scene.points[fin, :3] / scene.points[fin, 3:], scene.colors[fin], centers, scene.names),
         thumbnails="".join(_thumbnails(report, labels, scene)), strata=_strata(report["diagnostics"]),
         timings=_table([[k, _fmt(v, 2)] for k, v in report.get("timings", {}).items()], ["stage", "seconds"]),
@@ -140,7 +141,7 @@ def _camera_table(report: dict) -> str:
         rows.append(["recon, 1 σ", *(_fmt(std[k], 1) for k in ("fu", "fv", "u0", "v0")), _fmt(std["skew"], 3),
                      _fmt(std.get("k1"), 4)])
     for key in ("colmap", "colmap_pp_refined"):
-        if key in report:
+        if "K" in report.get(key, {}):
             Kc, dc = np.array(report[key]["K"]), report[key]["distortion"]
             rows.append([WHO[key], *(_fmt(v, 1) for v in (Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2])), "0",
                          _fmt(dc.get("k", dc.get("k1")), 4)])
@@ -152,14 +153,29 @@ def _camera_table(report: dict) -> str:
     return _table(rows, cols, "k-table")
 
 
-def _comparison(comp: dict) -> str:
-    """recon's cameras (and points) against COLMAP's, per image."""
+def _comparison(comp: dict, error: str | None = None) -> str:
+    """recon's cameras (and points) against COLMAP's, per image; or why there is no comparison."""
+    if error:
+        return f'<p class="warning">The comparison is missing: COLMAP\'s reference failed ({html.escape(error)}).</p>'
     comp_rows = [[n, _fmt(r, 3), _fmt(100 * c, 2) + " %"]
                  for n, r, c in zip(comp.get("images", []), comp.get("rotation_deg", []), comp.get("center_rel", []), strict=False)]
     comp_html = _table(comp_rows, ["image", "rotation difference (deg)", "centre difference (of scene spread)"])
     if "point_rel_rmse" in comp:
         comp_html += f"<p>Points of common tracks ({comp['num_common_points']}): RMSE {100 * comp['point_rel_rmse']:.2f} % of the scene spread, after a similarity alignment.</p>"
     return comp_html
+
+
+def _self_check(report: dict) -> str:
+    """The self-check's table (recon.selfcheck): every check with its value and limit."""
+    checks = report.get("self_check") or {}
+    rows = [[name, _fmt(c["value"], 4), _fmt(c["limit"], 4), "passed" if c["ok"] else "FAILED"]
+            for name, c in checks.items()]
+    return _table(rows, ["check", "value", "limit", ""]) if rows else ""
+
+
+def _warnings(report: dict) -> str:
+    """The run's warnings (a result kept although it failed the self-check), in red at the top."""
+    return "".join(f'<p class="warning"><b>Warning:</b> {html.escape(w)}</p>' for w in report.get("warnings", []))
 
 
 def _ground_truth_table(gt: dict) -> str:
@@ -225,14 +241,16 @@ body {{ font-family: system-ui, sans-serif; margin: 1.5em; color: #222; max-widt
 table {{ border-collapse: collapse; margin: 0.6em 0; }} th, td {{ border: 1px solid #ccc; padding: 3px 8px; text-align: right; }}
 th {{ background: #f3f3f3; }} td:first-child {{ text-align: left; }}
 figure {{ display: inline-block; margin: 4px; }} figcaption {{ font-size: 0.85em; color: #555; }}
-.note {{ color: #555; font-size: 0.9em; }}
+.note {{ color: #555; font-size: 0.9em; }} .warning {{ color: #b00; }}
 </style></head><body>
 <h1>recon report</h1>
+{warnings}
 <p>Scenario <b>{scenario}</b>, intrinsics model <b>{intrinsics_model}</b>;
 {num_images_used} images, {num_points} points, {num_correspondences_used} of
 {num_correspondences} A/B pairs used; reprojection RMS {rms} px.
 Frame: {scale_gauge}.</p>
 <h2>Camera</h2>{k_table}
+<h3>Self-check</h3>{self_check}
 <p class="note">Pixel convention: OpenCV's (the centre of the top-left pixel is (0, 0)); COLMAP's principal point converted.</p>
 {ground_truth}
 <h2>Against COLMAP (after a similarity alignment)</h2>{comparison}

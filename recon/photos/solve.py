@@ -22,7 +22,7 @@ from .workspace import say
 ATTEMPTS = 3  # random streams tried when the engine refuses for a reason a RANSAC draw can cause
 RETRY_REASONS = ("metric_upgrade_failed", "planar_motion", "plane_at_infinity_ambiguous",
                  "plane_at_infinity_undetermined", "conic_not_positive_definite", "no_acceptable_model",
-                 "coplanar_group", "too_few_correspondences")
+                 "coplanar_group", "too_few_correspondences", "implausible_calibration")
 GUIDED_SCENARIOS = ("similar", "affine", "mirror")  # pairs from descriptors; a second round can add more
 GUIDED_BELOW = 300  # inlier pairs of the first round under which the second round runs
 #: fewest A/B pairs the engine is given (its 3-D homography needs five)
@@ -66,20 +66,37 @@ class Solution:
 
 
 def solve_scene(sc: ScenarioInputs, labels, size: tuple, *, intrinsics: str | None = None,
-                principal_point: tuple[float, float] | None = None) -> Solution:
+                principal_point: tuple[float, float] | None = None, accept_implausible: bool = False) -> Solution:
     """The stratified reconstruction of a scene's inputs ``sc`` (views of ``size`` (width,
     height)), with the manual pairs of ``labels``; ``intrinsics`` the model (default general
-    from 3 views, square_pixels from 2), ``principal_point`` (u, v) px held fixed, or None."""
+    from 3 views, square_pixels from 2), ``principal_point`` (u, v) px held fixed, or None.
+
+    Every result is held against :func:`recon.selfcheck.self_check` before it is kept: one that
+    fails it counts as a refusal (``implausible_calibration``, another random stream is tried),
+    unless ``accept_implausible``, which keeps the last such result when no stream gives a
+    plausible one. ``diagnostics["self_check"]`` holds the kept result's checks."""
     inp = engine_inputs(sc, labels)
     say(f"reconstruct: {sc.observations.shape[1]} tracks, {len(inp.pairs)} A/B pairs, stratified ...")
     model = intrinsics or ("general" if len(sc.names) >= 3 else "square_pixels")
     solve = _solver(inp, sc.faces, labels.scenario, size, model, principal_point)
     extra = dict(sc.diagnostics)
-    res, extra["attempts"] = solve_with_restarts(solve, inp.pairs)
+    res, extra["attempts"] = solve_with_restarts(solve, inp.pairs, accept_implausible=accept_implausible)
     corr = inp.pairs
     if labels.scenario in GUIDED_SCENARIOS:
         res, corr, extra["guided_pairs"] = guided_round(res, solve, inp.observations, corr, inp.num_manual,
                                                         sc.names, labels)
+    check = _self_check(res, inp.observations, size, labels.scenario)
+    extra["self_check"] = check.as_json()
+    if not check.ok:  # kept only with accept_implausible: say so loudly
+        extra["warnings"] = [f"the result fails the self-check: {check.summary()}; written because of "
+                             "--accept-implausible"]
+        say(f"reconstruct: WARNING: {extra['warnings'][0]}")
+    extra["manual_pairs"] = manual_pair_residuals(res, inp.observations, corr, inp.num_manual, sc.names)
+    for m in extra["manual_pairs"]:
+        if not m["inlier"]:
+            worst = max(m["errors_px"], key=m["errors_px"].get) if m["errors_px"] else None
+            where = f": its B point in {worst} is {m['errors_px'][worst]:.1f} px from where A maps it" if worst else ""
+            say(f"reconstruct: manual pair {m['pair']} is an outlier of the final model{where}; check its clicks")
     hint = intrinsics_hint(res.K, model)
     if hint:
         say(f"reconstruct: {hint}")
@@ -136,12 +153,42 @@ def manual_pairs(labels, view: dict, observations: np.ndarray):
     return np.concatenate([observations, np.stack(cols, axis=1)], axis=1), np.array(pairs, int)
 
 
+class Implausible(ReconError):
+    """``implausible_calibration``: a result that fails the self-check, kept in ``result`` for
+    a caller that accepts it anyway."""
+
+    def __init__(self, message: str, result):
+        super().__init__("implausible_calibration", message)
+        self.result = result
+
+
+def _self_check(res, observations: np.ndarray, size: tuple, scenario: str):
+    """:func:`recon.selfcheck.self_check` of ``res`` as this scenario needs it: the vanishing
+    scenario's five pairs are constructed, not matched, so all of them must agree."""
+    from ..selfcheck import self_check
+
+    return self_check(res, observations, size,
+                      min_inliers=len(res.affine.inliers) if scenario == "vanishing" else None)
+
+
 def _solver(inp: EngineInputs, faces: list, scenario: str, size: tuple, model: str, principal_point):
     """``solve(pairs, seed=0, reuse=None)``: the engine on ``inp``'s observations with the
-    given pairs (P, 2), random stream and strata to reuse, as this scenario needs it."""
+    given pairs (P, 2), random stream and strata to reuse, as this scenario needs it; a result
+    that fails the self-check raises :class:`Implausible`."""
     vanishing = scenario == "vanishing"
 
     def solve(pairs, seed=0, reuse=None):
+        res = _engine(pairs, seed, reuse)
+        check = _self_check(res, inp.observations, size, scenario)
+        if not check.ok:
+            raise Implausible(
+                f"The result fails the self-check ({check.summary()}): no real camera gives it, so the pairs "
+                "or the plane at infinity are probably wrong. Check that A and B outline matching objects "
+                "and that manual pairs join the same points, add views or pairs on more faces, or pass "
+                "--accept-implausible to write it anyway (with the warnings in the report).", res)
+        return res
+
+    def _engine(pairs, seed, reuse):
         return stratified_reconstruction(
             inp.observations, pairs, intrinsics=model, rng=seed, huber=2.0, refine_radial=True, distortion=True,
             undistorted=inp.undistorted,  # vanishing points of undistorted lines: no lens model on them
@@ -155,12 +202,14 @@ def _solver(inp: EngineInputs, faces: list, scenario: str, size: tuple, model: s
     return solve
 
 
-def solve_with_restarts(solve, corr: np.ndarray):
+def solve_with_restarts(solve, corr: np.ndarray, *, accept_implausible: bool = False):
     """``solve(corr, seed)`` for seeds 0, 1, ... until one is not refused for one of
     ``RETRY_REASONS`` (RANSAC restarts: on a thin scene one random stream in three can settle on
     a wrong 3-D homography that the engine's checks then refuse). Raises the first refusal when
-    every attempt is refused. Returns (result, [reason refused or "solved" per attempt])."""
-    tried, first = [], None
+    every attempt is refused, except that with ``accept_implausible`` the last result refused as
+    implausible (:class:`Implausible`) is returned then. Returns (result, [reason refused or
+    "solved" per attempt])."""
+    tried, first, implausible = [], None, None
     for seed in range(ATTEMPTS):
         try:
             res = solve(corr, seed)
@@ -169,10 +218,14 @@ def solve_with_restarts(solve, corr: np.ndarray):
                 raise
             first = first or e
             tried.append(e.reason)
+            if isinstance(e, Implausible):
+                implausible = e.result
             if seed + 1 < ATTEMPTS:
                 say(f"reconstruct: refused ({e.reason}) with random stream {seed}, trying another ...")
             continue
         return res, [*tried, "solved"]
+    if accept_implausible and implausible is not None:
+        return implausible, [*tried, "accepted_implausible"]
     raise first
 
 
@@ -214,6 +267,28 @@ def _predicted_pairs(res, obs: np.ndarray, names: list, labels) -> np.ndarray:
     in_b = tracks_in_polygon(obs, names, labels, "B")
     guided = guided_pairs(res, obs, in_a & ~in_b, in_b & ~in_a)
     return drop_excluded(AffinePairs(guided, []), obs, names, labels.excluded).pairs
+
+
+def manual_pair_residuals(res, obs: np.ndarray, corr: np.ndarray, num_manual: int, names: list) -> list[dict]:
+    """How well the final model explains each manual pair (the last ``num_manual`` rows of
+    ``corr`` (P, 2), columns of ``obs`` (M, N, 2)): [{"pair": k, "inlier": bool, "errors_px":
+    {view name: px}}], the errors being those of the B clicks against where the model maps the
+    A point (Y = A X, projected with recon's K and k1)."""
+    from ..bundle import distorted_projection
+
+    if num_manual == 0:
+        return []
+    m = res.metric
+    rows = np.arange(len(corr) - num_manual, len(corr))
+    i, j = corr[rows, 0], corr[rows, 1]
+    Y = m.points[i] @ m.affine.T if m.affine is not None else np.full((len(i), 4), np.nan)
+    predicted = distorted_projection(m.K, m.radial, m.rotations, m.translations, Y)  # (M, Q, 2)
+    clicked = obs[:, j] if m.raw_pixels else res.projective.undistort(obs)[:, j]
+    err = np.linalg.norm(predicted - clicked, axis=-1)  # (M, Q)
+    inlier = res.affine.inliers[rows] if len(res.affine.inliers) == len(corr) else np.zeros(num_manual, bool)
+    return [{"pair": int(k), "inlier": bool(inlier[k]),
+             "errors_px": {names[v]: float(err[v, k]) for v in range(len(names)) if np.isfinite(err[v, k])}}
+            for k in range(num_manual)]
 
 
 def intrinsics_hint(K: np.ndarray, model: str, *, aspect_tol: float = 5e-3, skew_tol: float = 2e-3) -> str | None:

@@ -11,6 +11,7 @@ import json
 import os
 import shutil
 import sys
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,10 +36,13 @@ class Workspace:
     vocab_tree: str | None = None
     refine: bool = True  # sub-pixel refinement of the observations (recon.photos.refine)
     principal_point: str | None = None  # known principal point: "centre" or "U,V" (pixels); None estimates it
+    #: write a result that fails the self-check (recon.selfcheck) instead of refusing it
+    accept_implausible: bool = False
 
     def reconstruction_settings(self) -> str:
         """What, besides its inputs, makes a reconstruction: one changed redoes the stage."""
-        return f"refine={self.refine} intrinsics={self.intrinsics} principal_point={self.principal_point}"
+        return (f"refine={self.refine} intrinsics={self.intrinsics} principal_point={self.principal_point}"
+                + (" accept_implausible=True" if self.accept_implausible else ""))
 
     def matching(self) -> str:
         """The matching settings, as the ``matched`` stamp records them."""
@@ -131,3 +135,25 @@ def record_time(ws: Workspace, stage: str, seconds: float) -> None:
 def say(msg: str) -> None:
     """A progress line on stderr (the stages' own voice, with or without --verbose)."""
     print(msg, file=sys.stderr, flush=True)
+
+
+def stage(name: str):
+    """Decorate a stage function: an unexpected exception leaving it carries the stage's
+    ``name`` (``exc.recon_stage``), so the command line can say where it happened. A
+    :class:`ReconError` passes as it is: it already says what to do."""
+
+    def wrap(fn):
+        @functools.wraps(fn)
+        def run(*args, **kwargs):
+            try:
+                return fn(*args, **kwargs)
+            except ReconError:
+                raise
+            except Exception as e:
+                if not hasattr(e, "recon_stage"):
+                    e.recon_stage = name
+                raise
+
+        return run
+
+    return wrap
