@@ -189,17 +189,23 @@ def find_pairs(scene: Scene, labels, progress=lambda message: None) -> list[dict
 
 def create_app(scene: Scene, *, max_body: int = MAX_BODY):
     """The Flask application of ``recon label`` for one scene."""
-    from flask import Flask, abort, jsonify, request, send_from_directory
-    from werkzeug.exceptions import HTTPException
-
-    from ..photos.labels import parse_labels
+    from flask import Flask
 
     app = Flask(__name__, static_folder=None)
     app.config["MAX_CONTENT_LENGTH"] = max_body
     app.url_map.merge_slashes = False  # "//etc/passwd" is a 404, not a redirect
     app.json.sort_keys = False
     sizes = {n: scene.size for n in scene.names}
-    jobs = _Jobs()
+    _guard(app, max_body)
+    _page_routes(app, scene, sizes)
+    _api_routes(app, scene, sizes, max_body)
+    return app
+
+
+def _guard(app, max_body: int) -> None:
+    """Errors as JSON, and only requests addressed to 127.0.0.1 or localhost (DNS rebinding)."""
+    from flask import abort, jsonify, request
+    from werkzeug.exceptions import HTTPException
 
     @app.errorhandler(HTTPException)
     def _error(e):
@@ -210,6 +216,34 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY):
     def _local_only():
         if request.host.rsplit(":", 1)[0].strip("[]") not in LOCAL_HOSTS:
             abort(403, "recon label answers only to 127.0.0.1 and localhost")
+
+
+def _page_routes(app, scene: Scene, sizes: dict) -> None:
+    """The page, its assets and the scene's photos (only the names list_images found)."""
+    from flask import abort, send_from_directory
+
+    @app.get("/")
+    def index():
+        return send_from_directory(STATIC, "index.html")
+
+    @app.get("/assets/<path:name>")
+    def assets(name):
+        return send_from_directory(STATIC, name)  # safe_join: no path outside STATIC
+
+    @app.get("/images/<path:name>")
+    def image(name):
+        if name not in sizes:  # only the photos list_images found (before/NAME for moving), by exact name
+            abort(404)
+        return send_from_directory(scene.image_dir, name)
+
+
+def _api_routes(app, scene: Scene, sizes: dict, max_body: int) -> None:
+    """The JSON API of the module docstring."""
+    from flask import abort, jsonify, request
+
+    from ..photos.labels import parse_labels
+
+    jobs = _Jobs()
 
     def body_labels():
         if request.content_length is not None and request.content_length > max_body:
@@ -226,34 +260,9 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY):
         except ReconError as e:
             abort(400, e.message)
 
-    @app.get("/")
-    def index():
-        return send_from_directory(STATIC, "index.html")
-
-    @app.get("/assets/<path:name>")
-    def assets(name):
-        return send_from_directory(STATIC, name)  # safe_join: no path outside STATIC
-
-    @app.get("/images/<path:name>")
-    def image(name):
-        if name not in sizes:  # only the photos list_images found (before/NAME for moving), by exact name
-            abort(404)
-        return send_from_directory(scene.image_dir, name)
-
     @app.get("/api/scene")
     def scene_info():
-        labels = None
-        if os.path.exists(scene.labels_path):
-            try:
-                with open(scene.labels_path) as f:
-                    labels = json.load(f)
-                parse_labels(labels, sizes)
-                problem = None
-            except (json.JSONDecodeError, ReconError) as e:
-                problem = getattr(e, "message", str(e))
-                labels = None
-        else:
-            problem = None
+        labels, problem = _saved_labels(scene, sizes)
         return jsonify(
             labels_path=scene.labels_path,
             images=[{"name": n, "width": scene.size[0], "height": scene.size[1], "url": f"/images/{n}"}
@@ -280,7 +289,21 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY):
             abort(404)
         return jsonify(j)
 
-    return app
+
+def _saved_labels(scene: Scene, sizes: dict) -> tuple[dict | None, str | None]:
+    """The scene's labels.json as a document, and why it cannot be used (None, the problem)
+    when it is not valid JSON or not valid labels; (None, None) when there is none yet."""
+    from ..photos.labels import parse_labels
+
+    if not os.path.exists(scene.labels_path):
+        return None, None
+    try:
+        with open(scene.labels_path) as f:
+            labels = json.load(f)
+        parse_labels(labels, sizes)
+        return labels, None
+    except (json.JSONDecodeError, ReconError) as e:
+        return None, getattr(e, "message", str(e))
 
 
 def serve(scene: Scene, port: int = 0, open_browser: bool = True, ready=None) -> None:

@@ -30,7 +30,7 @@ class Features:
 
 
 #: peak memory of one SIFT extraction thread per megapixel of photo (COLMAP upsamples by 2 first:
-#: about 550 MB per 1600×1200 photo measured here)
+#: a 1600×1200 photo peaks at about 550 MB)
 SIFT_BYTES_PER_MEGAPIXEL = 290e6
 
 
@@ -130,7 +130,7 @@ def match(database: str, *, num_threads: int = 2, verbose: bool = False, seed: i
     verification.multiple_models = multiple_models
     if multiple_models:
         # after the models a pair holds, what is left is mostly outliers and RANSAC would run to
-        # COLMAP's 10000-trial cap for every pair; 2000 halves the matching time here
+        # COLMAP's 10000-trial cap for every pair looking for one more: 2000 bounds that search
         verification.ransac.max_num_trials = 2000
     verification.ransac.random_seed = seed  # reproducible verification
     options = dict(matching_options=pycolmap.FeatureMatchingOptions(num_threads=num_threads),

@@ -9,8 +9,7 @@ import numpy as np
 
 def ratio_matches(da: np.ndarray, db: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
     """Nearest neighbours of descriptors da (K, D) among db (L, D) that pass Lowe's ratio test
-    (exact, OpenCV's brute-force L2 matcher: on this machine as fast as a BLAS distance matrix,
-    and deterministic where FLANN is not).
+    (exact: OpenCV's brute-force L2 matcher, deterministic where FLANN is not).
 
     Returns
     -------

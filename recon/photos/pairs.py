@@ -22,8 +22,8 @@ def inside(polygon: np.ndarray, points: np.ndarray) -> np.ndarray:
     """(N,) bool: which points (N, 2) px lie inside the polygon (V, 2) px: the polygon is filled
     into a mask over its bounding box (OpenCV, 1/16 px vertices) and each point looks up its
     nearest pixel, so a point within a pixel of the outline may fall either way (the user's
-    outline is no more precise). NaN points are outside. Vectorised: tens of thousands
-    of keypoints per photo cost milliseconds."""
+    outline is no more precise). NaN points are outside. One mask per polygon, so the tens of
+    thousands of keypoints of a photo are looked up at once, not tested one by one."""
     poly = np.asarray(polygon, float).reshape(-1, 2)
     pts = np.asarray(points, float).reshape(-1, 2)
     lo = np.floor(poly.min(axis=0)) - 1

@@ -100,7 +100,7 @@ def _plausible(H: np.ndarray, poly_a: np.ndarray, poly_b: np.ndarray) -> np.ndar
     return ok
 
 
-#: RANSAC hypotheses evaluated together (the samples are drawn in the same order as one by one)
+#: RANSAC hypotheses evaluated together (the samples and the result do not depend on it)
 BATCH = 128
 
 
@@ -131,8 +131,8 @@ def fit_symmetry_homology(xa: np.ndarray, xb: np.ndarray, poly_a: np.ndarray, po
     ca_h = np.c_[ca, np.ones(len(ca))]
     best, best_H, needed, it = 0, None, iterations, 0
     while it < min(needed, iterations):
-        # a batch of the next samples, drawn from a copy of the stream: the stream itself then
-        # gives up exactly the samples the one-by-one loop would have drawn
+        # a batch of the next samples, drawn from a copy of the stream: the stream itself is
+        # then advanced by exactly the samples used, so the result is that of one sample at a time
         state = rng.bit_generator.state
         count = min(BATCH, min(needed, iterations) - it)
         s = np.array([rng.choice(K, 2, replace=False) for _ in range(count)])
@@ -141,16 +141,9 @@ def fit_symmetry_homology(xa: np.ndarray, xb: np.ndarray, poly_a: np.ndarray, po
         ok[ok] = _plausible(H[ok], poly_a, poly_b)
         score = np.zeros(count, int)
         if ok.any():
-            p = np.matmul(ca_h, np.swapaxes(H[ok], 1, 2))  # (B', L, 3)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                w = 1.0 / p[..., 2]
-                near = (p[..., 0] * w - cb[:, 0]) ** 2 + (p[..., 1] * w - cb[:, 1]) ** 2 < threshold**2  # (B', L)
-            hit = np.zeros((len(near), key.max() + 1 if len(key) else 0), bool)
-            rows, cols = np.nonzero(near)
-            hit[rows, key[cols]] = True
-            score[ok] = hit.sum(axis=1)
+            score[ok] = _scores(H[ok], ca_h, cb, key, threshold)
         used = 0
-        for k in range(count):  # the one-by-one loop's bookkeeping over the batch
+        for k in range(count):  # best and adaptive stop sample by sample: a stop can fall inside a batch
             if it >= min(needed, iterations):
                 break
             it += 1
@@ -165,6 +158,20 @@ def fit_symmetry_homology(xa: np.ndarray, xb: np.ndarray, poly_a: np.ndarray, po
     if best_H is None:
         raise ReconError("no_symmetry", "No mirror symmetry maps polygon A onto polygon B in this image.")
     return best_H, best
+
+
+def _scores(H: np.ndarray, ca_h: np.ndarray, cb: np.ndarray, key: np.ndarray, threshold: float) -> np.ndarray:
+    """(B,) int: for each homology H (B, 3, 3), the distinct A keypoints (``key`` (L,) their
+    index among them) with a candidate whose A pixel ``ca_h`` (L, 3) homogeneous it transfers
+    within ``threshold`` px of the candidate's B pixel ``cb`` (L, 2)."""
+    p = np.matmul(ca_h, np.swapaxes(H, 1, 2))  # (B, L, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = 1.0 / p[..., 2]
+        near = (p[..., 0] * w - cb[:, 0]) ** 2 + (p[..., 1] * w - cb[:, 1]) ** 2 < threshold**2  # (B, L)
+    hit = np.zeros((len(near), key.max() + 1 if len(key) else 0), bool)
+    rows, cols = np.nonzero(near)
+    hit[rows, key[cols]] = True
+    return hit.sum(axis=1)
 
 
 def symmetry_votes(regions: dict, labels, names: list, *, rng: int | np.random.Generator = 0,
@@ -186,52 +193,60 @@ def symmetry_votes(regions: dict, labels, names: list, *, rng: int | np.random.G
     -------
     (votes, diagnostics {image name: {"seeds", "agreeing": [per homology], "pairs"}})
     """
-    from scipy.spatial import cKDTree
-
     rng = np.random.default_rng(rng)
     votes: dict[tuple[int, int], int] = {}
     diag = {}
     for m, name in enumerate(names):
         if (m, "A") not in regions or (m, "B") not in regions:
             continue
-        xa, da, ta = regions[(m, "A")]
-        xb, db, tb = regions[(m, "B")]
         polys = labels.polygons[name]
-        pa, pb = np.asarray(polys["A"], float), np.asarray(polys["B"], float)
-        diagonal = float(np.hypot(*(np.r_[pa, pb].max(0) - np.r_[pa, pb].min(0))))
-        qa, qb = ratio_matches(da, db, seed_ratio)
-        knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(da, db, k=neighbours)
-        ca = np.array([k.queryIdx for ks in knn for k in ks], int)
-        cb = np.array([k.trainIdx for ks in knn for k in ks], int)
-        entry = {"seeds": len(qa), "agreeing": [], "pairs": 0}
-        diag[name] = entry
-        if len(qa) < min_score:
-            continue
-        trb = np.flatnonzero(tb >= 0)
-        if not (ta >= 0).any() or not len(trb):
-            continue
-        tree = cKDTree(xb[trb])
-        left = np.arange(len(qa))
-        rest = np.ones(len(ca), bool)
-        threshold = 0.003 * diagonal
-        for _ in range(max_planes):  # the facade, the pavilions' fronts, the roof: one homology each
-            if len(left) < min_score:
-                break
-            try:
-                H, score = fit_symmetry_homology(xa[qa[left]], xb[qb[left]], pa, pb, threshold=threshold, rng=rng,
-                                                 candidates=(ca[rest], xa[ca[rest]], xb[cb[rest]]))
-            except ReconError as e:
-                log.info("%s: %s", name, e.message)
-                break
-            if score < min_score:
-                break
-            entry["agreeing"].append(score)
-            err = np.linalg.norm(transfer(H, xa[qa[left]]) - xb[qb[left]], axis=1)
-            left = left[~(err < threshold)]
-            rest &= ~(np.linalg.norm(transfer(H, xa[ca]) - xb[cb], axis=1) < threshold)
-            entry["pairs"] += _guided_votes(H, regions[(m, "A")], regions[(m, "B")], (trb, tree),
-                                            0.01 * diagonal, guide_ratio, votes)
+        diag[name] = _image_votes(regions[(m, "A")], regions[(m, "B")], np.asarray(polys["A"], float),
+                                  np.asarray(polys["B"], float), votes, rng, name=name, seed_ratio=seed_ratio,
+                                  guide_ratio=guide_ratio, min_score=min_score, max_planes=max_planes,
+                                  neighbours=neighbours)
     return votes, diag
+
+
+def _image_votes(region_a: tuple, region_b: tuple, pa: np.ndarray, pb: np.ndarray, votes: dict,
+                 rng: np.random.Generator, *, name: str, seed_ratio: float, guide_ratio: float, min_score: int,
+                 max_planes: int, neighbours: int) -> dict:
+    """:func:`symmetry_votes` in one image: its homologies found one after the other, each one's
+    votes added to ``votes``. ``region_a``, ``region_b`` as in
+    :func:`recon.photos.pairs.mirrored_regions`; ``pa`` (P, 2), ``pb`` (Q, 2) the polygons.
+    Returns the image's diagnostics {"seeds", "agreeing", "pairs"}."""
+    from scipy.spatial import cKDTree
+
+    (xa, da, ta), (xb, db, tb) = region_a, region_b
+    diagonal = float(np.hypot(*(np.r_[pa, pb].max(0) - np.r_[pa, pb].min(0))))
+    qa, qb = ratio_matches(da, db, seed_ratio)
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(da, db, k=neighbours)
+    ca = np.array([k.queryIdx for ks in knn for k in ks], int)
+    cb = np.array([k.trainIdx for ks in knn for k in ks], int)
+    entry = {"seeds": len(qa), "agreeing": [], "pairs": 0}
+    trb = np.flatnonzero(tb >= 0)
+    if len(qa) < min_score or not (ta >= 0).any() or not len(trb):
+        return entry
+    tree = cKDTree(xb[trb])
+    left = np.arange(len(qa))
+    rest = np.ones(len(ca), bool)
+    threshold = 0.003 * diagonal
+    for _ in range(max_planes):  # the facade, the pavilions' fronts, the roof: one homology each
+        if len(left) < min_score:
+            break
+        try:
+            H, score = fit_symmetry_homology(xa[qa[left]], xb[qb[left]], pa, pb, threshold=threshold, rng=rng,
+                                             candidates=(ca[rest], xa[ca[rest]], xb[cb[rest]]))
+        except ReconError as e:
+            log.info("%s: %s", name, e.message)
+            break
+        if score < min_score:
+            break
+        entry["agreeing"].append(score)
+        err = np.linalg.norm(transfer(H, xa[qa[left]]) - xb[qb[left]], axis=1)
+        left = left[~(err < threshold)]
+        rest &= ~(np.linalg.norm(transfer(H, xa[ca]) - xb[cb], axis=1) < threshold)
+        entry["pairs"] += _guided_votes(H, region_a, region_b, (trb, tree), 0.01 * diagonal, guide_ratio, votes)
+    return entry
 
 
 def _guided_votes(H: np.ndarray, region_a: tuple, region_b: tuple, tracked_b: tuple, radius: float, ratio: float,
