@@ -120,3 +120,49 @@ def test_the_alignment_shows_in_the_run_and_switching_it_redoes_the_reconstructi
     assert not bool(z["refined"]) and "refinement" not in json.loads(str(z["diagnostics"]))
     stage_reconstruct(ws)
     assert "current, skipped" in capsys.readouterr().err
+
+
+def test_the_appearance_test_tells_a_copy_from_another_print(rng):
+    """B a stretched copy of A's print: every pair compared looks alike. B another print with the
+    same layout of pairs (a face of A paired with a different face of B): none does, although
+    the pairs' positions fit one affine map as well."""
+    from recon.photos.refine import verify_pairs
+
+    tex, other = _texture(rng, (400, 300)), _texture(np.random.default_rng(99), (400, 300))
+    B_from_A = np.array([[1.25, 0.15, 330.0], [0.05, 0.9, 20.0]])
+    xa = np.stack(np.meshgrid(np.linspace(40, 250, 6), np.linspace(60, 300, 5)), -1).reshape(-1, 2)
+    xb = _apply(B_from_A, xa)
+    P = len(xa)
+    obs = np.vstack([xa, xb + rng.uniform(-1.5, 1.5, xb.shape)])[None]
+    frames = np.broadcast_to(2.0 * np.eye(2), (1, 2 * P, 2, 2)).copy()
+    pairs = np.c_[np.arange(P), P + np.arange(P)]
+    for print_b, alike in ((tex, True), (other, False)):
+        canvas = np.zeros((400, 700), np.float32)
+        canvas[:, :300] = tex
+        canvas[:, 340:] = _warp(print_b, B_from_A, (400, 700))[:, 340:]
+        first = verify_pairs([canvas], np.zeros((1, 2 * P), int), obs, frames, pairs)
+        assert first.tried.sum() >= P - 4  # all but pairs whose patch leaves the image
+        if alike:
+            assert first.alike[first.tried].all()
+        else:
+            assert not first.alike.any()
+
+
+def test_untrusted_pairs_are_dropped_and_without_manual_pairs_refused():
+    from recon import ReconError
+    from recon.photos.scenarios import ScenarioInputs, verified_pairs
+
+    def inputs(appearance):
+        P = len(appearance)
+        return ScenarioInputs(["a.jpg"], {"a.jpg": 0}, np.zeros((1, 2 * P, 2)), np.c_[np.arange(P), P + np.arange(P)],
+                              [], np.zeros((1, 2 * P), int), np.zeros(2 * P, bool), {},
+                              appearance=np.array(appearance, np.int8))
+
+    good = verified_pairs(inputs([1] * 8 + [0] * 4 + [-1] * 3), num_manual=0)  # 8 of 12 compared agree
+    assert len(good.pairs) == 11 and good.diagnostics["pair_appearance"]["trusted"]  # the 4 that differ go
+    bad = inputs([1] * 2 + [0] * 20 + [-1] * 5)  # 2 of 22: nothing to trust
+    with pytest.raises(ReconError) as e:
+        verified_pairs(bad, num_manual=3)
+    assert e.value.reason == "pairs_not_verified" and "2 of 22" in e.value.message
+    manual = verified_pairs(bad, num_manual=5)  # the clicked pairs carry the scene alone
+    assert len(manual.pairs) == 0 and not manual.diagnostics["pair_appearance"]["trusted"]

@@ -38,7 +38,7 @@ import numpy as np
 from ..errors import ReconError
 from .images import list_images
 from .labels import load_labels
-from .scenarios import check_scenario, refined_inputs, scenario_inputs
+from .scenarios import check_scenario, compared_inputs, refined_inputs, scenario_inputs, verified_pairs
 from .solve import save_solution, solve_scene
 from .workspace import (Workspace, current, made_with, principal_point_pixels, record_time, replace_atomic, say,
                         stage, timings)
@@ -121,8 +121,9 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     check_scenario(labels, photos)
     t = time.perf_counter()
     sc = scenario_inputs(ws, labels, photos)
-    if ws.refine and labels.scenario not in UNREFINED_SCENARIOS:
-        sc = refined_inputs(ws, sc, photos)
+    if labels.scenario not in UNREFINED_SCENARIOS:  # (whose pairs are constructed, not matched)
+        sc = refined_inputs(ws, sc, photos) if ws.refine else compared_inputs(ws, sc, photos)
+        sc = verified_pairs(sc, len(labels.pairs))
     solution = solve_scene(sc, labels, size, intrinsics=ws.intrinsics, principal_point=principal_point,
                            accept_implausible=ws.accept_implausible)
     tmp = out + ".tmp.npz"

@@ -18,6 +18,11 @@ few hundredths of a pixel:
    the stretch, the reflection of a mirror, the face's slant, the change of view); then B's
    other observations are aligned to that one. A pair that does not align is left as it was.
 
+The first alignment of a pair is also the test of its appearance (:func:`verify_pairs` runs it
+alone, for ``--no-refine``): the patches of two matching points of A and B agree after the
+local affine map between the objects, those of a face of A wrongly paired with another face of
+B (another print) do not.
+
 Observations that are not keypoints (vanishing points, clicked pairs) are left as they are.
 """
 
@@ -39,7 +44,9 @@ class Refinement:
     """observations (M, N, 2) refined pixels (NaN where dropped or unseen); refined (M, N) bool
     observations moved by an alignment; rejected (M, N) bool observations dropped (their patch
     did not match their track's reference); pairs_refined (P,) bool pairs whose B track was
-    aligned to A; shift_px (M, N) how far each refined observation moved (pixels); seconds."""
+    aligned to A; shift_px (M, N) how far each refined observation moved (pixels); seconds;
+    pairs_tried (P,) bool pairs whose patches could be compared and pairs_alike (P,) bool those
+    whose patches agreed (:func:`verify_pairs`)."""
 
     observations: np.ndarray
     refined: np.ndarray
@@ -47,6 +54,8 @@ class Refinement:
     pairs_refined: np.ndarray
     shift_px: np.ndarray
     seconds: float
+    pairs_tried: np.ndarray | None = None
+    pairs_alike: np.ndarray | None = None
 
     def diagnostics(self) -> dict:
         """The counts for report.json."""
@@ -179,10 +188,43 @@ def refine_observations(
                              max_shift_px, workers)
     is_kp &= ~rejected
     pairs = np.zeros((0, 2), int) if pairs is None else np.asarray(pairs, int).reshape(-1, 2)
-    pairs_refined = _align_pairs(images, photo, obs, frames, scale, is_kp, refined, shift, pairs,
-                                 np.asarray(observations, float), min_correlation, max_shift_px,
-                                 pair_min_correlation, pair_max_shift_px, min_neighbours, neighbours, workers)
-    return Refinement(obs, refined, rejected, pairs_refined, shift, time.perf_counter() - t0)
+    first = _first_pair_alignment(images, photo, obs, scale, is_kp, pairs, pair_min_correlation, pair_max_shift_px,
+                                  min_neighbours, neighbours, workers)
+    pairs_refined = _align_pairs(images, photo, obs, frames, scale, is_kp, refined, shift, pairs, first,
+                                 np.asarray(observations, float), min_correlation, max_shift_px, pair_max_shift_px,
+                                 workers)
+    return Refinement(obs, refined, rejected, pairs_refined, shift, time.perf_counter() - t0,
+                      pairs_tried=first.tried, pairs_alike=first.alike)
+
+
+@dataclass(frozen=True)
+class PairAlignment:
+    """The first alignment of each pair (P of them): ``tried`` (P,) bool its patches could be
+    compared (enough neighbouring pairs for the starting warp, both patches inside their
+    images); ``alike`` (P,) bool they agreed (correlation and move within the bounds); for the
+    K alike pairs, ``index`` (K,) which, ``view`` (K,) the view of B's aligned point and ``xb``
+    (K, 2) where it is."""
+
+    tried: np.ndarray
+    alike: np.ndarray
+    index: np.ndarray
+    view: np.ndarray
+    xb: np.ndarray
+
+
+def verify_pairs(images: list, photo: np.ndarray, observations: np.ndarray, frames: np.ndarray,
+                 pairs: np.ndarray, *, min_correlation: float = 0.9, max_shift_px: float = 4.0,
+                 min_neighbours: int = 6, neighbours: int = 12, workers: int | None = None) -> PairAlignment:
+    """The appearance test of the pairs (P, 2) alone, moving nothing: for each, A's patch against
+    B's through the local affine map of the neighbouring pairs (see the module's text).
+    Arguments as :func:`refine_observations`'s."""
+    obs = np.asarray(observations, float)
+    photo = np.asarray(photo, int)
+    is_kp = (photo >= 0) & np.isfinite(obs[..., 0])
+    scale = np.full(obs.shape[:2], np.inf)
+    scale[is_kp] = np.sqrt(np.abs(np.linalg.det(frames[is_kp])))
+    return _first_pair_alignment(images, photo, obs, scale, is_kp, np.asarray(pairs, int).reshape(-1, 2),
+                                 min_correlation, max_shift_px, min_neighbours, neighbours, workers)
 
 
 def _align_tracks(images, photo, obs, frames, scale, is_kp, refined, shift, min_correlation, max_shift_px,
@@ -242,21 +284,31 @@ def _pair_starts(obs, scale, is_kp, pairs, min_neighbours, neighbours):
     return np.array(todo, int), np.array(view_a, int), np.array(view, int), np.array(start).reshape(-1, 2, 2)
 
 
-def _align_pairs(images, photo, obs, frames, scale, is_kp, refined, shift, pairs, original, min_correlation,
-                 max_shift_px, pair_min_correlation, pair_max_shift_px, min_neighbours, neighbours,
-                 workers) -> np.ndarray:
-    """Step 2: each pair's B track onto its A point, in one view through the local affine map of
-    the neighbouring pairs (:func:`_pair_starts`); then B's other observations onto that one,
-    all or none. Updates ``obs``, ``refined`` and ``shift`` (against ``original``, the
-    observations before step 1) in place; returns the pairs (P,) aligned."""
-    M = obs.shape[0]
-    pairs_refined = np.zeros(len(pairs), bool)
+def _first_pair_alignment(images, photo, obs, scale, is_kp, pairs, min_correlation, max_shift_px, min_neighbours,
+                          neighbours, workers) -> PairAlignment:
+    """Each pair's B point onto its A point in one view pair, through the local affine map of
+    the neighbouring pairs (:func:`_pair_starts`)."""
     todo, view_a, view, start = _pair_starts(obs, scale, is_kp, pairs, min_neighbours, neighbours)
     i, j = pairs[todo, 0], pairs[todo, 1]
     xb, rho = align_patches([images[k] for k in photo[view_a, i]], obs[view_a, i], [images[k] for k in photo[view, j]],
                             obs[view, j], start, _half_size(scale[view_a, i]), workers)
-    good = (rho >= pair_min_correlation) & (np.linalg.norm(xb - obs[view, j], axis=1) <= pair_max_shift_px)
-    todo, view, i, j, xb = todo[good], view[good], i[good], j[good], xb[good]
+    good = (rho >= min_correlation) & (np.linalg.norm(xb - obs[view, j], axis=1) <= max_shift_px)
+    tried, alike = np.zeros(len(pairs), bool), np.zeros(len(pairs), bool)
+    tried[todo[~np.isnan(rho)]] = True  # NaN: a patch off its image, nothing compared
+    alike[todo[good]] = True
+    return PairAlignment(tried, alike, todo[good], view[good], xb[good])
+
+
+def _align_pairs(images, photo, obs, frames, scale, is_kp, refined, shift, pairs, first: PairAlignment, original,
+                 min_correlation, max_shift_px, pair_max_shift_px, workers) -> np.ndarray:
+    """Step 2: each pair's B track onto its A point (``first``, :func:`_first_pair_alignment`);
+    then B's other observations onto that one, all or none. Updates ``obs``, ``refined`` and
+    ``shift`` (against ``original``, the observations before step 1) in place; returns the
+    pairs (P,) aligned."""
+    M = obs.shape[0]
+    pairs_refined = np.zeros(len(pairs), bool)
+    todo, view, xb = first.index, first.view, first.xb
+    i, j = pairs[todo, 0], pairs[todo, 1]
     # B's other observations onto its new one: (pair k, view w) alignments
     k, w = np.nonzero(is_kp[:, j].T & (np.arange(M)[None, :] != view[:, None]))
     jk, vk = j[k], view[k]

@@ -33,7 +33,9 @@ class ScenarioInputs:
     ``keypoint`` (M, N) keypoint of each column (-1 none); ``at_infinity`` (N,) bool;
     ``diagnostics`` extra entries for report.json; ``covariance`` (M, N, 2, 2) pixels² of the
     observations less certain than a keypoint (NaN for keypoints), or None; ``undistorted``
-    (N,) bool columns observed free of lens distortion (vanishing points), or None."""
+    (N,) bool columns observed free of lens distortion (vanishing points), or None;
+    ``appearance`` (P,) int8 the pairs' appearance test (:func:`recon.photos.refine.verify_pairs`:
+    1 alike, 0 not alike, -1 not compared), None before it ran."""
 
     names: list
     view_of: dict
@@ -46,6 +48,7 @@ class ScenarioInputs:
     covariance: np.ndarray | None = None
     undistorted: np.ndarray | None = None
     photo_keypoint: np.ndarray | None = None  # (P, N) per photo when photos are not views (moving)
+    appearance: np.ndarray | None = None
 
 
 def check_scenario(labels, photos: list[str] | None = None) -> None:
@@ -256,6 +259,7 @@ def refined_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> ScenarioI
     grey = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY).astype(np.float32) for im in images]
     say(f"reconstruct: refining {int((photo >= 0).sum())} observations by patch alignment ...")
     ref = refine_observations(grey, photo, sc.observations, frames, sc.pairs)
+    sc = replace(sc, appearance=_appearance(ref.pairs_tried, ref.pairs_alike))
     keep = np.isfinite(ref.observations[..., 0]).sum(axis=0) >= 2
     keep |= np.asarray(sc.at_infinity, bool)  # (seen in one view, they are still directions)
     diagnostics = dict(sc.diagnostics, refinement=dict(ref.diagnostics(), num_tracks_dropped=int((~keep).sum())))
@@ -264,6 +268,63 @@ def refined_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> ScenarioI
         f"{d['num_rejected']} dropped as not matching their track, {d['num_pairs_refined']} of {d['num_pairs']} "
         f"pairs aligned, in {d['seconds']:.1f} s")
     return _keep_columns(replace(sc, observations=ref.observations, diagnostics=diagnostics), keep)
+
+
+def compared_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> ScenarioInputs:
+    """``sc`` with the pairs' appearance test (:func:`recon.photos.refine.verify_pairs`) and
+    nothing moved: what ``--no-refine`` runs instead of :func:`refined_inputs`."""
+    import cv2
+
+    from .refine import verify_pairs
+
+    photo, frames = _keypoint_frames(ws, sc, photos)
+    _, images, _ = list_images(ws.image_dir)
+    grey = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY).astype(np.float32) for im in images]
+    first = verify_pairs(grey, photo, sc.observations, frames, sc.pairs)
+    return replace(sc, appearance=_appearance(first.tried, first.alike))
+
+
+def _appearance(tried: np.ndarray, alike: np.ndarray) -> np.ndarray:
+    """(P,) int8: 1 alike, 0 compared and not alike, -1 not compared."""
+    out = np.where(tried, 0, -1).astype(np.int8)
+    out[alike] = 1
+    return out
+
+
+#: the appearance test of the automatic pairs (recon.photos.refine): the patches of a correct
+#: pair agree to a correlation of 0.9 after the local affine map; on the bundled rendered scenes
+#: 84-97 % of the pairs compared do, and 0 % where every pair joined a face to a different
+#: face. Under this share of alike pairs the automatic pairs are not trusted at all.
+MIN_ALIKE_SHARE = 0.25
+#: and fewer alike pairs than this is no evidence either way (the 3-D homography needs five)
+MIN_ALIKE = 5
+
+
+def verified_pairs(sc: ScenarioInputs, num_manual: int) -> ScenarioInputs:
+    """``sc`` with only the automatic pairs whose patches agree (and those that could not be
+    compared, when most of those compared agree). When too few agree (under
+    ``MIN_ALIKE_SHARE`` of those compared, or fewer than ``MIN_ALIKE``), every automatic pair
+    is dropped, and with fewer than five ``num_manual`` pairs left the scene is refused
+    (``pairs_not_verified``). Counts in ``diagnostics["pair_appearance"]``."""
+    if sc.appearance is None or not len(sc.pairs):
+        return sc
+    a = sc.appearance
+    compared, alike = int((a >= 0).sum()), int((a == 1).sum())
+    share = alike / compared if compared else 0.0
+    trusted = alike >= MIN_ALIKE and share >= MIN_ALIKE_SHARE
+    keep = (a == 1) | ((a == -1) & trusted) if trusted else np.zeros(len(a), bool)
+    diag = {"num_pairs": int(len(a)), "num_compared": compared, "num_alike": alike, "alike_share": round(share, 4),
+            "min_alike_share": MIN_ALIKE_SHARE, "trusted": bool(trusted), "num_kept": int(keep.sum())}
+    say(f"reconstruct: {alike} of {compared} automatic pairs look alike after alignment"
+        + ("" if trusted else ": not trusted, all automatic pairs dropped"))
+    if not trusted and num_manual < 5:
+        raise ReconError(
+            "pairs_not_verified",
+            f"The features inside A and B do not look alike after alignment ({alike} of {compared} automatic "
+            "pairs agree): label matching faces (A and B must outline copies of the same object, or of its "
+            "mirror image), or add manual pairs in recon label.",
+        )
+    return replace(sc, pairs=sc.pairs[keep], appearance=a[keep], diagnostics=dict(sc.diagnostics, pair_appearance=diag))
 
 
 def _keypoint_frames(ws: Workspace, sc: ScenarioInputs, photos: list):
@@ -292,12 +353,14 @@ def _keep_columns(sc: ScenarioInputs, keep: np.ndarray) -> ScenarioInputs:
     new = np.cumsum(keep) - 1
     new[~keep] = -1
     pairs = new[np.asarray(sc.pairs, int).reshape(-1, 2)]
+    kept = np.all(pairs >= 0, axis=1)
 
     def cols(a):
         return None if a is None else a[:, keep]
 
     return replace(
-        sc, observations=sc.observations[:, keep], pairs=pairs[np.all(pairs >= 0, axis=1)],
+        sc, observations=sc.observations[:, keep], pairs=pairs[kept],
+        appearance=None if sc.appearance is None else sc.appearance[kept],
         faces=[f for f in (new[f][new[f] >= 0] for f in sc.faces) if len(f) >= 4], keypoint=cols(sc.keypoint),
         at_infinity=np.asarray(sc.at_infinity)[keep], covariance=cols(sc.covariance),
         undistorted=None if sc.undistorted is None else np.asarray(sc.undistorted)[keep],
