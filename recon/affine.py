@@ -444,7 +444,11 @@ def plane_at_infinity_from_homography3d(
                 else:
                     best, rule = close[0], "common_conic"
             chosen = best
-    # Refuse, never guess, when the chosen eigenvalue's eigenspace is more than a line.
+    # Refuse, never guess, when the chosen eigenvalue's eigenspace is more than a line. Only a
+    # multiple eigenvalue can have such an eigenspace: a simple one (no other eigenvalue within
+    # pair_tol of it) has a 1-D eigenspace whatever the singular values of Ĥᵀ - λI say, and for
+    # a general affine A (not normal) those can be small without any second eigenvector.
+    multiple = int(np.sum(np.abs(lam - chosen["eigenvalue"]) <= pair_tol * big)) >= 2
     sv = _eigenspace_singular_values(H, chosen, Ht, pair_points)
     # A reflection's eigenvalues are (-1, 1, 1, 1) up to scale: with noise its 3-D eigenspace
     # can read as 2-D (one of its three small singular values lifts first): not a planar motion.
@@ -452,7 +456,7 @@ def plane_at_infinity_from_homography3d(
     reflection = bool(np.any(real & (lam.real * chosen["eigenvalue"] < 0)))
     span = sv[2] / sv[0] if reflection else sv[1] / sv[0]
     searched = None
-    if (points_at_infinity is None and span < planar_tol and frame_points is not None
+    if (multiple and points_at_infinity is None and span < planar_tol and frame_points is not None
             and len(cameras) >= min_search_views):
         searched = _search_eigenspace(Ht, T, chosen["eigenvalue"], cameras, frame_points, intrinsics,
                                       same_plane_cos)
@@ -463,7 +467,7 @@ def plane_at_infinity_from_homography3d(
         rule = "eigenspace_modulus_search"
     elif ambiguous is not None:
         raise ambiguous
-    elif points_at_infinity is None and sv[1] / sv[0] < planar_tol:
+    elif multiple and points_at_infinity is None and sv[1] / sv[0] < planar_tol:
         raise ReconError(
             "plane_at_infinity_undetermined",
             "The 3-D homography between the groups fixes a whole family of planes (its eigenvalue "
@@ -472,7 +476,7 @@ def plane_at_infinity_from_homography3d(
             f"homography. With {min_search_views} or more views recon searches that family with the "
             "modulus constraint; add views, or use objects related by a rotation as well.",
         )
-    if points_at_infinity is None and searched is None and sv[2] / sv[0] < planar_tol:
+    if multiple and points_at_infinity is None and searched is None and sv[2] / sv[0] < planar_tol:
         raise ReconError(
             "planar_motion",
             "The 3-D homography between the groups has a double eigenvalue with a two-dimensional "

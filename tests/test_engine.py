@@ -411,3 +411,16 @@ def test_a_known_to_be_a_similarity_is_adjusted_as_one(scenario, rigid):
                 if rigid:
                     assert abs(s2 - 1.0) < 1e-9
     assert np.mean(err[True]) <= np.mean(err[False])
+
+
+def test_a_simple_eigenvalue_is_never_taken_for_planar_motion():
+    """A general affine A whose complex eigenvalues have nearly the modulus of its real positive
+    one (0.93, 1.01 e^{±37° i} and the plane at infinity's 1): the chosen eigenvalue is simple,
+    so its eigenspace is a line, whatever the singular values of the non-normal Ĥᵀ - λI. It used
+    to be refused as planar_motion on exact data."""
+    scene = random_scene(200, 3, rng=4, scenario="affine")
+    moduli = np.sort(np.abs(np.linalg.eigvals(scene.affine[:3, :3])))
+    assert moduli[-1] - moduli[0] < 0.1  # the case in point: moduli alike, A far from a similarity
+    res = _run(scene)
+    assert res.diagnostics["affine"]["rule"] == "unique_positive_real"
+    np.testing.assert_allclose(res.K, scene.K, atol=EXACT_K_TOL * 1e3)
