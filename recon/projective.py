@@ -183,7 +183,7 @@ def projective_reconstruction(
     Parameters
     ----------
     observations : (M, N, 2)
-        Pixels, NaN where not seen. Every point must be seen in at least two views.
+        Pixels, NaN where not seen. A point needs two views to be reconstructed.
     rng : numpy Generator
     at_infinity : (N,) bool, optional
         Points at infinity (vanishing points), left out of the image normalisation.
@@ -216,14 +216,19 @@ def projective_reconstruction(
     -------
     ProjectiveReconstruction
         Cameras map to the normalised image frame ``normalized_from_pixel``; camera 0 is
-        [I | 0] there.
+        [I | 0] there. A point seen in one view only is left out (``single_view``), its
+        observation among the ``outliers``.
     """
     M, N = observations.shape[:2]
     seen = np.all(np.isfinite(observations), axis=-1)
+    # a point seen in one view cannot be placed (users' tracks and clicks have them): its
+    # observation is dropped as an outlier would be, and the point is left out of the estimate
+    single = seen.sum(axis=0) == 1
+    seen &= ~single[None]
     finite = np.ones(N, bool) if at_infinity is None else ~np.asarray(at_infinity, bool)
-    T = normalizing_transform_2d(observations[:, finite].reshape(-1, 2))
+    T = normalizing_transform_2d(observations[:, finite & ~single].reshape(-1, 2))
     s = T[0, 0]
-    obs_n = observations * s + T[:2, 2]
+    obs_n = np.where(seen[..., None], observations, np.nan) * s + T[:2, 2]
     # Start from the pair of views that share most points; camera 0 is made [I | 0] after.
     shared = seen.astype(int) @ seen.T.astype(int)
     np.fill_diagonal(shared, -1)
@@ -266,15 +271,7 @@ def projective_reconstruction(
     W = np.vstack([cams[0], camera_centers(cams[:1])])
     cams = cams @ np.linalg.inv(W)
     cams[0] = np.eye(3, 4)
-    n_views = seen.sum(axis=0)
-    if (n_views < 2).any():
-        bad = np.flatnonzero(n_views < 2)
-        raise ReconError(
-            "too_few_views_for_point",
-            f"{len(bad)} point(s) (first: column {bad[0]}) are seen in fewer than two views; "
-            "drop them or add observations.",
-        )
-    X = triangulate(cams, obs_n)  # all views, now that all are known
+    X = triangulate(cams, obs_n)  # all views, now that all are known (a point seen nowhere: any unit vector)
     rms_init = reprojection_rms(cams, X[finite], obs_n[:, finite]) / s
     iterations = 0
     radial = 0.0
@@ -285,7 +282,7 @@ def projective_reconstruction(
         # points at infinity (vanishing points, intersections of lines far outside the image,
         # tens of px off along their lines) are triangulated with the cameras, not adjusted with
         # them, nor judged by the keypoints' noise
-        cand = np.flatnonzero(finite)
+        cand = np.flatnonzero(finite & ~single & (seen.sum(axis=0) >= 2))
         sub = cand if len(cand) <= max_ba_points else np.sort(rng.choice(cand, max_ba_points, replace=False))
         center_n = None if radial_center is None else np.asarray(radial_center, float) * s + T[:2, 2]
         for round_ in range(2 if reject_outliers else 1):
@@ -326,7 +323,8 @@ def projective_reconstruction(
         radial=float(radial),
         radial_center=None if radial_center is None else np.asarray(radial_center, float),
         radial_scale=float(radial_scale),
-        outliers=outlier_mask,
+        outliers=outlier_mask | (single[None] & np.all(np.isfinite(observations), axis=-1)),
+        single_view=single,
         undistorted=None if undistorted is None else np.asarray(undistorted, bool),
     )
 

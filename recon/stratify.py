@@ -294,6 +294,7 @@ def stratified_reconstruction(
         "projective": {
             "rms_px_initial": proj.rms_initial, "rms_px": proj.rms, "iterations": proj.iterations,
             "outlier_observations": int(proj.outliers.sum()) if proj.outliers is not None else 0,
+            "single_view_points": int(proj.single_view.sum()) if proj.single_view is not None else 0,
         },
         "quasi_affine": {
             "margin": qa.margin, "cameras_in_hull": qa.cameras_in_hull, "outliers": qa.outliers.tolist(),

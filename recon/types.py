@@ -43,6 +43,7 @@ class ProjectiveReconstruction(_Stratum):
     radial_scale: float = 1.0
     undistorted: np.ndarray | None = None  # (N,) bool columns the radial model leaves alone
     outliers: np.ndarray | None = None  # (M, N) bool: observations dropped as outliers
+    single_view: np.ndarray | None = None  # (N,) bool: points seen in one view only, left out
 
     def without_outliers(self, observations: np.ndarray) -> np.ndarray:
         """Observations (M, N, 2), a copy with those rejected as outliers set to NaN."""

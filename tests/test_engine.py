@@ -424,3 +424,21 @@ def test_a_simple_eigenvalue_is_never_taken_for_planar_motion():
     res = _run(scene)
     assert res.diagnostics["affine"]["rule"] == "unique_positive_real"
     np.testing.assert_allclose(res.K, scene.K, atol=EXACT_K_TOL * 1e3)
+
+
+def test_points_seen_in_one_view_are_dropped_not_refused():
+    """A fifth of the points keep one observation (users' tracks and clicks have them): they and
+    the pairs that use them are left out, counted, and K is as exact as from the rest."""
+    scene = make_scene("affine", rng=5)
+    obs = scene.observations.copy()
+    rng = np.random.default_rng(1)
+    N = obs.shape[1]
+    lonely = rng.choice(N, N // 5, replace=False)
+    obs[1:, lonely] = np.nan
+    res = _run(scene, obs)
+    d = res.diagnostics
+    assert d["projective"]["single_view_points"] == len(lonely)
+    uses = np.isin(scene.correspondences, lonely).any(axis=1)
+    assert d["affine"]["num_pairs_unseen"] == uses.sum() and not res.affine.inliers[uses].any()
+    np.testing.assert_allclose(res.K, scene.K, atol=1e-5)
+    assert np.isnan(res.metric_observations(obs)[:, lonely]).all()  # not explained, not exported
