@@ -411,3 +411,34 @@ def test_a_known_to_be_a_similarity_is_adjusted_as_one(scenario, rigid):
                 if rigid:
                     assert abs(s2 - 1.0) < 1e-9
     assert np.mean(err[True]) <= np.mean(err[False])
+
+
+def test_a_simple_eigenvalue_is_never_taken_for_planar_motion():
+    """A general affine A whose complex eigenvalues have nearly the modulus of its real positive
+    one (0.93, 1.01 e^{±37° i} and the plane at infinity's 1): the chosen eigenvalue is simple,
+    so its eigenspace is a line, whatever the singular values of the non-normal Ĥᵀ - λI. It used
+    to be refused as planar_motion on exact data."""
+    scene = random_scene(200, 3, rng=4, scenario="affine")
+    moduli = np.sort(np.abs(np.linalg.eigvals(scene.affine[:3, :3])))
+    assert moduli[-1] - moduli[0] < 0.1  # the case in point: moduli alike, A far from a similarity
+    res = _run(scene)
+    assert res.diagnostics["affine"]["rule"] == "unique_positive_real"
+    np.testing.assert_allclose(res.K, scene.K, atol=EXACT_K_TOL * 1e3)
+
+
+def test_points_seen_in_one_view_are_dropped_not_refused():
+    """A fifth of the points keep one observation (users' tracks and clicks have them): they and
+    the pairs that use them are left out, counted, and K is as exact as from the rest."""
+    scene = make_scene("affine", rng=5)
+    obs = scene.observations.copy()
+    rng = np.random.default_rng(1)
+    N = obs.shape[1]
+    lonely = rng.choice(N, N // 5, replace=False)
+    obs[1:, lonely] = np.nan
+    res = _run(scene, obs)
+    d = res.diagnostics
+    assert d["projective"]["single_view_points"] == len(lonely)
+    uses = np.isin(scene.correspondences, lonely).any(axis=1)
+    assert d["affine"]["num_pairs_unseen"] == uses.sum() and not res.affine.inliers[uses].any()
+    np.testing.assert_allclose(res.K, scene.K, atol=1e-5)
+    assert np.isnan(res.metric_observations(obs)[:, lonely]).all()  # not explained, not exported
