@@ -3,6 +3,7 @@ through a lens with barrel distortion."""
 
 import functools
 import json
+import os
 import shutil
 
 import numpy as np
@@ -14,7 +15,7 @@ from recon.photos.render import make_vanishing
 from recon.photos.vanishing import (direction_covariance, direction_of_segments, nominal_frame, pixel_from_direction,
                                     segment_frame, vanishing_point, vanishing_point_covariance)
 
-from .conftest import render_scene
+from .conftest import real_data, render_scene
 
 #: 800×600, three views, general K (skew free) and k1: what recon must reach (recon's own 1 σ
 #: of the principal point is about 4.5 px here)
@@ -197,3 +198,64 @@ def test_too_few_lines_are_refused(building, tmp_path):
         run(str(d / "images"), str(d / "labels.json"), str(d / "out"), colmap=False)
     assert e.value.reason == "too_few_lines" and "Direction 3" in e.value.message
     assert not (d / "out").exists()  # refused before anything is written
+
+
+HERZJESU = os.path.join(real_data(), "strecha_herzjesu_p8")
+HERZJESU_LABELS = os.path.join(os.path.dirname(__file__), "data", "strecha_herzjesu_p8", "labels.json")
+#: issue 19's targets on Herz-Jesu-P8 views 0000-0003 (3072×2048, K.txt calibrated to a fraction
+#: of a pixel), lines found by recon inside polygon A / the shipped drawn lines; measured: 0.23 %,
+#: 4.6 px and 0.30 %, 5.6 px, rotations within 0.06° (recon's own 1 σ of the principal point is
+#: 1.2 px, the adjustment's σ assumes independent keypoint errors)
+HERZJESU_FOUND = {"focal": 0.01, "principal_point_px": 12.0}
+HERZJESU_DRAWN = {"focal": 0.005, "principal_point_px": 8.0}
+HERZJESU_ROTATION_DEG = 1.0
+
+
+def _herzjesu_scene(d, views, keep_lines: bool):
+    """A scene folder ``d`` of Herz-Jesu ``views``: images/ linked to the data set's photos, the
+    shipped labels of those views (without their lines unless ``keep_lines``), ground_truth.json
+    from the data set's cameras/."""
+    from recon.photos.ground_truth import strecha_ground_truth
+
+    names = [f"{v:04d}.jpg" for v in views]
+    (d / "images").mkdir(parents=True)
+    for n in names:
+        (d / "images" / n).symlink_to(os.path.join(HERZJESU, "images", n))
+    doc = json.loads(open(HERZJESU_LABELS).read())
+    doc["images"] = [e for e in doc["images"] if e["name"] in names]
+    for e in doc["images"]:
+        if not keep_lines:
+            e.pop("lines")
+    (d / "labels.json").write_text(json.dumps(doc))
+    (d / "ground_truth.json").write_text(json.dumps(strecha_ground_truth(HERZJESU, names)))
+    return d
+
+
+@pytest.mark.slow
+def test_herzjesu_views_0_to_3_reach_the_targets(tmp_path):
+    """Real calibrated photos of a church facade (Strecha's Herz-Jesu-P8), views 0000-0003: the
+    three directions found by recon inside polygon A give K within 1 % and 12 px of K.txt, the
+    drawn lines within 0.5 % and 8 px, and every camera's rotation is within 1° of the ground
+    truth after the worlds are aligned."""
+    if not os.path.isdir(HERZJESU):
+        pytest.skip(f"{HERZJESU} is not on this machine")
+    found = _herzjesu_scene(tmp_path / "found", range(4), keep_lines=False)
+    rep = run(str(found / "images"), str(found / "labels.json"), str(found / "out"), colmap=False)
+    assert rep["num_images_used"] == 4
+    g = rep["ground_truth"]["recon"]
+    assert g["focal_rel_error"] < HERZJESU_FOUND["focal"]
+    assert g["principal_point_error_px"] < HERZJESU_FOUND["principal_point_px"]
+    assert max(g["rotation_error_deg"]) < HERZJESU_ROTATION_DEG
+    # every image has a point of every direction: the depth direction too, whose point lies in
+    # the image in 0002 and 0003 (it used to be dropped as "inside the outline")
+    assert all(v is not None for vps in rep["diagnostics"]["vanishing_points"].values() for v in vps)
+
+    drawn = _herzjesu_scene(tmp_path / "drawn", range(4), keep_lines=True)
+    shutil.copytree(found / "out", drawn / "out")  # the same features and matches
+    (drawn / "out" / ".work" / "reconstruction.npz").unlink()
+    rep = run(str(drawn / "images"), str(drawn / "labels.json"), str(drawn / "out"), colmap=False)
+    assert "detected_lines" not in rep["diagnostics"]
+    g = rep["ground_truth"]["recon"]
+    assert g["focal_rel_error"] < HERZJESU_DRAWN["focal"]
+    assert g["principal_point_error_px"] < HERZJESU_DRAWN["principal_point_px"]
+    assert max(g["rotation_error_deg"]) < HERZJESU_ROTATION_DEG

@@ -156,7 +156,7 @@ def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     lines; X = {V1, V2, V3, p4, p5}, Y = {V1, V2, V3, p6, p7} with four well-spread tracks."""
     from .colmap_db import read_features
     from .tracks import build_tracks
-    from .vanishing import ordinary_tracks, vanishing_observations
+    from .vanishing import observations_from_lines, ordinary_tracks
 
     tracks = build_tracks(read_features(ws.work_path("database.db"), photos))
     M, N = tracks.observations.shape[:2]
@@ -165,9 +165,12 @@ def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     if not labels.lines:
         labels, diagnostics["detected_lines"] = detect_lines(ws, labels, photos, tracks.observations, undistort,
                                                              proj)
-    points, cov = vanishing_observations(labels, photos, undistort)
-    observations = np.concatenate([tracks.observations, points], axis=1)
-    covariance = np.concatenate([np.full((M, N, 2, 2), np.nan), cov], axis=1)
+    vp = observations_from_lines(labels, photos, undistort)
+    diagnostics["vanishing_points"] = {  # what the engine was given, per image and direction (px, undistorted)
+        n: [p.tolist() if np.isfinite(p[0]) else None for p in vp.points[m]] for m, n in enumerate(photos)}
+    diagnostics["vanishing_at_infinity"] = {n: vp.at_infinity[m].tolist() for m, n in enumerate(photos)}
+    observations = np.concatenate([tracks.observations, vp.points], axis=1)
+    covariance = np.concatenate([np.full((M, N, 2, 2), np.nan), vp.covariance], axis=1)
     # from the observations the projective adjustment kept: an outlier track loses its views there
     p4, p5, p6, p7 = ordinary_tracks(proj.without_outliers(tracks.observations), image_size=size)
     v = N + np.arange(3)
