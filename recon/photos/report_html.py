@@ -37,10 +37,44 @@ def _fmt(x, nd=2):
 DIRECTION_COLOURS = ((0, 215, 255), (200, 60, 220), (230, 200, 0))
 
 
+def _vanishing_marks(im: np.ndarray, points: list, scale: float) -> None:
+    """Draw each direction's vanishing point (pixels (2,) of the full image, None or NaN where an
+    image has none) onto the thumbnail ``im`` (scaled by ``scale``) in its colour: a ringed dot
+    with its number where it falls inside, else an arrow at the border pointing towards it, with
+    its number and how far out it is (px of the full image)."""
+    import cv2
+
+    h, w = im.shape[:2]
+    c = np.array([w / 2.0, h / 2.0])
+    for k, (v, colour) in enumerate(zip(points, DIRECTION_COLOURS)):
+        if v is None or not np.all(np.isfinite(v)):
+            continue
+        p = np.asarray(v, float) * scale
+        if 0 <= p[0] < w and 0 <= p[1] < h:
+            cv2.circle(im, (int(p[0]), int(p[1])), 6, (0, 0, 0), 3, cv2.LINE_AA)
+            cv2.circle(im, (int(p[0]), int(p[1])), 6, colour, 2, cv2.LINE_AA)
+            cv2.putText(im, str(k + 1), (int(p[0]) + 8, int(p[1]) - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1,
+                        cv2.LINE_AA)
+            continue
+        u = (p - c) / np.linalg.norm(p - c)
+        margin = 14.0
+        t = min((w / 2 - margin) / max(abs(u[0]), 1e-12), (h / 2 - margin) / max(abs(u[1]), 1e-12))
+        tip = c + t * u
+        tail = tip - 40.0 * u
+        cv2.arrowedLine(im, (int(tail[0]), int(tail[1])), (int(tip[0]), int(tip[1])), colour, 2, cv2.LINE_AA,
+                        tipLength=0.3)
+        away = np.linalg.norm(p - c) / scale
+        text = f"{k + 1}: {away:,.0f} px"
+        org = tail - 40.0 * u + np.array([-30.0, 4.0])
+        org = np.clip(org, [2, 12], [w - 90, h - 4])
+        cv2.putText(im, text, (int(org[0]), int(org[1])), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1, cv2.LINE_AA)
+
+
 def _thumbnail(img: np.ndarray, polygons: dict, pair_lines: list, width: int = 480,
-               segments: list | None = None) -> str:
-    """JPEG data URL of an image with polygon A (red), B (blue), pair lines (green) and the
-    vanishing directions' segments [(S_k, 4) px per direction] in ``DIRECTION_COLOURS``."""
+               segments: list | None = None, vanishing: list | None = None) -> str:
+    """JPEG data URL of an image with polygon A (red), B (blue), pair lines (green), the
+    vanishing directions' segments [(S_k, 4) px per direction] in ``DIRECTION_COLOURS`` and
+    their ``vanishing`` points [(2,) px or None per direction] (:func:`_vanishing_marks`)."""
     import cv2
 
     s = width / img.shape[1]
@@ -54,6 +88,7 @@ def _thumbnail(img: np.ndarray, polygons: dict, pair_lines: list, width: int = 4
     for segs, colour in zip(segments or [], DIRECTION_COLOURS):
         for x1, y1, x2, y2 in np.asarray(segs, float).reshape(-1, 4) * s:
             cv2.line(im, (int(x1), int(y1)), (int(x2), int(y2)), colour, 1, cv2.LINE_AA)
+    _vanishing_marks(im, vanishing or [], s)
     ok, buf = cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, 85])
     return "data:image/jpeg;base64," + base64.b64encode(buf.tobytes()).decode()
 
@@ -121,7 +156,8 @@ def write_report_html(path: str, report: dict, labels, scene: PageScene) -> None
         comparison=_comparison(report.get("comparison", {}), report.get("colmap", {}).get("error")),
         self_check=_self_check(report), warnings=_warnings(report),
         scene=_scene_3d(scene.points[fin, :3] / scene.points[fin, 3:], scene.colors[fin], centers, scene.names),
-        thumbnails="".join(_thumbnails(report, labels, scene)), strata=_strata(report["diagnostics"]),
+        thumbnails=(_VANISHING_NOTE if report.get("scenario") == "vanishing" else "")
+        + "".join(_thumbnails(report, labels, scene)), strata=_strata(report["diagnostics"]),
         timings=_table([[k, _fmt(v, 2)] for k, v in report.get("timings", {}).items()], ["stage", "seconds"]),
         data=html.escape(json.dumps({k: report[k] for k in ("K", "distortion")})),
     )
@@ -184,16 +220,23 @@ def _ground_truth_table(gt: dict) -> str:
     for who in WHO:
         if who in gt:
             g = gt[who]
-            cc = g.get("camera_center_rel_error")
+            cc, rot = g.get("camera_center_rel_error"), g.get("rotation_error_deg")
             gt_rows.append([WHO[who], _fmt(100 * g["focal_rel_error"], 3) + " %", _fmt(g["principal_point_error_px"], 1),
-                            _fmt(100 * max(cc), 3) + " %" if cc else "–"])
-    return _table(gt_rows, ["", "focal error", "principal point error (px)", "max camera centre error"])
+                            _fmt(100 * max(cc), 3) + " %" if cc else "–", _fmt(max(rot), 3) + "°" if rot else "–"])
+    return _table(gt_rows, ["", "focal error", "principal point error (px)", "max camera centre error",
+                            "max rotation error (aligned)"])
+
+
+_VANISHING_NOTE = """<p class="note">The segments of the vanishing directions 1, 2, 3 (yellow, magenta, cyan)
+that recon used, and their vanishing points: a ringed dot where one falls inside the image, else an arrow
+at the border pointing towards it, with how far from the image centre it is.</p>"""
 
 
 def _thumbnails(report: dict, labels, scene: PageScene) -> list[str]:
     """One figure per view: the photo with A, B, the pairs used and the vanishing lines."""
     view = {n: m for m, n in enumerate(scene.names)}
     found_lines = report.get("diagnostics", {}).get("detected_lines", {}).get("lines", {})
+    points = report.get("diagnostics", {}).get("vanishing_points", {})
     thumbs = []
     for name, img in zip(scene.names, scene.images, strict=True):
         m = view[name]
@@ -208,7 +251,13 @@ def _thumbnails(report: dict, labels, scene: PageScene) -> list[str]:
         if segs:
             counts = "/".join(str(len(np.asarray(d).reshape(-1, 4))) for d in segs)
             what += f", segments per direction {counts} ({'found by recon' if found_lines else 'drawn'})"
-        thumbs.append(f'<figure><img src="{_thumbnail(img, polys, lines, segments=segs)}" alt="{html.escape(name)}">'
+        vps = points.get(name)
+        if vps is not None:
+            missing = [str(k + 1) for k, v in enumerate(vps) if v is None]
+            if missing:
+                what += f"; no vanishing point of direction {', '.join(missing)} here"
+        thumb = _thumbnail(img, polys, lines, segments=segs, vanishing=vps)
+        thumbs.append(f'<figure><img src="{thumb}" alt="{html.escape(name)}">'
                       f"<figcaption>{html.escape(name)}: {what}</figcaption></figure>")
     return thumbs
 
