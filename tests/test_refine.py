@@ -166,3 +166,47 @@ def test_untrusted_pairs_are_dropped_and_without_manual_pairs_refused():
     assert e.value.reason == "pairs_not_verified" and "2 of 22" in e.value.message
     manual = verified_pairs(bad, num_manual=5)  # the clicked pairs carry the scene alone
     assert len(manual.pairs) == 0 and not manual.diagnostics["pair_appearance"]["trusted"]
+
+
+def test_affine_invariant_matching_pairs_a_face_seen_at_a_grazing_angle():
+    """B is A's print seen at a grazing angle (foreshortened about 4× across, in perspective)
+    beside A in one photo: plain SIFT matches find none of its points, the simulated views of
+    ASIFT find many, nearly all true. They are the fallback when the plain search's pairs are
+    refused."""
+    from recon.photos.descriptors import ratio_matches
+    from recon.photos.labels import parse_labels
+    from recon.photos.pairs import affine_invariant_pairs
+
+    rng = np.random.default_rng(3)
+    tex = cv2.cvtColor(cv2.GaussianBlur(rng.uniform(0, 255, (300, 300, 3)).astype(np.uint8), (0, 0), 2.0),
+                       cv2.COLOR_BGR2GRAY)
+    tex = cv2.equalizeHist(tex)
+    img = np.full((420, 900), 128, np.uint8)
+    img[60:360, 40:340] = tex
+    corners = np.float32([[0, 0], [300, 0], [300, 300], [0, 300]])
+    quad = np.float32([[600, 100], [690, 60], [690, 300], [600, 360]])
+    H = cv2.getPerspectiveTransform(corners, quad)
+    warped = cv2.warpPerspective(tex, H, (900, 420), flags=cv2.INTER_AREA)
+    mask = cv2.warpPerspective(np.full((300, 300), 255, np.uint8), H, (900, 420)) > 0
+    img[mask] = warped[mask]
+    # tracks: every other pixel of A, and where B shows the same print point
+    xa = np.stack(np.meshgrid(np.arange(50.0, 330, 2), np.arange(70.0, 350, 2)), -1).reshape(-1, 2)
+    xb = cv2.perspectiveTransform((xa - [40, 60]).reshape(-1, 1, 2), H).reshape(-1, 2)
+    obs = np.concatenate([xa, xb])[None]
+    n = len(xa)
+    labels = parse_labels({"version": 1, "scenario": "similar", "images": [{"name": "v.jpg", "polygons": {
+        "A": [[38, 58], [342, 58], [342, 362], [38, 362]], "B": quad.tolist()}}]})
+    found = affine_invariant_pairs([cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)], ["v.jpg"], obs, labels)
+    i, j = found.pairs.T
+    a_side, b_side = i < n, j >= n
+    err = np.linalg.norm(obs[0, j] - obs[0, i + n], axis=1)  # B's track against A's point's true image
+    true = a_side & b_side & (err < 3.0)  # the tracks are 2 px apart: a keypoint joins a neighbour
+    assert len(found.pairs) >= 30 and true.mean() > 0.9, (len(found.pairs), true.mean())
+    sift = cv2.SIFT_create()  # the plain search's descriptors, in the same polygons
+    ka, da = sift.detectAndCompute(img, cv2.fillPoly(np.zeros_like(img), [np.int32(labels.polygons["v.jpg"]["A"])], 255))
+    kb, db = sift.detectAndCompute(img, cv2.fillPoly(np.zeros_like(img), [np.int32(quad)], 255))
+    qa, qb = ratio_matches(da, db, 0.85)
+    xa_m = np.array([ka[q].pt for q in qa]) - [40, 60]
+    xb_m = np.array([kb[q].pt for q in qb])
+    plain_true = np.linalg.norm(cv2.perspectiveTransform(xa_m.reshape(-1, 1, 2), H).reshape(-1, 2) - xb_m, axis=1) < 3
+    assert plain_true.sum() < 5

@@ -341,8 +341,6 @@ def mirrored_regions(images: list, names: list, observations: np.ndarray, labels
     track (K,) int: the track passing within ``track_px`` of the keypoint in that view, -1 none)}.
     ``images`` BGR (H, W, 3) in ``names`` order; ``observations`` (M, N, 2) the tracks.
     """
-    from scipy.spatial import cKDTree
-
     sift = cv2.SIFT_create(nfeatures=nfeatures)
     regions = {}
     for m, (img, name) in enumerate(zip(images, names, strict=True)):
@@ -364,14 +362,77 @@ def mirrored_regions(images: list, names: list, observations: np.ndarray, labels
             xy = np.array([k.pt for k in kps], float)
             if flip:
                 xy[:, 0] = W - 1 - xy[:, 0]
-            seen = np.flatnonzero(np.isfinite(observations[m, :, 0]))
-            t_of = -np.ones(len(xy), int)
-            if len(seen):
-                dist, k = cKDTree(observations[m, seen]).query(xy, distance_upper_bound=track_px)
-                ok = np.isfinite(dist)
-                t_of[ok] = seen[k[ok]]
-            regions[(m, g)] = (xy, desc.astype(np.float32), t_of)
+            regions[(m, g)] = (xy, desc.astype(np.float32), _track_of(observations[m], xy, track_px))
     return regions
+
+
+def _track_of(observations: np.ndarray, xy: np.ndarray, track_px: float) -> np.ndarray:
+    """(K,) int: the track observed within ``track_px`` of each pixel xy (K, 2) in one view
+    (``observations`` (N, 2), NaN unseen); -1 where none."""
+    from scipy.spatial import cKDTree
+
+    seen = np.flatnonzero(np.isfinite(observations[:, 0]))
+    t_of = -np.ones(len(xy), int)
+    if len(seen) and len(xy):
+        dist, k = cKDTree(observations[seen]).query(xy, distance_upper_bound=track_px)
+        ok = np.isfinite(dist)
+        t_of[ok] = seen[k[ok]]
+    return t_of
+
+
+def affine_invariant_regions(images: list, names: list, observations: np.ndarray, labels: Labels, *,
+                             max_tilt: int = 3, min_keypoints: int = 8, track_px: float = 2.0) -> dict:
+    """SIFT under simulated changes of viewpoint (OpenCV's ``AffineFeature``: ASIFT, Morel & Yu
+    2009) inside each polygon, on the polygon's bounding box only (the simulated views warp
+    what they are given). A face of B turned 45-90° from A's is foreshortened beyond what
+    SIFT's descriptors survive; among the simulated tilts (up to ``max_tilt``: 2√2, a face seen
+    at 70° from its normal) one sees it as A's is seen.
+
+    Returns {(view, "A"|"B"): (xy (K, 2) pixels, descriptors (K, 128) float32, track (K,) int:
+    the track within ``track_px`` of the keypoint, -1 none)}, only keypoints on tracks (only
+    they can pair tracks). ``images`` BGR in ``names`` order; ``observations`` (M, N, 2)."""
+    detector = cv2.AffineFeature.create(cv2.SIFT_create(), maxTilt=max_tilt)
+    regions = {}
+    for m, (img, name) in enumerate(zip(images, names, strict=True)):
+        gray = None
+        for g, poly in labels.polygons.get(name, {}).items():
+            gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if gray is None else gray
+            P = np.asarray(poly, float)
+            lo = np.clip(np.floor(P.min(axis=0)).astype(int) - 8, 0, None)
+            hi = np.minimum(np.ceil(P.max(axis=0)).astype(int) + 9, gray.shape[::-1])
+            crop = np.ascontiguousarray(gray[lo[1]:hi[1], lo[0]:hi[0]])
+            mask = np.zeros_like(crop)
+            cv2.fillPoly(mask, [np.round(P - lo).astype(np.int32)], 255)
+            kps, desc = detector.detectAndCompute(crop, mask)
+            if desc is None or len(kps) < min_keypoints:
+                continue
+            xy = np.array([k.pt for k in kps], float) + lo
+            t_of = _track_of(observations[m], xy, track_px)
+            on = t_of >= 0
+            if on.sum() >= min_keypoints:
+                regions[(m, g)] = (xy[on], desc[on].astype(np.float32), t_of[on])
+    return regions
+
+
+def affine_invariant_pairs(images: list, names: list, observations: np.ndarray, labels: Labels, *,
+                           ratio: float = 0.85, face_threshold: float = 4.0, min_face_matches: int = 8,
+                           max_faces: int = 4) -> AffinePairs:
+    """A ↔ B track pairs from affine-invariant descriptors (:func:`affine_invariant_regions`),
+    matched for every view of A against every view of B and kept on face homographies as
+    :func:`correspondences_from_polygons` keeps its matches. For objects turned far from each
+    other, where the plain search finds pairs on one face or none; it costs about ten SIFT
+    extractions per polygon, so the pipeline runs it only when the plain pairs are refused."""
+    regions = affine_invariant_regions(images, names, observations, labels, min_keypoints=min_face_matches)
+    votes: dict[tuple[int, int], int] = {}
+    groups: list[np.ndarray] = []
+    for (_, ga), (xa, da, ta) in regions.items():
+        if ga != "A":
+            continue
+        for (_, gb), (xb, db, tb) in regions.items():
+            if gb == "B":
+                _vote_face_matches(xa, da, ta, xb, db, tb, votes, groups, ratio=ratio, threshold=face_threshold,
+                                   min_matches=min_face_matches, max_faces=max_faces)
+    return AffinePairs(_one_to_one(votes), distinct_groups(groups))
 
 
 def mirror_pairs(images: list, names: list, tracks: Tracks, labels: Labels, *, ratio: float = 0.85,

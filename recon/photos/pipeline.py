@@ -38,7 +38,7 @@ import numpy as np
 from ..errors import ReconError
 from .images import list_images
 from .labels import load_labels
-from .scenarios import check_scenario, compared_inputs, refined_inputs, scenario_inputs, verified_pairs
+from .scenarios import check_scenario, compared_inputs, refined_inputs, scenario_inputs, verified_pairs, widened_inputs
 from .solve import save_solution, solve_scene
 from .workspace import (Workspace, current, made_with, principal_point_pixels, record_time, replace_atomic, say,
                         stage, timings)
@@ -49,6 +49,11 @@ STAGES = ("features", "match", "reconstruct", "colmap", "compare", "export")
 #: K comes from the vanishing points there, and on the rendered buildings refining the tracks
 #: moved focal, principal point and k1 by 1-3 σ either way: their observations are not refined
 UNREFINED_SCENARIOS = ("vanishing",)
+#: scenes whose pairs are searched again with affine-invariant features when the plain search's
+#: are refused for one of ``WIDEN_REASONS`` (objects turned far from each other)
+WIDENED_SCENARIOS = ("similar", "affine")
+WIDEN_REASONS = ("pairs_not_verified", "coplanar_group", "too_few_correspondences", "no_acceptable_model",
+                 "no_features_in_polygon")
 
 
 @stage("features")
@@ -123,14 +128,35 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     sc = scenario_inputs(ws, labels, photos)
     if labels.scenario not in UNREFINED_SCENARIOS:  # (whose pairs are constructed, not matched)
         sc = refined_inputs(ws, sc, photos) if ws.refine else compared_inputs(ws, sc, photos)
-        sc = verified_pairs(sc, len(labels.pairs))
-    solution = solve_scene(sc, labels, size, intrinsics=ws.intrinsics, principal_point=principal_point,
-                           accept_implausible=ws.accept_implausible)
+    solution = _solve(ws, sc, labels, photos, size, principal_point)
     tmp = out + ".tmp.npz"
     save_solution(tmp, solution, refined=ws.refine, settings=ws.reconstruction_settings())
     replace_atomic(tmp, out)
     record_time(ws, "reconstruct", time.perf_counter() - t)
     return out
+
+
+def _solve(ws: Workspace, sc, labels, photos: list, size: tuple, principal_point):
+    """The verified pairs of ``sc`` (:func:`~recon.photos.scenarios.verified_pairs`) solved
+    (:func:`~recon.photos.solve.solve_scene`). A similar or affine scene refused for its pairs
+    is tried once more with the pairs of an affine-invariant search added: the second refusal,
+    if any, is the one raised."""
+    def attempt(inputs):
+        if labels.scenario not in UNREFINED_SCENARIOS:
+            inputs = verified_pairs(inputs, len(labels.pairs))
+        return solve_scene(inputs, labels, size, intrinsics=ws.intrinsics, principal_point=principal_point,
+                           accept_implausible=ws.accept_implausible)
+
+    try:
+        return attempt(sc)
+    except ReconError as e:
+        if labels.scenario not in WIDENED_SCENARIOS or e.reason not in WIDEN_REASONS:
+            raise
+        say(f"reconstruct: refused ({e.reason}); matching A and B again with affine-invariant features ...")
+        wide = widened_inputs(ws, sc, labels, photos)
+        if wide is None:
+            raise
+    return attempt(wide)
 
 
 @stage("colmap")

@@ -284,6 +284,26 @@ def compared_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> Scenario
     return replace(sc, appearance=_appearance(first.tried, first.alike))
 
 
+def widened_inputs(ws: Workspace, sc: ScenarioInputs, labels, photos: list) -> ScenarioInputs | None:
+    """``sc`` (similar / affine, views = photos) with the pairs of an affine-invariant search
+    added (:func:`recon.photos.pairs.affine_invariant_pairs`; the user's exclusions applied,
+    each track in one pair at most, the pairs ``sc`` had first) and the appearance test run on
+    them all; None when the search adds no pair."""
+    from .pairs import AffinePairs, affine_invariant_pairs, drop_excluded
+
+    _, images, _ = list_images(ws.image_dir)
+    found = affine_invariant_pairs(images, sc.names, sc.observations, labels)
+    found = drop_excluded(found, sc.observations, sc.names, labels.excluded)
+    taken_a, taken_b = set(sc.pairs[:, 0].tolist()), set(sc.pairs[:, 1].tolist())
+    new = np.array([(i, j) for i, j in found.pairs if i not in taken_a and j not in taken_b], int).reshape(-1, 2)
+    say(f"reconstruct: {len(new)} more pairs from affine-invariant matching ({len(found.pairs)} found)")
+    if not len(new):
+        return None
+    wide = replace(sc, pairs=np.vstack([sc.pairs, new]), faces=list(sc.faces) + list(found.faces),
+                   diagnostics=dict(sc.diagnostics, affine_invariant_pairs=int(len(new))))
+    return compared_inputs(ws, wide, photos)
+
+
 def _appearance(tried: np.ndarray, alike: np.ndarray) -> np.ndarray:
     """(P,) int8: 1 alike, 0 compared and not alike, -1 not compared."""
     out = np.where(tried, 0, -1).astype(np.int8)
