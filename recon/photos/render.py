@@ -133,6 +133,25 @@ def distort_points(x: np.ndarray, K: np.ndarray, k1: float) -> np.ndarray:
     return d @ K[:2, :2].T + K[:2, 2]
 
 
+#: the table and the wall every rendered scene stands in, corners (4, 3) in order round the quad
+TABLE_CORNERS = np.array([[-4.0, -4.0, 0], [4.0, -4.0, 0], [4.0, 2.5, 0], [-4.0, 2.5, 0]])
+WALL_CORNERS = np.array([[-6, 2.5, -0.5], [6, 2.5, -0.5], [6, 2.5, 4.0], [-6, 2.5, 4.0]])
+
+
+def textured_surfaces(ground_truth: dict) -> dict[str, np.ndarray]:
+    """The textured surfaces of a rendered scene as quads {name: (Q, 4, 3)}, corners in order
+    round each quad: the table and the wall, and the six faces of every cuboid that
+    ground_truth.json lists (its keys ending in ``_corners``, corners (8, 3) as :data:`CUBE`
+    orders them). Where objects touch the table or one another, the hidden parts stay in; what
+    the cameras can see is for the caller to work out."""
+    out = {"table": TABLE_CORNERS[None], "wall": WALL_CORNERS[None]}
+    for key, corners in ground_truth.items():
+        if key.endswith("_corners"):
+            c = np.asarray(corners, float)
+            out[key[: -len("_corners")]] = np.stack([c[list(face)] for face in FACES])
+    return out
+
+
 class _Stage:
     """What every rendered scene shares: the prints, a table, a wall, the light."""
 
@@ -140,8 +159,8 @@ class _Stage:
         self.prints = [texture(np.random.default_rng([seed, f])) for f in range(6)]
         self.table_tex = texture(np.random.default_rng([seed, 99]), 1024)
         self.wall_tex = texture(np.random.default_rng([seed, 98]), 1024)
-        self.table = np.array([[-4.0, -4.0, 0], [4.0, -4.0, 0], [4.0, 2.5, 0], [-4.0, 2.5, 0]])
-        self.wall = np.array([[-6, 2.5, -0.5], [6, 2.5, -0.5], [6, 2.5, 4.0], [-6, 2.5, 4.0]])
+        self.table = TABLE_CORNERS.copy()
+        self.wall = WALL_CORNERS.copy()
         light = np.array([0.4, -0.5, 0.8])
         self.light = light / np.linalg.norm(light)
 
