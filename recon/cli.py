@@ -75,6 +75,25 @@ def _cmd_stage(args) -> int:
     return 0
 
 
+def _dense_request(args):
+    """The DenseRequest of ``recon dense`` / ``recon run --dense``'s options."""
+    from .photos.dense import DenseOptions, DenseRequest
+
+    return DenseRequest(options=DenseOptions(max_image_size=args.dense_size), mask=args.dense_mask, mesh=args.mesh)
+
+
+def _cmd_dense(args) -> int:
+    from .photos import pipeline
+
+    images, labels, out = _scene_paths(args)
+    ws = pipeline.Workspace(images, labels, out, args.camera_model, args.intrinsics, args.verbose,
+                            args.matcher, args.overlap, args.vocab_tree, not args.no_refine, args.principal_point)
+    path = pipeline.stage_dense(ws, args.force, _dense_request(args))
+    pipeline.stage_export(ws)  # report.json and report.html show the dense cloud
+    print(f"dense: {path}")
+    return 0
+
+
 def _cmd_run(args) -> int:
     from .photos.pipeline import run
 
@@ -82,7 +101,7 @@ def _cmd_run(args) -> int:
     report = run(images, labels, out, colmap=not args.no_colmap, camera_model=args.camera_model,
                  intrinsics=args.intrinsics, verbose=args.verbose, force=args.force,
                  matcher=args.matcher, overlap=args.overlap, vocab_tree=args.vocab_tree, refine=not args.no_refine,
-                 principal_point=args.principal_point)
+                 principal_point=args.principal_point, dense=_dense_request(args) if args.dense else None)
     K = np.array(report["K"])
     print(f"\nrecon: K = [[{K[0, 0]:.1f}, {K[0, 1]:.2f}, {K[0, 2]:.1f}], [0, {K[1, 1]:.1f}, {K[1, 2]:.1f}]]  "
           f"k1 = {report['distortion']['k1']:.4f}  rms = {report['reprojection_rms_px']:.3f} px  "
@@ -121,6 +140,9 @@ def _cmd_run(args) -> int:
                 pp_sigma = f" ({sigma:.1f} σ)" if sigma is not None else ""
                 print(f"vs ground truth, {who}: focal {100 * g[who]['focal_rel_error']:.2f} %, principal point "
                       f"{g[who]['principal_point_error_px']:.1f} px{pp_sigma}{extra}")
+    if "dense" in report:
+        d = report["dense"]
+        print(f"dense: {d['num_points']} points from {len(d['pairs'])} pairs in {d['seconds']:.1f} s ({', '.join(d['files'])})")
     print(f"results in {out}/ (points.ply, model/, model_text/, report.json, report.html" + (", colmap/)" if "colmap" in report else ")"))
     return 0
 
@@ -197,6 +219,17 @@ def build_parser() -> argparse.ArgumentParser:
                        "patches, and no dropping of those that do not match their track (a reconstruction "
                        "made the other way is redone; the vanishing scenario is never refined)")
 
+    def dense_arguments(r):
+        from .photos.dense import MASKS, DenseOptions
+
+        r.add_argument("--dense-mask", choices=MASKS, default="none",
+                       help="dense matching everywhere (none, the default) or only inside the labelled polygons "
+                       "(objects)")
+        r.add_argument("--mesh", action="store_true", help="dense: a Poisson mesh too (OUT/mesh.ply)")
+        r.add_argument("--dense-size", type=_positive_int, default=DenseOptions().max_image_size, metavar="PX",
+                       help="dense: photos are reduced to this longer side before matching (default %(default)s; "
+                       "larger is denser and slower)")
+
     r = sub.add_parser(
         "run",
         help="photos + labels -> calibrated camera and metric point cloud (all stages)",
@@ -209,7 +242,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     scene_arguments(r)
     r.add_argument("--no-colmap", action="store_true", help="skip COLMAP's reference reconstruction")
+    r.add_argument("--dense", action="store_true", help="run the dense stage too (see `recon dense`)")
+    dense_arguments(r)
     r.set_defaults(func=_cmd_run)
+    d = sub.add_parser(
+        "dense",
+        help="stage: dense metric point cloud OUT/dense.ply from recon's cameras (after `recon run`)",
+        description="Dense point cloud from recon's calibrated cameras: stereo pairs chosen by baseline and "
+        "viewing angle, undistorted and rectified with recon's K and k1, matched by OpenCV's semi-global block "
+        "matcher with a left-right check, the depth maps fused with Open3D (points two depth maps agree on, "
+        "voxel down-sampling, outlier removal, normals) into OUT/dense.ply; with --mesh a Poisson mesh "
+        "OUT/mesh.ply. report.json and report.html are refreshed to show it. Skipped when its output is newer "
+        "than its inputs (unless --force).",
+    )
+    scene_arguments(d)
+    dense_arguments(d)
+    d.set_defaults(func=_cmd_dense)
     helps = {
         "features": "COLMAP SIFT features into OUT/.work/database.db",
         "match": "verified matching in the workspace database (--matcher exhaustive|sequential|vocab_tree)",

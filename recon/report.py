@@ -58,9 +58,10 @@ def _thumbnail(img: np.ndarray, polygons: dict, pair_lines: list, width: int = 4
 
 
 def _scene_3d(points: np.ndarray, colors: np.ndarray, centers: np.ndarray, names: list[str],
-              max_points: int = 20000) -> str:
+              max_points: int = 20000, dense: tuple | None = None) -> str:
     """The plotly 3-D view (an HTML fragment with plotly.js inlined). The figure is given to
-    plotly as a plain dict without validation: building graph objects costs more than the page."""
+    plotly as a plain dict without validation: building graph objects costs more than the page.
+    ``dense`` (points (K, 3), colours (K, 3) uint8), already down-sampled, is drawn too."""
     import plotly.io as pio
 
     rng = np.random.default_rng(0)
@@ -68,10 +69,17 @@ def _scene_3d(points: np.ndarray, colors: np.ndarray, centers: np.ndarray, names
     P, C = points[idx], colors[idx]
     lo, hi = np.percentile(P, 2, axis=0), np.percentile(P, 98, axis=0)
     lo, hi = np.minimum(lo, centers.min(0)), np.maximum(hi, centers.max(0))
+    dense_trace = []
+    if dense is not None and len(dense[0]):
+        D, DC = dense
+        dense_trace = [{"type": "scatter3d", "x": D[:, 0].tolist(), "y": D[:, 1].tolist(), "z": D[:, 2].tolist(),
+                        "mode": "markers", "name": "dense points",
+                        "marker": {"size": 1.2, "color": [f"rgb({r},{g},{b})" for r, g, b in DC]}}]
     fig = {
         "data": [
+            *dense_trace,
             {"type": "scatter3d", "x": P[:, 0].tolist(), "y": P[:, 1].tolist(), "z": P[:, 2].tolist(),
-             "mode": "markers", "name": "points",
+             "mode": "markers", "name": "points", **({"visible": "legendonly"} if dense_trace else {}),
              "marker": {"size": 1.5, "color": [f"rgb({r},{g},{b})" for r, g, b in C]}},
             {"type": "scatter3d", "x": centers[:, 0].tolist(), "y": centers[:, 1].tolist(),
              "z": centers[:, 2].tolist(), "mode": "markers+text", "name": "cameras", "text": list(names),
@@ -86,14 +94,33 @@ def _scene_3d(points: np.ndarray, colors: np.ndarray, centers: np.ndarray, names
     return pio.to_html(fig, include_plotlyjs=True, full_html=False, div_id="scene3d", validate=False)
 
 
+def _dense_html(d: dict, shown: int) -> str:
+    """The dense stage's summary (report.json's "dense") as a paragraph and a table of its
+    accuracy against the ground truth, when known."""
+    text = (f"<p>Dense cloud (dense.ply{', mesh.ply' if d.get('mesh') else ''}): {d['num_points']} points from "
+            f"{len(d['pairs'])} stereo pairs in {d['seconds']:.1f} s, matched at {d['matched_size'][0]}×"
+            f"{d['matched_size'][1]} px, voxel {d['voxel_size']:.4g}; {shown} of them shown below (the sparse "
+            "points are in the legend).</p>")
+    a = d.get("accuracy")
+    if a:
+        rows = [["median distance to the true surface", f"{a['median_distance']:.4g} ({100 * a['accuracy_rel']:.3f} % "
+                 f"of the extent {a['extent']:.3g})"],
+                ["completeness of the objects' faces (within 1 % of the extent)", _fmt(100 * a["completeness"], 1) + " %"
+                 if a.get("completeness") is not None else "–"],
+                ["completeness of all the visible surface", _fmt(100 * a["completeness_all"], 1) + " %"]]
+        text += _table(rows, ["dense cloud against the ground truth (after the similarity alignment)", ""])
+    return text
+
+
 def write_report_html(path: str, report: dict, images: list[np.ndarray], names: list[str],
                       labels, observations: np.ndarray, correspondences: np.ndarray,
                       inliers: np.ndarray, points: np.ndarray, colors: np.ndarray,
-                      rotations: np.ndarray, translations: np.ndarray) -> None:
+                      rotations: np.ndarray, translations: np.ndarray, dense: tuple | None = None) -> None:
     """Write report.html (see the module docstring).
 
     observations (M, N, 2); correspondences (P, 2) and inliers (P,) the pairs and those used;
-    points (N, 4); colors (N, 3) uint8; rotations (M, 3, 3) and translations (M, 3) cam_from_world.
+    points (N, 4); colors (N, 3) uint8; rotations (M, 3, 3) and translations (M, 3) cam_from_world;
+    dense: (points (K, 3), colours (K, 3) uint8) a down-sampling of the dense cloud, or None.
     """
     K = np.array(report["K"])
     cols = ["", "f_u", "f_v", "u_0", "v_0", "skew", "k1 (OpenCV)"]
@@ -155,7 +182,8 @@ def write_report_html(path: str, report: dict, images: list[np.ndarray], names: 
 
     centers = -np.einsum("mji,mj->mi", rotations, translations)
     fin = np.abs(points[:, 3]) > 1e-12
-    scene = _scene_3d(points[fin, :3] / points[fin, 3:], colors[fin], centers, names)
+    scene = _scene_3d(points[fin, :3] / points[fin, 3:], colors[fin], centers, names, dense=dense)
+    dense_html = _dense_html(report["dense"], 0 if dense is None else len(dense[0])) if "dense" in report else ""
 
     diag = report["diagnostics"]
     aff = diag["affine"]
@@ -192,7 +220,7 @@ Frame: {html.escape(report['scale_gauge'])}.</p>
 <p class="note">Pixel convention: OpenCV's (the centre of the top-left pixel is (0, 0)); COLMAP's principal point converted.</p>
 {"<h2>Against the ground truth</h2>" + gt_html if gt_html else ""}
 <h2>Against COLMAP (after a similarity alignment)</h2>{comp_html}
-<h2>Metric point cloud and cameras</h2>{scene}
+<h2>Metric point cloud and cameras</h2>{dense_html}{scene}
 <h2>Images: object A (red), object B (blue), pairs used (green)</h2>{''.join(thumbs)}
 <h2>Strata</h2>{strata}
 <h3>Eigenvalues of Ĥ<sub>P</sub>ᵀ (real, imaginary)</h3>{_table(eig_rows, ["real", "imaginary"])}

@@ -57,6 +57,16 @@ def opencv_distortion(K: np.ndarray, image_size, proj_radial: float, center, sca
     return float(sol[0]), float(sol[1])
 
 
+def opencv_lens(K: np.ndarray, image_size, distortion: dict) -> tuple[float, float]:
+    """OpenCV's (k1, k2) of recon's lens, from reconstruction.npz's diagnostics["distortion"]:
+    k1 itself when recon's model is OpenCV's on the raw pixels (k2 = 0), else
+    :func:`opencv_distortion`'s fit."""
+    if distortion.get("metric_on_raw_pixels"):
+        return float(distortion["metric_k1"]), 0.0
+    return opencv_distortion(K, image_size, distortion["projective_lambda"], distortion["center_px"],
+                             distortion["radius_scale_px"], distortion["metric_k1"])
+
+
 def to_colmap_model(K, rotations, translations, points, names, image_size, observations, colors, distortion):
     """recon's metric result as a pycolmap.Reconstruction (one OPENCV camera; skew dropped).
 

@@ -14,7 +14,8 @@ reconstruct .work/reconstruction.npz                    match, labels.json
 colmap     colmap/ (COLMAP's own default pipeline;      images/
            colmap/pp_refined/: principal point refined)
 compare    .work/comparison.json                        reconstruct, colmap
-export     points.ply, model/, model_text/,             reconstruct (and compare)
+dense      dense.ply (mesh.ply), .work/dense.json       reconstruct, images/ (only when asked)
+export     points.ply, model/, model_text/,             reconstruct (and compare, dense)
            report.html, report.json
 ========== ============================================ =================================
 """
@@ -834,6 +835,64 @@ def stage_compare(ws: Workspace, force: bool = False) -> str:
     return out
 
 
+def stage_dense(ws: Workspace, force: bool = False, request=None, ground_truth: str | None = None) -> str:
+    """The dense cloud (:mod:`recon.photos.dense`) of recon's metric cameras into OUT/dense.ply
+    (and OUT/mesh.ply when ``request.mesh``), its summary into ``.work/dense.json`` (what
+    report.json's "dense" shows; its accuracy against ground_truth.json when there is one)."""
+    from .dense import DenseRequest, dense_cloud, object_masks, write_cloud, write_mesh
+    from .fusion import poisson_mesh
+    from .dense_truth import dense_accuracy
+    from .export import opencv_lens
+
+    request = request or DenseRequest()
+    rec_path, summary_path = ws.work_path("reconstruction.npz"), ws.work_path("dense.json")
+    if not os.path.exists(rec_path):
+        raise ReconError("missing_stage", f"{rec_path} does not exist; run `recon reconstruct` first.")
+    outputs = [summary_path, ws.path("dense.ply")] + ([ws.path("mesh.ply")] if request.mesh else [])
+    if not force and _current(outputs, [rec_path, *ws.image_files()]) and \
+            json.load(open(summary_path)).get("settings") == request.settings():
+        _say("dense: current, skipped")
+        return ws.path("dense.ply")
+    t = time.perf_counter()
+    r = np.load(rec_path)
+    names, size, K = [str(n) for n in r["names"]], tuple(int(v) for v in r["size"]), r["K"]
+    dist = opencv_lens(K, size, json.loads(str(r["diagnostics"]))["distortion"])
+    photos, all_images, _ = list_images(ws.image_dir)
+    images = [all_images[photos.index(n)] for n in names]
+    masks = object_masks(load_labels(ws.labels_path).polygons, names, size) if request.mask == "objects" else None
+    _say(f"dense: {len(names)} views, matching at most {request.options.max_image_size} px ...")
+    cloud, diag = dense_cloud(images, K, dist, r["rotations"], r["translations"], masks, options=request.options,
+                              workdir=ws.work, progress=_say)
+    tmp = ws.work_path("dense.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    os.makedirs(tmp)
+    write_cloud(os.path.join(tmp, "dense.ply"), cloud)
+    summary = {"num_points": len(cloud.points), "pairs": [[names[a], names[b]] for a, b in diag.pop("pairs")],
+               "mask": request.mask, "files": ["dense.ply"], **diag}
+    if request.mesh:
+        _say("dense: Poisson mesh ...")
+        mesh = poisson_mesh(cloud)
+        write_mesh(os.path.join(tmp, "mesh.ply"), mesh)
+        summary.update(files=["dense.ply", "mesh.ply"], mesh={"num_vertices": len(mesh.vertices),
+                                                              "num_triangles": len(mesh.triangles)})
+    summary.update(seconds=time.perf_counter() - t, settings=request.settings())
+    gt_path = ground_truth or os.path.join(os.path.dirname(os.path.abspath(ws.labels_path)), "ground_truth.json")
+    summary["accuracy"] = (dense_accuracy(json.load(open(gt_path)), names, r["rotations"], r["translations"],
+                                          cloud.points) if os.path.exists(gt_path) else None)
+    with open(os.path.join(tmp, "dense.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    for name in summary["files"]:
+        _replace(os.path.join(tmp, name), ws.path(name))
+    _replace(os.path.join(tmp, "dense.json"), summary_path)  # last: "done"
+    shutil.rmtree(tmp, ignore_errors=True)
+    _timed(ws, "dense", summary["seconds"])
+    a = summary["accuracy"]
+    _say(f"dense: {summary['num_points']} points from {len(summary['pairs'])} pairs in {summary['seconds']:.1f} s"
+         + (f"; against the truth: median distance {100 * a['accuracy_rel']:.3f} % of the scene, completeness "
+            f"{100 * a['completeness']:.1f} %" if a and a.get("completeness") is not None else ""))
+    return ws.path("dense.ply")
+
+
 def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = None) -> str:
     """points.ply (Open3D), model/ and model_text/ (COLMAP), report.html and report.json."""
     from ..report import write_report_html
@@ -849,7 +908,9 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
         # COLMAP): not this result's
         _say("export: the comparison with COLMAP is older than the reconstruction; left out (run `recon compare`)")
         os.remove(cmp_path)
-    inputs = [rec_path] + ([cmp_path] if os.path.exists(cmp_path) else [])
+    dense_path = ws.work_path("dense.json")
+    dense = os.path.exists(dense_path) and _current([dense_path], [rec_path])  # of this reconstruction
+    inputs = [rec_path] + ([cmp_path] if os.path.exists(cmp_path) else []) + ([dense_path] if dense else [])
     if not force and _current([report_path, ws.path("points.ply"), ws.path("model")], inputs):
         _say("export: current, skipped")
         return report_path
@@ -913,12 +974,15 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
     gt_path = ground_truth or os.path.join(os.path.dirname(os.path.abspath(ws.labels_path)), "ground_truth.json")
     if os.path.exists(gt_path):
         report["ground_truth"] = _against_ground_truth(gt_path, report, names, r["rotations"], r["translations"])
+    if dense:
+        report["dense"] = json.load(open(dense_path))
     with open(os.path.join(tmp, "report.json"), "w") as f:
         json.dump(report, f, indent=2)
     labels = load_labels(ws.labels_path)
     write_report_html(
         os.path.join(tmp, "report.html"), report, images, names, labels, obs, r["correspondences"],
         r["inliers"], points_kept, colors, r["rotations"], r["translations"],
+        dense=_dense_preview(ws.path("dense.ply")) if dense else None,
     )
     for name in ("points.ply", "model", "model_text", "report.html", "report.json"):  # report.json last: "done"
         _replace(os.path.join(tmp, name), ws.path(name))
@@ -927,13 +991,35 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
     return report_path
 
 
+#: the dense points report.html shows at most (a random choice, seeded)
+DENSE_PREVIEW_POINTS = 30000
+
+
+def _dense_preview(path: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """Points (K, 3) and colours (K, 3) uint8 of at most DENSE_PREVIEW_POINTS of the cloud in
+    ``path`` (None when it is missing)."""
+    import open3d as o3d
+
+    if not os.path.exists(path):
+        return None
+    pcd = o3d.io.read_point_cloud(path)
+    P, C = np.asarray(pcd.points), np.asarray(pcd.colors)
+    if len(P) > DENSE_PREVIEW_POINTS:
+        pick = np.random.default_rng(0).choice(len(P), DENSE_PREVIEW_POINTS, replace=False)
+        P, C = P[pick], C[pick]
+    return P, np.round(C * 255).astype(np.uint8)
+
+
 def run(
     image_dir: str, labels_path: str, out: str, *, colmap: bool = True,
     camera_model: str = "SIMPLE_RADIAL", intrinsics: str | None = None, verbose: bool = False,
     ground_truth: str | None = None, force: bool = False, matcher: str = "exhaustive",
     overlap: int = 10, vocab_tree: str | None = None, refine: bool = True, principal_point: str | None = None,
+    dense=None,
 ) -> dict:
     """All stages, skipping the current ones; returns the report (also OUT/report.json).
+    ``dense``, a :class:`recon.photos.dense.DenseRequest`, adds the dense stage (before the
+    export, whose report shows it).
 
     The images and labels are checked before anything is written: on bad input OUT is not
     created. A stage that fails leaves the earlier stages' complete artefacts and nothing of
@@ -955,6 +1041,8 @@ def run(
     if colmap:
         stage_colmap(ws, force)
         stage_compare(ws, force)
+    if dense is not None:
+        stage_dense(ws, force, dense, ground_truth)
     path = stage_export(ws, force, ground_truth)
     with open(path) as f:
         return json.load(f)
