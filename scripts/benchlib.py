@@ -11,3 +11,14 @@ def emit_table(rows: list[str], out_dir: str, name: str) -> str:
     with open(os.path.join(out_dir, name), "w") as f:
         f.write(text)
     return text
+
+
+def real_data() -> str:
+    """The real photo sets: $RECON_REAL_DATA, else ../shared/data/real beside the checkout, else
+    /work/shared/data/real (where a worktree under /work/wt/ finds them); as tests/conftest.py."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    for d in (os.environ.get("RECON_REAL_DATA"), os.path.join(here, "..", "..", "shared", "data", "real"),
+              "/work/shared/data/real"):
+        if d and os.path.isdir(d):
+            return d
+    return os.path.join(here, "..", "..", "shared", "data", "real")

@@ -169,14 +169,11 @@ def dense_cloud(images: list, K: np.ndarray, dist: tuple, rotations: np.ndarray,
     """
     from threadpoolctl import threadpool_limits
 
-    with threadpool_limits(1, user_api="blas"):  # see SKINNY_PRODUCTS
+    # one BLAS thread: the products here are skinny, (N, 3) @ (3, 3) for millions of points,
+    # which OpenBLAS splits over its threads for no gain; on a busy two-core machine their
+    # waiting made one such product 30 times slower than on one thread
+    with threadpool_limits(1, user_api="blas"):
         return _dense_cloud(images, K, dist, rotations, translations, masks, options, workdir, progress)
-
-
-#: Why dense_cloud runs with one BLAS thread: its matrix products are skinny, (N, 3) @ (3, 3) for
-#: millions of points, which OpenBLAS splits over its threads for no gain; on a busy two-core
-#: machine the threads' waiting made one such product 30 times slower than on one thread
-SKINNY_PRODUCTS = None
 
 
 def _dense_cloud(images, K, dist, rotations, translations, masks, options, workdir, progress):

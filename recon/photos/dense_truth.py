@@ -139,27 +139,28 @@ def visible_surface(ts: TrueScene) -> tuple[np.ndarray, np.ndarray, float]:
 COMPLETENESS_SHARE = 0.01
 
 
-def dense_against_truth(points: np.ndarray, ts: TrueScene) -> dict:
+def dense_against_truth(points: np.ndarray, ts: TrueScene, surface: tuple | None = None) -> dict:
     """Accuracy and completeness of ``points`` (N, 3), already in the truth's frame.
 
     Returns {"extent", "median_distance", "accuracy_rel" (median distance / extent),
     "distance_p90", "completeness" (share of the objects' visible faces within
     ``COMPLETENESS_SHARE`` × extent of a point), "completeness_strict" (the same within a
     quarter of that), "completeness_all" (all of the visible surface, the table's flat paint
-    too), "completeness_of" {surface name: share}, "num_samples"}.
+    too), "completeness_of" {surface name: share}, "num_samples"}. ``surface``: what
+    :func:`visible_surface` gives for ``ts``, when already known.
     """
     from threadpoolctl import threadpool_limits
 
-    with threadpool_limits(1, user_api="blas"):  # skinny products: see recon.photos.dense.SKINNY_PRODUCTS
-        return _against_truth(points, ts)
+    with threadpool_limits(1, user_api="blas"):  # skinny products, as in recon.photos.dense.dense_cloud
+        return _against_truth(points, ts, surface or visible_surface(ts))
 
 
-def _against_truth(points: np.ndarray, ts: TrueScene) -> dict:
+def _against_truth(points: np.ndarray, ts: TrueScene, surface: tuple) -> dict:
     import open3d as o3d
     from scipy.spatial import cKDTree
 
     dist = _raycaster(ts.quads).compute_distance(o3d.core.Tensor(np.asarray(points, np.float32))).numpy()
-    X, on, extent = visible_surface(ts)
+    X, on, extent = surface
     tree = cKDTree(points)
     near, _ = tree.query(X, distance_upper_bound=COMPLETENESS_SHARE * extent)
     strict, _ = tree.query(X, distance_upper_bound=COMPLETENESS_SHARE * extent / 4)

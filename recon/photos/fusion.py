@@ -49,7 +49,7 @@ class DepthMapStore:
 
     def __init__(self, folder: str):
         self.folder = folder
-        self.cameras: list[tuple] = []  # (K, R, t, focal_baseline, views) per map
+        self.cameras: list[tuple] = []  # (K, R, t, focal_baseline, views, (width, height)) per map
         os.makedirs(folder, exist_ok=True)
 
     def __len__(self) -> int:
@@ -63,12 +63,12 @@ class DepthMapStore:
         np.save(self._path(i, "depth"), dm.depth)
         np.save(self._path(i, "colors"), dm.colors)
         np.save(self._path(i, "normals"), depth_normals(dm.depth, dm.K).astype(np.float16))
-        self.cameras.append((dm.K, dm.R, dm.t, dm.focal_baseline, dm.views))
+        self.cameras.append((dm.K, dm.R, dm.t, dm.focal_baseline, dm.views, dm.depth.shape[::-1]))
 
     def load(self, i: int) -> tuple[DepthMap, np.ndarray]:
         """The i-th map and its normals (H, W, 3) in its camera's frame (float16, NaN where
         unknown)."""
-        K, R, t, fb, views = self.cameras[i]
+        K, R, t, fb, views, _ = self.cameras[i]
         depth = np.load(self._path(i, "depth"), mmap_mode="r")
         colors = np.load(self._path(i, "colors"), mmap_mode="r")
         return DepthMap(depth, colors, K, R, t, fb, views), np.load(self._path(i, "normals"), mmap_mode="r")
@@ -128,6 +128,23 @@ def _agreement(X: np.ndarray, n: np.ndarray, other: DepthMap, other_normals: np.
     return ok
 
 
+#: a map is compared with another only when this many of its points, evenly drawn, show that
+#: the other's camera sees some of them (so that many views do not cost every map against every one)
+PROBE_POINTS = 2000
+
+
+def _sees(camera: tuple, X: np.ndarray, share: float = 0.01) -> bool:
+    """Whether at least ``share`` of the points X (N, 3) fall in front of a stored map's camera
+    and inside its image (``camera`` as :attr:`DepthMapStore.cameras` holds it)."""
+    K, R, t, _, _, (w, h) = camera
+    if not len(X):
+        return False
+    y = X @ R.T + t
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = K[0, 0] * y[:, 0] / y[:, 2] + K[0, 2], K[1, 1] * y[:, 1] / y[:, 2] + K[1, 2]
+    return bool(np.mean((y[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)) >= share)
+
+
 def confirmed_points(store: DepthMapStore, i: int, settings: FusionSettings) -> tuple[np.ndarray, ...]:
     """The points of map ``i`` that ``settings.min_maps - 1`` other maps of ``store`` confirm:
     world points (K, 3), colours (K, 3) uint8, world normals (K, 3), and the number of its
@@ -138,8 +155,9 @@ def confirmed_points(store: DepthMapStore, i: int, settings: FusionSettings) -> 
     X = (P[valid].astype(np.float64) - dm.t) @ dm.R
     n = np.asarray(normals[valid], np.float64) @ dm.R
     votes = np.zeros(len(X), np.int32)
+    probe = X[:: max(1, len(X) // PROBE_POINTS)]
     for j in range(len(store)):
-        if j != i:
+        if j != i and _sees(store.cameras[j], probe):
             other, other_normals = store.load(j)
             votes += _agreement(X, n, other, other_normals, settings)
     keep = votes >= settings.min_maps - 1

@@ -219,19 +219,20 @@ def checked_disparity(left: np.ndarray, right: np.ndarray, first: int, count: in
 RANGE_LEVELS = 2
 #: the coarse search covers disparities up to this share of the (coarse) width
 RANGE_WIDTH_SHARE = 0.6
-#: share of the coarse disparities left out at either end of the range, and the margin added
-RANGE_PERCENTILE = 0.5
-RANGE_MARGIN = 0.1
+#: share of the coarse disparities left out at either end of the range (on Herz-Jesu 1 % of
+#: them are stray matches far off the facade's), and the margin added (a share of the range)
+RANGE_PERCENTILE = 2.0
+RANGE_MARGIN = 0.25
 
 
 def disparity_range(left: np.ndarray, right: np.ndarray, settings: MatcherSettings,
-                    offset: float = 0.0) -> tuple[int, int] | None:
+                    offset: float = 0.0, keep: np.ndarray | None = None) -> tuple[int, int] | None:
     """(first, count) disparities worth searching on the rectified pair (H, W) uint8 whose
     points at infinity have disparity ``offset`` (every point in front of the cameras has more):
     a left-right checked matching at 1/2^RANGE_LEVELS of the size over RANGE_WIDTH_SHARE of the
-    width above the offset, its central disparities (RANGE_PERCENTILE % cut at either end)
-    widened by RANGE_MARGIN and scaled back; count a multiple of 16. None when the coarse
-    matching finds under 0.5 % of the pixels (nothing to match)."""
+    width above the offset, its central disparities (RANGE_PERCENTILE % cut at either end, over
+    the pixels ``keep`` (H, W) bool) widened by RANGE_MARGIN and scaled back; count a multiple of
+    16. None when the coarse matching finds under 0.5 % of the pixels (nothing to match)."""
     small_l, small_r = left, right
     for _ in range(RANGE_LEVELS):
         small_l, small_r = cv2.pyrDown(small_l), cv2.pyrDown(small_r)
@@ -240,6 +241,8 @@ def disparity_range(left: np.ndarray, right: np.ndarray, settings: MatcherSettin
     count = 16 * max(1, int(np.ceil(RANGE_WIDTH_SHARE * w / 16)))
     coarse = MatcherSettings(block=5, speckle_window=settings.speckle_window // 16 + 4)
     d = checked_disparity(small_l, small_r, int(np.floor(offset / scale)), count, coarse)
+    if keep is not None:  # off the photo (black in both) every disparity matches
+        d[cv2.resize(keep.astype(np.uint8), (w, small_l.shape[0]), interpolation=cv2.INTER_AREA) == 0] = np.nan
     d = d[np.isfinite(d)]
     if d.size < 0.005 * small_l.size:
         return None
@@ -266,7 +269,7 @@ def depth_map(images: tuple, rect: Rectification, settings: MatcherSettings,
     window = 2 * settings.block + 1
     keep = cv2.erode(keep.astype(np.uint8), np.ones((window, window), np.uint8)) > 0  # off the photo's edge
     keep &= row_texture(gray_l, window) >= settings.texture_min
-    search = disparity_range(gray_l, gray_r, settings, rect.disparity_offset)
+    search = disparity_range(gray_l, gray_r, settings, rect.disparity_offset, keep)
     if search is None:
         return None, {"matched_share": 0.0, "reason": "no_texture"}
     disp = checked_disparity(gray_l, gray_r, *search, settings) - rect.disparity_offset
