@@ -16,7 +16,8 @@ import numpy as np
 from .bundle import projection_jacobian, schur_levenberg_marquardt
 from .errors import ReconError
 from .metric import iac_from_infinite_homographies
-from .linalg import normalizing_transform_3d, null_vector, orthogonal_complement, project, ransac, unit_rows
+from .linalg import (normalizing_transform_3d, null_vector, orthogonal_complement, project, ransac, ransac_iterations,
+                     unit_rows)
 from .projective import triangulate
 from .types import AffineReconstruction, QuasiAffineReconstruction
 
@@ -110,9 +111,15 @@ def homography3d_ransac(
     (near-singular) Ĥ can gather a large consensus early: ``min_iterations`` (default 300
     with two views, 0 otherwise) keeps sampling past it.
 
-    Samples whose points of the first group are nearly coplanar (third singular value of the
-    centred points below ``coplanar_tol`` of the first) are skipped: on one face of an object
-    any 3-D map of that plane would do, and the largest consensus would be that face alone.
+    Samples with four points of the first group nearly coplanar (third singular value of the
+    centred points below ``coplanar_tol`` of the first) are skipped: a 3-D homography needs five
+    points no four of which are coplanar, and from four on one face of an object the DLT returns
+    some map that is exact on that face and arbitrary elsewhere, whose consensus is the face.
+
+    When the best consensus still lies on one plane (a dominant face: most pairs there, a few on
+    another), a second search draws three pairs from that plane and two from off it (the
+    plane-and-parallax completion of DEGENSAC, Chum, Werner & Matas 2005): the true map gathers
+    the face and the pairs off it, a map of the face alone only the face.
 
     Parameters
     ----------
@@ -150,21 +157,65 @@ def homography3d_ransac(
         sel = np.asarray(sel)
         if sel.dtype == bool:
             sel = np.flatnonzero(sel)
-        if len(sel) == 5 and fin[sel].sum() >= 4:
-            P = X3[sel[fin[sel]]]
-            sv = np.linalg.svd(P - P.mean(0), compute_uv=False)
-            if sv[2] < coplanar_tol * sv[0]:
-                return None  # a coplanar sample fits any map of its plane: degenerate
+        if len(sel) == 5 and _four_coplanar(X3[sel[fin[sel]]], coplanar_tol):
+            return None  # four on one plane: the DLT is exact there and arbitrary elsewhere
         H = homography3d_dlt(X[sel], Y[sel])
         return None if abs(np.linalg.det(H)) < 1e-12 else H  # unit-norm H: a degenerate sample
 
+    def errors(H):
+        return pair_reprojection_errors(H, cameras, obs_x, obs_y)
+
+    accept = (lambda H: _similarity_like(H, similarity_tol)) if similarity else None
     if min_iterations is None:
         min_iterations = 300 if len(cameras) == 2 else 0
-    return ransac(
-        len(X), 5, fit, lambda H: pair_reprojection_errors(H, cameras, obs_x, obs_y), threshold, rng,
-        confidence=confidence, max_iterations=max_iterations, min_iterations=min_iterations,
-        local_refits=local_refits, accept=(lambda H: _similarity_like(H, similarity_tol)) if similarity else None,
-    )
+    H, inl = ransac(len(X), 5, fit, errors, threshold, rng, confidence=confidence, max_iterations=max_iterations,
+                    min_iterations=min_iterations, local_refits=local_refits, accept=accept)
+    return _complete_off_plane(H, inl, X3, fin, fit, errors, threshold, rng, coplanar_tol, max_iterations, accept)
+
+
+def _four_coplanar(P: np.ndarray, tol: float) -> bool:
+    """Whether some four of the points P (K, 3) (K <= 5) lie nearly on one plane (third
+    singular value of the centred four under ``tol`` of the first)."""
+    if len(P) < 4:
+        return False
+    for drop in range(len(P)) if len(P) > 4 else [None]:
+        Q = P if drop is None else np.delete(P, drop, axis=0)
+        sv = np.linalg.svd(Q - Q.mean(0), compute_uv=False)
+        if sv[2] < tol * sv[0]:
+            return True
+    return False
+
+
+def _complete_off_plane(H, inl, X3, fin, fit, errors, threshold, rng, coplanar_tol, iterations, accept):
+    """The RANSAC result (H, inliers (P,) bool), or, when its inliers lie on one plane and other
+    pairs are off it, the best map from samples of three pairs on the plane and two off it, if
+    that gathers more (see :func:`homography3d_ransac`)."""
+    on = np.flatnonzero(inl & fin)
+    if len(on) < 3:
+        return H, inl
+    P = X3[on]
+    sv = np.linalg.svd(P - P.mean(0), compute_uv=False)
+    off = np.flatnonzero(~inl & fin)
+    if sv[2] >= coplanar_tol * sv[0] or len(off) < 2:
+        return H, inl
+    best, best_count = (H, inl), int(inl.sum())
+    needed, it = iterations, 0
+    while it < min(needed, iterations):
+        it += 1
+        model = fit(np.r_[rng.choice(on, 3, replace=False), rng.choice(off, 2, replace=False)])
+        if model is None:
+            continue
+        got = errors(model) < threshold
+        for _ in range(2):  # refit on the consensus, as LO-RANSAC does
+            refit = fit(got) if got.sum() > 5 else None
+            if refit is None or (errors(refit) < threshold).sum() <= got.sum():
+                break
+            model, got = refit, errors(refit) < threshold
+        if int(got.sum()) > best_count and (accept is None or accept(model)):
+            best, best_count = (model, got), int(got.sum())
+            share_off = np.clip(got[off].mean(), 1e-3, 1.0)  # two of the off-plane pairs must be right
+            needed = ransac_iterations(share_off, 2, 0.999)
+    return best
 
 
 def _similarity_like(H: np.ndarray, tol: float) -> bool:

@@ -270,3 +270,26 @@ def test_fix_signs_on_sparse_visibility():
     assert violations == 0
     np.testing.assert_array_equal(c, cam)
     np.testing.assert_array_equal(p, pts)
+
+
+def test_a_dominant_face_does_not_hide_the_pairs_off_it():
+    """25 pairs on one face of the object and 7 on another (0.5 px noise; the image test of
+    coplanarity needs 6 off the plane): four pairs of the face and one off it make a map exact
+    on the face and arbitrary elsewhere, whose consensus is the face; such samples are skipped,
+    and a consensus on one plane is completed from pairs off it. Every one of eight random
+    streams finds the map of all 32 pairs."""
+    from recon import stratified_reconstruction
+    from recon.simulate import make_scene
+
+    from .conftest import noisy
+
+    scene = make_scene("similar", rng=2)
+    corr = scene.correspondences
+    on_face = np.isin(corr[:, 0], scene.faces_x[0])
+    other = np.flatnonzero(np.isin(corr[:, 0], scene.faces_x[1]))[[0, 4, 8, 12, 16, 20, 24]]
+    pairs = np.vstack([corr[on_face], corr[other]])
+    obs = noisy(scene, 0.5, seed=3)
+    for seed in range(8):
+        res = stratified_reconstruction(obs, pairs, rng=seed, similarity=True)
+        assert res.affine.inliers.sum() == len(pairs), seed
+        assert np.abs(res.K - scene.K).max() < 0.02 * scene.K[0, 0]
