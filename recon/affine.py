@@ -13,7 +13,7 @@ import logging
 
 import numpy as np
 
-from .bundle import projection_jacobian, schur_levenberg_marquardt
+from .bundle import BundleProblem, projection_jacobian, schur_levenberg_marquardt
 from .errors import ReconError
 from .metric import iac_from_infinite_homographies
 from .linalg import normalizing_transform_3d, null_vector, orthogonal_complement, project, ransac, unit_rows
@@ -226,7 +226,9 @@ def refine_homography3d(
 
     slot_index = np.full((2 * M, 15), -1)
     slot_index[M:] = np.arange(15)
-    res = schur_levenberg_marquardt(evaluate, update, H0, X0, slot_index, 15, max_iterations=max_iterations)
+    problem = BundleProblem(evaluate=lambda Hc, X, jac: [evaluate(Hc, X, jac)], update=update, theta=H0, points=X0,
+                            slot_index=[slot_index], num_params=15, point_dim=3)
+    res = schur_levenberg_marquardt(problem, max_iterations=max_iterations)
     return res.theta
 
 

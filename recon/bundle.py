@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+from scipy.sparse import csr_matrix
 
 from .linalg import orthogonal_complement, rotation_from_axis_angle, skew, undistort_radial, unit_rows  # noqa: F401
 
@@ -39,6 +40,93 @@ class LMResult:
     covariance: np.ndarray | None = None
 
 
+@dataclass(frozen=True)
+class BundleProblem:
+    """A bundle-adjustment cost in the form :func:`schur_levenberg_marquardt` minimises.
+
+    Every observation depends on a few global parameters and on one *point block*; the
+    observations come in groups of slots (views, or views through a map), group g's arrays
+    covering the first N_g point blocks only (points seen in few slots first: a slot need not
+    carry the points it never sees).
+
+    Attributes
+    ----------
+    evaluate : callable
+        ``evaluate(theta, points, jacobians) -> [(r, A, B, mask), ...]``, one tuple per group:
+        residuals r (S_g, N_g, 2), global Jacobians A (S_g, N_g, 2, q_g) in each slot's
+        *local* column order, point Jacobians B (S_g, N_g, 2, d) and mask (S_g, N_g) bool,
+        with r = 0 and A, B finite outside the mask. With ``jacobians=False`` A and B may be
+        None.
+    update : callable
+        ``update(theta, points, dtheta (p,), dpoints (N, d)) -> (theta, points)``: the local
+        parametrisation (a retraction: cameras and points move on their manifolds).
+    theta : object
+        The global parameters at the start, opaque to the solver.
+    points : (N, ...) array
+        The point blocks at the start, opaque to the solver apart from their count.
+    slot_index : list of (S_g, q_g) int arrays
+        Global index of each local column of group g's A; -1 for a column that slot does not
+        have.
+    num_params : int
+        Number of global parameters p.
+    point_dim : int
+        Local parameters d of a point block.
+    whitening : list of (S_g, N_g, 2, 2) arrays, optional
+        L per observation with Lᵀ L its information relative to a nominal observation (the
+        identity): residuals and Jacobians are multiplied by it, so the cost and a Huber
+        threshold are in nominal units.
+    """
+
+    evaluate: Callable
+    update: Callable
+    theta: object
+    points: np.ndarray
+    slot_index: list
+    num_params: int
+    point_dim: int
+    whitening: list | None = None
+
+    def groups(self, theta, points, jacobians: bool) -> list:
+        """``evaluate`` with each group's residuals and Jacobians whitened."""
+        groups = self.evaluate(theta, points, jacobians)
+        if self.whitening is None:
+            return groups
+        return [_whiten(g, L, jacobians) for g, L in zip(groups, self.whitening)]
+
+    def residuals(self, theta, points) -> np.ndarray:
+        """All (whitened) residuals as one vector (R,), R = Σ_g 2 S_g N_g; 0 where unseen."""
+        return np.concatenate([g[0].reshape(-1) for g in self.groups(theta, points, False)])
+
+    def residuals_of_step(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`residuals` at ``update(theta, points, x[:p], x[p:].reshape(N, d))``: the cost
+        as a function of one parameter vector x (p + N d,), x = 0 at the start."""
+        p, N = self.num_params, len(self.points)
+        theta, points = self.update(self.theta, self.points, x[:p], x[p:].reshape(N, self.point_dim))
+        return self.residuals(theta, points)
+
+    def jacobian_sparsity(self) -> csr_matrix:
+        """Sparsity (R, p + N d) of the Jacobian of :meth:`residuals_of_step`: an observed
+        residual depends on its slot's global parameters and on its point block."""
+        p, d = self.num_params, self.point_dim
+        rows, cols, offset = [], [], 0
+        for (_, _, _, mask), si in zip(self.groups(self.theta, self.points, False), self.slot_index):
+            S, n = mask.shape
+            s_idx, k_idx = np.nonzero(mask)
+            first = offset + 2 * (s_idx * n + k_idx)  # each observation's u row; v is the next
+            for s in range(S):
+                own = si[s][si[s] >= 0]
+                r = (first[s_idx == s][:, None] + np.arange(2)).reshape(-1)
+                rows.append(np.repeat(r, len(own)))
+                cols.append(np.tile(own, len(r)))
+            point_cols = p + d * k_idx[:, None] + np.arange(d)  # (K, d)
+            for c in range(2):
+                rows.append(np.repeat(first + c, d))
+                cols.append(point_cols.reshape(-1))
+            offset += 2 * S * n
+        rows, cols = np.concatenate(rows), np.concatenate(cols)
+        return csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(offset, p + d * len(self.points)))
+
+
 def _robust_weights(r: np.ndarray, mask: np.ndarray, huber: float | None) -> tuple[np.ndarray, float]:
     """Per-observation IRLS weights (S, N) and the robust cost for residuals r (S, N, 2)."""
     e2 = np.sum(r**2, axis=-1) * mask
@@ -59,15 +147,6 @@ def _whiten(group: tuple, L: np.ndarray, jac: bool) -> tuple:
         A = L @ A
         B = L @ B
     return r, A, B, mask
-
-
-def _whitened_groups(evaluate: Callable, Ls: list) -> Callable:
-    """A grouped ``evaluate`` with each group's residuals and Jacobians whitened by its L."""
-
-    def whitened(theta, points, jac):
-        return [_whiten(g, L, jac) for g, L in zip(evaluate(theta, points, jac), Ls)]
-
-    return whitened
 
 
 def _contiguous_runs(slot_index: np.ndarray) -> list[tuple[int, int, int, int]]:
@@ -94,42 +173,22 @@ STALL_ABS = 1e-2
 
 
 def schur_levenberg_marquardt(
-    evaluate: Callable,
-    update: Callable,
-    theta: object,
-    points: np.ndarray,
-    slot_index: np.ndarray,
-    num_params: int,
+    problem: BundleProblem,
     *,
     max_iterations: int = 100,
     ftol: float = 1e-8,
     huber: float | None = None,
     stall: tuple[int, float] = (5, 5e-6),
     covariance: bool = False,
-    whitening: np.ndarray | None = None,
 ) -> LMResult:
     """Minimise a bundle-adjustment cost with the Schur complement on point blocks.
 
     Parameters
     ----------
-    evaluate : callable
-        ``evaluate(theta, points, jacobians) -> (r, A, B, mask)``: residuals r (S, N, 2),
-        global Jacobians A (S, N, 2, q) in each slot's *local* column order, point
-        Jacobians B (S, N, 2, d) and mask (S, N) bool. With ``jacobians=False`` A and B
-        may be None. Entries outside the mask are ignored.
-    update : callable
-        ``update(theta, points, dtheta (num_params,), dpoints (N, d)) -> (theta, points)``.
-    theta : object
-        Global parameters, opaque to this function.
-    points : (N, ...) array
-        Point blocks, opaque to this function apart from their count.
-    slot_index : (S, q) int
-        Global index of each local column of A; -1 for a column that slot does not have.
-        Or a list of such arrays, one per group of slots: ``evaluate`` then returns a list of
-        (r, A, B, mask), group g's arrays (S_g, N_g, ...) covering the first N_g points only
-        (points seen in few slots first: a slot need not carry the points it never sees).
-    num_params : int
-        Number of global parameters p.
+    problem : BundleProblem
+        The residuals, their Jacobians, the local parametrisation and the start.
+    huber : float, optional
+        Huber threshold on each observation's (whitened) 2-D residual, by reweighting (IRLS).
     stall : (k, tol)
         With ``huber``, also stop when the last k accepted steps together lowered the cost
         by less than ``tol`` of it, or by less than ``STALL_ABS`` (squared nominal pixels:
@@ -142,21 +201,16 @@ def schur_levenberg_marquardt(
         weights included) and σ̂² the cost over its degrees of freedom. The pseudo-inverse
         leaves the gauge freedoms out; parameters they do not touch (the intrinsics) are
         unaffected by them.
-    whitening : (S, N, 2, 2), optional (a list of (S_g, N_g, 2, 2) with groups)
-        L per observation with Lᵀ L its information relative to a nominal observation (the
-        identity): residuals and Jacobians are multiplied by it, so the cost and ``huber`` are
-        in nominal units.
 
     Returns
     -------
     LMResult
     """
-    p = num_params
-    grouped = isinstance(slot_index, (list, tuple))
-    slot_indices = list(slot_index) if grouped else [slot_index]
-    ev = evaluate if grouped else (lambda th, X, jac: [evaluate(th, X, jac)])
-    if whitening is not None:
-        ev = _whitened_groups(ev, [np.asarray(L, float) for L in (whitening if grouped else [whitening])])
+    p = problem.num_params
+    slot_indices = problem.slot_index
+    ev = problem.groups
+    update = problem.update
+    theta, points = problem.theta, problem.points
     idxs = [np.where(si < 0, p, si) for si in slot_indices]  # dummy column p, dropped before the solve
     runs = [_contiguous_runs(si) for si in slot_indices]
 
@@ -306,44 +360,18 @@ def projection_jacobian(x: np.ndarray) -> np.ndarray:
     return J
 
 
-def projective_bundle_adjustment(
+def projective_problem(
     cameras: np.ndarray,
     points: np.ndarray,
     observations: np.ndarray,
     *,
-    max_iterations: int = 100,
-    huber: float | None = None,
     radial_center: np.ndarray | None = None,
     radial_scale: float = 1.0,
     undistorted: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, LMResult, float]:
-    """Projective bundle adjustment with the gauge P_0 fixed.
-
-    Cameras and points are kept as unit vectors and moved on their spheres (11 and 3
-    local parameters), so neither has a free scale.
-
-    Parameters
-    ----------
-    cameras : (M, 3, 4)
-        Initial cameras; camera 0 is held fixed.
-    points : (N, 4)
-        Initial homogeneous points.
-    observations : (M, N, 2)
-        Image points, NaN where not seen (in the coordinates the cameras map to).
-    huber : float, optional
-        Huber threshold in the units of ``observations``.
-    radial_center : (2,), optional
-        Also estimate one radial coefficient λ shared by all views, about this centre (see
-        :func:`undistort_radial`; ``radial_scale`` normalises the radius), in the units of
-        ``observations``.
-    undistorted : (N,) bool, optional
-        Columns observed free of distortion (vanishing points of undistorted lines): λ does
-        not apply to them.
-
-    Returns
-    -------
-    cameras (M, 3, 4), points (N, 4), LMResult, λ (0 when not estimated)
-    """
+) -> BundleProblem:
+    """The cost of :func:`projective_bundle_adjustment` (same arguments) as a
+    :class:`BundleProblem`: theta = (cameras (M, 3, 4) of unit norm, λ), points (N, 4) unit;
+    camera 0's 11 local parameters map to none (-1 in the slot index), so it stays fixed."""
     M = cameras.shape[0]
     mask = np.all(np.isfinite(observations), axis=-1)
     obs = np.where(mask[..., None], observations, 0.0)
@@ -397,10 +425,55 @@ def projective_bundle_adjustment(
         slot_index[m, :11] = (m - 1) * 11 + np.arange(11)
     if use_radial:
         slot_index[:, 11] = p - 1
-    res = schur_levenberg_marquardt(
-        evaluate, update, (cams0, 0.0), unit_rows(points), slot_index, p,
-        max_iterations=max_iterations, huber=huber,
+    return BundleProblem(
+        evaluate=lambda theta, X, jac: [evaluate(theta, X, jac)], update=update, theta=(cams0, 0.0),
+        points=unit_rows(points), slot_index=[slot_index], num_params=p, point_dim=3,
     )
+
+
+def projective_bundle_adjustment(
+    cameras: np.ndarray,
+    points: np.ndarray,
+    observations: np.ndarray,
+    *,
+    max_iterations: int = 100,
+    huber: float | None = None,
+    radial_center: np.ndarray | None = None,
+    radial_scale: float = 1.0,
+    undistorted: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, LMResult, float]:
+    """Projective bundle adjustment with the gauge P_0 fixed.
+
+    Cameras and points are kept as unit vectors and moved on their spheres (11 and 3
+    local parameters), so neither has a free scale.
+
+    Parameters
+    ----------
+    cameras : (M, 3, 4)
+        Initial cameras; camera 0 is held fixed.
+    points : (N, 4)
+        Initial homogeneous points.
+    observations : (M, N, 2)
+        Image points, NaN where not seen (in the coordinates the cameras map to).
+    huber : float, optional
+        Huber threshold in the units of ``observations``.
+    radial_center : (2,), optional
+        Also estimate one radial coefficient λ shared by all views, about this centre (see
+        :func:`undistort_radial`; ``radial_scale`` normalises the radius), in the units of
+        ``observations``.
+    undistorted : (N,) bool, optional
+        Columns observed free of distortion (vanishing points of undistorted lines): λ does
+        not apply to them.
+
+    Returns
+    -------
+    cameras (M, 3, 4), points (N, 4), LMResult, λ (0 when not estimated)
+    """
+    M = cameras.shape[0]
+    scale = np.linalg.norm(cameras.reshape(M, 12), axis=1)
+    problem = projective_problem(cameras, points, observations, radial_center=radial_center,
+                                 radial_scale=radial_scale, undistorted=undistorted)
+    res = schur_levenberg_marquardt(problem, max_iterations=max_iterations, huber=huber)
     cams, lam = res.theta
     cams = cams * scale[:, None, None]
     cams[0] = cameras[0]
@@ -462,7 +535,44 @@ class MetricModel:
     points: np.ndarray
 
 
-def metric_bundle_adjustment(
+@dataclass(frozen=True)
+class MetricProblem:
+    """The cost of :func:`metric_bundle_adjustment` as a :class:`BundleProblem`, and how its
+    parameters map back to a :class:`MetricModel`.
+
+    theta = (intrinsics vector (n,), k1, rotations (M, 3, 3), translations (M, 3), A (4, 4) or
+    None); the point blocks (B, 4) are the columns ``block_cols`` (B,) of the observations,
+    the X columns of the ``merged`` (P, 2) pairs first, whose Y columns are A X.
+    """
+
+    problem: BundleProblem
+    num_columns: int
+    block_cols: np.ndarray
+    merged: np.ndarray
+    intrinsics: str
+    initial_affine: np.ndarray | None
+
+    def model(self, theta, points: np.ndarray) -> MetricModel:
+        """The :class:`MetricModel` of parameters ``theta`` and point blocks (B, 4)."""
+        k, k1, R, t, Aff = theta
+        use_affine = len(self.merged) > 0
+        out = np.empty((self.num_columns, 4))
+        out[self.block_cols] = points
+        if use_affine:
+            col_to_block = -np.ones(self.num_columns, int)
+            col_to_block[self.block_cols] = np.arange(len(self.block_cols))
+            out[self.merged[:, 1]] = unit_rows(points[col_to_block[self.merged[:, 0]]] @ Aff.T)
+        return MetricModel(
+            K=intrinsics_matrix(k, self.intrinsics),
+            radial=float(k1),
+            rotations=R,
+            translations=t,
+            affine=Aff if use_affine else self.initial_affine,
+            points=out,
+        )
+
+
+def metric_problem(
     model: MetricModel,
     observations: np.ndarray,
     *,
@@ -470,61 +580,13 @@ def metric_bundle_adjustment(
     at_infinity: np.ndarray | None = None,
     intrinsics: str = "general",
     refine_radial: bool = False,
-    max_iterations: int = 100,
-    huber: float | None = None,
-    covariance: bool = False,
     observation_covariance: np.ndarray | None = None,
     undistorted: np.ndarray | None = None,
     affine_model: str = "affine",
     principal_point: np.ndarray | None = None,
-) -> tuple[MetricModel, LMResult]:
-    """Metric bundle adjustment with one shared K and, optionally, the affine constraint.
-
-    Paired points ``pairs[k] = (i, j)`` are one point block: X_i is observed directly and
-    Y_j = A X_i through the affine map A, so A (12 parameters) is estimated with K, the
-    cameras and the points; this is the maximum-likelihood estimate under Gaussian image
-    noise when Y = A X holds exactly. Points at infinity stay on the plane at infinity.
-
-    Parameters
-    ----------
-    model : MetricModel
-        Initial values; ``model.points`` is (N, 4) with a row for every column of
-        ``observations``. Camera 0 stays [I | 0].
-    observations : (M, N, 2)
-        Pixels, NaN where not seen.
-    pairs : (P, 2) int, optional
-        Correspondences (i, j), Y_j = A X_i. Rows with i == j or a point at infinity are
-        not merged. When given, ``model.affine`` must hold the initial A.
-    at_infinity : (N,) bool, optional
-    intrinsics : {"general", "zero_skew", "square_pixels"}
-    refine_radial : bool
-        Estimate the radial coefficient k1 too.
-    huber : float, optional
-        Huber threshold in pixels.
-    covariance : bool
-        Also return the covariance of the global parameters in ``LMResult.covariance``; its
-        first rows are the intrinsics (``free_intrinsics(intrinsics, ...)``, then k1 with
-        ``refine_radial``), in pixels.
-    observation_covariance : (M, N, 2, 2), optional
-        Covariance of each observation relative to a nominal one (the identity, used where not
-        given); ``huber`` is in pixels of a nominal observation.
-    undistorted : (N,) bool, optional
-        Columns observed free of distortion (vanishing points of undistorted lines): k1 does
-        not apply to them.
-    affine_model : {"affine", "similarity", "rigid"}
-        "similarity": A is known to be a similarity (s Q, t with Q orthogonal: a copy, a
-        reflection or a rigid motion) and is adjusted as one, 7 parameters instead of 12,
-        started from the similarity nearest the given A (polar decomposition). "rigid": the
-        same with s = 1 (a rigid motion or a mirror reflection; the metric frame's own scale
-        does not change that), 6 parameters.
-    principal_point : (2,), optional
-        A known principal point (pixels): u0 and v0 are held there, and are not parameters
-        (nor rows of the covariance, see :func:`free_intrinsics`).
-
-    Returns
-    -------
-    MetricModel, LMResult
-    """
+) -> MetricProblem:
+    """The cost :func:`metric_bundle_adjustment` minimises (the same arguments, less the
+    solver's), as a :class:`MetricProblem`."""
     M, N = observations.shape[:2]
     inf = np.zeros(N, bool) if at_infinity is None else np.asarray(at_infinity, bool)
     merged = []
@@ -547,8 +609,6 @@ def metric_bundle_adjustment(
     rest = np.flatnonzero(~is_y)
     rest = rest[~np.isin(rest, merged[:, 0])]
     block_cols = np.concatenate([merged[:, 0], rest]).astype(int)
-    col_to_block = -np.ones(N, int)
-    col_to_block[block_cols] = np.arange(len(block_cols))
     P = len(merged)
     obs = [observations[:, block_cols]] + ([observations[:, merged[:, 1]]] if use_affine else [])
     masks = [np.all(np.isfinite(o), axis=-1) for o in obs]
@@ -704,25 +764,84 @@ def metric_bundle_adjustment(
         None if not use_affine else (_nearest_similarity(model.affine, rigid=na == 6) if similarity
                                      else np.asarray(model.affine, float).copy()),
     )
-    res = schur_levenberg_marquardt(
-        evaluate, update, theta0, X0, slot_index, p, max_iterations=max_iterations, huber=huber,
-        covariance=covariance, whitening=L,
+    problem = BundleProblem(
+        evaluate=evaluate, update=update, theta=theta0, points=X0, slot_index=slot_index, num_params=p,
+        point_dim=3, whitening=None if L is None else [np.asarray(Lg, float) for Lg in L],
     )
-    k, k1, R, t, Aff = res.theta
-    Xb = res.points
-    points = np.empty((N, 4))
-    points[block_cols] = Xb
-    if use_affine:
-        points[merged[:, 1]] = unit_rows(Xb[col_to_block[merged[:, 0]]] @ Aff.T)
-    out = MetricModel(
-        K=intrinsics_matrix(k, intrinsics),
-        radial=float(k1),
-        rotations=R,
-        translations=t,
-        affine=Aff if use_affine else model.affine,
-        points=points,
+    return MetricProblem(problem=problem, num_columns=N, block_cols=block_cols, merged=merged,
+                         intrinsics=intrinsics, initial_affine=model.affine)
+
+
+def metric_bundle_adjustment(
+    model: MetricModel,
+    observations: np.ndarray,
+    *,
+    pairs: np.ndarray | None = None,
+    at_infinity: np.ndarray | None = None,
+    intrinsics: str = "general",
+    refine_radial: bool = False,
+    max_iterations: int = 100,
+    huber: float | None = None,
+    covariance: bool = False,
+    observation_covariance: np.ndarray | None = None,
+    undistorted: np.ndarray | None = None,
+    affine_model: str = "affine",
+    principal_point: np.ndarray | None = None,
+) -> tuple[MetricModel, LMResult]:
+    """Metric bundle adjustment with one shared K and, optionally, the affine constraint.
+
+    Paired points ``pairs[k] = (i, j)`` are one point block: X_i is observed directly and
+    Y_j = A X_i through the affine map A, so A (12 parameters) is estimated with K, the
+    cameras and the points; this is the maximum-likelihood estimate under Gaussian image
+    noise when Y = A X holds exactly. Points at infinity stay on the plane at infinity.
+
+    Parameters
+    ----------
+    model : MetricModel
+        Initial values; ``model.points`` is (N, 4) with a row for every column of
+        ``observations``. Camera 0 stays [I | 0].
+    observations : (M, N, 2)
+        Pixels, NaN where not seen.
+    pairs : (P, 2) int, optional
+        Correspondences (i, j), Y_j = A X_i. Rows with i == j or a point at infinity are
+        not merged. When given, ``model.affine`` must hold the initial A.
+    at_infinity : (N,) bool, optional
+    intrinsics : {"general", "zero_skew", "square_pixels"}
+    refine_radial : bool
+        Estimate the radial coefficient k1 too.
+    huber : float, optional
+        Huber threshold in pixels.
+    covariance : bool
+        Also return the covariance of the global parameters in ``LMResult.covariance``; its
+        first rows are the intrinsics (``free_intrinsics(intrinsics, ...)``, then k1 with
+        ``refine_radial``), in pixels.
+    observation_covariance : (M, N, 2, 2), optional
+        Covariance of each observation relative to a nominal one (the identity, used where not
+        given); ``huber`` is in pixels of a nominal observation.
+    undistorted : (N,) bool, optional
+        Columns observed free of distortion (vanishing points of undistorted lines): k1 does
+        not apply to them.
+    affine_model : {"affine", "similarity", "rigid"}
+        "similarity": A is known to be a similarity (s Q, t with Q orthogonal: a copy, a
+        reflection or a rigid motion) and is adjusted as one, 7 parameters instead of 12,
+        started from the similarity nearest the given A (polar decomposition). "rigid": the
+        same with s = 1 (a rigid motion or a mirror reflection; the metric frame's own scale
+        does not change that), 6 parameters.
+    principal_point : (2,), optional
+        A known principal point (pixels): u0 and v0 are held there, and are not parameters
+        (nor rows of the covariance, see :func:`free_intrinsics`).
+
+    Returns
+    -------
+    MetricModel, LMResult
+    """
+    mp = metric_problem(
+        model, observations, pairs=pairs, at_infinity=at_infinity, intrinsics=intrinsics,
+        refine_radial=refine_radial, observation_covariance=observation_covariance, undistorted=undistorted,
+        affine_model=affine_model, principal_point=principal_point,
     )
-    return out, res
+    res = schur_levenberg_marquardt(mp.problem, max_iterations=max_iterations, huber=huber, covariance=covariance)
+    return mp.model(res.theta, res.points), res
 
 
 def _nearest_similarity(A: np.ndarray, rigid: bool = False) -> np.ndarray:

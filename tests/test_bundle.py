@@ -1,0 +1,108 @@
+"""The hand-written Schur-complement Levenberg–Marquardt of recon.bundle against an oracle.
+
+Each bundle adjustment exposes its cost as a function of one parameter vector
+(:meth:`recon.bundle.BundleProblem.residuals_of_step`: the same residuals, the same local
+parametrisation, from the same start), which scipy's trust-region reflective solver minimises
+with the same sparsity pattern. Both must reach the same minimum: the same final cost and, for
+the metric adjustment, the same K.
+"""
+
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+
+from recon.bundle import (
+    MetricModel,
+    metric_bundle_adjustment,
+    metric_problem,
+    projective_bundle_adjustment,
+    projective_problem,
+)
+from recon.linalg import normalizing_transform_2d, project, unit_rows
+from recon.simulate import random_scene
+
+from .conftest import noisy
+
+#: relative agreement of the two solvers' final costs, and of their K (relative to the focal
+#: length, 1e-3 px at f = 1000): both must stop at the same stationary point of the same cost,
+#: far closer than the noise moves that minimum (σ_K ~ 1 px here)
+COST_RTOL = 1e-6
+K_RTOL = 1e-6
+#: k1 has no pixel scale: the same agreement in units of its σ (K_RTOL is ~1e-4 of σ_K here)
+K1_TOL_STD = 1e-3
+#: image noise (px) of the oracle's scenes
+NOISE_PX = 0.5
+
+
+def _oracle(problem):
+    """scipy's least_squares on the problem's cost: (theta, points, cost as a sum of squares) at
+    its minimum.
+
+    The Jacobian is scipy's own (central differences on the sparsity pattern), independent of
+    recon's analytic one. Its tolerances are far below the ones compared: ftol = xtol = gtol =
+    1e-12, and LSMR's (1e-6 by default) at 1e-10, since an inexact trust-region step makes trf
+    converge only linearly, and the scale of a metric frame (the gauge) is a null direction.
+    """
+    p, N, d = problem.num_params, len(problem.points), problem.point_dim
+    sol = least_squares(
+        problem.residuals_of_step, np.zeros(p + N * d), jac="3-point", jac_sparsity=problem.jacobian_sparsity(),
+        method="trf", x_scale="jac", ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=200,
+        tr_options={"atol": 1e-10, "btol": 1e-10},
+    )
+    assert sol.status > 0, sol.message
+    theta, points = problem.update(problem.theta, problem.points, sol.x[:p], sol.x[p:].reshape(N, d))
+    return theta, points, 2.0 * sol.cost  # scipy's cost is half the sum of squares
+
+
+def _scene(missing, seed, scenario="affine"):
+    """4 views of 100 points (50 pairs), 0.5 px noise; ``missing`` of the observations of views
+    2 and 3 dropped."""
+    scene = random_scene(100, 4, rng=seed, missing=missing, scenario=scenario)
+    return scene, noisy(scene, NOISE_PX, seed=seed)
+
+
+@pytest.mark.parametrize("missing", [0.0, 0.3])
+def test_projective_adjustment_reaches_the_oracle_minimum(missing):
+    scene, obs = _scene(missing, seed=1)
+    T = normalizing_transform_2d(obs.reshape(-1, 2))  # the frame the engine adjusts in
+    obs_n = obs * T[0, 0] + T[:2, 2]
+    cams = T @ scene.cameras()
+    W = np.vstack([cams[0], [0, 0, 0, 1.0]])  # camera 0 = [I | 0], as the engine has it
+    rng = np.random.default_rng(0)  # a start off the minimum: cameras by 1e-3, points by 1 % of the scene
+    start = scene.points.copy()
+    start[:, :3] += rng.normal(0.0, 0.02, (len(start), 3))
+    cams, points = cams @ np.linalg.inv(W), unit_rows(start @ W.T)
+    cams[1:] *= 1.0 + rng.normal(0.0, 1e-3, cams[1:].shape)
+    cams_lm, X_lm, res, _ = projective_bundle_adjustment(cams, points, obs_n)
+    theta, X_ref, cost_ref = _oracle(projective_problem(cams, points, obs_n))
+    assert res.converged
+    assert res.cost == pytest.approx(cost_ref, rel=COST_RTOL)
+    assert res.cost < 0.1 * res.initial_cost  # the start is off the minimum: there was work to do
+    # the images of the minimum are gauge-free: equal to well within the noise (1e-3 of it)
+    seen = np.isfinite(obs_n[..., 0])
+    diff = project(cams_lm, X_lm)[seen] - project(theta[0], X_ref)[seen]
+    assert np.abs(diff).max() < 1e-3 * NOISE_PX * T[0, 0]
+
+
+@pytest.mark.parametrize("missing", [0.0, 0.3])
+@pytest.mark.parametrize("scenario, options", [
+    ("affine", {}),
+    ("similar", {"intrinsics": "zero_skew", "refine_radial": True, "affine_model": "similarity"}),
+])
+def test_metric_adjustment_reaches_the_oracle_minimum(missing, scenario, options):
+    scene, obs = _scene(missing, seed=2, scenario=scenario)
+    K0 = scene.K + np.array([[8.0, 1.0, -6.0], [0.0, -5.0, 4.0], [0.0, 0.0, 0.0]])  # a few px off
+    model = MetricModel(K=K0, radial=0.0, rotations=scene.rotations, translations=scene.translations,
+                        affine=scene.affine, points=unit_rows(scene.points))
+    kw = dict(pairs=scene.correspondences, **options)
+    out, res = metric_bundle_adjustment(model, obs, covariance=True, **kw)
+    mp = metric_problem(model, obs, **kw)
+    theta, points, cost_ref = _oracle(mp.problem)
+    ref = mp.model(theta, points)
+    assert res.converged
+    assert res.cost == pytest.approx(cost_ref, rel=COST_RTOL)
+    assert res.cost < 0.5 * res.initial_cost
+    np.testing.assert_allclose(out.K, ref.K, rtol=0, atol=K_RTOL * ref.K[0, 0])
+    if options.get("refine_radial"):  # k1's row follows the intrinsics' in the covariance
+        std_k1 = np.sqrt(res.covariance[4, 4])
+        assert abs(out.radial - ref.radial) < K1_TOL_STD * std_k1
