@@ -16,7 +16,10 @@ import numpy as np
 from .bundle import BundleProblem, projection_jacobian, schur_levenberg_marquardt
 from .errors import ReconError
 from .metric import iac_from_infinite_homographies
-from .linalg import normalizing_transform_3d, null_vector, orthogonal_complement, project, ransac, unit_rows
+from .linalg import (
+    homogeneous, normalizing_transform_3d, null_vector, orthogonal_complement, project, ransac, ransac_iterations,
+    unit_rows,
+)
 from .projective import triangulate
 from .types import AffineReconstruction, QuasiAffineReconstruction
 
@@ -732,14 +735,17 @@ def _refuse_coplanar_group(obs_n: np.ndarray, i: np.ndarray, j: np.ndarray, use:
             )
 
 
+#: the image-coplanarity test draws from a stream of its own: a fixed seed makes it a function of
+#: the points alone, and it leaves the solve's stream (the strata's RANSACs) as it is
+COPLANARITY_SEED = 0
+
+
 def _coplanar_in_images(obs: np.ndarray, threshold: float, *, min_points: int = 8,
                         min_off_plane: int = 6) -> bool:
     """True when, in every pair of views sharing ``min_points`` of the points (M, P, 2), one
     homography maps all but fewer than ``min_off_plane`` of them (within ``threshold``): the
     points lie on one plane, whatever the frame of their reconstruction. One view pair that
     shows enough points off the plane is evidence enough against it."""
-    import cv2
-
     seen = np.isfinite(obs[..., 0])
     tested = False
     for a in range(len(obs)):
@@ -747,12 +753,115 @@ def _coplanar_in_images(obs: np.ndarray, threshold: float, *, min_points: int = 
             both = seen[a] & seen[b]
             if both.sum() < min_points:
                 continue
-            H, mask = cv2.findHomography(obs[a, both].astype(np.float64), obs[b, both].astype(np.float64),
-                                         cv2.RANSAC, threshold, maxIters=2000, confidence=0.999)
-            if H is None or both.sum() - mask.sum() >= min_off_plane:
+            on_plane = _plane_consensus(obs[a, both], obs[b, both], threshold,
+                                        np.random.default_rng(COPLANARITY_SEED))
+            if on_plane is None or both.sum() - on_plane >= min_off_plane:
                 return False
             tested = True
     return tested
+
+
+def _plane_consensus(x1: np.ndarray, x2: np.ndarray, threshold: float, rng: np.random.Generator, *,
+                     confidence: float = 0.999, max_samples: int = 2000, batch: int = 64) -> int | None:
+    """The most matches (x1, x2 (n, 2)) one homography maps within ``threshold`` (x2 against
+    H x1), or None when no sample can come from a plane.
+
+    LO-RANSAC (as :func:`recon.linalg.ransac`) over 4-point samples, each fitted by the
+    normalised DLT, with the adaptive sample count of the best consensus so far: every new
+    best is refitted on the matches within twice the threshold while that gathers more. A
+    minimal sample of noisy matches fits far from itself badly, so a plane's full consensus
+    is found only this way. Samples are drawn in batches and counted in order, one by one.
+    """
+    n = len(x1)
+    best, drawn, needed = 0, 0, max_samples
+    for _ in range(100 * max_samples // batch):  # bounded even if nearly every sample is degenerate
+        if drawn >= needed:
+            break
+        S = rng.integers(0, n, (batch, 4))
+        S = S[_plane_samples(x1[S], x2[S])][: needed - drawn]
+        if not len(S):
+            continue
+        H = _homographies_dlt(x1[S], x2[S])
+        for k, count in enumerate(np.sum(_transfer_errors_sq(H, x1, x2) <= threshold**2, axis=1)):
+            drawn += 1
+            if count > max(best, 3):
+                best = _refitted_consensus(H[k], x1, x2, threshold, int(count))
+                needed = min(needed, ransac_iterations(best / n, 4, confidence))
+            if drawn >= needed:
+                break
+    return best if best > 0 else None
+
+
+def _refitted_consensus(H: np.ndarray, x1: np.ndarray, x2: np.ndarray, threshold: float, count: int,
+                        refits: int = 4) -> int:
+    """The consensus (within ``threshold``) of H (3, 3) after up to ``refits`` refits on the
+    matches x1, x2 (n, 2) it maps within twice the threshold, each kept while it gathers more."""
+    for _ in range(refits):
+        wide = _transfer_errors_sq(H[None], x1, x2)[0] <= (2.0 * threshold) ** 2
+        if wide.sum() <= 4:
+            break
+        refit = _homographies_dlt(x1[wide][None], x2[wide][None])
+        c = int(np.sum(_transfer_errors_sq(refit, x1, x2)[0] <= threshold**2))
+        if c <= count:
+            break
+        H, count = refit[0], c
+    return count
+
+
+def _plane_samples(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """(B,) bool: 4-point samples x1, x2 (B, 4, 2) that can come from a plane seen by two
+    cameras: four distinct points, no three on a line, and the four triangles' orientations
+    all kept or all reversed between the images."""
+    o1, thin1 = _triangle_orientations(x1)
+    o2, thin2 = _triangle_orientations(x2)
+    reversed_ = np.sum(o1 * o2 < 0, axis=1)
+    return ~thin1 & ~thin2 & ((reversed_ == 0) | (reversed_ == 4))
+
+
+def _triangle_orientations(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed areas (B, 4) of the four triangles of samples x (B, 4, 2), and (B,) whether one
+    of them is degenerate (two points equal, or three on a line)."""
+    areas, thin = [], np.zeros(len(x), bool)
+    for i, j, k in ((0, 1, 2), (1, 2, 3), (0, 2, 3), (0, 1, 3)):
+        u, v = x[:, j] - x[:, i], x[:, k] - x[:, i]
+        area = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+        thin |= np.abs(area) <= 1e-7 * (np.abs(u).sum(1) + np.abs(v).sum(1)) ** 2
+        areas.append(area)
+    return np.stack(areas, axis=1), thin
+
+
+def _homographies_dlt(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Homographies (B, 3, 3) with x2 ≃ H x1 from B sets of k >= 4 matches x1, x2 (B, k, 2): the
+    DLT on each set normalised to centroid 0 and mean distance √2 (H&Z Alg. 4.2)."""
+
+    def normalising(x):
+        c = x.mean(axis=1)
+        s = np.sqrt(2.0) / np.maximum(np.linalg.norm(x - c[:, None], axis=-1).mean(axis=1), 1e-300)
+        T = np.zeros((len(x), 3, 3))
+        T[:, 0, 0] = T[:, 1, 1] = s
+        T[:, :2, 2] = -s[:, None] * c
+        T[:, 2, 2] = 1.0
+        return T
+
+    T1, T2 = normalising(x1), normalising(x2)
+    a = homogeneous(x1) @ np.swapaxes(T1, 1, 2)
+    b = homogeneous(x2) @ np.swapaxes(T2, 1, 2)
+    A = np.zeros((x1.shape[0], 2 * x1.shape[1], 9))
+    A[:, 0::2, 3:6] = -b[:, :, 2:3] * a
+    A[:, 0::2, 6:9] = b[:, :, 1:2] * a
+    A[:, 1::2, 0:3] = b[:, :, 2:3] * a
+    A[:, 1::2, 6:9] = -b[:, :, 0:1] * a
+    Hn = np.linalg.svd(A)[2][:, -1].reshape(-1, 3, 3)
+    return np.linalg.inv(T2) @ Hn @ T1
+
+
+def _transfer_errors_sq(H: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Squared distances (B, n) of x2 (n, 2) from H x1 for homographies H (B, 3, 3); inf where
+    H sends a point to infinity."""
+    y = homogeneous(x1) @ np.swapaxes(H, 1, 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e = y[..., :2] / y[..., 2:3] - x2
+    return np.where(np.isfinite(e).all(axis=-1), np.sum(e**2, axis=-1), np.inf)
 
 
 def _check_not_coplanar(X: np.ndarray, Y: np.ndarray) -> None:
