@@ -13,12 +13,12 @@ import logging
 
 import numpy as np
 
-from .bundle import BundleProblem, projection_jacobian, schur_levenberg_marquardt
+from .lm import BundleProblem, schur_levenberg_marquardt
 from .errors import ReconError
 from .metric import iac_from_infinite_homographies
 from .linalg import (
-    homogeneous, normalizing_transform_3d, null_vector, orthogonal_complement, project, ransac, ransac_iterations,
-    unit_rows,
+    homogeneous, normalizing_transform_3d, null_vector, orthogonal_complement, project, projection_jacobian, ransac,
+    ransac_iterations, unit_rows,
 )
 from .projective import triangulate
 from .types import AffineReconstruction, QuasiAffineReconstruction

@@ -130,6 +130,27 @@ def project(cameras: np.ndarray, points: np.ndarray) -> np.ndarray:
         return x[..., :2] / x[..., 2:3]
 
 
+def projection_jacobian(x: np.ndarray) -> np.ndarray:
+    """d pi(x) / d x for pi(x) = x[:2] / x[2]: x (..., 3) -> (..., 2, 3)."""
+    inv = 1.0 / x[..., 2]
+    J = np.zeros(x.shape[:-1] + (2, 3))
+    J[..., 0, 0] = inv
+    J[..., 1, 1] = inv
+    J[..., 0, 2] = -x[..., 0] * inv**2
+    J[..., 1, 2] = -x[..., 1] * inv**2
+    return J
+
+
+def whitening_from_covariance(cov: np.ndarray) -> np.ndarray:
+    """L (..., 2, 2) with Lᵀ L = cov⁻¹ for covariances (..., 2, 2); the identity where cov is
+    not finite (an observation of nominal precision)."""
+    cov = np.asarray(cov, float)
+    ok = np.all(np.isfinite(cov), axis=(-2, -1))
+    safe = np.where(ok[..., None, None], cov, np.eye(2))
+    # cov = C Cᵀ (Cholesky), so L = C⁻¹ has Lᵀ L = C⁻ᵀ C⁻¹ = cov⁻¹
+    return np.linalg.inv(np.linalg.cholesky(safe))
+
+
 def rms_px(predicted: np.ndarray, observations: np.ndarray) -> float:
     """RMS of the 2-D error between (M, N, 2) arrays over the observed (finite) entries."""
     seen = np.all(np.isfinite(observations), axis=-1)

@@ -196,3 +196,53 @@ def affine_map_from_points(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
     A = np.eye(4)
     A[:3] = sol.T
     return A
+
+
+def nearest_similarity(A: np.ndarray, rigid: bool = False) -> np.ndarray:
+    """The similarity (4, 4) nearest an affine map A (4, 4): its linear part's polar factor Q
+    (orthogonal, a reflection where det < 0) times the mean singular value (1 when ``rigid``),
+    A's translation."""
+    A = np.asarray(A, float)
+    U, S, Vt = np.linalg.svd(A[:3, :3])
+    out = np.eye(4)
+    out[:3, :3] = (1.0 if rigid else S.mean()) * (U @ Vt)
+    out[:3, 3] = A[:3, 3]
+    return out
+
+
+#: each intrinsics model's parameters, in the order the metric bundle adjustment keeps them
+INTRINSICS_PARAMS = {
+    "general": ("fu", "fv", "u0", "v0", "s"),
+    "zero_skew": ("fu", "fv", "u0", "v0"),
+    "square_pixels": ("f", "u0", "v0"),
+}
+
+
+def free_intrinsics(model: str, fixed_principal_point: bool = False) -> tuple[str, ...]:
+    """The intrinsics the metric bundle adjustment estimates under ``model``
+    (:data:`INTRINSICS_PARAMS`, less u0 and v0 when the principal point is known), in the
+    order of its parameters and covariance rows."""
+    names = INTRINSICS_PARAMS[model]
+    return tuple(n for n in names if not (fixed_principal_point and n in ("u0", "v0")))
+
+
+def intrinsics_vector(K: np.ndarray, model: str) -> np.ndarray:
+    """Parameters of K (3, 3) under an intrinsics model -> (n,)."""
+    fu, s, u0, fv, v0 = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    if model == "general":
+        return np.array([fu, fv, u0, v0, s])
+    if model == "zero_skew":
+        return np.array([fu, fv, u0, v0])
+    return np.array([(fu + fv) / 2.0, u0, v0])
+
+
+def intrinsics_matrix(k: np.ndarray, model: str) -> np.ndarray:
+    """K (3, 3) from the parameters (n,) of an intrinsics model."""
+    if model == "general":
+        fu, fv, u0, v0, s = k
+    elif model == "zero_skew":
+        (fu, fv, u0, v0), s = k, 0.0
+    else:
+        (fu, u0, v0), s = k, 0.0
+        fv = fu
+    return np.array([[fu, s, u0], [0.0, fv, v0], [0.0, 0.0, 1.0]])

@@ -11,11 +11,11 @@ import logging
 
 import numpy as np
 
-from .bundle import projection_jacobian, projective_bundle_adjustment, whitening_from_covariance
+from .bundle import projective_bundle_adjustment
 from .errors import ReconError
 from .linalg import (
-    camera_centers, homogeneous, normalizing_transform_2d, null_vector, orthogonal_complement, project, ransac,
-    reprojection_rms, skew, undistort_radial, unit_rows,
+    camera_centers, homogeneous, normalizing_transform_2d, null_vector, orthogonal_complement, project,
+    projection_jacobian, ransac, reprojection_rms, skew, undistort_radial, unit_rows, whitening_from_covariance,
 )
 from .types import ProjectiveReconstruction
 
@@ -199,7 +199,7 @@ def projective_reconstruction(
     radial_center : (2,), optional
         Pixels: estimate one radial distortion coefficient about this centre (usually the
         image centre) in the bundle adjustment, with radii divided by ``radial_scale`` pixels
-        (:func:`recon.bundle.undistort_radial`); the points and RMS are then those of the
+        (:func:`recon.linalg.undistort_radial`); the points and RMS are then those of the
         undistorted observations.
     reject_outliers : bool
         After a first adjustment, drop observations more than max(3 px, 4 σ̂) from their

@@ -9,13 +9,14 @@ import time
 import numpy as np
 
 from .affine import affine_from_quasi_affine
-from .bundle import MetricModel, distorted_projection, free_intrinsics, metric_bundle_adjustment
+from .bundle import MetricModel, MetricOptions, distorted_projection, metric_bundle_adjustment
 from .errors import ReconError
 from .homography import infinite_homography_check, plane_spans
 from .linalg import reprojection_rms, rms_px, unit_rows
 from .metric import (
     affine_map_from_points,
     fix_scale_gauge,
+    free_intrinsics,
     iac_from_infinite_homographies,
     intrinsics_from_iac,
     metric_from_affine,
@@ -324,7 +325,7 @@ def stratified_reconstruction(
 def intrinsics_std(covariance: np.ndarray, intrinsics: str, radial: bool, fixed_principal_point: bool = False) -> dict:
     """Standard deviations {fu, fv, u0, v0, skew[, k1]} (pixels; k1 unitless) from the metric
     adjustment's covariance (p, p), whose first rows are the intrinsics it estimates
-    (:func:`recon.bundle.free_intrinsics`): a parameter the model fixes has 0, and under
+    (:func:`recon.metric.free_intrinsics`): a parameter the model fixes has 0, and under
     square pixels fu and fv share the std of f. This is the precision the images allow,
     assuming independent errors of the size the residuals show; correlated keypoint errors
     (systematic misplacement) come on top."""
@@ -443,10 +444,10 @@ def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
 
         def adjust(start, data):
             return metric_bundle_adjustment(
-                start, data, pairs=inl, at_infinity=inf, intrinsics=intrinsics,
-                refine_radial=refine_radial, huber=huber, covariance=True, observation_covariance=obs_cov,
-                undistorted=und, affine_model=affine_model,
-                principal_point=principal_point,
+                start, data, pairs=inl, at_infinity=inf,
+                options=MetricOptions(intrinsics=intrinsics, refine_radial=refine_radial, affine_model=affine_model,
+                                      principal_point=principal_point),
+                huber=huber, covariance=True, observation_covariance=obs_cov, undistorted=und,
             )
 
         out, res = adjust(model, data)

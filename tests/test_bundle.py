@@ -1,7 +1,7 @@
-"""The hand-written Schur-complement Levenberg–Marquardt of recon.bundle against an oracle.
+"""The hand-written Schur-complement Levenberg–Marquardt (recon.lm) against an oracle.
 
 Each bundle adjustment exposes its cost as a function of one parameter vector
-(:meth:`recon.bundle.BundleProblem.residuals_of_step`: the same residuals, the same local
+(:meth:`recon.lm.BundleProblem.residuals_of_step`: the same residuals, the same local
 parametrisation, from the same start), which scipy's trust-region reflective solver minimises
 with the same sparsity pattern. Both must reach the same minimum: the same final cost and, for
 the metric adjustment, the same K.
@@ -13,6 +13,7 @@ from scipy.optimize import least_squares
 
 from recon.bundle import (
     MetricModel,
+    MetricOptions,
     metric_bundle_adjustment,
     metric_problem,
     projective_bundle_adjustment,
@@ -94,7 +95,7 @@ def test_metric_adjustment_reaches_the_oracle_minimum(missing, scenario, options
     K0 = scene.K + np.array([[8.0, 1.0, -6.0], [0.0, -5.0, 4.0], [0.0, 0.0, 0.0]])  # a few px off
     model = MetricModel(K=K0, radial=0.0, rotations=scene.rotations, translations=scene.translations,
                         affine=scene.affine, points=unit_rows(scene.points))
-    kw = dict(pairs=scene.correspondences, **options)
+    kw = dict(pairs=scene.correspondences, options=MetricOptions(**options))
     out, res = metric_bundle_adjustment(model, obs, covariance=True, **kw)
     mp = metric_problem(model, obs, **kw)
     theta, points, cost_ref = _oracle(mp.problem)

@@ -1,0 +1,419 @@
+"""Levenberg–Marquardt for bundle adjustment, with the Schur complement on point blocks.
+
+Every observation depends on a few *global* parameters (a camera, the shared intrinsics, the
+affine map between the two objects) and on one *point block*. Observations are laid out densely
+as (S, N, 2): S *slots* (a view, or a view seen through the affine map A) by N point blocks, with
+a mask for the missing ones. The normal equations are reduced to the global parameters by the
+Schur complement (H&Z §A6.3), so the cost of an iteration is linear in the number of points and
+the solve is a dense system of at most a few hundred unknowns. The models (the projective and
+metric adjustments, the gold-standard 3-D homography) are :class:`BundleProblem` s built
+elsewhere.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Callable, NamedTuple
+
+import numpy as np
+from scipy.sparse import csr_matrix
+
+log = logging.getLogger(__name__)
+
+#: the stall test's absolute floor (squared nominal pixels, summed over the last k steps): a
+#: cost lower by 0.01 moves the parameters by about 0.1 of their σ
+STALL_ABS = 1e-2
+
+
+@dataclass(frozen=True)
+class LMResult:
+    """Outcome of :func:`schur_levenberg_marquardt`.
+
+    ``initial_cost`` and ``cost`` are sums of (robustified) squared residuals;
+    ``iterations`` counts accepted and rejected steps; ``covariance`` (p, p), when asked for,
+    is that of the global parameters at the solution (see :func:`schur_levenberg_marquardt`).
+    """
+
+    theta: object
+    points: np.ndarray
+    initial_cost: float
+    cost: float
+    iterations: int
+    converged: bool
+    covariance: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class BundleProblem:
+    """A bundle-adjustment cost in the form :func:`schur_levenberg_marquardt` minimises.
+
+    Every observation depends on a few global parameters and on one *point block*; the
+    observations come in groups of slots (views, or views through a map), group g's arrays
+    covering the first N_g point blocks only (points seen in few slots first: a slot need not
+    carry the points it never sees).
+
+    Attributes
+    ----------
+    evaluate : callable
+        ``evaluate(theta, points, jacobians) -> [(r, A, B, mask), ...]``, one tuple per group:
+        residuals r (S_g, N_g, 2), global Jacobians A (S_g, N_g, 2, q_g) in each slot's
+        *local* column order, point Jacobians B (S_g, N_g, 2, d) and mask (S_g, N_g) bool,
+        with r = 0 and A, B finite outside the mask. With ``jacobians=False`` A and B may be
+        None.
+    update : callable
+        ``update(theta, points, dtheta (p,), dpoints (N, d)) -> (theta, points)``: the local
+        parametrisation (a retraction: cameras and points move on their manifolds).
+    theta : object
+        The global parameters at the start, opaque to the solver.
+    points : (N, ...) array
+        The point blocks at the start, opaque to the solver apart from their count.
+    slot_index : list of (S_g, q_g) int arrays
+        Global index of each local column of group g's A; -1 for a column that slot does not
+        have.
+    num_params : int
+        Number of global parameters p.
+    point_dim : int
+        Local parameters d of a point block.
+    whitening : list of (S_g, N_g, 2, 2) arrays, optional
+        L per observation with Lᵀ L its information relative to a nominal observation (the
+        identity): residuals and Jacobians are multiplied by it, so the cost and a Huber
+        threshold are in nominal units.
+    """
+
+    evaluate: Callable
+    update: Callable
+    theta: object
+    points: np.ndarray
+    slot_index: list
+    num_params: int
+    point_dim: int
+    whitening: list | None = None
+
+    def groups(self, theta, points, jacobians: bool) -> list:
+        """``evaluate`` with each group's residuals and Jacobians whitened."""
+        groups = self.evaluate(theta, points, jacobians)
+        if self.whitening is None:
+            return groups
+        return [_whiten(g, L, jacobians) for g, L in zip(groups, self.whitening)]
+
+    def residuals(self, theta, points) -> np.ndarray:
+        """All (whitened) residuals as one vector (R,), R = Σ_g 2 S_g N_g; 0 where unseen."""
+        return np.concatenate([g[0].reshape(-1) for g in self.groups(theta, points, False)])
+
+    def residuals_of_step(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`residuals` at ``update(theta, points, x[:p], x[p:].reshape(N, d))``: the cost
+        as a function of one parameter vector x (p + N d,), x = 0 at the start."""
+        p, N = self.num_params, len(self.points)
+        theta, points = self.update(self.theta, self.points, x[:p], x[p:].reshape(N, self.point_dim))
+        return self.residuals(theta, points)
+
+    def jacobian_sparsity(self) -> csr_matrix:
+        """Sparsity (R, p + N d) of the Jacobian of :meth:`residuals_of_step`: an observed
+        residual depends on its slot's global parameters and on its point block."""
+        p, d = self.num_params, self.point_dim
+        rows, cols, offset = [], [], 0
+        for (_, _, _, mask), si in zip(self.groups(self.theta, self.points, False), self.slot_index):
+            S, n = mask.shape
+            s_idx, k_idx = np.nonzero(mask)
+            first = offset + 2 * (s_idx * n + k_idx)  # each observation's u row; v is the next
+            for s in range(S):
+                own = si[s][si[s] >= 0]
+                r = (first[s_idx == s][:, None] + np.arange(2)).reshape(-1)
+                rows.append(np.repeat(r, len(own)))
+                cols.append(np.tile(own, len(r)))
+            point_cols = p + d * k_idx[:, None] + np.arange(d)  # (K, d)
+            for c in range(2):
+                rows.append(np.repeat(first + c, d))
+                cols.append(point_cols.reshape(-1))
+            offset += 2 * S * n
+        rows, cols = np.concatenate(rows), np.concatenate(cols)
+        return csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(offset, p + d * len(self.points)))
+
+
+def schur_levenberg_marquardt(
+    problem: BundleProblem,
+    *,
+    max_iterations: int = 100,
+    ftol: float = 1e-8,
+    huber: float | None = None,
+    stall: tuple[int, float] = (5, 5e-6),
+    covariance: bool = False,
+) -> LMResult:
+    """Minimise a bundle-adjustment cost with the Schur complement on point blocks.
+
+    Parameters
+    ----------
+    problem : BundleProblem
+        The residuals, their Jacobians, the local parametrisation and the start.
+    huber : float, optional
+        Huber threshold on each observation's (whitened) 2-D residual, by reweighting (IRLS).
+    stall : (k, tol)
+        With ``huber``, also stop when the last k accepted steps together lowered the cost
+        by less than ``tol`` of it, or by less than ``STALL_ABS`` (squared nominal pixels:
+        parameters moving by a small fraction of their σ): reweighted Huber converges
+        linearly and would otherwise creep on for many iterations of no statistical
+        consequence.
+    covariance : bool
+        Also return the covariance of the global parameters: σ̂² S⁺, with S the Schur
+        complement of the point blocks in the Gauss-Newton matrix at the solution (IRLS
+        weights included) and σ̂² the cost over its degrees of freedom. The pseudo-inverse
+        leaves the gauge freedoms out; parameters they do not touch (the intrinsics) are
+        unaffected by them.
+
+    Returns
+    -------
+    LMResult
+    """
+    layout = _Layout.of(problem)
+    theta, points = problem.theta, problem.points
+    lam, nu = 1e-3, 2.0
+    groups = problem.groups(theta, points, True)
+    w, cost = _robust_weights(groups, huber)
+    initial_cost = cost
+    history = [cost]
+    converged = False
+    it = 0
+    while it < max_iterations:
+        it += 1
+        system = _DampedSystem.of(layout.normal_equations(groups, w))
+        accepted = False
+        while not accepted:
+            step = system.solve(lam)
+            if step is None:  # singular at this damping
+                lam *= 10.0
+                continue
+            dtheta, dpoints = step
+            theta_new, points_new = problem.update(theta, points, dtheta, dpoints)
+            _, cost_new = _robust_weights(problem.groups(theta_new, points_new, False), huber)
+            predicted = system.predicted_decrease(lam, dtheta, dpoints)
+            log.debug("LM it %d lambda %.3g cost %.6g -> %.6g", it, lam, cost, cost_new)
+            if np.isfinite(cost_new) and cost_new < cost:
+                accepted = True
+                rel = (cost - cost_new) / max(cost, 1e-300)
+                lam = _nielsen_damping(lam, (cost - cost_new) / max(predicted, 1e-300))
+                nu = 2.0
+                theta, points = theta_new, points_new
+                cost = cost_new
+                history.append(cost)
+                converged = rel < ftol or (huber is not None and _stalled(history, stall))
+            else:
+                lam *= nu
+                nu *= 2.0
+                it += 1
+                if lam > 1e12 or it >= max_iterations:
+                    converged = lam > 1e12
+                    break
+        if converged or not accepted:
+            break
+        groups = problem.groups(theta, points, True)
+        w, cost = _robust_weights(groups, huber)
+    cov = None
+    if covariance:
+        cov, cost = _covariance(problem, layout, theta, points, huber)
+    return LMResult(theta, points, initial_cost, cost, it, converged, cov)
+
+
+def _nielsen_damping(lam: float, gain: float) -> float:
+    """λ after an accepted step whose decrease was ``gain`` times the one the damped model
+    predicted (Nielsen's update: down by up to 3 when the model is good)."""
+    return max(lam * max(1.0 / 3.0, 1.0 - (2.0 * min(gain, 1.0) - 1.0) ** 3), 1e-12)
+
+
+def _stalled(history: list, stall: tuple[int, float]) -> bool:
+    """The last k accepted steps together lowered the cost by less than ``tol`` of it or than
+    :data:`STALL_ABS` (``stall`` = (k, tol); ``history`` the costs after each step)."""
+    k, tol = stall
+    return len(history) > k and history[-k - 1] - history[-1] < max(tol * history[-1], STALL_ABS)
+
+
+def _robust_weights(groups: list, huber: float | None) -> tuple[list, float]:
+    """Per-observation IRLS weights (S_g, N_g) of each group (r, A, B, mask) and the total
+    robust cost: squared residuals, or Huber's with threshold ``huber`` on each 2-D residual."""
+    weights, cost = [], 0.0
+    for r, _, _, mask in groups:
+        e2 = np.sum(r**2, axis=-1) * mask
+        if huber is None:
+            w, c = mask.astype(float), float(e2.sum())
+        else:
+            e = np.sqrt(e2)
+            w = np.where(e <= huber, 1.0, huber / np.maximum(e, 1e-300)) * mask
+            c = float((np.where(e <= huber, e2, 2.0 * huber * e - huber**2) * mask).sum())
+        weights.append(w)
+        cost += c
+    return weights, float(cost)
+
+
+def _whiten(group: tuple, L: np.ndarray, jac: bool) -> tuple:
+    """(r, A, B, mask) with each observation's residual (2,) and Jacobian rows multiplied by L
+    (S, N, 2, 2)."""
+    r, A, B, mask = group
+    r = np.einsum("snij,snj->sni", L, r)
+    if jac:
+        A = L @ A
+        B = L @ B
+    return r, A, B, mask
+
+
+class _Normal(NamedTuple):
+    """Gauss-Newton normal equations split for the Schur complement: U (p, p), g_a (p,) of the
+    global parameters, V (N, d, d), g_b (N, d) of the point blocks, and their coupling W
+    (N, p, d)."""
+
+    U: np.ndarray
+    g_a: np.ndarray
+    V: np.ndarray
+    g_b: np.ndarray
+    W: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where each group's local Jacobian columns go among the p global parameters: ``idxs``
+    the slot indices with p (a dummy column, dropped) for none, ``runs`` their contiguous runs
+    (:func:`_contiguous_runs`)."""
+
+    p: int
+    num_points: int
+    idxs: list
+    runs: list
+
+    @classmethod
+    def of(cls, problem: BundleProblem) -> _Layout:
+        p = problem.num_params
+        return cls(p, len(problem.points), [np.where(si < 0, p, si) for si in problem.slot_index],
+                   [_contiguous_runs(si) for si in problem.slot_index])
+
+    def normal_equations(self, groups: list, weights: list) -> _Normal:
+        """The groups' normal equations summed; group g's blocks are the first N_g points."""
+        p, N, d = self.p, self.num_points, groups[0][2].shape[-1]
+        Ug, gag = np.zeros((p, p)), np.zeros(p)
+        V, gb, Wg = np.zeros((N, d, d)), np.zeros((N, d)), np.zeros((N, p, d))
+        for (r_, A_, B_, _), w_, idx, run in zip(groups, weights, self.idxs, self.runs):
+            U1, g1, V1, gb1, W1 = _normal_equations(r_, A_, B_, w_, idx, run, p)
+            n = len(V1)
+            Ug += U1
+            gag += g1
+            V[:n] += V1
+            gb[:n] += gb1
+            Wg[:n] += W1
+        return _Normal(Ug, gag, V, gb, Wg)
+
+
+@dataclass(frozen=True)
+class _DampedSystem:
+    """The normal equations of one linearisation, ready for damped solves: diagonals and their
+    means (the damping is λ (diag + 1e-9 mean)), and W flattened to (p, N d)."""
+
+    eq: _Normal
+    diagU: np.ndarray
+    scaleU: float
+    diagV: np.ndarray
+    scaleV: float
+    Wf: np.ndarray
+
+    @classmethod
+    def of(cls, eq: _Normal) -> _DampedSystem:
+        N, p, d = eq.W.shape
+        diagV = np.einsum("nii->ni", eq.V)
+        diagU = np.diag(eq.U).copy()
+        return cls(eq, diagU, max(float(diagU.mean()), 1e-12), diagV, max(float(diagV.mean()), 1e-12),
+                   np.transpose(eq.W, (1, 0, 2)).reshape(p, N * d))
+
+    def solve(self, lam: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The damped Gauss-Newton step (dtheta (p,), dpoints (N, d)) by the Schur complement of
+        the point blocks, or None when a system is singular at this λ."""
+        Ug, gag, V, gb, Wg = self.eq
+        N, p, d = Wg.shape
+        Vd = V + (lam * (self.diagV + 1e-9 * self.scaleV))[:, :, None] * np.eye(d)
+        try:
+            Vinv = np.linalg.inv(Vd)
+        except np.linalg.LinAlgError:
+            return None
+        Yg = Wg @ Vinv  # (N, p, d)
+        Sg = Ug - np.transpose(Yg, (1, 0, 2)).reshape(p, N * d) @ self.Wf.T
+        Sg[np.diag_indices(p)] += lam * (self.diagU + 1e-9 * self.scaleU)
+        rhs = gag - np.transpose(Yg, (1, 0, 2)).reshape(p, N * d) @ gb.reshape(N * d)
+        try:
+            dtheta = -np.linalg.solve(Sg, rhs) if p else np.zeros(0)
+        except np.linalg.LinAlgError:
+            return None
+        dpoints = -(Vinv @ (gb + (dtheta @ self.Wf).reshape(N, d))[..., None])[..., 0]
+        return dtheta, dpoints
+
+    def predicted_decrease(self, lam: float, dtheta: np.ndarray, dpoints: np.ndarray) -> float:
+        """The decrease of the squared residuals that the damped Gauss-Newton model predicts."""
+        damping = lam * (dtheta @ ((self.diagU + 1e-9 * self.scaleU) * dtheta)
+                         + np.sum((self.diagV + 1e-9 * self.scaleV) * dpoints**2))
+        return -(dtheta @ self.eq.g_a + np.sum(dpoints * self.eq.g_b)) + damping
+
+
+def _covariance(problem: BundleProblem, layout: _Layout, theta, points, huber) -> tuple[np.ndarray, float]:
+    """Covariance (p, p) of the global parameters at (theta, points), and the cost there (see
+    :func:`schur_levenberg_marquardt`)."""
+    groups = problem.groups(theta, points, True)
+    w, cost = _robust_weights(groups, huber)
+    Ug, _, V, _, Wg = layout.normal_equations(groups, w)
+    p = layout.p
+    Vinv = np.linalg.pinv(V)  # a point seen once has a singular block: it carries no information
+    N, d = V.shape[0], V.shape[-1]
+    Yg = np.transpose(Wg @ Vinv, (1, 0, 2)).reshape(p, N * d)
+    reduced = Ug - Yg @ np.transpose(Wg, (1, 0, 2)).reshape(p, N * d).T
+    dof = max(2 * sum(int(g[3].sum()) for g in groups) - p - d * N, 1)
+    # Jacobi scaling first: pixels, radians and unit-sphere steps differ by orders of magnitude,
+    # and the cut-off must only drop the gauge directions.
+    D = 1.0 / np.sqrt(np.maximum(np.diag(reduced), 1e-300))
+    cov = (cost / dof) * D[:, None] * np.linalg.pinv(D[:, None] * reduced * D, rcond=1e-10, hermitian=True) * D
+    return cov, cost
+
+
+def _contiguous_runs(slot_index: np.ndarray) -> list[tuple[int, int, int, int]]:
+    """(slot, local start, global start, length) of each run of consecutive global columns.
+
+    Slices over these runs scatter a slot's columns into the global ones without fancy
+    indexing; columns with index -1 belong to no parameter and are skipped.
+    """
+    runs = []
+    for s, row in enumerate(slot_index):
+        start = None
+        for c in range(len(row) + 1):
+            if start is not None and (c == len(row) or row[c] != row[c - 1] + 1 or row[c] < 0):
+                runs.append((s, start, int(row[start]), c - start))
+                start = None
+            if c < len(row) and row[c] >= 0 and start is None:
+                start = c
+    return runs
+
+
+def _normal_equations(r, A, B, w, idx, runs, p):
+    """Gauss-Newton normal equations of weighted residuals, split for the Schur complement.
+
+    r (S, N, 2), A (S, N, 2, q), B (S, N, 2, d), IRLS weights w (S, N); ``idx`` (S, q) global
+    column of each local one (p for none) and ``runs`` from :func:`_contiguous_runs`.
+    Returns Ug (p, p), gag (p,) for the global parameters, V (N, d, d), gb (N, d) for the
+    point blocks and their coupling Wg (N, p, d).
+    """
+    S, _, _, q = A.shape
+    # w is 0 outside the mask and evaluate() keeps A, B finite there, so a product masks.
+    sw = np.sqrt(w)[..., None]
+    rw = r * sw
+    Aw = A * sw[..., None]
+    Bw = B * sw[..., None]
+    N, d = Bw.shape[1], Bw.shape[-1]
+    Af = Aw.reshape(S, N * 2, q)  # BLAS-friendly layouts of the same numbers
+    Ft = np.swapaxes(Af, 1, 2)
+    U = Ft @ Af  # (S, q, q)
+    ga = (Ft @ rw.reshape(S, N * 2, 1))[..., 0]  # (S, q)
+    Bn = np.transpose(Bw, (1, 0, 2, 3)).reshape(N, S * 2, d)
+    V = np.swapaxes(Bn, 1, 2) @ Bn  # (N, d, d)
+    gb = (np.swapaxes(Bn, 1, 2) @ np.transpose(rw, (1, 0, 2)).reshape(N, S * 2, 1))[..., 0]  # (N, d)
+    W = np.swapaxes(Aw, -1, -2) @ Bw  # (S, N, q, d)
+    # Point-to-global coupling in global coordinates: Wg[n] = sum_s G_s^T W[s, n].
+    Wg = np.zeros((N, p, d))
+    for s_, local, glob, length in runs:
+        Wg[:, glob : glob + length] += W[s_, :, local : local + length]
+    Ug = np.zeros((p + 1, p + 1))
+    np.add.at(Ug, (idx[:, :, None], idx[:, None, :]), U)
+    gag = np.zeros(p + 1)
+    np.add.at(gag, idx, ga)
+    return Ug[:p, :p], gag[:p], V, gb, Wg
