@@ -3,9 +3,11 @@
 import numpy as np
 import pytest
 
-from recon.affine import affine_from_quasi_affine, homography3d_dlt, plane_induced_homographies
+from recon.affine import affine_from_quasi_affine
+from recon.homography3d import homography3d_dlt
 from recon.linalg import reprojection_rms
 from recon.metric import iac_from_infinite_homographies, intrinsics_from_iac
+from recon.plane_at_infinity import plane_induced_homographies
 from recon.projective import fundamental_from_points, projective_reconstruction
 from recon.quasi_affine import projective_depths, quasi_affine_from_projective
 from recon.simulate import make_scene, parallel_angles

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from recon import ReconError, stratified_reconstruction
-from recon.affine import homography3d_ransac, pair_reprojection_errors
+from recon.homography3d import homography3d_ransac, pair_reprojection_errors
 from recon.photos.pairs import guided_pairs
 from recon.photos.symmetry import (
     fit_symmetry_homology,
@@ -133,7 +133,7 @@ def test_homography_ransac_keeps_the_true_pairs_and_drops_the_wrong_third():
 def test_similarity_prior_tells_a_similarity_from_a_general_affine_map_in_any_frame():
     """Ĥ = μ G⁻¹ A G shares A's eigenvalues: three equal moduli for a similarity, a reflection
     or a rigid motion, whatever the projective frame G."""
-    from recon.affine import _similarity_like
+    from recon.homography3d import _similarity_like
     from recon.simulate import random_rotation
 
     rng = np.random.default_rng(8)

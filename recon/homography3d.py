@@ -1,0 +1,234 @@
+"""The 3-D homography between the two groups of points [ZWH05 §4]: Y ≃ Ĥ X in a projective frame.
+
+Normalised DLT, RANSAC over 5-pair samples scored by each pair's reprojection error, and the
+gold-standard refinement over Ĥ and one point per pair (a :class:`recon.lm.BundleProblem`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .linalg import (
+    normalizing_transform_3d, null_vector, orthogonal_complement, project, projection_jacobian, ransac, unit_rows,
+)
+from .lm import BundleProblem, schur_levenberg_marquardt
+from .projective import triangulate
+
+
+def homography3d_dlt(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """Normalised DLT for the 4×4 homography with Y ≃ H X.
+
+    Parameters
+    ----------
+    X, Y : (P, 4)
+        Homogeneous points, P >= 5, not all on one plane.
+
+    Returns
+    -------
+    H : (4, 4), unit Frobenius norm.
+    """
+    pts = np.vstack([X, Y])
+    fin = np.abs(pts[:, 3]) > 1e-9 * np.linalg.norm(pts, axis=1)
+    T = normalizing_transform_3d(pts[fin, :3] / pts[fin, 3:]) if fin.sum() >= 2 else np.eye(4)
+    Xn = unit_rows(X @ T.T)
+    Yn = unit_rows(Y @ T.T)
+    P = len(X)
+    l = np.argmax(np.abs(Yn), axis=1)
+    rows = []
+    for k in range(4):
+        use = l != k
+        if not use.any():
+            continue
+        r = np.zeros((P, 16))
+        ar = np.arange(P)
+        # Y_l (H X)_k - Y_k (H X)_l = 0
+        r[:, 4 * k : 4 * k + 4] = Yn[ar, l][:, None] * Xn
+        for ll in range(4):
+            sel = use & (l == ll)
+            r[sel, 4 * ll : 4 * ll + 4] -= Yn[sel, k][:, None] * Xn[sel]
+        rows.append(r[use])
+    Hn = null_vector(np.vstack(rows)).reshape(4, 4)
+    H = np.linalg.inv(T) @ Hn @ T
+    return H / np.linalg.norm(H)
+
+
+def _pair_cameras(H: np.ndarray, cameras: np.ndarray) -> np.ndarray:
+    """Cameras (2M, 3, 4) seeing a pair's point X directly and through H: [P_m; P_m H]."""
+    return np.concatenate([cameras, cameras @ H], axis=0)
+
+
+def triangulate_pairs(H: np.ndarray, cameras: np.ndarray, obs_x: np.ndarray, obs_y: np.ndarray) -> np.ndarray:
+    """One point X̂_p (P, 4) per pair, from its x observations and its y = H X observations."""
+    return triangulate(_pair_cameras(H, cameras), np.concatenate([obs_x, obs_y], axis=0))
+
+
+def pair_reprojection_errors(
+    H: np.ndarray, cameras: np.ndarray, obs_x: np.ndarray, obs_y: np.ndarray,
+    points: np.ndarray | None = None,
+) -> np.ndarray:
+    """Per-pair RMS reprojection error (P,) when Y = H X holds exactly.
+
+    Each pair is triangulated as one point seen in 2M views (its x observations through P_m, its
+    y observations through P_m H), and the error is the RMS of its reprojections: a consistent
+    score whatever the conditioning of H (unlike the transfer error, which H⁻¹ can magnify).
+
+    Parameters
+    ----------
+    H : (4, 4) with Y ≃ H X
+    cameras : (M, 3, 4)
+    obs_x, obs_y : (M, P, 2) observations of the pairs' two points, NaN where not seen
+    points : (P, 4), optional
+        The pairs' points; triangulated when not given.
+    """
+    if points is None:
+        points = triangulate_pairs(H, cameras, obs_x, obs_y)
+    obs = np.concatenate([obs_x, obs_y], axis=0)
+    err = project(_pair_cameras(H, cameras), points) - obs
+    e2 = np.sum(err**2, axis=-1)
+    seen = np.isfinite(e2)
+    return np.sqrt(np.where(seen, e2, 0.0).sum(0) / np.maximum(seen.sum(0), 1))
+
+
+def homography3d_ransac(
+    X: np.ndarray, Y: np.ndarray, cameras: np.ndarray, obs_x: np.ndarray, obs_y: np.ndarray,
+    threshold: float, rng: np.random.Generator, *, confidence: float = 0.999,
+    max_iterations: int = 1000, coplanar_tol: float = 0.05, min_iterations: int | None = None,
+    frame_points: np.ndarray | None = None, local_refits: int = 4, similarity: bool = False,
+    similarity_tol: float = 1.5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """RANSAC over 5-pair samples scored by :func:`pair_reprojection_errors`.
+
+    With two views a pair's four image points leave only one constraint on Ĥ, so a wrong
+    (near-singular) Ĥ can gather a large consensus early: ``min_iterations`` (default 300
+    with two views, 0 otherwise) keeps sampling past it.
+
+    Samples whose points of the first group are nearly coplanar (third singular value of the
+    centred points below ``coplanar_tol`` of the first) are skipped: on one face of an object
+    any 3-D map of that plane would do, and the largest consensus would be that face alone.
+
+    Parameters
+    ----------
+    X, Y : (P, 4) the pairs' reconstructed points
+    cameras : (M, 3, 4)
+    obs_x, obs_y : (M, P, 2)
+    threshold : float, in the units of the observations
+    frame_points : (N, 4), optional
+        All the reconstruction's points: coplanarity of a sample is judged after whitening by
+        their spread, which undoes a projective frame's squashing of depth (two views) while a
+        truly flat sample stays flat.
+    local_refits : int
+        LO-RANSAC refits of each new best Ĥ (:func:`recon.linalg.ransac`): a 5-pair DLT is an
+        exact fit, far off when the sample is thin, and its consensus alone undercounts.
+    similarity : bool
+        A is a similarity, reflection or rigid motion: its eigenvalues, which Ĥ shares up to
+        scale in any frame (Ĥ = μ H⁻¹ A H), have moduli (1, s, s, s). An Ĥ (after its local
+        refits) with no three eigenvalue moduli within a factor ``similarity_tol`` of each
+        other is never kept.
+
+    Returns
+    -------
+    H (4, 4) fitted by DLT on the inliers, inliers (P,) bool
+    """
+    fin = np.abs(X[:, 3]) > 1e-9 * np.linalg.norm(X, axis=1)
+    X3 = np.where(fin[:, None], X[:, :3] / np.where(fin, X[:, 3], 1.0)[:, None], 0.0)
+    if frame_points is not None:
+        F = frame_points[np.abs(frame_points[:, 3]) > 1e-9 * np.linalg.norm(frame_points, axis=1)]
+        if len(F) >= 4:
+            F3 = F[:, :3] / F[:, 3:]
+            w, V = np.linalg.eigh(np.cov(F3.T))
+            X3 = X3 @ V / np.sqrt(np.maximum(w, 1e-12 * w.max()))
+
+    def fit(sel):
+        sel = np.asarray(sel)
+        if sel.dtype == bool:
+            sel = np.flatnonzero(sel)
+        if len(sel) == 5 and fin[sel].sum() >= 4:
+            P = X3[sel[fin[sel]]]
+            sv = np.linalg.svd(P - P.mean(0), compute_uv=False)
+            if sv[2] < coplanar_tol * sv[0]:
+                return None  # a coplanar sample fits any map of its plane: degenerate
+        H = homography3d_dlt(X[sel], Y[sel])
+        return None if abs(np.linalg.det(H)) < 1e-12 else H  # unit-norm H: a degenerate sample
+
+    if min_iterations is None:
+        min_iterations = 300 if len(cameras) == 2 else 0
+    return ransac(
+        len(X), 5, fit, lambda H: pair_reprojection_errors(H, cameras, obs_x, obs_y), threshold, rng,
+        confidence=confidence, max_iterations=max_iterations, min_iterations=min_iterations,
+        local_refits=local_refits, accept=(lambda H: _similarity_like(H, similarity_tol)) if similarity else None,
+    )
+
+
+def _similarity_like(H: np.ndarray, tol: float) -> bool:
+    """Three of the eigenvalue moduli of H (4, 4) within a factor ``tol`` of each other."""
+    mods = np.sort(np.abs(np.linalg.eigvals(H)))
+    return bool(min(mods[2] / max(mods[0], 1e-300), mods[3] / max(mods[1], 1e-300)) <= tol)
+
+
+def refine_homography3d(
+    H: np.ndarray, cameras: np.ndarray, obs_x: np.ndarray, obs_y: np.ndarray,
+    *, max_iterations: int = 50,
+) -> np.ndarray:
+    """Gold-standard Ĥ_P: minimise the pairs' reprojection error over H and one point per pair.
+
+    The cameras stay fixed; H moves on the sphere (15 d.o.f.) and the pair points with it, by
+    the Schur-complement Levenberg–Marquardt of :mod:`recon.bundle`.
+
+    Parameters
+    ----------
+    H : (4, 4) initial homography
+    cameras : (M, 3, 4)
+    obs_x, obs_y : (M, P, 2)
+
+    Returns
+    -------
+    H (4, 4), unit Frobenius norm
+    """
+    M = cameras.shape[0]
+    obs = np.concatenate([obs_x, obs_y], axis=0)
+    mask = np.all(np.isfinite(obs), axis=-1)
+    obs0 = np.where(mask[..., None], obs, 0.0)
+    H0 = H / np.linalg.norm(H)
+    X0 = triangulate_pairs(H0, cameras, obs_x, obs_y)
+
+    def evaluate(Hc, X, jac):
+        cams = _pair_cameras(Hc, cameras)
+        x = np.einsum("sij,nj->sni", cams, X)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = x[..., :2] / x[..., 2:3] - obs0
+        ok = mask & np.isfinite(r).all(-1)
+        r = np.where(ok[..., None], r, 0.0)
+        if not jac:
+            return r, None, None, ok
+        Jp = projection_jacobian(np.where(ok[..., None], x, 1.0))
+        UH = orthogonal_complement(Hc.reshape(1, 16))[0].reshape(4, 4, 15)
+        # d(P H X)/dH_rc = P[:, r] X_c, for the through-H slots only
+        dx = np.einsum("mir,nc,rck->mnik", cameras, X, UH)
+        A = np.zeros(x.shape[:2] + (2, 15))
+        A[M:] = Jp[M:] @ dx
+        Bp = orthogonal_complement(X)
+        B = Jp @ np.einsum("src,ncd->snrd", cams, Bp)
+        return r, A, B, ok
+
+    def update(Hc, X, dh, dX):
+        UH = orthogonal_complement(Hc.reshape(1, 16))[0]
+        Hn = unit_rows((Hc.reshape(16) + UH @ dh)[None])[0].reshape(4, 4)
+        Xn = unit_rows(X + np.einsum("ncd,nd->nc", orthogonal_complement(X), dX))
+        return Hn, Xn
+
+    slot_index = np.full((2 * M, 15), -1)
+    slot_index[M:] = np.arange(15)
+    problem = BundleProblem(evaluate=lambda Hc, X, jac: [evaluate(Hc, X, jac)], update=update, theta=H0, points=X0,
+                            slot_index=[slot_index], num_params=15, point_dim=3)
+    res = schur_levenberg_marquardt(problem, max_iterations=max_iterations)
+    return res.theta
+
+
+def normalize_homography3d(H: np.ndarray, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """Ĥ_P: scale and sign of H with (Ĥ X̂_j)_4 = Ŷ_j4 = 1 for the median finite pair.
+
+    ``X``, ``Y`` (P, 4) are hat-normalised finite points (last entry 1). The sign fixed this
+    way decides which eigenvalues count as positive (DESIGN.md §7).
+    """
+    w = (X @ H.T)[:, 3] / Y[:, 3]
+    return H / np.median(w)
