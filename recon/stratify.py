@@ -2,44 +2,35 @@
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
+from contextlib import contextmanager
 
 import numpy as np
 
 from .affine import affine_from_quasi_affine
-from .bundle import MetricModel, MetricOptions, distorted_projection, metric_bundle_adjustment
+from .bundle import MetricOptions
 from .errors import ReconError
 from .homography import infinite_homography_check, plane_spans
-from .linalg import reprojection_rms, rms_px, unit_rows
-from .metric import (
-    affine_map_from_points,
-    fix_scale_gauge,
-    free_intrinsics,
-    iac_from_infinite_homographies,
-    intrinsics_from_iac,
-    metric_from_affine,
-    nearest_positive_definite,
-)
+from .metric_stage import MetricInputs, MetricStageOptions, metric_stage
 from .projective import projective_reconstruction
 from .quasi_affine import quasi_affine_from_projective
-from .types import MetricReconstruction, StratifiedReconstruction
+from .types import (
+    AffineReconstruction, MetricReconstruction, ProjectiveReconstruction, QuasiAffineReconstruction,
+    StratifiedReconstruction,
+)
 
 log = logging.getLogger(__name__)
 
 INTRINSICS_MODELS = ("general", "zero_skew", "square_pixels")
-#: Relative distance of H^{0i} from the planes' homography span above which recon warns. Seen:
-#: <= 7e-4 on synthetic faces at 1.5 px noise, 0.02–0.11 with the faces found on the rendered
-#: photos, 0.85+ for homographies the cameras do not support.
-METRIC_RMS_LIMIT_PX = 5.0  # a refined metric result worse than this (and 5x the projective RMS) is refused
+#: a refined metric result reprojecting worse than this (px), and than this many times the
+#: projective RMS, is refused: the plane at infinity or K found does not fit the images
+METRIC_RMS_LIMIT_PX = 5.0
 METRIC_RMS_LIMIT_RATIO = 5.0
+#: relative distance of H^{0i} from the span of the planes' homographies above which recon
+#: warns: consistent data stay near 1e-3 on exact faces at 1.5 px noise and near 0.1 with faces
+#: found automatically on photos, where homographies the cameras do not support are 0.85 or more
 PLANE_SPAN_WARNING = 0.3
-#: with ``reject_outliers``, the metric adjustment is run again without the observations more than
-#: this many robust σ (and this many px) off: a cheirality outlier reprojects tens of px off, and
-#: a wrong two-view match a few, at the image's edge where it pulls on k1 and the principal point
-METRIC_OUTLIER_SIGMAS, METRIC_OUTLIER_FLOOR_PX = 4.0, 1.0
-SCALE_GAUGE = "camera 0 at the origin looking down +z, unit distance between the centres of cameras 0 and 1"
 
 
 def _validate(observations, correspondences, intrinsics, at_infinity):
@@ -148,7 +139,7 @@ def stratified_reconstruction(
     similarity : bool
         A is known to be a similarity, a reflection or a rigid motion (scenarios similar,
         mirror, moving): RANSAC then drops samples whose Ĥ cannot be one (see
-        :func:`recon.affine.homography3d_ransac`). On a thin scene such as a facade, a wrong
+        :func:`recon.homography3d.homography3d_ransac`). On a thin scene such as a facade, a wrong
         Ĥ that is right on the dominant plane gathers as large a consensus as the true one.
         The metric adjustment then adjusts A as a similarity (7 parameters, not 12).
     rigid : bool
@@ -220,70 +211,101 @@ def stratified_reconstruction(
     obs, corr, inf = _validate(observations, correspondences, intrinsics, at_infinity)
     obs_cov = _validate_covariance(observation_covariance, obs)
     pp = _principal_point(principal_point)
-    if undistorted is not None:
-        undistorted = np.asarray(undistorted, bool)
-        if undistorted.shape != (obs.shape[1],):
-            raise ReconError("bad_shape", f"undistorted must be ({obs.shape[1]},) bool, one per column.")
+    undistorted = _validate_undistorted(undistorted, obs)
     rng = np.random.default_rng(rng)
     timings = {}
-    t = time.perf_counter()
-    radial_center = radial_scale = None
-    if distortion:
-        if image_size is None:
-            raise ReconError("bad_argument", "distortion=True needs image_size=(width, height).")
-        w, h = image_size
-        radial_center = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-        radial_scale = 0.5 * float(np.hypot(w, h))
-    if reuse is not None and reuse.projective.points.shape[0] != obs.shape[1]:
-        raise ReconError("bad_shape", "`reuse` is a reconstruction of other observations.")
-    if reuse is not None:
-        proj = reuse.projective
-    else:
-        proj = projective_reconstruction(
-            obs, rng=rng, at_infinity=inf, huber=huber, radial_center=radial_center,
-            radial_scale=radial_scale if radial_scale else 1.0, reject_outliers=reject_outliers,
-            undistorted=undistorted if distortion else None, covariance=obs_cov,
-        )
-    raw = proj.without_outliers(obs)  # the observed pixels
-    obs = proj.undistort(obs)
-    timings["projective"] = time.perf_counter() - t
-    t = time.perf_counter()
-    qa = (reuse.quasi_affine if reuse is not None else
-          quasi_affine_from_projective(proj, obs, at_infinity=inf, max_outlier_fraction=max_outlier_fraction))
-    timings["quasi_affine"] = time.perf_counter() - t
-    t = time.perf_counter()
-    if pair_threshold is None:
-        pair_threshold = max(3.0, 4.0 * proj.rms)
-    aff, aff_diag = affine_from_quasi_affine(
-        qa, obs, corr, at_infinity=inf, rng=rng, pair_threshold=pair_threshold,
-        intrinsics=intrinsics, similarity=similarity,
-    )
-    spans = None
-    if planes is not None and len(planes) >= 4:
-        T = aff.normalized_from_pixel
-        H_inf = np.linalg.inv(T) @ aff.cameras[1:, :, :3] @ T  # in pixels
-        spans = reuse.plane_spans if reuse is not None and reuse.plane_spans is not None else \
-            plane_spans(obs, planes, len(obs))  # of the same observations when reused
-        residuals = infinite_homography_check(H_inf, obs, planes, spans=spans)
-        aff_diag["infinite_homography_in_plane_span"] = residuals
-        if np.nanmax(residuals) > PLANE_SPAN_WARNING:
-            log.warning(
-                "the infinite homography is %.3g away from the span of the plane homographies "
-                "(WH02 Prop. 5): the reconstruction disagrees with the images' plane homographies",
-                np.nanmax(residuals),
+    with _timed(timings, "projective"):
+        radial_center, radial_scale = _lens_centre(distortion, image_size)
+        if reuse is not None and reuse.projective.points.shape[0] != obs.shape[1]:
+            raise ReconError("bad_shape", "`reuse` is a reconstruction of other observations.")
+        if reuse is not None:
+            proj = reuse.projective
+        else:
+            proj = projective_reconstruction(
+                obs, rng=rng, at_infinity=inf, huber=huber, radial_center=radial_center,
+                radial_scale=radial_scale if radial_scale else 1.0, reject_outliers=reject_outliers,
+                undistorted=undistorted if distortion else None, covariance=obs_cov,
             )
-    timings["affine"] = time.perf_counter() - t
-    t = time.perf_counter()
-    metric, metric_diag = _metric_stage(
-        aff, obs, corr, inf, intrinsics, refine, huber, refine_radial,
-        obs_cov=_relative_covariance(obs_cov, proj.rms), raw=raw if distortion else None, proj=proj,
-        warm=None if reuse is None else reuse.metric, undistorted=undistorted if distortion else None,
-        affine_model=("rigid" if rigid else "similarity") if similarity else "affine", reject_outliers=reject_outliers,
-        principal_point=pp,
+        raw = proj.without_outliers(obs)  # the observed pixels
+        obs = proj.undistort(obs)
+    with _timed(timings, "quasi_affine"):
+        qa = (reuse.quasi_affine if reuse is not None else
+              quasi_affine_from_projective(proj, obs, at_infinity=inf, max_outlier_fraction=max_outlier_fraction))
+    with _timed(timings, "affine"):
+        aff, aff_diag = affine_from_quasi_affine(
+            qa, obs, corr, at_infinity=inf, rng=rng,
+            pair_threshold=max(3.0, 4.0 * proj.rms) if pair_threshold is None else pair_threshold,
+            intrinsics=intrinsics, similarity=similarity,
+        )
+        spans = _plane_span_check(aff, obs, planes, reuse, aff_diag)
+    with _timed(timings, "metric"):
+        metric, metric_diag = metric_stage(
+            aff,
+            MetricInputs(obs=obs, raw=raw if distortion else None, at_infinity=inf,
+                         undistorted=undistorted if distortion else None,
+                         covariance=_relative_covariance(obs_cov, proj.rms), correspondences=corr),
+            MetricStageOptions(
+                model=MetricOptions(intrinsics=intrinsics, refine_radial=refine_radial, principal_point=pp,
+                                    affine_model=("rigid" if rigid else "similarity") if similarity else "affine"),
+                refine=refine, huber=huber, reject_outliers=reject_outliers,
+            ),
+            proj=proj, warm=None if reuse is None else reuse.metric,
+        )
+    if refine:
+        _refuse_failed_upgrade(metric, proj, aff_diag)
+    return StratifiedReconstruction(
+        K=metric.K, cameras=metric.cameras, points=metric.points,
+        diagnostics=_diagnostics(proj, qa, aff, aff_diag, metric, metric_diag, timings),
+        projective=proj, quasi_affine=qa, affine=aff, metric=metric, plane_spans=spans,
     )
-    timings["metric"] = time.perf_counter() - t
+
+
+@contextmanager
+def _timed(timings: dict, stage: str):
+    """Seconds spent in the block, as ``timings[stage]``."""
+    t = time.perf_counter()
+    yield
+    timings[stage] = time.perf_counter() - t
+
+
+def _lens_centre(distortion: bool, image_size) -> tuple[np.ndarray | None, float | None]:
+    """The centre (2,) and radius scale (px) of the projective distortion model: the image
+    centre and half its diagonal; (None, None) without ``distortion``."""
+    if not distortion:
+        return None, None
+    if image_size is None:
+        raise ReconError("bad_argument", "distortion=True needs image_size=(width, height).")
+    w, h = image_size
+    return np.array([(w - 1) / 2.0, (h - 1) / 2.0]), 0.5 * float(np.hypot(w, h))
+
+
+def _plane_span_check(aff: AffineReconstruction, obs: np.ndarray, planes, reuse: StratifiedReconstruction | None,
+                      aff_diag: dict) -> list | None:
+    """WH02 Prop. 5 with 4 or more ``planes``: each view's distance of H^{0i} from the span of
+    the planes' homographies, into ``aff_diag`` (a warning when far); the spans, reused from
+    ``reuse`` (the same observations) when it has them, or None without the planes."""
+    if planes is None or len(planes) < 4:
+        return None
+    T = aff.normalized_from_pixel
+    H_inf = np.linalg.inv(T) @ aff.cameras[1:, :, :3] @ T  # in pixels
+    spans = reuse.plane_spans if reuse is not None and reuse.plane_spans is not None else \
+        plane_spans(obs, planes, len(obs))  # of the same observations when reused
+    residuals = infinite_homography_check(H_inf, obs, planes, spans=spans)
+    aff_diag["infinite_homography_in_plane_span"] = residuals
+    if np.nanmax(residuals) > PLANE_SPAN_WARNING:
+        log.warning(
+            "the infinite homography is %.3g away from the span of the plane homographies "
+            "(WH02 Prop. 5): the reconstruction disagrees with the images' plane homographies",
+            np.nanmax(residuals),
+        )
+    return spans
+
+
+def _refuse_failed_upgrade(metric: MetricReconstruction, proj: ProjectiveReconstruction, aff_diag: dict) -> None:
+    """Raise ``metric_upgrade_failed`` when the refined metric result reprojects far worse than
+    the projective one (:data:`METRIC_RMS_LIMIT_PX`, :data:`METRIC_RMS_LIMIT_RATIO`)."""
     limit = max(METRIC_RMS_LIMIT_PX, METRIC_RMS_LIMIT_RATIO * proj.rms)
-    if refine and not metric.rms <= limit:
+    if not metric.rms <= limit:
         raise ReconError(
             "metric_upgrade_failed",
             f"The metric reconstruction reprojects with {metric.rms:.3g} px RMS where the projective one "
@@ -291,7 +313,12 @@ def stratified_reconstruction(
             f"rule {aff_diag.get('rule')!r} from {aff_diag.get('num_inliers')} pairs). Add correct pairs "
             "(manual ones in recon label), more views, or pairs on more faces.",
         )
-    diagnostics = {
+
+
+def _diagnostics(proj: ProjectiveReconstruction, qa: QuasiAffineReconstruction, aff: AffineReconstruction,
+                 aff_diag: dict, metric: MetricReconstruction, metric_diag: dict, timings: dict) -> dict:
+    """The JSON-ready diagnostics of :func:`stratified_reconstruction`, per stratum."""
+    return {
         "projective": {
             "rms_px_initial": proj.rms_initial, "rms_px": proj.rms, "iterations": proj.iterations,
             "outlier_observations": int(proj.outliers.sum()) if proj.outliers is not None else 0,
@@ -316,27 +343,6 @@ def stratified_reconstruction(
         "scale_gauge": metric.scale_gauge,
         "timings": timings,
     }
-    return StratifiedReconstruction(
-        K=metric.K, cameras=metric.cameras, points=metric.points, diagnostics=diagnostics,
-        projective=proj, quasi_affine=qa, affine=aff, metric=metric, plane_spans=spans,
-    )
-
-
-def intrinsics_std(covariance: np.ndarray, intrinsics: str, radial: bool, fixed_principal_point: bool = False) -> dict:
-    """Standard deviations {fu, fv, u0, v0, skew[, k1]} (pixels; k1 unitless) from the metric
-    adjustment's covariance (p, p), whose first rows are the intrinsics it estimates
-    (:func:`recon.metric.free_intrinsics`): a parameter the model fixes has 0, and under
-    square pixels fu and fv share the std of f. This is the precision the images allow,
-    assuming independent errors of the size the residuals show; correlated keypoint errors
-    (systematic misplacement) come on top."""
-    names = free_intrinsics(intrinsics, fixed_principal_point) + (("k1",) if radial else ())
-    std = np.sqrt(np.clip(np.diag(covariance)[: len(names)], 0.0, None))
-    got = dict(zip(names, std.tolist(), strict=True))
-    out = {"fu": got.get("fu", got.get("f")), "fv": got.get("fv", got.get("f")), "u0": got.get("u0", 0.0),
-           "v0": got.get("v0", 0.0), "skew": got.get("s", 0.0)}
-    if radial:
-        out["k1"] = got["k1"]
-    return out
 
 
 def _validate_covariance(cov, obs: np.ndarray) -> np.ndarray | None:
@@ -363,6 +369,16 @@ def _relative_covariance(cov: np.ndarray | None, keypoint_rms: float) -> np.ndar
     return cov / var
 
 
+def _validate_undistorted(undistorted, obs: np.ndarray) -> np.ndarray | None:
+    """``undistorted`` as an (N,) bool array, or None."""
+    if undistorted is None:
+        return None
+    undistorted = np.asarray(undistorted, bool)
+    if undistorted.shape != (obs.shape[1],):
+        raise ReconError("bad_shape", f"undistorted must be ({obs.shape[1]},) bool, one per column.")
+    return undistorted
+
+
 def _principal_point(principal_point) -> np.ndarray | None:
     """``principal_point`` as a finite (2,) array, or None."""
     if principal_point is None:
@@ -375,117 +391,3 @@ def _principal_point(principal_point) -> np.ndarray | None:
         raise ReconError("bad_argument", f"principal_point must be two finite pixel coordinates (u0, v0), "
                                          f"not {principal_point!r}.")
     return c
-
-
-def _metric_stage(aff, obs, corr, inf, intrinsics, refine, huber, refine_radial, obs_cov=None, raw=None, proj=None,
-                  warm=None, undistorted=None, affine_model="affine", reject_outliers=False, principal_point=None):
-    """The linear K and metric frame from the undistorted ``obs``, then (``refine``) the metric
-    bundle adjustment. With ``raw`` (the observed pixels, outliers NaN) it adjusts on those,
-    with the whole distortion as k1 about the principal point, started from the projective
-    λ about the image centre (k1 ≈ -λ f² / scale²): a λ fixed about the image centre plus a
-    k1 about the principal point cannot hold a lens's distortion exactly, and the misfit
-    moves the principal point. ``warm``, an earlier metric result on the same observations,
-    is where the adjustment starts instead of the linear solution (which is still reported).
-    ``reject_outliers``: the adjustment is run again, from where it ended, without the
-    observations of the finite points more than ``METRIC_OUTLIER_SIGMAS`` robust σ off (and
-    ``METRIC_OUTLIER_FLOOR_PX``), and without the points then left in fewer than two views.
-    ``principal_point`` (2,) pixels, when known, is held in both the linear K and the adjustment."""
-    T = aff.normalized_from_pixel
-    pixel_from_normalized = np.linalg.inv(T)
-    H_inf = aff.cameras[1:, :, :3]  # camera 0 is [I | 0]: these are the infinite homographies
-    c_n = None
-    if principal_point is not None:  # in the normalised frame of the cameras
-        c = T @ np.append(principal_point, 1.0)
-        c_n = c[:2] / c[2]
-    omega, sv = iac_from_infinite_homographies(H_inf, intrinsics, c_n)
-    eig = np.linalg.eigvalsh(omega)
-    positive = bool(eig.min() > 0)
-    diag = {
-        "iac_singular_values": sv.tolist(),
-        "iac_eigenvalues": eig.tolist(),
-        "conic_positive_definite": positive,
-    }
-    if not positive:
-        if not refine:
-            intrinsics_from_iac(omega)  # raises conic_not_positive_definite with the reason
-        log.warning("image of the absolute conic not positive definite; refining from the nearest one")
-        omega = nearest_positive_definite(omega)
-    K_n = intrinsics_from_iac(omega)
-    R, t, X, _ = metric_from_affine(aff.cameras, aff.points, K_n, inf)
-    K = pixel_from_normalized @ K_n
-    K = K / K[2, 2]
-    cams = K @ np.concatenate([R, t[:, :, None]], axis=2)
-    diag["K_linear"] = K.tolist()
-    fin_cols = ~inf  # a vanishing point is known to hundreds of px along its lines: not judged in px
-    diag["rms_px_linear"] = reprojection_rms(cams, X[fin_cols], obs[:, fin_cols])
-    inl = corr[aff.inliers]
-    fin = ~inf[inl[:, 0]] & ~inf[inl[:, 1]]
-    A = affine_map_from_points(X[inl[fin, 0]], X[inl[fin, 1]]) if fin.sum() >= 4 else None
-    radial = 0.0
-    diag["refined"] = False
-    on_raw = bool(refine and raw is not None and refine_radial)
-    data = raw if on_raw else obs  # what the adjustment fits (outliers dropped below)
-    observed = data
-    und = undistorted if on_raw else None  # the columns k1 leaves alone
-    outliers = None
-    if refine:
-        k1 = 0.0
-        if on_raw:
-            k1 = -proj.radial * float(np.sqrt(abs(K[0, 0] * K[1, 1]))) ** 2 / proj.radial_scale**2
-        model = MetricModel(K=K, radial=k1, rotations=R, translations=t, affine=A, points=unit_rows(X))
-        diag["started_from"] = "linear"
-        if warm is not None and warm.raw_pixels == on_raw and fin.sum() >= 4:
-            # the same observations solved before (with other pairs): start where that ended
-            Xw = warm.points
-            model = MetricModel(K=warm.K, radial=warm.radial, rotations=warm.rotations,
-                                translations=warm.translations, points=unit_rows(Xw),
-                                affine=affine_map_from_points(Xw[inl[fin, 0]], Xw[inl[fin, 1]]))
-            diag["started_from"] = "reused_metric"
-
-        def adjust(start, data):
-            return metric_bundle_adjustment(
-                start, data, pairs=inl, at_infinity=inf,
-                options=MetricOptions(intrinsics=intrinsics, refine_radial=refine_radial, affine_model=affine_model,
-                                      principal_point=principal_point),
-                huber=huber, covariance=True, observation_covariance=obs_cov, undistorted=und,
-            )
-
-        out, res = adjust(model, data)
-        if reject_outliers:
-            err = np.linalg.norm(distorted_projection(out.K, out.radial, out.rotations, out.translations, out.points,
-                                                      und) - data, axis=-1)
-            seen = np.isfinite(err) & ~inf[None]
-            sigma = 1.4826 * float(np.median(err[seen])) / 1.1774  # median of a 2-D Gaussian norm
-            bad = seen & (err > max(METRIC_OUTLIER_FLOOR_PX, METRIC_OUTLIER_SIGMAS * sigma))
-            if bad.any():
-                data = data.copy()
-                data[bad] = np.nan
-                few = ~inf & (np.isfinite(data[..., 0]).sum(axis=0) < 2)
-                data[:, few] = np.nan
-                iterations = res.iterations
-                out, res = adjust(out, data)
-                res = dataclasses.replace(res, iterations=iterations + res.iterations)
-            outliers = np.isfinite(observed[..., 0]) & ~np.isfinite(data[..., 0])
-            diag["outlier_observations"] = int(outliers.sum())
-            diag["outlier_points"] = int((outliers.any(axis=0) & ~np.isfinite(data[..., 0]).any(axis=0)).sum())
-        K, R, t, A, radial = out.K, out.rotations, out.translations, out.affine, out.radial
-        X = out.points.copy()
-        X[~inf] = X[~inf] / X[~inf, 3:]
-        t, X, A = fix_scale_gauge(R, t, X, A)
-        cams = K @ np.concatenate([R, t[:, :, None]], axis=2)
-        diag["refined"] = True
-        diag["iterations"] = res.iterations
-        diag["intrinsics_std"] = intrinsics_std(res.covariance, intrinsics, refine_radial,
-                                                principal_point is not None)
-    diag["rms_px"] = rms_px(distorted_projection(K, radial, R, t, X[fin_cols], None if und is None else und[fin_cols]),
-                            data[:, fin_cols])
-    diag["on_raw_pixels"] = on_raw
-    diag["principal_point_fixed"] = None if principal_point is None else principal_point.tolist()
-    diag["K"] = K.tolist()
-    diag["radial"] = float(radial)
-    metric = MetricReconstruction(
-        K=K, cameras=cams, rotations=R, translations=t, points=X, affine=A, radial=float(radial),
-        rms=diag["rms_px"], scale_gauge=SCALE_GAUGE, raw_pixels=on_raw,
-        outliers=outliers,
-    )
-    return metric, diag
