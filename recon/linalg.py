@@ -218,9 +218,24 @@ def ransac(
     model, inliers (num,) bool
         With ``num == sample_size`` the model is fitted on everything.
     """
-    best, best_model = np.ones(num, bool), None
-    if num > sample_size:
-        best_count, needed, it = -1, max_iterations, 0
+    def local_optimisation(model, inl, c):
+        """Refit a new best model on its inliers under twice the threshold while that gathers
+        more (the LO step)."""
+        for _ in range(local_refits if c > sample_size else 0):
+            wide = errors(model) < 2.0 * threshold
+            refit = fit(wide) if wide.sum() > sample_size else None
+            if refit is None:
+                break
+            inl_r = errors(refit) < threshold
+            if inl_r.sum() <= c:
+                break
+            model, inl, c = refit, inl_r, int(inl_r.sum())
+        return model, inl, c
+
+    def best_sample():
+        """The best consensus (num,) of the samples and its model (None if none was
+        acceptable), sampling until the adaptive count says the best is found."""
+        best, best_count, best_model, needed, it = np.ones(num, bool), -1, None, max_iterations, 0
         while it < min(max(needed, min_iterations), max_iterations):
             it += 1
             model = fit(rng.choice(num, sample_size, replace=False))
@@ -229,33 +244,31 @@ def ransac(
             inl = errors(model) < threshold
             c = int(inl.sum())
             if c > best_count:
-                for _ in range(local_refits if c > sample_size else 0):
-                    wide = errors(model) < 2.0 * threshold
-                    refit = fit(wide) if wide.sum() > sample_size else None
-                    if refit is None:
-                        break
-                    inl_r = errors(refit) < threshold
-                    if inl_r.sum() <= c:
-                        break
-                    model, inl, c = refit, inl_r, int(inl_r.sum())
+                model, inl, c = local_optimisation(model, inl, c)
                 if accept is not None and not accept(model):
                     continue
                 best, best_count, best_model = inl, c, model
                 if c == num:
                     break
                 needed = ransac_iterations(c / num, sample_size, confidence)
-    if accept is not None and best_model is None and num > sample_size:
-        raise ReconError("no_acceptable_model", "No sample of the data gave a model of the expected kind.")
+        return best, best_model
+
+    def acceptable(model):
+        return model is not None and (accept is None or accept(model))
+
+    best, best_model = np.ones(num, bool), None
+    if num > sample_size:
+        best, best_model = best_sample()
+        if accept is not None and best_model is None:
+            raise ReconError("no_acceptable_model", "No sample of the data gave a model of the expected kind.")
     model = fit(best) if best.sum() >= sample_size else None
-    if model is not None and accept is not None and not accept(model):
-        model = None
-    model = best_model if model is None else model
+    model = model if acceptable(model) else best_model
     if model is None:
         raise ReconError("degenerate_data", "Every sample of the data is degenerate; nothing can be fitted.")
-    for _ in range(refits):
+    for _ in range(refits):  # refit on the inliers while they change
         inl = errors(model) < threshold
         refit = fit(inl) if inl.sum() >= sample_size and not np.array_equal(inl, best) else None
-        if refit is None or (accept is not None and not accept(refit)):
+        if not acceptable(refit):
             break
         best, model = inl, refit
     return model, best

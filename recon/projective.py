@@ -8,6 +8,7 @@ References: H&Z ch. 9–11 (two views), §7.1 (resection), §12.2 (triangulation
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -229,7 +230,47 @@ def projective_reconstruction(
     T = normalizing_transform_2d(observations[:, finite & ~single].reshape(-1, 2))
     s = T[0, 0]
     obs_n = np.where(seen[..., None], observations, np.nan) * s + T[:2, 2]
-    # Start from the pair of views that share most points; camera 0 is made [I | 0] after.
+    thr = (outlier_threshold if outlier_threshold is not None else 3.0) * s
+    cams = _camera0_gauge(_registered_cameras(obs_n, seen, thr, rng))
+    X = triangulate(cams, obs_n)  # all views, now that all are known (a point seen nowhere: any unit vector)
+    rms_init = reprojection_rms(cams, X[finite], obs_n[:, finite]) / s
+    iterations = 0
+    radial = 0.0
+    outlier_mask = np.zeros((M, N), bool)
+    if refine:
+        settings = _Refinement(
+            huber=None if huber is None else huber * s,
+            center=None if radial_center is None else np.asarray(radial_center, float) * s + T[:2, 2],
+            scale=radial_scale * s, undistorted=undistorted, reject_outliers=reject_outliers,
+            max_points=max_ba_points, pixel=s,
+        )
+        cands = np.flatnonzero(finite & ~single & (seen.sum(axis=0) >= 2))
+        cams, X, obs_n, seen, outlier_mask, radial, iterations = _bundle_adjusted(
+            cams, X, obs_n, seen, finite, cands, rng, settings)
+    if covariance is not None and not finite.all():
+        X = _weighted_points_at_infinity(cams, X, obs_n, seen, finite, np.asarray(covariance, float), s)
+    rms = reprojection_rms(cams, X[finite], obs_n[:, finite]) / s  # the keypoints' (not the vanishing points')
+    return ProjectiveReconstruction(
+        cameras=cams,
+        points=X,
+        normalized_from_pixel=T,
+        rms_initial=float(rms_init),
+        rms=float(rms),
+        iterations=iterations,
+        radial=float(radial),
+        radial_center=None if radial_center is None else np.asarray(radial_center, float),
+        radial_scale=float(radial_scale),
+        outliers=outlier_mask | (single[None] & np.all(np.isfinite(observations), axis=-1)),
+        single_view=single,
+        undistorted=None if undistorted is None else np.asarray(undistorted, bool),
+    )
+
+
+def _registered_cameras(obs_n: np.ndarray, seen: np.ndarray, thr: float, rng: np.random.Generator) -> np.ndarray:
+    """Cameras (M, 3, 4) of every view: the pair of views sharing most points from their
+    fundamental matrix (RANSAC), then each further view, the one seeing most reconstructed
+    points first, resected against the points triangulated so far."""
+    M, N = seen.shape
     shared = seen.astype(int) @ seen.T.astype(int)
     np.fill_diagonal(shared, -1)
     a, b = np.unravel_index(np.argmax(shared), shared.shape)
@@ -240,7 +281,6 @@ def projective_reconstruction(
             f"No two views share 8 points (the best pair shares {int(common.sum())}); the projective "
             "reconstruction cannot start. Add overlapping photos.",
         )
-    thr = (outlier_threshold if outlier_threshold is not None else 3.0) * s
     F, inl = robust_fundamental(obs_n[a, common], obs_n[b, common], thr, rng)
     pair = cameras_from_fundamental(F)
     cams = np.full((M, 3, 4), np.nan)
@@ -267,66 +307,82 @@ def projective_reconstruction(
         if new.any():
             views = np.flatnonzero(registered)
             X[new] = triangulate(cams[views], obs_n[views][:, new])
-    # gauge: W = [P_0; C_0ᵀ] is invertible, and P_0 W⁻¹ = [I | 0]
+    return cams
+
+
+def _camera0_gauge(cams: np.ndarray) -> np.ndarray:
+    """Cameras (M, 3, 4) in the projective frame where camera 0 is [I | 0]: W = [P_0; C_0ᵀ] is
+    invertible, and P_0 W⁻¹ = [I | 0]."""
     W = np.vstack([cams[0], camera_centers(cams[:1])])
     cams = cams @ np.linalg.inv(W)
     cams[0] = np.eye(3, 4)
-    X = triangulate(cams, obs_n)  # all views, now that all are known (a point seen nowhere: any unit vector)
-    rms_init = reprojection_rms(cams, X[finite], obs_n[:, finite]) / s
-    iterations = 0
-    radial = 0.0
-    outlier_mask = np.zeros((M, N), bool)
-    if refine:
-        # Cameras from a bundle adjustment of a seeded subset, then every point triangulated
-        # with them: the metric bundle adjustment at the end is the estimate over all points.
-        # points at infinity (vanishing points, intersections of lines far outside the image,
-        # tens of px off along their lines) are triangulated with the cameras, not adjusted with
-        # them, nor judged by the keypoints' noise
-        cand = np.flatnonzero(finite & ~single & (seen.sum(axis=0) >= 2))
-        sub = cand if len(cand) <= max_ba_points else np.sort(rng.choice(cand, max_ba_points, replace=False))
-        center_n = None if radial_center is None else np.asarray(radial_center, float) * s + T[:2, 2]
-        for round_ in range(2 if reject_outliers else 1):
-            cams, X_sub, res, radial = projective_bundle_adjustment(
-                cams, X[sub], obs_n[:, sub], huber=None if huber is None else huber * s,
-                radial_center=center_n, radial_scale=radial_scale * s,
-                undistorted=None if undistorted is None else np.asarray(undistorted, bool)[sub],
-                max_iterations=20 if round_ == 0 and reject_outliers else 100,  # round 0 finds outliers
-            )
-            X[sub] = X_sub
-            if round_ == 0 and reject_outliers:
-                u = obs_n if center_n is None else undistort_radial(obs_n, radial, center_n, radial_scale * s, undistorted)
-                X = _retriangulate(cams, u, X, sub)
-                err = np.linalg.norm(project(cams, X) - u, axis=-1) / s
-                sigma = 1.4826 * np.nanmedian(err) / 1.1774  # median of a 2-D Gaussian norm
-                bad = seen & (err > max(3.0, 4.0 * sigma)) & finite[None]
-                obs_n[bad] = np.nan
-                seen = seen & ~bad
-                outlier_mask = bad
-        if radial_center is not None:
-            obs_n = undistort_radial(obs_n, radial, center_n, radial_scale * s, undistorted)
-        X = _retriangulate(cams, obs_n, X, sub)
-        iterations = res.iterations
-    if covariance is not None and not finite.all():
-        cov = np.asarray(covariance, float)
-        weighted = ~finite & np.all(np.isfinite(cov) | ~seen[..., None, None], axis=(0, 2, 3)) \
-            & np.isfinite(cov[..., 0, 0]).any(axis=0)
-        if weighted.any():
-            X[weighted] = weighted_triangulation(cams, obs_n[:, weighted], cov[:, weighted] * s**2, X[weighted])
-    rms = reprojection_rms(cams, X[finite], obs_n[:, finite]) / s  # the keypoints' (not the vanishing points')
-    return ProjectiveReconstruction(
-        cameras=cams,
-        points=X,
-        normalized_from_pixel=T,
-        rms_initial=float(rms_init),
-        rms=float(rms),
-        iterations=iterations,
-        radial=float(radial),
-        radial_center=None if radial_center is None else np.asarray(radial_center, float),
-        radial_scale=float(radial_scale),
-        outliers=outlier_mask | (single[None] & np.all(np.isfinite(observations), axis=-1)),
-        single_view=single,
-        undistorted=None if undistorted is None else np.asarray(undistorted, bool),
-    )
+    return cams
+
+
+@dataclass(frozen=True)
+class _Refinement:
+    """How the projective bundle adjustment runs, in the normalised image frame (``pixel``
+    normalised units per pixel): the Huber threshold, the radial model (centre (2,) or None,
+    radius scale, the columns it leaves alone), a first round that finds outliers, and at most
+    ``max_points`` points."""
+
+    huber: float | None
+    center: np.ndarray | None
+    scale: float
+    undistorted: np.ndarray | None
+    reject_outliers: bool
+    max_points: int
+    pixel: float
+
+    def undistort(self, obs_n: np.ndarray, radial: float) -> np.ndarray:
+        """Observations (M, N, 2) with the radial model λ = ``radial`` removed."""
+        if self.center is None:
+            return obs_n
+        return undistort_radial(obs_n, radial, self.center, self.scale, self.undistorted)
+
+
+def _bundle_adjusted(cams, X, obs_n, seen, finite, cands, rng, settings: _Refinement) -> tuple:
+    """The cameras from a bundle adjustment of a seeded subset of the candidate points
+    ``cands``, then every point triangulated with them: the metric bundle adjustment at the end
+    is the estimate over all points. Points at infinity (vanishing points, intersections of
+    lines far outside the image, tens of px off along their lines) are triangulated with the
+    cameras, not adjusted with them, nor judged by the keypoints' noise. With
+    ``reject_outliers`` a short first round finds the observations far off its fit, which the
+    second leaves out. Returns cameras (M, 3, 4), points (N, 4), the observations (M, N, 2)
+    undistorted with outliers NaN, what is still seen (M, N), the outliers (M, N), λ and the
+    iterations of the last round."""
+    sub = cands if len(cands) <= settings.max_points else np.sort(rng.choice(cands, settings.max_points, replace=False))
+    outlier_mask = np.zeros(seen.shape, bool)
+    undistorted = settings.undistorted
+    for round_ in range(2 if settings.reject_outliers else 1):
+        cams, X_sub, res, radial = projective_bundle_adjustment(
+            cams, X[sub], obs_n[:, sub], huber=settings.huber, radial_center=settings.center,
+            radial_scale=settings.scale, undistorted=None if undistorted is None else np.asarray(undistorted, bool)[sub],
+            max_iterations=20 if round_ == 0 and settings.reject_outliers else 100,  # round 0 finds outliers
+        )
+        X[sub] = X_sub
+        if round_ == 0 and settings.reject_outliers:
+            u = settings.undistort(obs_n, radial)
+            X = _retriangulate(cams, u, X, sub)
+            err = np.linalg.norm(project(cams, X) - u, axis=-1) / settings.pixel
+            sigma = 1.4826 * np.nanmedian(err) / 1.1774  # median of a 2-D Gaussian norm
+            bad = seen & (err > max(3.0, 4.0 * sigma)) & finite[None]
+            obs_n[bad] = np.nan
+            seen = seen & ~bad
+            outlier_mask = bad
+    obs_n = settings.undistort(obs_n, radial)
+    X = _retriangulate(cams, obs_n, X, sub)
+    return cams, X, obs_n, seen, outlier_mask, radial, res.iterations
+
+
+def _weighted_points_at_infinity(cams, X, obs_n, seen, finite, cov, s) -> np.ndarray:
+    """Points (N, 4) with those at infinity whose every observation has a covariance (M, N, 2, 2,
+    pixels²) triangulated by :func:`weighted_triangulation` (``s`` normalised units per pixel)."""
+    weighted = ~finite & np.all(np.isfinite(cov) | ~seen[..., None, None], axis=(0, 2, 3)) \
+        & np.isfinite(cov[..., 0, 0]).any(axis=0)
+    if weighted.any():
+        X[weighted] = weighted_triangulation(cams, obs_n[:, weighted], cov[:, weighted] * s**2, X[weighted])
+    return X
 
 
 def _retriangulate(cams: np.ndarray, obs: np.ndarray, X: np.ndarray, keep: np.ndarray) -> np.ndarray:

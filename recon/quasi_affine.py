@@ -150,7 +150,37 @@ def quasi_affine_from_projective(
         which means inconsistent data (outliers, points behind cameras).
     """
     M, N = observations.shape[:2]
-    inf = np.zeros(N, bool) if at_infinity is None else np.asarray(at_infinity, bool)
+    given_inf = np.zeros(N, bool) if at_infinity is None else np.asarray(at_infinity, bool)
+    cams, X, inf = _signed(rec, observations, given_inf, max_outlier_fraction)
+    v, margin, in_hull, inf = _cheiral_plane_or_refuse(cams, X, inf, include_cameras=include_cameras,
+                                                       margin_tol=margin_tol, max_outlier_fraction=max_outlier_fraction)
+    H = np.vstack([orthogonal_complement(v[None])[0].T, v[None]])  # last row v
+    Hinv = np.linalg.inv(H)
+    cams_q = cams @ Hinv
+    X_q = X @ H.T
+    if np.sum(np.linalg.det(cams_q[:, :, :3]) < 0) > M / 2:
+        flip = np.diag([-1.0, 1, 1, 1])
+        H = flip @ H
+        cams_q = cams_q @ flip
+        X_q = X_q @ flip
+    outliers = np.flatnonzero(inf & ~given_inf)
+    H, cams_q, X_q = _camera0_affine_gauge(H, cams_q, X_q, ~given_inf, outliers)
+    return QuasiAffineReconstruction(
+        cameras=cams_q,
+        points=X_q,
+        normalized_from_pixel=rec.normalized_from_pixel,
+        quasi_affine_from_projective=H,
+        margin=float(margin),
+        cameras_in_hull=in_hull,
+        outliers=outliers,
+    )
+
+
+def _signed(rec: ProjectiveReconstruction, observations: np.ndarray, inf: np.ndarray,
+            max_outlier_fraction: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cameras (M, 3, 4) and points (N, 4) with signs that put every observed depth positive,
+    and the columns (N,) left out of the inequalities: ``inf`` and the outlier points no sign
+    pattern puts in front (up to ``max_outlier_fraction`` of them, else refused)."""
     seen = np.all(np.isfinite(observations), axis=-1) & ~inf[None]
     depths = projective_depths(rec.cameras, rec.points)
     cam_s, pt_s, violations = fix_signs(depths, seen)
@@ -161,16 +191,21 @@ def quasi_affine_from_projective(
         # not reconstructed from two views (the projective stage dropped their other observations):
         # not trusted, but not evidence of inconsistent data either
         bad |= ~inf & (seen.sum(axis=0) < 2)
-    if not violations:
-        inf = inf | bad  # outliers: kept, but out of the inequalities
     if violations:
         raise ReconError(
             "cheirality_infeasible",
             f"{violations} observation(s) cannot be put in front of their camera by any choice of "
             "signs: the tracks contain outliers or points behind a camera; clean them and retry.",
         )
-    cams = rec.cameras * cam_s[:, None, None]
-    X = rec.points * pt_s[:, None]
+    return rec.cameras * cam_s[:, None, None], rec.points * pt_s[:, None], inf | bad
+
+
+def _cheiral_plane_or_refuse(cams: np.ndarray, X: np.ndarray, inf: np.ndarray, *, include_cameras: bool,
+                             margin_tol: float, max_outlier_fraction: float) -> tuple:
+    """The plane v (4,) of largest margin with the finite points (and, when feasible, the
+    camera centres) on one side; failing that, without up to ``max_outlier_fraction`` of the
+    points (L1 relaxation); refused when none leaves a margin. Returns v, the margin, whether
+    the cameras are on that side, and the columns (N,) left out."""
     finite = ~inf
     centers = camera_centers(cams) if include_cameras else None
     v, margin, eps = cheiral_plane(X[finite], centers)
@@ -193,19 +228,14 @@ def quasi_affine_from_projective(
             "No plane leaves all reconstructed points on one side (the cheiral inequalities are "
             "infeasible): the tracks are inconsistent; remove outliers and retry.",
         )
-    H = np.vstack([orthogonal_complement(v[None])[0].T, v[None]])  # last row v
-    Hinv = np.linalg.inv(H)
-    cams_q = cams @ Hinv
-    X_q = X @ H.T
-    if np.sum(np.linalg.det(cams_q[:, :, :3]) < 0) > M / 2:
-        flip = np.diag([-1.0, 1, 1, 1])
-        H = flip @ H
-        cams_q = cams_q @ flip
-        X_q = X_q @ flip
-    given_inf = np.zeros(N, bool) if at_infinity is None else np.asarray(at_infinity, bool)
-    outliers = np.flatnonzero(inf & ~given_inf)
-    finite = ~given_inf
-    # Back to camera 0 = [I | 0] with an affine map, which keeps the plane at infinity.
+    return v, margin, in_hull, inf
+
+
+def _camera0_affine_gauge(H: np.ndarray, cams_q: np.ndarray, X_q: np.ndarray, finite: np.ndarray,
+                          outliers: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Back to camera 0 = [I | 0] with an affine map, which keeps the plane at infinity: H
+    (4, 4), cameras (M, 3, 4) and points (N, 4) with finite ones (and the ``outliers``, finite
+    points all the same) of last entry 1."""
     G = np.eye(4)
     G[:3, :3] = cams_q[0, :, :3]
     G[:3, 3] = cams_q[0, :, 3]
@@ -216,14 +246,5 @@ def quasi_affine_from_projective(
     X_q = X_q @ G.T
     H = G @ H
     X_q = X_q / np.where(finite, X_q[:, 3], np.linalg.norm(X_q, axis=1))[:, None]
-    # outliers are finite points all the same: put them in the frame like the others
     X_q[outliers] = X_q[outliers] / np.where(np.abs(X_q[outliers, 3:]) > 1e-12, X_q[outliers, 3:], 1.0)
-    return QuasiAffineReconstruction(
-        cameras=cams_q,
-        points=X_q,
-        normalized_from_pixel=rec.normalized_from_pixel,
-        quasi_affine_from_projective=H,
-        margin=float(margin),
-        cameras_in_hull=in_hull,
-        outliers=outliers,
-    )
+    return H, cams_q, X_q

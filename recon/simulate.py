@@ -470,6 +470,26 @@ def random_scene(
     K = PAPER_K.copy() if K is None else K
     half = num_points // 2
     X3 = rng.uniform(-1.0, 1.0, (half, 3)) + np.array([-1.2, 0.0, 0.0])
+    B, b = _random_affine_map(scenario, X3, rng)
+    Y3 = X3 @ B.T + b
+    A = np.eye(4)
+    A[:3, :3], A[:3, 3] = B, b
+    pts = homogeneous(np.vstack([X3, Y3]))
+    R, t = _ring_poses(num_views, rng)
+    pts, A, R, t = _in_camera0_frame(pts, A, R, t)
+    obs = project(K @ np.concatenate([R, t[:, :, None]], axis=2), pts)
+    if missing > 0:
+        drop = rng.random(obs.shape[:2]) < missing
+        drop[:2] = False  # views 0 and 1 see everything: the start pair always exists
+        obs[drop] = np.nan
+    corr = np.stack([np.arange(half), half + np.arange(half)], axis=1)
+    return Scene(K, R, t, pts, obs, corr, np.zeros(len(pts), bool), A, np.zeros((0, 25), int), scenario)
+
+
+def _random_affine_map(scenario: str, X3: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The linear part B (3, 3) and translation b (3,) of a random A of the scenario that
+    places Y = B X + b (X3 (n, 3)) right of the origin; for ``"reflection"``, a pure
+    reflection in a plane through the origin."""
     if scenario == "reflection":  # a pure reflection in a plane through the origin (a plane mirror)
         n = np.array([1.0, rng.normal(0, 0.2), rng.normal(0, 0.2)])
         n /= np.linalg.norm(n)
@@ -480,14 +500,15 @@ def random_scene(
         while abs(np.linalg.det(B)) < 0.2:
             B = _linear_part(scenario, rng)
         b = np.array([1.2, 0.0, 0.0]) - B @ X3.mean(0)
-    Y3 = X3 @ B.T + b
-    A = np.eye(4)
-    A[:3, :3], A[:3, 3] = B, b
-    pts = homogeneous(np.vstack([X3, Y3]))
+    return B, b
+
+
+def _ring_poses(num_views: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations (M, 3, 3) and translations (M, 3) of cameras on a ring of radius 10 looking at
+    the origin. Azimuth, elevation and roll all vary, so that the rotation axes differ:
+    rotations about one axis only are a critical motion for self-calibration."""
     R, t = [], []
     for m in range(num_views):
-        # azimuth, elevation and roll all vary, so that the rotation axes differ: rotations
-        # about one axis only are a critical motion for self-calibration.
         az = -0.6 + 1.2 * m / max(num_views - 1, 1) + rng.normal(0, 0.05)
         el = rng.uniform(-0.5, 0.5) if m else 0.0
         C = 10.0 * np.array([np.sin(az) * np.cos(el), np.sin(el), -np.cos(az) * np.cos(el)])
@@ -500,24 +521,16 @@ def random_scene(
         Rm = np.stack([x, y, z])
         R.append(Rm)
         t.append(-Rm @ C)
-    R, t = np.array(R), np.array(t)
-    # world frame = camera 0
-    R0, t0 = R[0], t[0]
+    return np.array(R), np.array(t)
+
+
+def _in_camera0_frame(pts: np.ndarray, A: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple:
+    """Points (N, 4), A (4, 4) and poses (M, 3, 3), (M, 3) with camera 0's frame as the world."""
     G = np.eye(4)
-    G[:3, :3], G[:3, 3] = R0, t0  # cam0_from_world
+    G[:3, :3], G[:3, 3] = R[0], t[0]  # cam0_from_world
     Ginv = np.linalg.inv(G)
-    pts = pts @ G.T
-    A = G @ A @ Ginv
-    R = R @ R0.T
-    t = t - np.einsum("mij,j->mi", R, t0)
-    cams = K @ np.concatenate([R, t[:, :, None]], axis=2)
-    obs = project(cams, pts)
-    if missing > 0:
-        drop = rng.random(obs.shape[:2]) < missing
-        drop[:2] = False  # views 0 and 1 see everything: the start pair always exists
-        obs[drop] = np.nan
-    corr = np.stack([np.arange(half), half + np.arange(half)], axis=1)
-    return Scene(K, R, t, pts, obs, corr, np.zeros(len(pts), bool), A, np.zeros((0, 25), int), scenario)
+    R0, t0 = R[0], t[0]
+    return pts @ G.T, G @ A @ Ginv, R @ R0.T, t - np.einsum("mij,j->mi", R @ R0.T, t0)
 
 
 def random_planes(rng: np.random.Generator, k: int) -> np.ndarray:
