@@ -56,9 +56,9 @@ class PlaneTolerances:
         eigenvalue (Euclidean motion; DESIGN.md Lemma).
     planar_tol : float
         At the chosen λ, a third (second) singular value of Ĥᵀ - λI below planar_tol times the
-        largest means a 2-D (3-D) eigenspace: planar motion (pure translation or mirror). On the
-        paper's scene, planar motion gives <= 0.004 up to 1.5 px noise and motion with a
-        translation at least 0.3 along the axis >= 0.066.
+        largest means a 2-D (3-D) eigenspace: planar motion (pure translation or mirror). 0.01
+        lies between what planar motion gives on the paper's scene up to 1.5 px noise (<= 0.004)
+        and what a motion with a translation of 0.3 or more along the axis gives (>= 0.066).
     same_plane_cos : float
         Candidates whose planes (in the conditioned frame) have |cos| above this are one.
     distinct_plane_cos : float
