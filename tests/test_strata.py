@@ -3,9 +3,11 @@
 import numpy as np
 import pytest
 
-from recon.affine import affine_from_quasi_affine, homography3d_dlt, plane_induced_homographies
+from recon.affine import affine_from_quasi_affine
+from recon.homography3d import homography3d_dlt
 from recon.linalg import reprojection_rms
 from recon.metric import iac_from_infinite_homographies, intrinsics_from_iac
+from recon.plane_at_infinity import plane_induced_homographies
 from recon.projective import fundamental_from_points, projective_reconstruction
 from recon.quasi_affine import projective_depths, quasi_affine_from_projective
 from recon.simulate import make_scene, parallel_angles
@@ -273,11 +275,13 @@ def test_fix_signs_on_sparse_visibility():
 
 
 def test_a_dominant_face_does_not_hide_the_pairs_off_it():
-    """25 pairs on one face of the object and 7 on another (0.5 px noise; the image test of
-    coplanarity needs 6 off the plane): four pairs of the face and one off it make a map exact
+    """25 pairs on one face of the object and 9 on another (0.5 px noise; the image test of
+    coplanarity needs 6 off the plane, and the pairs near the shared edge lie within its 3 px of
+    the face's image homography): four pairs of the face and one off it make a map exact
     on the face and arbitrary elsewhere, whose consensus is the face; such samples are skipped,
     and a consensus on one plane is completed from pairs off it. Every one of eight random
-    streams finds the map of all 32 pairs."""
+    streams finds the map of all 34 pairs (without the skip and the completion, two of the
+    eight end as coplanar_group)."""
     from recon import stratified_reconstruction
     from recon.simulate import make_scene
 
@@ -286,7 +290,7 @@ def test_a_dominant_face_does_not_hide_the_pairs_off_it():
     scene = make_scene("similar", rng=2)
     corr = scene.correspondences
     on_face = np.isin(corr[:, 0], scene.faces_x[0])
-    other = np.flatnonzero(np.isin(corr[:, 0], scene.faces_x[1]))[[0, 4, 8, 12, 16, 20, 24]]
+    other = np.flatnonzero(np.isin(corr[:, 0], scene.faces_x[1]))[[0, 3, 6, 9, 12, 15, 18, 21, 24]]
     pairs = np.vstack([corr[on_face], corr[other]])
     obs = noisy(scene, 0.5, seed=3)
     for seed in range(8):
