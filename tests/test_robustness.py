@@ -1,7 +1,11 @@
-"""The randomised scenes of the robustness benchmark (issue 17)."""
+"""The robustness benchmark (issue 17): its randomised scenes, how it judges a run, and the slow
+test that runs its quick subset through ``recon run``."""
 
+import importlib.util
 import json
 import os
+import subprocess
+import sys
 
 import cv2
 import numpy as np
@@ -12,8 +16,23 @@ from recon.photos.random_scenes import KINDS, SCHEDULE, face_visibility, hull_px
 from recon.photos.render import distort_points, project
 from recon.photos.render_random import render_scene
 
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPT = os.path.join(REPO, "scripts", "bench_robustness.py")
+
 #: corners (metres) of B against b_from_a applied to A's: the map is built from them in floats
 MAP_TOL = 1e-9
+
+
+def bench():
+    """scripts/bench_robustness.py as a module (scripts/ is not a package)."""
+    sys.path.insert(0, os.path.dirname(SCRIPT))
+    try:
+        spec = importlib.util.spec_from_file_location("bench_robustness", SCRIPT)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(os.path.dirname(SCRIPT))
+    return module
 
 
 def test_one_cycle_of_the_schedule_holds_every_kind():
@@ -98,3 +117,57 @@ def test_rendered_scene_is_what_a_user_gives_recon(tmp_path):
     gt = json.loads((tmp_path / "s" / "ground_truth.json").read_text())
     np.testing.assert_array_equal(np.array(gt["K"]), spec.K)
     assert json.loads((tmp_path / "s" / "scene.json").read_text())["expect"] == "solve"
+
+
+def _run(stderr="", returncode=0, timed_out=False):
+    return {"stderr": stderr, "returncode": returncode, "timed_out": timed_out}
+
+
+K_TRUE = np.array([[1500.0, 0, 810], [0, 1500.0, 590], [0, 0, 1]])
+
+
+@pytest.mark.parametrize("expect, run, K, outcome", [
+    ("solve", _run(), K_TRUE + [[14, 0, 8], [0, -14, -8], [0, 0, 0]], "correct"),  # 0.93 %, 11.3 px
+    ("solve", _run(), K_TRUE + [[0, 16, 0], [0, 0, 0], [0, 0, 0]], "WRONG"),  # skew 1.07 % of f
+    ("solve", _run(), K_TRUE + [[0, 0, 9], [0, 0, 9], [0, 0, 0]], "WRONG"),  # principal point 12.7 px off
+    ("solve", _run(), K_TRUE * [[1, 1, 1], [1, 0.17, 1], [1, 1, 1]], "WRONG"),  # issue 17's fv/fu
+    ("refuse", _run(), K_TRUE, "WRONG"),  # any result on a must-refuse scene
+    ("solve", _run("recon: error: Only 3 pairs. [too_few_correspondences]\n", 2), None, "refused"),
+    ("refuse", _run("x\nrecon: error: The motion is planar. [planar_motion]\n", 2), None, "correct"),
+    ("solve", _run("Traceback (most recent call last):\n  ...\nOSError: 0 points\n", 1), None, "traceback"),
+    ("refuse", _run("recon: internal error in stage export: ...\n", 1), None, "traceback"),
+    ("refuse", _run("usage: recon ...\nrecon: error: unrecognized arguments: --x\n", 2), None, "traceback"),
+    ("solve", _run("", 0), None, "traceback"),  # exit 0 and no report.json
+    ("solve", _run("features ...\n", -9, timed_out=True), None, "timeout"),
+])
+def test_classify(expect, run, K, outcome):
+    b = bench()
+    summary = {"expect": expect, "expected_reasons": ["planar_motion"] if expect == "refuse" else []}
+    report = None if K is None else {"K": np.asarray(K).tolist()}
+    got = b.classify(summary, run, report, K_TRUE)
+    assert got["outcome"] == outcome
+    if got["reason"] == "planar_motion":
+        assert got["reason_expected"] is True
+
+
+@pytest.mark.slow
+def test_quick_subset_has_no_wrong_result_and_no_traceback(request, tmp_path):
+    """scripts/bench_robustness.py --quick (scenes 0-15, every kind) through `recon run`: no
+    result whose K misses the bounds, no result on a must-refuse scene, no crash (issue 17).
+    Refusals of solvable scenes are counted by the benchmark's table, not failed here. No
+    timeout: a hang shows as a hanging test rather than a wall-clock bound. The renders are
+    kept in pytest's cache between runs (the script redoes a render whose description changed)."""
+    cache = getattr(request.config, "cache", None)
+    out = str(cache.mkdir("robustness")) if cache is not None else str(tmp_path)
+    if os.path.exists(os.path.join(out, "scenes-quick.json")):
+        os.remove(os.path.join(out, "scenes-quick.json"))  # an earlier run's
+    env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    subprocess.run([sys.executable, SCRIPT, "--quick", "--jobs", "2", "--timeout", "0", "--out", out],
+                   env=env, cwd=REPO, check=False)
+    with open(os.path.join(out, "scenes-quick.json")) as f:
+        records = json.load(f)
+    assert len(records) == len(SCHEDULE)
+    bad = [f"seed {r['seed']} {r['kind']}: {r['outcome']} ({r['reason'] or r['stderr_last_line']}; focal "
+           f"{r['focal_error']}, pp {r['principal_point_error_px']} px)"
+           for r in records if r["outcome"] in ("WRONG", "traceback", "timeout")]
+    assert not bad, "\n".join(bad)
