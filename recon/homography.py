@@ -12,15 +12,32 @@ right-handed rotations about the camera's x, y, z axes (``rotation_x(θ) @ X`` t
 
 from __future__ import annotations
 
+import itertools
+from dataclasses import dataclass
+
 import numpy as np
+from scipy import stats
 from scipy.optimize import least_squares
 
 from .errors import ReconError
-from .linalg import apply_homography, homogeneous, normalizing_transform_2d, null_vector, skew
-from .projective import fundamental_from_points
+from .linalg import apply_homography, homogeneous, normalizing_transform_2d, null_vector
+from .plane_family import (
+    FamilyFit,
+    common_normalization,
+    fit_static_family,
+    plane_vector_from_points,
+    residual_beyond_homography,
+    sampson_residuals,
+    static_family_from_points,
+)
+from .projective import sampson_distance
 
 #: Relative singular-value threshold of :func:`numerical_rank` on exact data.
 RANK_TOL = 1e-9
+
+#: Iterations allowed to each sampled triple's family in :func:`find_moving_planes`' search:
+#: it only ranks the planes, the consensus is refitted to convergence.
+_SAMPLE_NFEV = 10
 
 
 def rotation_x(theta: float) -> np.ndarray:
@@ -214,35 +231,6 @@ def _check_pairs(pairs):
     return out
 
 
-def _family_init(pairs_n):
-    """H0 (3, 3), e (3,), a (k, 3) of the family H_p = H0 + e a_pᵀ from normalised pairs.
-
-    All points of all planes share one fundamental matrix F (8-point, on every point at
-    once); with e the epipole of the second image, [e]ₓF is a member of the family, and each
-    plane's a_p is then linear in its points (DESIGN.md §5, Prop. 5).
-    """
-    x1 = np.vstack([p[0] for p in pairs_n])
-    x2 = np.vstack([p[1] for p in pairs_n])
-    if len(x1) < 8:
-        raise ReconError("too_few_points", f"The planes hold {len(x1)} point pairs; the joint model needs 8.")
-    F = fundamental_from_points(x1, x2)
-    e = null_vector(F.T)
-    H0 = skew(e) @ F
-    H0 = H0 / np.linalg.norm(H0)
-    a = np.array([_a_from_points(H0, e, p1, p2) for p1, p2 in pairs_n])
-    return H0, e, a
-
-
-def _a_from_points(H0, e, x1, x2):
-    """Least-squares a (3,) with x2 × (H0 + e aᵀ) x1 = 0 (linear in a)."""
-    h1, h2 = homogeneous(x1), homogeneous(x2)
-    c = np.cross(h2, h1 @ H0.T)  # (N, 3): x2 × H0 x1
-    d = np.cross(h2, np.broadcast_to(e, h2.shape))  # (N, 3): x2 × e ; times (aᵀ x1)
-    A = (d[:, :, None] * h1[:, None, :]).reshape(-1, 3)
-    sol, *_ = np.linalg.lstsq(A, -c.reshape(-1), rcond=None)
-    return sol
-
-
 def _pack(H0, e, a):
     return np.concatenate([H0.reshape(9), e, a.reshape(-1)])
 
@@ -296,7 +284,7 @@ def refine_two_view_homographies(pairs) -> list[np.ndarray]:
     T1 = normalizing_transform_2d(np.vstack([p[0] for p in pairs]))
     T2 = normalizing_transform_2d(np.vstack([p[1] for p in pairs]))
     pairs_n = [(apply_homography(T1, x1), apply_homography(T2, x2)) for x1, x2 in pairs]
-    H0, e, a = _fit_family(pairs_n, *_family_init(pairs_n))
+    H0, e, a = _fit_family(pairs_n, *static_family_from_points(pairs_n))
     out = []
     for Hn in H0[None] + e[None, :, None] * a[:, None, :]:
         H = np.linalg.inv(T2) @ Hn @ T1
@@ -304,66 +292,241 @@ def refine_two_view_homographies(pairs) -> list[np.ndarray]:
     return out
 
 
-def _rms_transfer(H, x1, x2) -> float:
-    return float(np.sqrt(np.mean(transfer_errors(H, x1, x2) ** 2)))
+#: Significance level of :func:`find_moving_planes` per plane: on static scenes of 12 planes
+#: about one scene in a hundred then has a plane flagged.
+MOVED_LEVEL = 1e-3
 
 
-def find_moving_planes(pairs, *, threshold: float = 2.0) -> list[int]:
-    """Indices of planes whose homography leaves the static scene's rank-4 family.
+@dataclass(frozen=True)
+class MovedPlanes:
+    """The test of k planes against the static family (:func:`find_moving_planes`).
 
-    Two planes fix the family H_∞ + e aᵀ; every pair of planes proposes one, each other plane
-    gets its a_p by linear least squares and counts as static when its RMS transfer error
-    exceeds that of its own homography by at most ``threshold`` pixels. The largest consistent
-    set (ties: least error) is refitted jointly, and the planes outside it are returned.
+    moved : tuple of the indices of planes with ``p_value < level``, ascending
+    statistic : (k,) the increase of the summed squared Sampson error (px²) when the plane
+        joins the static family, less what its own homography would remove, over σ² (the
+        ``sigma`` it was judged with)
+    dof : (k,) int, its degrees of freedom min(5, 2N_p − 3)
+    p_value : (k,) its p-value: χ²(dof) when σ was given, F(dof, sigma_dof) when estimated
+    sigma : (k,) px, the image noise each plane was judged with (given, or estimated from the
+        consensus without that plane)
+    sigma_dof : (k,) degrees of freedom of that estimate (inf when σ was given)
+    consensus : (k,) bool, the planes the static family was finally fitted on
+    level : the significance level
+    """
+
+    moved: tuple
+    statistic: np.ndarray
+    dof: np.ndarray
+    p_value: np.ndarray
+    sigma: np.ndarray
+    sigma_dof: np.ndarray
+    consensus: np.ndarray
+    level: float
+
+
+def find_moving_planes(pairs, *, level: float = MOVED_LEVEL, sigma: float | None = None, static=None, rng=0,
+                       max_samples: int = 60, starts: int = 3) -> MovedPlanes:
+    """Test each plane's point pairs against the static scene's family H_∞ + e a_pᵀ (WH02 Prop. 5).
+
+    Model: the points of both images carry independent isotropic Gaussian noise of σ px. A
+    plane that stayed put maps its points by a member H_∞ + e a_pᵀ of the family that the
+    static scene's fundamental matrix fixes; a plane that moved follows a homography outside
+    it. Fits minimise the Sampson error (:func:`recon.plane_family.sampson_residuals`), the
+    first-order gold-standard error, whose minimum is σ² times a χ² variable.
+
+    Degrees of freedom. Of a plane's N pairs (4N coordinates) the true points take 2N, so a
+    plane fitted with the family known leaves 2N − 3 (its own a_p takes 3), and with its own
+    homography 2N − 8 (none below 4 points). The family fitted on a consensus C of static
+    planes leaves ν_C = Σ_C (2N_p − 3) − 7 (F's 7 are shared). Adding plane q to the family,
+    refitted, raises the minimum by Δ_q ~ σ² χ²(2N_q − 3): the nested models differ by 2N_q
+    observations and 3 parameters, and Δ_q is independent of the residual of C without q
+    (Cochran, to first order in the noise). Of Δ_q, the part ρ_q that q's own homography would
+    remove too is noise whatever q did (2N_q − 8 degrees of freedom), so the statistic is
+    Δ_q − ρ_q ~ σ² χ²(d_q), d_q = (2N_q − 3) − max(2N_q − 8, 0) = min(5, 2N_q − 3): the
+    likelihood ratio against q's own homography. ρ_q is taken in the tangent space of the
+    homographies at q's family member (one Gauss–Newton step,
+    :func:`recon.plane_family.residual_beyond_homography`), not from an own fit run to its
+    minimum: the perspective part of a small patch's homography is so loosely fixed that
+    the full fit bends to absorb noise (40-px patches of 6 points at 2 px: residual 3.2 σ²
+    on average where 2N − 8 = 4, and the ratio passed its 10⁻³ quantile 6 times too often).
+    The linearised ratio keeps its level about as well as Δ_q against χ²(2N_q − 3) and flags
+    more moved planes (at 2 px, 5–12 points spanning 30–60 px: 88 % against 79 % of them).
+    A plane needs 3 pairs; with 3 the test has 3 degrees of freedom and little power.
+
+    σ. Given by the caller, q is tested by χ²(d_q). Otherwise σ̂_q² = RSS(C∖q) / ν_{C∖q}
+    from the consensus without q, and (Δ_q − ρ_q) / (d_q σ̂_q²) ~ F(d_q, ν_{C∖q}), which
+    carries σ̂'s own uncertainty (6 planes of 5 points leave ν = 28, far from ∞). A moved
+    plane inside the consensus would inflate σ̂ and hide itself and the others, so no plane
+    is judged by a σ̂ its own residual entered, and the consensus is built to keep moved
+    planes out: each triple of planes fixes a family, ranked without σ by least trimmed
+    squares of the planes' epipolar errors (two small patches fix F poorly); from the best
+    ``starts`` the consensus grows one plane at a time while the next passes the test, every
+    family refitted (a forward search: each plane added fixes F better, so a moved plane a
+    small consensus would accept is refused by the grown one), members that fail are dropped,
+    and the largest consensus wins. Up to k − ⌊k/2⌋ − 1 moved planes are tolerated.
 
     Parameters
     ----------
-    pairs : list of (x1 (N_p, 2), x2 (N_p, 2)), at least 3 planes of >= 4 points
-    threshold : float
-        Pixels of transfer error above a plane's own fit that count as "moved".
+    pairs : list of k >= 4 (x1 (N_p, 2), x2 (N_p, 2)), pixels of the same two views, N_p >= 3
+    level : per-plane significance level; a plane with a p-value below it moved
+    sigma : image noise in px (per coordinate, both images), or None to estimate it
+    static : (k,) bool, optional: planes known to be static (other evidence); the consensus
+        starts from them instead of from the sampled triples (``max_samples``, ``starts``)
+    rng : seed or Generator for the triples sampled when there are more than ``max_samples``
+    max_samples, starts : triples ranked (all when there are fewer), and the best ones the
+        consensus is grown from
 
     Returns
     -------
-    sorted list of plane indices (empty when all are static)
+    :class:`MovedPlanes`
+
+    Raises ``too_few_planes`` for fewer than 4 planes, ``no_static_family`` when fewer than 3
+    planes agree on one motion, ``bad_argument`` for a level outside (0, 1) or σ <= 0.
     """
     pairs = _check_pairs(pairs)
     k = len(pairs)
-    if k < 3 or min(len(p[0]) for p in pairs) < 4:
-        raise ReconError("too_few_planes", "Finding moved planes needs 3 or more planes of 4 or more points each.")
-    own = np.array([_rms_transfer(homography_dlt(x1, x2), x1, x2) for x1, x2 in pairs])
-    T1 = normalizing_transform_2d(np.vstack([p[0] for p in pairs]))
-    T2 = normalizing_transform_2d(np.vstack([p[1] for p in pairs]))
+    if k < 4:
+        raise ReconError("too_few_planes", f"{k} planes given; testing planes against the static family needs 4 "
+                         "(one moved plane of 3 leaves two, which cannot test each other).")
+    if not 0 < level < 1 or (sigma is not None and not sigma > 0):
+        raise ReconError("bad_argument", f"level={level} must lie in (0, 1) and sigma={sigma} be positive or None.")
+    T1, T2, s = common_normalization(pairs)
     pairs_n = [(apply_homography(T1, x1), apply_homography(T2, x2)) for x1, x2 in pairs]
-    back = np.linalg.inv(T2)
-
-    def excess_for(H0, e):
-        out = []
-        for p, ((x1n, x2n), (x1, x2)) in enumerate(zip(pairs_n, pairs)):
-            Hp = back @ (H0 + np.outer(e, _a_from_points(H0, e, x1n, x2n))) @ T1
-            out.append(_rms_transfer(Hp, x1, x2) - own[p])
-        return np.array(out)
-
+    judge = _Judge(pairs_n, np.array([len(p[0]) for p in pairs]), s, sigma, level)
+    if static is None:
+        seeds = _sampled_families(pairs_n, np.random.default_rng(rng), max_samples, starts)
+    else:
+        known = np.flatnonzero(np.asarray(static, bool))
+        if len(known) < 3 or len(np.asarray(static)) != k:
+            raise ReconError("bad_argument", f"static must flag 3 or more of the {k} planes as known to be static.")
+        sub = [pairs_n[p] for p in known]
+        seeds = [(tuple(known), fit_static_family(sub, *static_family_from_points(sub)))]
     best = None
-    for i in range(k):
-        for j in range(i + 1, k):
-            try:
-                H0, e, _ = _family_init([pairs_n[i], pairs_n[j]])
-            except ReconError:
+    for triple, fit in seeds:
+        found = judge.forward_search(triple, fit)
+        key = (int(found[0].sum()), -float(np.sum(found[2][found[0]])))  # most planes, then least strain
+        if best is None or key > best[0]:
+            best = (key, found)
+        if found[0].all():  # no other start can find a larger consensus
+            break
+    consensus, p_value, stat, sig, nu = best[1]
+    if consensus.sum() < 3:
+        raise ReconError("no_static_family", f"No 3 of the {k} planes agree on one camera motion "
+                         "(give more planes, or planes of more points).")
+    return MovedPlanes(tuple(int(q) for q in np.flatnonzero(p_value < level)), stat,
+                       np.minimum(5, 2 * judge.sizes - 3), p_value, sig, nu, consensus, float(level))
+
+
+def _sampled_families(pairs_n, rng, max_samples, starts):
+    """The ``starts`` best (triple, :class:`FamilyFit`) of triples of planes (all triples, or
+    ``max_samples`` drawn), each triple's family fitted to it alone and scored by least trimmed
+    squares: the sum of the ⌊k/2⌋ + 1 smallest mean squared epipolar errors of the planes, a
+    rank that needs no σ and ignores up to half the planes."""
+    k = len(pairs_n)
+    h = k // 2 + 1
+    triples = list(itertools.combinations(range(k), 3))
+    if len(triples) > max_samples:
+        triples = [triples[i] for i in np.sort(rng.choice(len(triples), max_samples, replace=False))]
+    scored = []
+    for tr in triples:
+        sub = [pairs_n[p] for p in tr]
+        fit = fit_static_family(sub, *static_family_from_points(sub), max_nfev=_SAMPLE_NFEV)
+        F = fit.fundamental()
+        err = np.array([np.mean(sampson_distance(F, x1, x2) ** 2) for x1, x2 in pairs_n])
+        if np.isfinite(err).all():
+            scored.append((float(np.sum(np.sort(err)[:h])), tr, fit))
+    if not scored:
+        raise ReconError("no_static_family", "No three planes define a camera motion.")
+    scored.sort(key=lambda t: t[0])
+    return [(tr, fit) for _, tr, fit in scored[:starts]]
+
+
+class _Judge:
+    """The tests of :func:`find_moving_planes` on normalised pairs (common scale ``s``)."""
+
+    def __init__(self, pairs_n, sizes, s, sigma, level):
+        self.pairs_n, self.sizes, self.s, self.sigma, self.level = pairs_n, sizes, s, sigma, level
+
+    def _refit(self, planes, start: FamilyFit, a) -> FamilyFit:
+        return fit_static_family([self.pairs_n[p] for p in planes], start.H0, start.e, a)
+
+    def _verdict(self, q, with_q: FamilyFit, row, rss_without, rest):
+        """(p-value, statistic, σ px, its dof) of plane q from the family fitted with it
+        (q's a_p in ``row`` of it) and the minimum ``rss_without`` of the rest."""
+        x1, x2 = self.pairs_n[q]
+        own = residual_beyond_homography(with_q.H0 + np.outer(with_q.e, with_q.a[row]), x1, x2)
+        # px²; a local minimum can make it < 0
+        increase = max(with_q.rss - rss_without - own, 0.0) / self.s ** 2
+        d = min(5, 2 * self.sizes[q] - 3)
+        if self.sigma is not None:
+            return stats.chi2.sf(increase / self.sigma ** 2, d), increase / self.sigma ** 2, self.sigma, np.inf
+        nu = float(np.sum(2 * self.sizes[rest] - 3) - 7)
+        sig2 = rss_without / self.s ** 2 / nu
+        return stats.f.sf(increase / sig2 / d, d, nu), increase / sig2, np.sqrt(sig2), nu
+
+    def outside(self, members, fit: FamilyFit, q):
+        """Plane q (not a member) joins the family, refitted from the members' fit."""
+        a_q = plane_vector_from_points(fit.H0, fit.e, *self.pairs_n[q])
+        with_q = self._refit(list(members) + [q], fit, np.vstack([fit.a, a_q]))
+        return self._verdict(q, with_q, len(members), fit.rss, members), with_q
+
+    def member(self, members, fit: FamilyFit, q):
+        """Member q leaves the family: the rest refitted from the members' fit and afresh (a
+        moved q may have bent that fit into a minimum the rest alone would not choose)."""
+        keep = members != q
+        rest = members[keep]
+        sub = [self.pairs_n[p] for p in rest]
+        without = min(self._refit(rest, fit, fit.a[keep]), fit_static_family(sub, *static_family_from_points(sub)),
+                      key=lambda f: f.rss if np.isfinite(f.rss) else np.inf)
+        return self._verdict(q, fit, int(np.flatnonzero(~keep)[0]), without.rss, rest), without
+
+    def _proxy(self, members, fit: FamilyFit, q):
+        """A cheap rank for outside plane q: its Sampson error with the family held and a_q
+        linear, as a χ² p-value at the members' σ (optimistic, the family's error ignored)."""
+        x1, x2 = self.pairs_n[q]
+        H = fit.H0 + np.outer(fit.e, plane_vector_from_points(fit.H0, fit.e, x1, x2))
+        r = sampson_residuals(np.broadcast_to(H, (len(x1), 3, 3)), homogeneous(x1), x2)
+        nu = np.sum(2 * self.sizes[members] - 3) - 7
+        return stats.chi2.sf(float(np.sum(r ** 2)) / (fit.rss / nu), 2 * self.sizes[q] - 3)
+
+    def forward_search(self, triple, fit: FamilyFit):
+        """Grow the consensus from a triple one plane at a time, the family refitted each time
+        (the forward search of Atkinson & Riani): outside planes are tried in the order of
+        :meth:`_proxy` and the first whose test passes joins; when none passes, members are
+        tested leaving, the least consistent failing one is dropped and the search grows again.
+        A family fitted on more planes fixes F better, so a moved plane that a small consensus
+        would accept is refused by the grown one.
+
+        Returns (consensus (k,) bool, p-value, statistic, σ, σ dof), each (k,): every plane
+        judged against the final consensus (joining it, or leaving it)."""
+        k = len(self.pairs_n)
+        members = np.array(sorted(triple))
+        verdicts = np.zeros((k, 4))
+        seen = set()
+        while members.tobytes() not in seen:
+            seen.add(members.tobytes())
+            outside = sorted((q for q in range(k) if q not in members), key=lambda q: -self._proxy(members, fit, q))
+            joined = None
+            for q in outside:
+                verdicts[q], with_q = self.outside(members, fit, q)
+                if verdicts[q, 0] >= self.level:
+                    joined = q
+                    break
+            if joined is not None:
+                order = np.r_[members, joined]  # the order of the refit's planes
+                perm = np.argsort(order)
+                members, fit = order[perm], FamilyFit(with_q.H0, with_q.e, with_q.a[perm], with_q.rss)
                 continue
-            ex = excess_for(H0, e)
-            static = ex <= threshold
-            key = (int(static.sum()), -float(np.sum(np.minimum(ex, threshold))))
-            if best is None or key > best[0]:
-                best = (key, static)
-    if best is None:
-        raise ReconError("degenerate_homography", "No two planes define a camera motion.")
-    static = best[1]
-    idx = np.flatnonzero(static)
-    if len(idx) >= 2:  # refit the family on every static plane, then judge all planes again
-        subset = [pairs_n[p] for p in idx]
-        H0, e, _ = _fit_family(subset, *_family_init(subset))
-        static = excess_for(H0, e) <= threshold
-    return [int(p) for p in np.flatnonzero(~static)]
+            judged = [self.member(members, fit, q) for q in members]
+            for q, (v, _) in zip(members, judged):
+                verdicts[q] = v
+            worst = int(np.argmin([v[0] for v, _ in judged]))
+            if judged[worst][0][0] >= self.level or len(members) <= 3:
+                break
+            members, fit = members[members != members[worst]], judged[worst][1]
+        consensus = np.zeros(k, bool)
+        consensus[members] = True
+        return consensus, verdicts[:, 0], verdicts[:, 1], verdicts[:, 2], verdicts[:, 3]
 
 
 def infinite_homography_check(

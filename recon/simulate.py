@@ -556,3 +556,40 @@ def planar_patch_scene(
         pairs.append((x1 + rng.normal(0, noise, x1.shape), x2 + rng.normal(0, noise, x2.shape)))
         true.append(H)
     return true, pairs
+
+
+def moved_patch_scene(
+    rng: np.random.Generator, *, K: np.ndarray, k: int = 8, points=12, radius: float = 30.0,
+    noise: float = 1.0, moved: int = 1, turn_deg=(2.0, 10.0), shift=(0.02, 0.1),
+) -> tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray]], tuple]:
+    """:func:`planar_patch_scene` where ``moved`` of the k planes moved between the two views.
+
+    A moved plane turned by ``turn_deg`` (uniform, degrees) about a random axis through its
+    patch's centre on the plane and shifted by ``shift`` (uniform) times that point's depth in
+    a random direction; its homography is still a standard one, of the motion composed with
+    its own. ``points`` is one count or k counts (one per plane).
+
+    Returns the true homographies (k of (3, 3)), the noisy matches (k (x1, x2) pairs of
+    (points_p, 2)) and the moved planes' indices (ascending).
+    """
+    R, t = random_motion(rng)
+    t = t / np.linalg.norm(t)
+    counts = np.broadcast_to(np.asarray(points, int), (k,))
+    which = tuple(sorted(int(p) for p in rng.choice(k, moved, replace=False)))
+    true, pairs = [], []
+    for p, n in enumerate(random_planes(rng, k)):
+        c = rng.uniform([150, 150], [850, 600])
+        Rp, tp = R, t
+        if p in which:
+            ray = np.linalg.solve(K, np.array([c[0], c[1], 1.0]))
+            X = ray / (n @ ray)  # the patch centre on the plane, camera-1 frame
+            w = rng.normal(size=3)
+            turn = rotation_from_axis_angle(w * np.deg2rad(rng.uniform(*turn_deg)) / np.linalg.norm(w))
+            step = unit_rows(rng.normal(size=3)) * rng.uniform(*shift) * X[2]
+            Rp, tp = R @ turn, R @ (X - turn @ X + step) + t  # X' = turn (X - Xc) + Xc + step
+        H = standard_homography(K, Rp, tp, n)
+        x1 = c + rng.uniform(-radius, radius, (counts[p], 2))
+        x2 = apply_homography(H, x1)
+        pairs.append((x1 + rng.normal(0, noise, x1.shape), x2 + rng.normal(0, noise, x2.shape)))
+        true.append(H)
+    return true, pairs, which

@@ -2,11 +2,12 @@
 
 import numpy as np
 import pytest
+from scipy import stats
 
 from recon import ReconError
 from recon import homography as hg
 from recon.linalg import apply_homography
-from recon.simulate import planar_patch_scene, random_motion, random_planes, random_rotation
+from recon.simulate import moved_patch_scene, planar_patch_scene, random_motion, random_planes, random_rotation
 
 #: σ recovery from exact pure-translation homographies
 SIGMA_TOL = 1e-9
@@ -182,23 +183,80 @@ class TestJointEstimation:
         assert e.value.reason == "bad_shape"
 
 
-class TestMovingPlanes:
-    def test_no_false_alarm_when_static(self):
-        rng = np.random.default_rng(12)
-        for _ in range(3):
-            _, pairs = _patch_scene(rng, k=7, points=20, radius=80, noise=0.5)
-            assert hg.find_moving_planes(pairs) == []
+#: Seeded trials per rate of find_moving_planes. The targets are 95 % of static scenes with no
+#: plane flagged and 90 % of scenes with the moved set found exactly; with 20 trials the tests
+#: ask for 18 and 16: a detector at the targets passes them with probability 0.92 and 0.96
+#: (binomial), one at 80 % and 70 % with 0.21 and 0.24.
+TRIALS = 20
+MIN_CLEAN = 18
+MIN_EXACT = 16
 
-    def test_finds_the_moved_plane(self):
+
+def _moved_scene(rng, noise=1.0, moved=1):
+    """6–9 planes, 5–12 matches each in a patch spanning 30–60 px, ``moved`` of them moved
+    (turned 10–30°, shifted 5–20 % of their depth): the benchmark's scenes, fewer planes."""
+    k = int(rng.integers(6, 10))
+    return moved_patch_scene(rng, K=K, k=k, points=rng.integers(5, 13, k), radius=rng.uniform(15, 30), noise=noise,
+                             moved=moved, turn_deg=(10, 30), shift=(0.05, 0.2))
+
+
+@pytest.fixture(scope="module")
+def static_results():
+    rng = np.random.default_rng(12)
+    return [hg.find_moving_planes(_moved_scene(rng, moved=0)[1], rng=t) for t in range(TRIALS)]
+
+
+class TestMovingPlanes:
+    def test_static_scenes_flag_nothing(self, static_results):
+        clean = sum(not r.moved for r in static_results)
+        assert clean >= MIN_CLEAN, f"{clean} of {TRIALS} static scenes with no plane flagged"
+
+    def test_moved_planes_found_exactly(self):
         rng = np.random.default_rng(13)
-        for _ in range(3):
-            _, pairs = _patch_scene(rng, k=7, points=20, radius=80, noise=0.5)
-            # plane 4 moved: its second image follows a different motion
-            R2, t2 = _motion(rng)
-            n = _planes(rng, 1)[0]
-            x1 = pairs[4][0]
-            pairs[4] = (x1, apply_homography(hg.standard_homography(K, R2, t2, n), x1) + rng.normal(0, 0.5, x1.shape))
-            assert hg.find_moving_planes(pairs) == [4]
+        exact = 0
+        for t in range(TRIALS):
+            _, pairs, moved = _moved_scene(rng, moved=1 + t % 2)
+            exact += hg.find_moving_planes(pairs, rng=t).moved == moved
+        assert exact >= MIN_EXACT, f"{exact} of {TRIALS} scenes with the moved set found exactly"
+
+    def test_p_values_uniform_on_static_scenes(self, static_results):
+        """Calibration: on static scenes every plane's p-value is uniform on (0, 1)."""
+        p = np.concatenate([r.p_value for r in static_results])
+        ks = stats.kstest(p, "uniform")
+        # 1 % critical value of Kolmogorov–Smirnov's statistic, about 1.63 / sqrt(n)
+        assert ks.statistic < 1.63 / np.sqrt(len(p)), (ks, len(p))
+
+    def test_sigma_estimated_from_the_consensus(self, static_results):
+        """σ̂² has ν degrees of freedom: its relative error is about 1/sqrt(2ν); 4 of those."""
+        for r in static_results:
+            assert np.all(np.abs(r.sigma / 1.0 - 1) < 4 / np.sqrt(2 * r.sigma_dof)), (r.sigma, r.sigma_dof)
+
+    def test_moved_plane_does_not_inflate_sigma(self):
+        rng = np.random.default_rng(14)
+        _, pairs, moved = _moved_scene(rng, moved=2)
+        r = hg.find_moving_planes(pairs)
+        assert r.moved == moved and not r.consensus[list(moved)].any()
+        assert np.all(np.abs(r.sigma - 1.0) < 4 / np.sqrt(2 * r.sigma_dof))
+
+    def test_given_sigma_and_degrees_of_freedom(self):
+        rng = np.random.default_rng(15)
+        _, pairs, moved = _moved_scene(rng, moved=1)
+        pairs[0] = (pairs[0][0][:3], pairs[0][1][:3])  # a plane of 3 points: 2N - 3 = 3 degrees of freedom
+        r = hg.find_moving_planes(pairs, sigma=1.0)
+        assert r.moved == moved
+        assert r.dof[0] == 3 and np.all(r.dof[1:] == 5) and np.all(np.isinf(r.sigma_dof))
+        np.testing.assert_allclose(r.p_value, stats.chi2.sf(r.statistic, r.dof))
+
+    def test_refusals(self):
+        rng = np.random.default_rng(16)
+        _, pairs, _ = _moved_scene(rng, moved=0)
+        with pytest.raises(ReconError) as e:
+            hg.find_moving_planes(pairs[:3])
+        assert e.value.reason == "too_few_planes"
+        for kw in ({"level": 0.0}, {"level": 1.5}, {"sigma": -1.0}):
+            with pytest.raises(ReconError) as e:
+                hg.find_moving_planes(pairs, **kw)
+            assert e.value.reason == "bad_argument"
 
 
 def test_pure_translation_standard_homographies_recover_sigma():
