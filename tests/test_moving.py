@@ -130,3 +130,65 @@ def test_moved_planes_split_static_from_object(moving_report):
     assert mp["photos"][0].startswith("before/") and mp["photos"][1].startswith("after/")
     assert mp["split_matches"]
     assert {p["kind"] for p in mp["planes"]} == {"static", "object"}
+
+
+#: The outline recon proposes on this render (README: 61–92 % of the object's keypoints inside
+#: it per photo, no static keypoint): at least half of the object's keypoints inside in every
+#: photo, and 99 % of the static keypoints outside (a stray plane would take in thousands).
+MIN_OBJECT_INSIDE = 0.5
+MIN_STATIC_OUTSIDE = 0.99
+
+
+def _true_outline(rendered):
+    """The object's convex hull: the renderer draws the labels' outline 4 % larger about its centre."""
+    c = rendered.mean(axis=0)
+    return c + (rendered - c) / 1.04
+
+
+def test_proposed_outline_holds_the_object(moving_report, moving_scene):
+    from recon.photos.colmap_db import read_features
+    from recon.photos.labels import load_labels
+    from recon.photos.moving import propose_outlines
+    from recon.photos.pairs import inside
+
+    names, _, _ = list_images(str(moving_scene / "images"), read=False)
+    labels = load_labels(str(moving_scene / "labels.json"))
+    features = read_features(str(moving_scene / "out" / ".work" / "database.db"), names)
+    proposal = propose_outlines(features)
+    assert sorted(proposal.polygons) == sorted(names)
+    for m, name in enumerate(names):
+        group = "A" if name.startswith("before/") else "B"
+        on_object = inside(_true_outline(labels.polygons[name][group]), features.keypoints[m])
+        proposed = inside(proposal.polygons[name][group], features.keypoints[m])
+        assert np.mean(proposed[on_object]) >= MIN_OBJECT_INSIDE, name
+        assert np.mean(~proposed[~on_object]) >= MIN_STATIC_OUTSIDE, name
+
+
+def test_labels_may_leave_the_moving_object_unoutlined():
+    from recon.photos.labels import parse_labels
+
+    assert parse_labels({"version": 1, "scenario": "moving", "images": []}).polygons == {}
+    with pytest.raises(ReconError) as e:
+        parse_labels({"version": 1, "scenario": "affine", "images": []})
+    assert e.value.reason == "bad_labels" and "images" in e.value.message
+
+
+@pytest.mark.slow
+def test_run_says_it_used_a_proposal(moving_report, moving_scene, tmp_path, capsys):
+    """After photos without polygon B: recon proposes it, says so on stderr and in report.json,
+    and the reconstruction still meets the scene's targets."""
+    d = tmp_path / "m"
+    shutil.copytree(moving_scene / "images", d / "images")
+    shutil.copytree(moving_scene / "out" / ".work", d / "out" / ".work")  # the features and matches, current
+    L = json.loads((moving_scene / "labels.json").read_text())
+    L["images"] = [e for e in L["images"] if e["name"].startswith("before/")]
+    (d / "labels.json").write_text(json.dumps(L))
+    capsys.readouterr()
+    rep = run(str(d / "images"), str(d / "labels.json"), str(d / "out"), colmap=False,
+              ground_truth=str(moving_scene / "ground_truth.json"))
+    assert "using recon's proposal" in capsys.readouterr().err
+    proposed = rep["diagnostics"]["proposed_outlines"]
+    assert proposed["photos"] == [f"after/cam{k}.jpg" for k in (1, 2, 3)]
+    g = rep["ground_truth"]["recon"]
+    assert g["focal_rel_error"] < FOCAL_REL_TOL
+    assert max(g["camera_center_rel_error"]) < CAMERA_CENTER_REL_TOL

@@ -9,6 +9,8 @@ GET  /api/scene             images (name, size, url), the current labels, the sc
 POST /api/labels            validate a labels document and write labels.json atomically
 POST /api/pairs             start the automatic A/B pair search on a labels document
 GET  /api/pairs/<job>       the search's state, message and pairs found
+POST /api/outlines          moving: start recon's proposal of the moved object's outline
+GET  /api/outlines/<job>    its state, message and outlines {photo: {"A" | "B": polygon}}
 =========================== ===========================================================
 
 Every error is JSON ``{"error": message}``: 400 for a body that is not JSON or not a valid
@@ -81,27 +83,24 @@ class _Jobs:
         self.jobs: dict[str, dict] = {}
         self.running: str | None = None
 
-    def start(self, scene: Scene, labels) -> str:
+    def start(self, scene: Scene, labels, work=None) -> str:
+        """Start ``work(scene, labels, progress) -> dict`` of results (default: the pair search)."""
         with self.lock:
             if self.running is not None:
                 return self.running
             job = uuid.uuid4().hex[:12]
             self.jobs[job] = {"state": "running", "message": "starting"}
             self.running = job
-        threading.Thread(target=self._run, args=(job, scene, labels), daemon=True).start()
+        threading.Thread(target=self._run, args=(job, scene, labels, work or _search_work), daemon=True).start()
         return job
 
     def _set(self, job: str, **kw) -> None:
         with self.lock:
             self.jobs[job].update(kw)
 
-    def _run(self, job: str, scene: Scene, labels) -> None:
+    def _run(self, job: str, scene: Scene, labels, work) -> None:
         try:
-            progress = lambda m: self._set(job, message=m)  # noqa: E731
-            if labels.scenario == "vanishing":
-                self._set(job, pairs=[], lines=find_lines(scene, labels, progress=progress))
-            else:
-                self._set(job, pairs=find_pairs(scene, labels, progress=progress))
+            self._set(job, **work(scene, labels, lambda m: self._set(job, message=m)))
             self._set(job, state="done", message="done")
         except ReconError as e:
             self._set(job, state="error", message=e.message)
@@ -115,6 +114,43 @@ class _Jobs:
         with self.lock:
             j = self.jobs.get(job)
             return dict(j) if j is not None else None
+
+
+def _search_work(scene: Scene, labels, progress) -> dict:
+    if labels.scenario == "vanishing":
+        return {"pairs": [], "lines": find_lines(scene, labels, progress=progress)}
+    return {"pairs": find_pairs(scene, labels, progress=progress)}
+
+
+def _outline_work(scene: Scene, labels, progress) -> dict:
+    return {"outlines": find_outlines(scene, labels, progress=progress)}
+
+
+def find_outlines(scene: Scene, labels, progress=lambda message: None) -> dict:
+    """moving: recon's proposed outline of the moved object in each photo ``labels`` leave
+    without one (:func:`recon.photos.moving.propose_outlines`, what ``recon run`` would use).
+
+    Runs (or reuses) the ``features`` and ``match`` stages in the scene's workspace.
+
+    Returns
+    -------
+    {photo: {"A" (before photos) | "B" (after photos): [[x, y], ...]}}; a photo where no plane
+    left the static scene's family is missing.
+    """
+    from ..photos.colmap_db import read_features
+    from ..photos.moving import missing_outlines, propose_outlines
+    from ..photos.pipeline import Workspace, stage_features, stage_match
+
+    ws = Workspace(scene.image_dir, scene.labels_path, scene.out)
+    progress("COLMAP SIFT features")
+    stage_features(ws)
+    progress("verified matching")
+    stage_match(ws)
+    progress("planes that left the static scene")
+    photos = list(scene.names)
+    proposal = propose_outlines(read_features(ws.work_path("database.db"), photos))
+    return {n: {g: P.round(1).tolist() for g, P in proposal.polygons[n].items()}
+            for n in missing_outlines(labels, photos) if n in proposal.polygons}
 
 
 def find_lines(scene: Scene, labels, progress=lambda message: None) -> dict:
@@ -268,11 +304,19 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY):
         return jsonify(job=jobs.start(scene, labels)), 202
 
     @app.get("/api/pairs/<job>")
+    @app.get("/api/outlines/<job>")
     def pairs_state(job):
         j = jobs.get(job)
         if j is None:
             abort(404)
         return jsonify(j)
+
+    @app.post("/api/outlines")
+    def outlines_start():
+        _, labels = body_labels()
+        if labels.scenario != "moving":
+            abort(400, f"outline proposals are for the moving scenario, not {labels.scenario!r}")
+        return jsonify(job=jobs.start(scene, labels, _outline_work)), 202
 
     return app
 

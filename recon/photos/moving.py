@@ -147,12 +147,13 @@ def moved_planes(scene: MovingScene, names: list, *, threshold: float = 3.0, min
         return {"error": "no camera pair shows two static and two object planes "
                 f"({min_points}+ points each): the split was not checked"}
     a, b, planes, kinds = found
-    moved = set(hg.find_moving_planes(planes, threshold=threshold))
+    test = hg.find_moving_planes(planes)
+    moved = set(test.moved)
     static_idx = {n for n, k in enumerate(kinds) if k == "static"}
     object_idx = set(range(len(kinds))) - static_idx
     return {
         "photos": [f"{BEFORE}/{names[a]}", f"{AFTER}/{names[b]}"],
-        "planes": [{"kind": k, "points": int(len(p[0])), "moved": n in moved}
+        "planes": [{"kind": k, "points": int(len(p[0])), "moved": n in moved, "p_value": float(test.p_value[n])}
                    for n, (k, p) in enumerate(zip(kinds, planes))],
         "static_flagged": len(moved & static_idx),
         "object_flagged": len(moved & object_idx),
@@ -162,8 +163,6 @@ def moved_planes(scene: MovingScene, names: list, *, threshold: float = 3.0, min
 
 
 def _planes_between(scene: MovingScene, a: int, b: int, threshold: float, min_points: int, max_planes: int):
-    import cv2
-
     obs = scene.observations
     cols = np.flatnonzero(scene.static & np.isfinite(obs[a, :, 0]) & np.isfinite(obs[b, :, 0]))
     sources = [("static", obs[a, cols], obs[b, cols])]
@@ -173,16 +172,175 @@ def _planes_between(scene: MovingScene, a: int, b: int, threshold: float, min_po
         sources.append(("object", obs[a, i[ok]], obs[b, j[ok]]))
     planes, kinds = [], []
     for kind, x1, x2 in sources:
-        left = np.arange(len(x1))
-        for _ in range(max_planes):
-            if len(left) < min_points:
-                break
-            H, mask = cv2.findHomography(x1[left], x2[left], cv2.USAC_MAGSAC, threshold, maxIters=5000,
-                                         confidence=0.999)
-            if H is None or mask.sum() < min_points:
-                break
-            inl = mask.ravel().astype(bool)
-            planes.append((x1[left[inl]], x2[left[inl]]))
+        for inl in sequential_planes(x1, x2, threshold=threshold, min_points=min_points, max_planes=max_planes):
+            planes.append((x1[inl], x2[inl]))
             kinds.append(kind)
-            left = left[~inl]
     return planes, kinds
+
+
+def sequential_planes(x1: np.ndarray, x2: np.ndarray, *, threshold: float = 3.0, min_points: int = 8,
+                      max_planes: int = 4) -> list[np.ndarray]:
+    """Index arrays of up to ``max_planes`` planes among matches x1 ↔ x2 (N, 2) px: OpenCV's
+    MAGSAC homography (``threshold`` px) on the matches left, its inliers one plane, while it
+    keeps ``min_points``."""
+    import cv2
+
+    left = np.arange(len(x1))
+    out = []
+    for _ in range(max_planes):
+        if len(left) < min_points:
+            break
+        H, mask = cv2.findHomography(x1[left], x2[left], cv2.USAC_MAGSAC, threshold, maxIters=5000, confidence=0.999)
+        if H is None or mask.sum() < min_points:
+            break
+        inl = mask.ravel().astype(bool)
+        out.append(left[inl])
+        left = left[~inl]
+    return out
+
+
+@dataclass(frozen=True)
+class OutlineProposal:
+    """recon's outline of the moved object, for photos the user left without one.
+
+    polygons {photo name: {"A" | "B": (V, 2) px}}: the convex hull of the features on planes
+    that left the static family, A in before photos, B in after photos; features {photo name:
+    (K, 2) px} those features; camera_pairs: per (before photo, after photo) of two different
+    cameras, what the test found (JSON-ready)."""
+
+    polygons: dict
+    features: dict
+    camera_pairs: list
+
+
+#: Level of the moved-plane test for outline proposals. Matches in photos are not Gaussian
+#: (MAGSAC keeps errors up to its threshold, SIFT's precision follows the keypoint's scale): on
+#: the rendered moving scenes static planes reach p-values of 1e-10 where the moved object's
+#: faces are below 1e-30.
+PROPOSAL_LEVEL = 1e-20
+
+
+def propose_outlines(features: Features, *, ratio: float = 0.8, threshold: float = 1.0, min_points: int = 12,
+                     max_planes: int = 10, static_px: float = 1.5, level: float = PROPOSAL_LEVEL,
+                     rng=0) -> OutlineProposal:
+    """Outline the moved object in every photo of a before/after scene, from the features alone.
+
+    The features that moved are the object's: a keypoint of a before photo whose match in the
+    same camera's after photo lies within ``static_px`` is in place. Between the before photo
+    of camera a and the after photo of camera b (a != b) the static scene's planes map by
+    homographies of one family H_∞ + e aᵀ (WH02 Prop. 5) and the object's faces, which moved,
+    by homographies outside it. For each such pair: descriptor matches (Lowe's ``ratio``),
+    planes among them (:func:`sequential_planes`, ``threshold`` px), the family fitted on the
+    planes whose matches are mostly in place and WH02's test of the others
+    (:func:`recon.homography.find_moving_planes` at ``level``); a plane it flags whose matches
+    are mostly not in place is a face of the object, and its features in the two photos are
+    the object's. Each photo's outline is the convex hull of its object features over every
+    pair it is in.
+
+    ``features`` holds the 2M photos in :func:`photo_names` order (M >= 2 cameras).
+    """
+    import cv2
+
+    from .. import homography as hg
+    from .pairs import ratio_matches
+
+    M = len(features.names) // 2
+    found = {name: [] for name in features.names}
+    camera_pairs = []
+    in_place = []
+    for m in range(M):  # one camera: the static family is the identity, a face is a plane that moved
+        (x1, x2), placed = _same_camera(features, m, M + m, ratio, static_px, in_place)
+        moved = np.flatnonzero(~placed)
+        faces = sequential_planes(x1[moved], x2[moved], threshold=threshold, min_points=min_points,
+                                  max_planes=max_planes)
+        camera_pairs.append({"photos": [features.names[m], features.names[M + m]], "matches": int(len(x1)),
+                             "in_place": int(placed.sum()), "test": "identity", "face_points": [len(f) for f in faces]})
+        for f in faces:
+            found[features.names[m]].append(x1[moved[f]])
+            found[features.names[M + m]].append(x2[moved[f]])
+    for a in range(M):
+        for b in range(M):
+            if a == b:
+                continue
+            i, j = a, M + b
+            qa, qb = ratio_matches(np.float32(features.descriptors[i]), np.float32(features.descriptors[j]), ratio)
+            planes = sequential_planes(features.keypoints[i][qa], features.keypoints[j][qb], threshold=threshold,
+                                       min_points=min_points, max_planes=max_planes)
+            placed = np.array([np.mean(in_place[a][0][qa[p]] | in_place[b][1][qb[p]]) for p in planes])
+            entry = {"photos": [features.names[i], features.names[j]], "matches": int(len(qa)),
+                     "plane_points": [int(len(p)) for p in planes], "in_place": placed.round(2).tolist()}
+            camera_pairs.append(entry)
+            try:
+                test = hg.find_moving_planes([hg.thin((features.keypoints[i][qa[p]], features.keypoints[j][qb[p]]))
+                                              for p in planes], level=level, static=placed >= 0.5, rng=rng)
+                faces = [q for q in test.moved if placed[q] < 0.5]
+                entry.update(test="static family", p_values=[float(f"{p:.3g}") for p in test.p_value])
+            except ReconError as e:  # fewer than 4 planes, or than 3 in place: the pixels alone
+                faces = [q for q in range(len(planes)) if placed[q] < 0.5]
+                entry.update(test="in place", why=e.message)
+            entry["faces"] = faces
+            for q in faces:
+                found[features.names[i]].append(features.keypoints[i][qa[planes[q]]])
+                found[features.names[j]].append(features.keypoints[j][qb[planes[q]]])
+    feats = {n: np.vstack(f) for n, f in found.items() if f}
+    polygons = {n: {BEFORE_GROUP if n.startswith(f"{BEFORE}/") else AFTER_GROUP:
+                    cv2.convexHull(np.float32(f))[:, 0, :].astype(float)} for n, f in feats.items() if len(f) >= 3}
+    return OutlineProposal(polygons, feats, camera_pairs)
+
+
+def _same_camera(features: Features, before: int, after: int, ratio: float, static_px: float, in_place: list):
+    """Matches (x1, x2 (P, 2) px) between the two photos of one camera, which of them lie within
+    ``static_px`` (P,) bool, and appended to ``in_place`` the (before keypoints (K_b,) bool,
+    after keypoints (K_a,) bool) so matched: the static scene's."""
+    from .pairs import ratio_matches
+
+    qa, qb = ratio_matches(np.float32(features.descriptors[before]), np.float32(features.descriptors[after]), ratio)
+    x1, x2 = features.keypoints[before][qa], features.keypoints[after][qb]
+    ok = np.linalg.norm(x1 - x2, axis=1) <= static_px
+    out_b = np.zeros(len(features.keypoints[before]), bool)
+    out_a = np.zeros(len(features.keypoints[after]), bool)
+    out_b[qa[ok]] = True
+    out_a[qb[ok]] = True
+    in_place.append((out_b, out_a))
+    return (x1, x2), ok
+
+
+#: the label groups of the object in before and after photos
+BEFORE_GROUP, AFTER_GROUP = "A", "B"
+
+
+def missing_outlines(labels: Labels, photos: list[str]) -> list[str]:
+    """The photos (names, :func:`photo_names` order) without their object's polygon: A in a
+    before photo, B in an after photo."""
+    return [n for n in photos
+            if (BEFORE_GROUP if n.startswith(f"{BEFORE}/") else AFTER_GROUP) not in labels.polygons.get(n, {})]
+
+
+def with_proposed_outlines(labels: Labels, features: Features) -> tuple[Labels, dict | None]:
+    """``labels`` with recon's proposal (:func:`propose_outlines`) for every photo the user left
+    without the object's polygon, and the report's diagnostics entry (None when none was
+    missing). Raises ``no_moved_object`` when a photo still has no outline."""
+    missing = missing_outlines(labels, features.names)
+    if not missing:
+        return labels, None
+    proposal = propose_outlines(features)
+    still = [n for n in missing if n not in proposal.polygons]
+    if still:
+        raise ReconError("no_moved_object", f"No outline of the moved object in {', '.join(still[:3])}, and no plane "
+                         "there left the static scene's family: outline the object in recon label.")
+    polygons = {n: dict(p) for n, p in labels.polygons.items()}
+    for n in missing:
+        polygons.setdefault(n, {}).update(proposal.polygons[n])
+    diag = {"photos": missing, "polygons": {n: proposal.polygons[n] for n in missing},
+            "camera_pairs": proposal.camera_pairs}
+    return replace(labels, polygons=polygons), _json_ready(diag)
+
+
+def _json_ready(x):
+    if isinstance(x, dict):
+        return {k: _json_ready(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_ready(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return np.round(x, 1).tolist()
+    return x

@@ -423,14 +423,21 @@ def _moving_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     """moving: one view per camera (named by its before photo), static points merged, the pairs
     from before to after, and WH02's check of the static/moved split."""
     from .colmap_db import read_features
-    from .moving import moved_planes, moving_scene
+    from .moving import moved_planes, moving_scene, with_proposed_outlines
 
-    ms = moving_scene(read_features(ws.work_path("database.db"), photos), labels)
+    features = read_features(ws.work_path("database.db"), photos)
+    labels, proposed = with_proposed_outlines(labels, features)
+    if proposed is not None:
+        _say(f"moving: no outline of the moved object in {', '.join(proposed['photos'])}: using recon's proposal "
+             "(the convex hull of the features on planes that left the static scene's family)")
+    ms = moving_scene(features, labels)
     names = photos[: len(photos) // 2]
+    diagnostics = {"moved_planes": moved_planes(ms, [n.split("/", 1)[1] for n in names])}
+    if proposed is not None:
+        diagnostics["proposed_outlines"] = proposed
     return ScenarioInputs(
         names, {n: m % len(names) for m, n in enumerate(photos)}, ms.observations, ms.pairs, ms.faces,
-        ms.keypoint[: len(names)], np.zeros(ms.observations.shape[1], bool),
-        {"moved_planes": moved_planes(ms, [n.split("/", 1)[1] for n in names])}, photo_keypoint=ms.keypoint,
+        ms.keypoint[: len(names)], np.zeros(ms.observations.shape[1], bool), diagnostics, photo_keypoint=ms.keypoint,
     )
 
 
