@@ -19,8 +19,10 @@ from benchlib import emit_table
 from recon.photos.colmap_db import read_features
 from recon.photos.labels import load_labels
 from recon.photos.moving import BEFORE, missing_outlines, propose_outlines
+from recon.photos.images import list_images
 from recon.photos.pairs import inside
-from recon.photos.pipeline import Workspace, list_images, stage_features, stage_match
+from recon.photos.pipeline import stage_features, stage_match
+from recon.photos.workspace import Workspace
 
 #: the renderer draws the user's outline this much larger than the object (about its centre)
 RENDER_MARGIN = 1.04
@@ -37,7 +39,8 @@ def measure(scene: str, work: str | None) -> list[str]:
     labels = load_labels(os.path.join(scene, "labels.json"), {n: size for n in names})
     if missing_outlines(labels, names):
         raise SystemExit(f"{scene}: labels.json must outline the object in every photo (the ground truth)")
-    ws = Workspace(os.path.join(scene, "images"), os.path.join(scene, "labels.json"), work or os.path.join(scene, "out"))
+    ws = Workspace(image_dir=os.path.join(scene, "images"), labels_path=os.path.join(scene, "labels.json"),
+                   out=work or os.path.join(scene, "out"))
     stage_features(ws)
     stage_match(ws)
     features = read_features(ws.work_path("database.db"), names)

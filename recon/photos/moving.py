@@ -242,7 +242,7 @@ def propose_outlines(features: Features, *, ratio: float = 0.8, threshold: float
     import cv2
 
     from .. import homography as hg
-    from .pairs import ratio_matches
+    from .descriptors import ratio_matches
 
     M = len(features.names) // 2
     found = {name: [] for name in features.names}
@@ -292,7 +292,7 @@ def _same_camera(features: Features, before: int, after: int, ratio: float, stat
     """Matches (x1, x2 (P, 2) px) between the two photos of one camera, which of them lie within
     ``static_px`` (P,) bool, and appended to ``in_place`` the (before keypoints (K_b,) bool,
     after keypoints (K_a,) bool) so matched: the static scene's."""
-    from .pairs import ratio_matches
+    from .descriptors import ratio_matches
 
     qa, qb = ratio_matches(np.float32(features.descriptors[before]), np.float32(features.descriptors[after]), ratio)
     x1, x2 = features.keypoints[before][qa], features.keypoints[after][qb]
