@@ -306,7 +306,8 @@ class MovedPlanes:
         joins the static family, less what its own homography would remove, over σ² (the
         ``sigma`` it was judged with)
     dof : (k,) int, its degrees of freedom min(5, 2N_p − 3)
-    p_value : (k,) its p-value: χ²(dof) when σ was given, F(dof, sigma_dof) when estimated
+    p_value : (k,) its p-value: χ²(dof) when σ was given, F(dof, sigma_dof) when estimated;
+        NaN for the two planes given as static when only two are
     sigma : (k,) px, the image noise each plane was judged with (given, or estimated from the
         consensus without that plane)
     sigma_dof : (k,) degrees of freedom of that estimate (inf when σ was given)
@@ -370,8 +371,9 @@ def find_moving_planes(pairs, *, level: float = MOVED_LEVEL, sigma: float | None
     pairs : list of k >= 4 (x1 (N_p, 2), x2 (N_p, 2)), pixels of the same two views, N_p >= 3
     level : per-plane significance level; a plane with a p-value below it moved
     sigma : image noise in px (per coordinate, both images), or None to estimate it
-    static : (k,) bool, optional: planes known to be static (other evidence); the consensus
-        starts from them instead of from the sampled triples (``max_samples``, ``starts``)
+    static : (k,) bool, optional: two or more planes known to be static (other evidence); the
+        consensus starts from them instead of from the sampled triples (``max_samples``,
+        ``starts``); with two, they are not tested (NaN)
     rng : seed or Generator for the triples sampled when there are more than ``max_samples``
     max_samples, starts : triples ranked (all when there are fewer), and the best ones the
         consensus is grown from
@@ -380,8 +382,9 @@ def find_moving_planes(pairs, *, level: float = MOVED_LEVEL, sigma: float | None
     -------
     :class:`MovedPlanes`
 
-    Raises ``too_few_planes`` for fewer than 4 planes, ``no_static_family`` when fewer than 3
-    planes agree on one motion, ``bad_argument`` for a level outside (0, 1) or σ <= 0.
+    Raises ``too_few_planes`` for fewer than 4 planes, ``no_static_family`` when no three
+    planes define a motion, ``bad_argument`` for a level outside (0, 1), σ <= 0 or fewer than
+    two static planes given.
     """
     pairs = _check_pairs(pairs)
     k = len(pairs)
@@ -397,8 +400,9 @@ def find_moving_planes(pairs, *, level: float = MOVED_LEVEL, sigma: float | None
         seeds = _sampled_families(pairs_n, np.random.default_rng(rng), max_samples, starts)
     else:
         known = np.flatnonzero(np.asarray(static, bool))
-        if len(known) < 3 or len(np.asarray(static)) != k:
-            raise ReconError("bad_argument", f"static must flag 3 or more of the {k} planes as known to be static.")
+        if len(known) < 2 or len(np.asarray(static)) != k or np.sum(2 * judge.sizes[known] - 3) <= 7:
+            raise ReconError("bad_argument", f"static must flag 2 or more of the {k} planes as known to be static, "
+                             "with more than the 7 degrees of freedom of the camera motion between them.")
         sub = [pairs_n[p] for p in known]
         seeds = [(tuple(known), fit_static_family(sub, *static_family_from_points(sub)))]
     best = None
@@ -410,9 +414,6 @@ def find_moving_planes(pairs, *, level: float = MOVED_LEVEL, sigma: float | None
         if found[0].all():  # no other start can find a larger consensus
             break
     consensus, p_value, stat, sig, nu = best[1]
-    if consensus.sum() < 3:
-        raise ReconError("no_static_family", f"No 3 of the {k} planes agree on one camera motion "
-                         "(give more planes, or planes of more points).")
     return MovedPlanes(tuple(int(q) for q in np.flatnonzero(p_value < level)), stat,
                        np.minimum(5, 2 * judge.sizes - 3), p_value, sig, nu, consensus, float(level))
 
@@ -517,6 +518,9 @@ class _Judge:
                 perm = np.argsort(order)
                 members, fit = order[perm], FamilyFit(with_q.H0, with_q.e, with_q.a[perm], with_q.rss)
                 continue
+            if len(members) < 3:  # two planes given as static: neither can be tested without the other
+                verdicts[members] = (np.nan, np.nan, np.nan, np.nan)
+                break
             judged = [self.member(members, fit, q) for q in members]
             for q, (v, _) in zip(members, judged):
                 verdicts[q] = v

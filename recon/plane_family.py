@@ -2,9 +2,10 @@
 
 The two views of a static scene share one fundamental matrix F = [e]ₓH_∞; every plane's
 homography is a member H_∞ + e a_pᵀ of the family F fixes, with three parameters a_p of its
-own. This module fits that family, and single homographies, by the first-order geometric
-(Sampson) error, whose minimum is σ² times a χ² variable under Gaussian image noise of σ px in
-both images: the error model that :func:`recon.homography.find_moving_planes` tests against.
+own. This module fits that family by the first-order geometric (Sampson) error, whose minimum
+is σ² times a χ² variable under Gaussian image noise of σ px in both images, and measures what
+a plane's own homography would explain beyond it: the error model that
+:func:`recon.homography.find_moving_planes` tests against.
 
 Points are given in coordinates normalised by :func:`common_normalization`: the two images
 share one scale, so a residual in normalised units is the pixel residual times that scale.
@@ -35,10 +36,6 @@ class FamilyFit:
     e: np.ndarray
     a: np.ndarray
     rss: float
-
-    def homographies(self) -> np.ndarray:
-        """(k, 3, 3) members H0 + e a_pᵀ."""
-        return self.H0[None] + self.e[None, :, None] * self.a[:, None, :]
 
     def fundamental(self) -> np.ndarray:
         """(3, 3) F = [e]ₓ H0 of the family (normalised coordinates)."""

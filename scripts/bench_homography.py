@@ -111,9 +111,10 @@ def moved_table(trials: int, seed_base: int, noises=NOISES) -> list[str]:
                     bound += flagged_given_static(pairs, which, res.level)
                     epi += epipolar_px(true, pairs, which)
             n_moved = moved * trials
-            rows.append(f"| {noise} | {moved} | {trials} | {exact / trials:.0%} | {clean / trials:.0%} "
-                        f"| {false_alarms} | {missed} of {n_moved} | "
-                        + (f"{bound / n_moved:.0%} | {np.median(epi):.0f} |" if moved else "– | – |"))
+            flagged_none = f"{clean / trials:.0%}" if moved == 0 else "–"
+            tail = f"{bound / n_moved:.0%} | {np.median(epi):.0f} |" if moved else "– | – |"
+            rows.append(f"| {noise} | {moved} | {trials} | {exact / trials:.0%} | {flagged_none} | {false_alarms} "
+                        f"| {missed} of {n_moved} | {tail}")
             print(rows[-1], flush=True)
     return rows
 

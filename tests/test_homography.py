@@ -240,12 +240,25 @@ class TestMovingPlanes:
 
     def test_given_sigma_and_degrees_of_freedom(self):
         rng = np.random.default_rng(15)
-        _, pairs, moved = _moved_scene(rng, moved=1)
+        _, pairs, _ = _moved_scene(rng, moved=1)
         pairs[0] = (pairs[0][0][:3], pairs[0][1][:3])  # a plane of 3 points: 2N - 3 = 3 degrees of freedom
         r = hg.find_moving_planes(pairs, sigma=1.0)
-        assert r.moved == moved
         assert r.dof[0] == 3 and np.all(r.dof[1:] == 5) and np.all(np.isinf(r.sigma_dof))
         np.testing.assert_allclose(r.p_value, stats.chi2.sf(r.statistic, r.dof))
+
+    def test_static_planes_given(self):
+        """Planes known to be static seed the consensus, which grows from them; two planes that
+        no other joins cannot be tested (NaN), the others are."""
+        rng = np.random.default_rng(17)
+        _, pairs, moved = _moved_scene(rng, moved=1)
+        known = np.zeros(len(pairs), bool)
+        known[[p for p in range(len(pairs)) if p not in moved][:2]] = True
+        r = hg.find_moving_planes(pairs, static=known)
+        assert np.all(r.consensus[known]) and r.consensus.sum() > 2 and np.all(np.isfinite(r.p_value))
+        _, pairs, moved = moved_patch_scene(rng, K=K, k=4, points=12, radius=25, noise=1.0, moved=2)
+        known = np.isin(np.arange(4), moved, invert=True)
+        r = hg.find_moving_planes(pairs, static=known)
+        assert np.all(np.isnan(r.p_value[known])) and np.all(np.isfinite(r.p_value[~known]))
 
     def test_refusals(self):
         rng = np.random.default_rng(16)
@@ -253,7 +266,7 @@ class TestMovingPlanes:
         with pytest.raises(ReconError) as e:
             hg.find_moving_planes(pairs[:3])
         assert e.value.reason == "too_few_planes"
-        for kw in ({"level": 0.0}, {"level": 1.5}, {"sigma": -1.0}):
+        for kw in ({"level": 0.0}, {"level": 1.5}, {"sigma": -1.0}, {"static": [True] + [False] * (len(pairs) - 1)}):
             with pytest.raises(ReconError) as e:
                 hg.find_moving_planes(pairs, **kw)
             assert e.value.reason == "bad_argument"

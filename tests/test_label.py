@@ -176,15 +176,15 @@ def test_page_finds_the_vanishing_lines(tmp_path):
     assert c.get("/api/scene").status_code == 200
 
 
-def _search(c, doc, timeout=120.0, key="pairs"):
+def _search(c, doc, timeout=120.0, key="pairs", url="/api/pairs"):
     import time
 
-    r = c.post("/api/pairs", json=doc)
+    r = c.post(url, json=doc)
     assert r.status_code == 202
     job = r.get_json()["job"]
     t = time.monotonic()
     while time.monotonic() - t < timeout:
-        j = c.get(f"/api/pairs/{job}").get_json()
+        j = c.get(f"{url}/{job}").get_json()
         if j["state"] != "running":
             if key is None:
                 return j
@@ -383,6 +383,28 @@ def test_pair_search_follows_the_scenario(tmp_path):
     c = create_app(open_scene(str(tmp_path / "b"))).test_client()
     j = _search(c, json.loads((tmp_path / "b" / "labels.json").read_text()), key=None)
     assert j["state"] == "error" and "Draw the lines" in j["message"] and not j.get("pairs")
+
+
+def test_outline_proposal_for_photos_without_one(tmp_path):
+    """moving: the server proposes the moved object's outline for the after photos the labels
+    leave without polygon B, inside the image and on the object (the proposal's centroid lies in
+    the rendered outline); for another scenario the request is refused."""
+    from recon.photos.pairs import inside
+    from recon.photos.render import make_moving
+
+    make_moving(str(tmp_path / "mv"), (640, 480), 2, 0)
+    c = create_app(open_scene(str(tmp_path / "mv"))).test_client()
+    doc = json.loads((tmp_path / "mv" / "labels.json").read_text())
+    truth = {e["name"]: np.array(e["polygons"]["B"]) for e in doc["images"] if "B" in e["polygons"]}
+    doc["images"] = [e for e in doc["images"] if e["name"].startswith("before/")]
+    outlines = _search(c, doc, key="outlines", url="/api/outlines")
+    assert sorted(outlines) == sorted(truth) and all(list(o) == ["B"] for o in outlines.values())
+    for name, o in outlines.items():
+        P = np.array(o["B"])
+        assert np.all((P >= 0) & (P <= [640, 480])), name
+        assert inside(truth[name], P.mean(axis=0, keepdims=True))[0], name
+    r = c.post("/api/outlines", json={**doc, "scenario": "affine"})
+    assert r.status_code == 400 and "moving" in r.get_json()["error"]
 
 
 def test_page_find_lines_fills_the_three_directions(browser, served, tmp_path):

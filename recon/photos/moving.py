@@ -33,6 +33,12 @@ log = logging.getLogger(__name__)
 
 BEFORE, AFTER = "before", "after"
 
+#: Level of the moved-plane test on photos (outline proposals, the split check). Matches in
+#: photos are not Gaussian (MAGSAC keeps errors up to its threshold, SIFT's precision follows
+#: the keypoint's scale): on the rendered moving scenes static planes reach p-values of 1e-10
+#: where the moved object's faces are below 1e-30.
+PROPOSAL_LEVEL = 1e-20
+
 
 @dataclass(frozen=True)
 class MovingScene:
@@ -123,17 +129,17 @@ def moved_planes(scene: MovingScene, names: list, *, threshold: float = 3.0, min
 
     Between the before photo of camera a and the after photo of camera b, the homographies of
     the planes that stayed put lie in one family H_∞ + e aᵀ, and a plane that moved leaves it.
-    The object's planes form a family of their own (a rigid body seen by camera a and by
-    camera b moved with it), so the search returns the two rigid groups and cannot say which
-    one is the background; the check is that its split is the pixel test's split. Planes are
-    found by sequential MAGSAC (``threshold`` px, ``min_points``, up to ``max_planes`` of each
-    kind) among the static points and among the A ↔ B pairs (A in photo a, B in photo b), for
-    the first camera pair (a, b), a != b, with two planes of each kind.
+    Planes are found by sequential MAGSAC (``threshold`` px, ``min_points``, up to
+    ``max_planes`` of each kind) among the static points and among the A ↔ B pairs (A in photo
+    a, B in photo b), for the first camera pair (a, b), a != b, with two planes of each kind.
+    The static ones seed the family (the object's planes form a family of their own, of the
+    rigid body's motion, so the test alone could not say which group is the background), and
+    the check is that the test, at :data:`PROPOSAL_LEVEL`, flags exactly the object's planes.
 
     Returns
     -------
     {"photos": [before name, after name], "planes": [{"kind": "static" | "object", "points",
-    "moved"}], "static_flagged", "object_flagged", "object_planes", "split_matches": bool};
+    "moved", "p_value" (None: a seed not tested)}], "static_flagged", "object_flagged", "object_planes", "split_matches": bool};
     {"error": ...} when no camera pair shows two planes of each kind.
     """
     from .. import homography as hg
@@ -147,18 +153,20 @@ def moved_planes(scene: MovingScene, names: list, *, threshold: float = 3.0, min
         return {"error": "no camera pair shows two static and two object planes "
                 f"({min_points}+ points each): the split was not checked"}
     a, b, planes, kinds = found
-    test = hg.find_moving_planes(planes)
+    test = hg.find_moving_planes([hg.thin(p) for p in planes], level=PROPOSAL_LEVEL,
+                                 static=[k == "static" for k in kinds])
     moved = set(test.moved)
     static_idx = {n for n, k in enumerate(kinds) if k == "static"}
     object_idx = set(range(len(kinds))) - static_idx
     return {
         "photos": [f"{BEFORE}/{names[a]}", f"{AFTER}/{names[b]}"],
-        "planes": [{"kind": k, "points": int(len(p[0])), "moved": n in moved, "p_value": float(test.p_value[n])}
+        "planes": [{"kind": k, "points": int(len(p[0])), "moved": n in moved,
+                    "p_value": None if np.isnan(test.p_value[n]) else float(f"{test.p_value[n]:.3g}")}
                    for n, (k, p) in enumerate(zip(kinds, planes))],
         "static_flagged": len(moved & static_idx),
         "object_flagged": len(moved & object_idx),
         "object_planes": len(object_idx),
-        "split_matches": moved in (static_idx, object_idx),
+        "split_matches": moved == object_idx,
     }
 
 
@@ -213,13 +221,6 @@ class OutlineProposal:
     camera_pairs: list
 
 
-#: Level of the moved-plane test for outline proposals. Matches in photos are not Gaussian
-#: (MAGSAC keeps errors up to its threshold, SIFT's precision follows the keypoint's scale): on
-#: the rendered moving scenes static planes reach p-values of 1e-10 where the moved object's
-#: faces are below 1e-30.
-PROPOSAL_LEVEL = 1e-20
-
-
 def propose_outlines(features: Features, *, ratio: float = 0.8, threshold: float = 1.0, min_points: int = 12,
                      max_planes: int = 10, static_px: float = 1.5, level: float = PROPOSAL_LEVEL,
                      rng=0) -> OutlineProposal:
@@ -241,68 +242,79 @@ def propose_outlines(features: Features, *, ratio: float = 0.8, threshold: float
     """
     import cv2
 
-    from .. import homography as hg
-    from .descriptors import ratio_matches
-
     M = len(features.names) // 2
+    planes_of = dict(threshold=threshold, min_points=min_points, max_planes=max_planes)
     found = {name: [] for name in features.names}
-    camera_pairs = []
-    in_place = []
-    for m in range(M):  # one camera: the static family is the identity, a face is a plane that moved
-        (x1, x2), placed = _same_camera(features, m, M + m, ratio, static_px, in_place)
-        moved = np.flatnonzero(~placed)
-        faces = sequential_planes(x1[moved], x2[moved], threshold=threshold, min_points=min_points,
-                                  max_planes=max_planes)
-        camera_pairs.append({"photos": [features.names[m], features.names[M + m]], "matches": int(len(x1)),
-                             "in_place": int(placed.sum()), "test": "identity", "face_points": [len(f) for f in faces]})
-        for f in faces:
-            found[features.names[m]].append(x1[moved[f]])
-            found[features.names[M + m]].append(x2[moved[f]])
-    for a in range(M):
-        for b in range(M):
-            if a == b:
-                continue
-            i, j = a, M + b
-            qa, qb = ratio_matches(np.float32(features.descriptors[i]), np.float32(features.descriptors[j]), ratio)
-            planes = sequential_planes(features.keypoints[i][qa], features.keypoints[j][qb], threshold=threshold,
-                                       min_points=min_points, max_planes=max_planes)
-            placed = np.array([np.mean(in_place[a][0][qa[p]] | in_place[b][1][qb[p]]) for p in planes])
-            entry = {"photos": [features.names[i], features.names[j]], "matches": int(len(qa)),
-                     "plane_points": [int(len(p)) for p in planes], "in_place": placed.round(2).tolist()}
-            camera_pairs.append(entry)
-            try:
-                test = hg.find_moving_planes([hg.thin((features.keypoints[i][qa[p]], features.keypoints[j][qb[p]]))
-                                              for p in planes], level=level, static=placed >= 0.5, rng=rng)
-                faces = [q for q in test.moved if placed[q] < 0.5]
-                entry.update(test="static family", p_values=[float(f"{p:.3g}") for p in test.p_value])
-            except ReconError as e:  # fewer than 4 planes, or than 3 in place: the pixels alone
-                faces = [q for q in range(len(planes)) if placed[q] < 0.5]
-                entry.update(test="in place", why=e.message)
-            entry["faces"] = faces
-            for q in faces:
-                found[features.names[i]].append(features.keypoints[i][qa[planes[q]]])
-                found[features.names[j]].append(features.keypoints[j][qb[planes[q]]])
+    in_place = [_in_place(features, m, M + m, ratio, static_px) for m in range(M)]
+    camera_pairs = [_faces_in_one_camera(features, m, M + m, in_place[m], found, planes_of) for m in range(M)]
+    camera_pairs += [_faces_across_cameras(features, a, M + b, in_place[a][0], in_place[b][1], found, planes_of,
+                                           ratio=ratio, level=level, rng=rng)
+                     for a in range(M) for b in range(M) if a != b]
     feats = {n: np.vstack(f) for n, f in found.items() if f}
     polygons = {n: {BEFORE_GROUP if n.startswith(f"{BEFORE}/") else AFTER_GROUP:
                     cv2.convexHull(np.float32(f))[:, 0, :].astype(float)} for n, f in feats.items() if len(f) >= 3}
     return OutlineProposal(polygons, feats, camera_pairs)
 
 
-def _same_camera(features: Features, before: int, after: int, ratio: float, static_px: float, in_place: list):
-    """Matches (x1, x2 (P, 2) px) between the two photos of one camera, which of them lie within
-    ``static_px`` (P,) bool, and appended to ``in_place`` the (before keypoints (K_b,) bool,
-    after keypoints (K_a,) bool) so matched: the static scene's."""
+def _faces_in_one_camera(features: Features, before: int, after: int, in_place, found: dict, planes_of: dict) -> dict:
+    """One camera's two photos: its static family is the identity, and a face of the object is
+    a plane among the matches that moved. Appends the faces' features to ``found`` {photo:
+    list of (K, 2)}; returns the diagnostics entry."""
+    qa, qb, placed = in_place[2]
+    x1, x2 = features.keypoints[before][qa], features.keypoints[after][qb]
+    moved = np.flatnonzero(~placed)
+    faces = sequential_planes(x1[moved], x2[moved], **planes_of)
+    for f in faces:
+        found[features.names[before]].append(x1[moved[f]])
+        found[features.names[after]].append(x2[moved[f]])
+    return {"photos": [features.names[before], features.names[after]], "matches": int(len(qa)),
+            "in_place": int(placed.sum()), "test": "identity", "face_points": [int(len(f)) for f in faces]}
+
+
+def _faces_across_cameras(features: Features, before: int, after: int, placed_before, placed_after, found: dict,
+                          planes_of: dict, *, ratio: float, level: float, rng) -> dict:
+    """The before photo of one camera and the after photo of another: the planes whose matches
+    are mostly in place (``placed_before`` (K_b,), ``placed_after`` (K_a,) bool per keypoint)
+    seed the static family, and a plane mostly not in place that WH02's test flags is a face
+    (with fewer than 4 planes or 2 in place, every plane mostly not in place is). Appends the
+    faces' features to ``found``; returns the diagnostics entry."""
+    from .. import homography as hg
     from .descriptors import ratio_matches
 
     qa, qb = ratio_matches(np.float32(features.descriptors[before]), np.float32(features.descriptors[after]), ratio)
     x1, x2 = features.keypoints[before][qa], features.keypoints[after][qb]
-    ok = np.linalg.norm(x1 - x2, axis=1) <= static_px
+    planes = sequential_planes(x1, x2, **planes_of)
+    placed = np.array([np.mean(placed_before[qa[p]] | placed_after[qb[p]]) for p in planes])
+    entry = {"photos": [features.names[before], features.names[after]], "matches": int(len(qa)),
+             "plane_points": [int(len(p)) for p in planes], "in_place": placed.round(2).tolist()}
+    try:
+        test = hg.find_moving_planes([hg.thin((x1[p], x2[p])) for p in planes], level=level, static=placed >= 0.5,
+                                     rng=rng)
+        faces = [q for q in test.moved if placed[q] < 0.5]
+        entry.update(test="static family", p_values=[None if np.isnan(p) else float(f"{p:.3g}") for p in test.p_value])
+    except ReconError as e:  # the pixels alone
+        faces = [q for q in range(len(planes)) if placed[q] < 0.5]
+        entry.update(test="in place", why=e.message)
+    entry["faces"] = faces
+    for q in faces:
+        found[features.names[before]].append(x1[planes[q]])
+        found[features.names[after]].append(x2[planes[q]])
+    return entry
+
+
+def _in_place(features: Features, before: int, after: int, ratio: float, static_px: float):
+    """The two photos of one camera: (before keypoints (K_b,) bool, after keypoints (K_a,) bool)
+    matched within ``static_px`` (the static scene's), and (qa, qb, placed) the matches and
+    which of them are so."""
+    from .descriptors import ratio_matches
+
+    qa, qb = ratio_matches(np.float32(features.descriptors[before]), np.float32(features.descriptors[after]), ratio)
+    placed = np.linalg.norm(features.keypoints[before][qa] - features.keypoints[after][qb], axis=1) <= static_px
     out_b = np.zeros(len(features.keypoints[before]), bool)
     out_a = np.zeros(len(features.keypoints[after]), bool)
-    out_b[qa[ok]] = True
-    out_a[qb[ok]] = True
-    in_place.append((out_b, out_a))
-    return (x1, x2), ok
+    out_b[qa[placed]] = True
+    out_a[qb[placed]] = True
+    return out_b, out_a, (qa, qb, placed)
 
 
 #: the label groups of the object in before and after photos
