@@ -82,11 +82,29 @@ def _cmd_stage(args) -> int:
     return 0
 
 
+def _dense_request(args):
+    """The DenseRequest of the options of ``recon dense`` and ``recon run --dense``."""
+    from .photos.dense import DenseOptions, DenseRequest
+
+    return DenseRequest(options=DenseOptions(max_image_size=args.dense_size), mask=args.dense_mask, mesh=args.mesh)
+
+
+def _cmd_dense(args) -> int:
+    from .photos import pipeline
+
+    ws = _workspace(args)
+    path = pipeline.stage_dense(ws, args.force, _dense_request(args))
+    pipeline.stage_export(ws)  # report.json and report.html show the dense cloud
+    print(f"dense: {path}")
+    return 0
+
+
 def _cmd_run(args) -> int:
     from .photos.pipeline import run_workspace
 
     ws = _workspace(args)
-    report = run_workspace(ws, colmap=not args.no_colmap, force=args.force)
+    report = run_workspace(ws, colmap=not args.no_colmap, force=args.force,
+                           dense=_dense_request(args) if args.dense else None)
     _print_summary(report, ws.out)
     return 0
 
@@ -135,6 +153,10 @@ def _print_summary(report: dict, out: str) -> None:
                 pp_sigma = f" ({sigma:.1f} σ)" if sigma is not None else ""
                 print(f"vs ground truth, {who}: focal {100 * g[who]['focal_rel_error']:.2f} %, principal point "
                       f"{g[who]['principal_point_error_px']:.1f} px{pp_sigma}{extra}")
+    if "dense" in report:
+        d = report["dense"]
+        print(f"dense: {d['num_points']} points from {len(d['pairs'])} pairs in {d['seconds']:.1f} s "
+              f"({', '.join(d['files'])})")
     with_colmap = "K" in report.get("colmap", {})
     print(f"results in {out}/ (points.ply, model/, model_text/, report.json, report.html" + (", colmap/)" if with_colmap else ")"))
 
@@ -181,6 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_label(sub)
     for name, text in STAGE_HELP.items():
         _add_stage(sub, name, text)
+    _add_dense(sub)
     return p
 
 
@@ -231,8 +254,39 @@ def _add_run(sub) -> None:
     )
     _scene_arguments(r)
     r.add_argument("--no-colmap", action="store_true", help="skip COLMAP's reference reconstruction")
+    r.add_argument("--dense", action="store_true", help="run the dense stage too (see `recon dense`)")
+    _dense_arguments(r)
     _verbose_argument(r)
     r.set_defaults(func=_cmd_run)
+
+
+def _add_dense(sub) -> None:
+    d = sub.add_parser(
+        "dense",
+        help="stage: dense metric point cloud OUT/dense.ply from recon's cameras (after `recon run`)",
+        description="Dense point cloud from recon's calibrated cameras: stereo pairs chosen by baseline and "
+        "viewing angle, undistorted and rectified with recon's K and k1, matched by OpenCV's semi-global block "
+        "matcher with a left-right check, the depth maps fused with Open3D (points two depth maps agree on, "
+        "voxel down-sampling, outlier removal, normals) into OUT/dense.ply; with --mesh a Poisson mesh "
+        "OUT/mesh.ply. report.json and report.html are refreshed to show it. Skipped when its output is newer "
+        "than its inputs (unless --force).",
+    )
+    _scene_arguments(d)
+    _dense_arguments(d)
+    _verbose_argument(d)
+    d.set_defaults(func=_cmd_dense)
+
+
+def _dense_arguments(r) -> None:
+    """The options of the dense stage (``recon dense`` and ``recon run --dense``)."""
+    from .photos.dense import MASKS, DenseOptions
+
+    r.add_argument("--dense-mask", choices=MASKS, default="none",
+                   help="dense matching everywhere (none, the default) or only inside the labelled polygons (objects)")
+    r.add_argument("--mesh", action="store_true", help="dense: a Poisson mesh too (OUT/mesh.ply)")
+    r.add_argument("--dense-size", type=_positive_int, default=DenseOptions().max_image_size, metavar="PX",
+                   help="dense: photos are reduced to this longer side before matching (default %(default)s; larger "
+                   "is denser and slower)")
 
 
 def _add_label(sub) -> None:

@@ -14,7 +14,8 @@ reconstruct .work/reconstruction.npz                    match, labels.json
 colmap     colmap/ (COLMAP's own default pipeline;      images/
            colmap/pp_refined/: principal point refined)
 compare    .work/comparison.json                        reconstruct, colmap
-export     points.ply, model/, model_text/,             reconstruct (and compare)
+dense      dense.ply (mesh.ply), .work/dense.json       reconstruct, images/ (only when asked)
+export     points.ply, model/, model_text/,             reconstruct (and compare, dense)
            report.html, report.json
 ========== ============================================ =================================
 
@@ -22,7 +23,8 @@ This module holds the stages and :func:`run`, which chains them; the work of eac
 modules they call: :mod:`~recon.photos.images`, :mod:`~recon.photos.colmap_db`,
 :mod:`~recon.photos.scenarios` and :mod:`~recon.photos.solve` (reconstruct),
 :mod:`~recon.photos.reference` (colmap), :mod:`~recon.photos.compare`,
-:mod:`~recon.photos.export`, :mod:`~recon.photos.report` and :mod:`~recon.photos.report_html`.
+:mod:`~recon.photos.export`, :mod:`~recon.photos.report` and :mod:`~recon.photos.report_html`;
+the dense stage is :mod:`~recon.photos.dense_stage`'s.
 """
 
 from __future__ import annotations
@@ -36,9 +38,10 @@ import time
 import numpy as np
 
 from ..errors import ReconError
+from .dense_stage import dense_preview, dense_summary, stage_dense  # noqa: F401  (a stage of this module's)
 from .images import list_images
 from .labels import load_labels
-from .scenarios import check_scenario, compared_inputs, refined_inputs, scenario_inputs, verified_pairs
+from .scenarios import check_scenario, compared_inputs, refined_inputs, scenario_inputs, verified_pairs, widened_inputs
 from .solve import save_solution, solve_scene
 from .workspace import (Workspace, current, made_with, principal_point_pixels, record_time, replace_atomic, say,
                         stage, timings)
@@ -49,6 +52,11 @@ STAGES = ("features", "match", "reconstruct", "colmap", "compare", "export")
 #: K comes from the vanishing points there, and on the rendered buildings refining the tracks
 #: moved focal, principal point and k1 by 1-3 σ either way: their observations are not refined
 UNREFINED_SCENARIOS = ("vanishing",)
+#: scenes whose pairs are searched again with affine-invariant features when the plain search's
+#: are refused for one of ``WIDEN_REASONS`` (objects turned far from each other)
+WIDENED_SCENARIOS = ("similar", "affine")
+WIDEN_REASONS = ("pairs_not_verified", "coplanar_group", "too_few_correspondences", "no_acceptable_model",
+                 "no_features_in_polygon")
 
 
 @stage("features")
@@ -123,14 +131,35 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     sc = scenario_inputs(ws, labels, photos)
     if labels.scenario not in UNREFINED_SCENARIOS:  # (whose pairs are constructed, not matched)
         sc = refined_inputs(ws, sc, photos) if ws.refine else compared_inputs(ws, sc, photos)
-        sc = verified_pairs(sc, len(labels.pairs))
-    solution = solve_scene(sc, labels, size, intrinsics=ws.intrinsics, principal_point=principal_point,
-                           accept_implausible=ws.accept_implausible)
+    solution = _solve(ws, sc, labels, photos, size, principal_point)
     tmp = out + ".tmp.npz"
     save_solution(tmp, solution, refined=ws.refine, settings=ws.reconstruction_settings())
     replace_atomic(tmp, out)
     record_time(ws, "reconstruct", time.perf_counter() - t)
     return out
+
+
+def _solve(ws: Workspace, sc, labels, photos: list, size: tuple, principal_point):
+    """The verified pairs of ``sc`` (:func:`~recon.photos.scenarios.verified_pairs`) solved
+    (:func:`~recon.photos.solve.solve_scene`). A similar or affine scene refused for its pairs
+    is tried once more with the pairs of an affine-invariant search added: the second refusal,
+    if any, is the one raised."""
+    def attempt(inputs):
+        if labels.scenario not in UNREFINED_SCENARIOS:
+            inputs = verified_pairs(inputs, len(labels.pairs))
+        return solve_scene(inputs, labels, size, intrinsics=ws.intrinsics, principal_point=principal_point,
+                           accept_implausible=ws.accept_implausible)
+
+    try:
+        return attempt(sc)
+    except ReconError as e:
+        if labels.scenario not in WIDENED_SCENARIOS or e.reason not in WIDEN_REASONS:
+            raise
+        say(f"reconstruct: refused ({e.reason}); matching A and B again with affine-invariant features ...")
+        wide = widened_inputs(ws, sc, labels, photos)
+        if wide is None:
+            raise
+    return attempt(wide)
 
 
 @stage("colmap")
@@ -236,7 +265,9 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
         # COLMAP): not this result's
         say("export: the comparison with COLMAP is older than the reconstruction; left out (run `recon compare`)")
         os.remove(cmp_path)
+    dense = dense_summary(ws)  # of this reconstruction, or None
     inputs = [rec_path] + [p for p in (cmp_path, ws.work_path(COLMAP_ERROR)) if os.path.exists(p)]
+    inputs += [ws.work_path("dense.json")] if dense else []
     if not force and current([report_path, ws.path("points.ply"), ws.path("model")], inputs):
         say("export: current, skipped")
         return report_path
@@ -265,9 +296,12 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
     if os.path.exists(gt_path):
         report["ground_truth"] = against_ground_truth(gt_path, report, model.names, model.rotations,
                                                       model.translations)
+    if dense:
+        report["dense"] = dense
     with open(os.path.join(tmp, "report.json"), "w") as f:
         json.dump(report, f, indent=2)
-    _write_page(os.path.join(tmp, "report.html"), report, load_labels(ws.labels_path), rec, model, images)
+    _write_page(os.path.join(tmp, "report.html"), report, load_labels(ws.labels_path), rec, model, images,
+                dense_preview(ws) if dense else None)
     for name in EXPORTED:
         replace_atomic(os.path.join(tmp, name), ws.path(name))
     shutil.rmtree(tmp, ignore_errors=True)
@@ -284,16 +318,16 @@ def _timings_with_export(ws: Workspace, seconds: float) -> dict:
     return t
 
 
-def _write_page(path: str, report: dict, labels, rec, model, images: list) -> None:
-    """report.html of ``report``: the views' ``images`` with the pairs ``rec`` kept, and the
-    exported ``model``."""
+def _write_page(path: str, report: dict, labels, rec, model, images: list, dense: tuple | None = None) -> None:
+    """report.html of ``report``: the views' ``images`` with the pairs ``rec`` kept, the
+    exported ``model`` and a down-sampling of the ``dense`` cloud (points, colours), if any."""
     from .report_html import PageScene, write_report_html
 
     corr = rec["correspondences"]
     pairs_used = corr[rec["inliers"]] if len(corr) else corr
     write_report_html(path, report, labels, PageScene(
         images, model.names, rec["observations"], pairs_used, model.points, model.colors, model.rotations,
-        model.translations))
+        model.translations, dense))
 
 
 def run(
@@ -301,22 +335,25 @@ def run(
     camera_model: str = "SIMPLE_RADIAL", intrinsics: str | None = None, verbose: bool = False,
     ground_truth: str | None = None, force: bool = False, matcher: str = "exhaustive",
     overlap: int = 10, vocab_tree: str | None = None, refine: bool = True, principal_point: str | None = None,
+    dense=None,
 ) -> dict:
     """All stages, skipping the current ones; returns the report (also OUT/report.json).
 
     The images and labels are checked before anything is written: on bad input OUT is not
     created. A stage that fails leaves the earlier stages' complete artefacts and nothing of
-    its own. The settings are those of :class:`~recon.photos.workspace.Workspace`.
+    its own. The settings are those of :class:`~recon.photos.workspace.Workspace`; ``dense``, a
+    :class:`~recon.photos.dense.DenseRequest`, adds the dense stage.
     """
     ws = Workspace(image_dir=image_dir, labels_path=labels_path, out=out, camera_model=camera_model,
                    intrinsics=intrinsics, verbose=verbose, matcher=matcher, overlap=overlap, vocab_tree=vocab_tree,
                    refine=refine, principal_point=principal_point)
-    return run_workspace(ws, colmap=colmap, ground_truth=ground_truth, force=force)
+    return run_workspace(ws, colmap=colmap, ground_truth=ground_truth, force=force, dense=dense)
 
 
 def run_workspace(ws: Workspace, *, colmap: bool = True, ground_truth: str | None = None,
-                  force: bool = False) -> dict:
-    """:func:`run` on a workspace: its inputs checked, then every stage; returns the report."""
+                  force: bool = False, dense=None) -> dict:
+    """:func:`run` on a workspace: its inputs checked, then every stage (the dense one when
+    ``dense`` asks for it, before the export so that the report shows it); returns the report."""
     check_inputs(ws)
     _import_in_background("open3d")  # its web visualiser makes it slow to import, and only export needs it
     stage_features(ws, force)
@@ -324,6 +361,8 @@ def run_workspace(ws: Workspace, *, colmap: bool = True, ground_truth: str | Non
     stage_reconstruct(ws, force)
     if colmap:
         _reference(ws, force)
+    if dense is not None:
+        stage_dense(ws, force, dense, ground_truth)
     path = stage_export(ws, force, ground_truth)
     with open(path) as f:
         return json.load(f)

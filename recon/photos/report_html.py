@@ -59,9 +59,11 @@ def _thumbnail(img: np.ndarray, polygons: dict, pair_lines: list, width: int = 4
 
 
 def _scene_3d(points: np.ndarray, colors: np.ndarray, centers: np.ndarray, names: list[str],
-              max_points: int = 20000) -> str:
+              max_points: int = 20000, dense: tuple | None = None) -> str:
     """The plotly 3-D view (an HTML fragment with plotly.js inlined). The figure is given to
-    plotly as a plain dict without validation: building graph objects costs more than the page."""
+    plotly as a plain dict without validation: building graph objects costs more than the page.
+    ``dense`` (points (K, 3), colours (K, 3) uint8), already down-sampled, is drawn too, the
+    sparse points then left to the legend."""
     import plotly.io as pio
 
     rng = np.random.default_rng(0)
@@ -69,10 +71,17 @@ def _scene_3d(points: np.ndarray, colors: np.ndarray, centers: np.ndarray, names
     P, C = points[idx], colors[idx]
     lo, hi = np.percentile(P, 2, axis=0), np.percentile(P, 98, axis=0)
     lo, hi = np.minimum(lo, centers.min(0)), np.maximum(hi, centers.max(0))
+    dense_trace = []
+    if dense is not None and len(dense[0]):
+        D, DC = dense
+        dense_trace = [{"type": "scatter3d", "x": D[:, 0].tolist(), "y": D[:, 1].tolist(), "z": D[:, 2].tolist(),
+                        "mode": "markers", "name": "dense points",
+                        "marker": {"size": 1.2, "color": [f"rgb({r},{g},{b})" for r, g, b in DC]}}]
     fig = {
         "data": [
+            *dense_trace,
             {"type": "scatter3d", "x": P[:, 0].tolist(), "y": P[:, 1].tolist(), "z": P[:, 2].tolist(),
-             "mode": "markers", "name": "points",
+             "mode": "markers", "name": "points", **({"visible": "legendonly"} if dense_trace else {}),
              "marker": {"size": 1.5, "color": [f"rgb({r},{g},{b})" for r, g, b in C]}},
             {"type": "scatter3d", "x": centers[:, 0].tolist(), "y": centers[:, 1].tolist(),
              "z": centers[:, 2].tolist(), "mode": "markers+text", "name": "cameras", "text": list(names),
@@ -92,7 +101,8 @@ class PageScene:
     """What the page draws besides report.json: ``images`` BGR (H, W, 3), one per view ``names``
     (M,); ``observations`` (M, N, 2) the reconstruction's observations and ``pairs_used`` (P, 2)
     the A/B pairs it kept (drawn on the thumbnails); ``points`` (N', 4) and ``colors`` (N', 3)
-    uint8 the exported points; ``rotations`` (M, 3, 3), ``translations`` (M, 3) cam_from_world."""
+    uint8 the exported points; ``rotations`` (M, 3, 3), ``translations`` (M, 3) cam_from_world;
+    ``dense`` (points (K, 3), colours (K, 3) uint8) a down-sampling of the dense cloud, or None."""
 
     images: list
     names: list
@@ -102,6 +112,7 @@ class PageScene:
     colors: np.ndarray
     rotations: np.ndarray
     translations: np.ndarray
+    dense: tuple | None = None
 
 
 def write_report_html(path: str, report: dict, labels, scene: PageScene) -> None:
@@ -120,13 +131,33 @@ def write_report_html(path: str, report: dict, labels, scene: PageScene) -> None
         ground_truth="<h2>Against the ground truth</h2>" + gt_html if gt_html else "",
         comparison=_comparison(report.get("comparison", {}), report.get("colmap", {}).get("error")),
         self_check=_self_check(report), warnings=_warnings(report),
-        scene=_scene_3d(scene.points[fin, :3] / scene.points[fin, 3:], scene.colors[fin], centers, scene.names),
+        scene=_scene_3d(scene.points[fin, :3] / scene.points[fin, 3:], scene.colors[fin], centers, scene.names,
+                        dense=scene.dense),
+        dense=_dense(report["dense"], 0 if scene.dense is None else len(scene.dense[0])) if "dense" in report else "",
         thumbnails="".join(_thumbnails(report, labels, scene)), strata=_strata(report["diagnostics"]),
         timings=_table([[k, _fmt(v, 2)] for k, v in report.get("timings", {}).items()], ["stage", "seconds"]),
         data=html.escape(json.dumps({k: report[k] for k in ("K", "distortion")})),
     )
     with open(path, "w") as f:
         f.write(page)
+
+
+def _dense(d: dict, shown: int) -> str:
+    """The dense stage's summary (report.json's "dense") as a paragraph, and a table of its
+    accuracy against the ground truth when known."""
+    text = (f"<p>Dense cloud (dense.ply{', mesh.ply' if d.get('mesh') else ''}): {d['num_points']} points from "
+            f"{len(d['pairs'])} stereo pairs in {d['seconds']:.1f} s, matched at {d['matched_size'][0]}×"
+            f"{d['matched_size'][1]} px, voxel {d['voxel_size']:.4g}; {shown} of them shown below (the sparse "
+            "points are in the legend).</p>")
+    a = d.get("accuracy")
+    if a:
+        rows = [["median distance to the true surface", f"{a['median_distance']:.4g} ({100 * a['accuracy_rel']:.3f} % "
+                 f"of the extent {a['extent']:.3g})"],
+                ["completeness of the objects' faces (within 1 % of the extent)",
+                 _fmt(100 * a["completeness"], 1) + " %" if a.get("completeness") is not None else "–"],
+                ["completeness of all the visible surface", _fmt(100 * a["completeness_all"], 1) + " %"]]
+        text += _table(rows, ["dense cloud against the ground truth (after the similarity alignment)", ""])
+    return text
 
 
 def _camera_table(report: dict) -> str:
@@ -254,7 +285,7 @@ Frame: {scale_gauge}.</p>
 <p class="note">Pixel convention: OpenCV's (the centre of the top-left pixel is (0, 0)); COLMAP's principal point converted.</p>
 {ground_truth}
 <h2>Against COLMAP (after a similarity alignment)</h2>{comparison}
-<h2>Metric point cloud and cameras</h2>{scene}
+<h2>Metric point cloud and cameras</h2>{dense}{scene}
 <h2>Images: object A (red), object B (blue), pairs used (green)</h2>{thumbnails}
 <h2>Strata</h2>{strata}
 <h2>Timings (s)</h2>{timings}
