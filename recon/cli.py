@@ -158,6 +158,8 @@ def _write_json_atomic(path: str, data: dict) -> None:
 
 #: the stages, each a subcommand of its own: what it makes
 STAGE_HELP = {
+    "photos": "the photos checked and written upright into OUT/.work/photos/ (EXIF orientation applied, HEIC "
+              "converted, the same file once, subfolders left out), where every later stage reads them",
     "features": "COLMAP SIFT features into OUT/.work/database.db",
     "match": "verified matching in the workspace database (--matcher exhaustive|sequential|vocab_tree)",
     "reconstruct": "tracks, A/B pairs and the stratified reconstruction (OUT/.work/reconstruction.npz)",
@@ -226,8 +228,9 @@ def _add_run(sub) -> None:
         "(the two objects' outlines): COLMAP SIFT features and matches, automatic A/B point pairs (for "
         "the vanishing scenario: the drawn lines, or lines found inside polygon A when none are drawn), the "
         "stratified reconstruction, COLMAP's own reconstruction for comparison, and exports "
-        "(OUT/points.ply, OUT/model/, OUT/model_text/, OUT/colmap/, OUT/report.json). Stages whose "
-        "output is newer than their inputs are skipped.",
+        "(OUT/points.ply, OUT/model/, OUT/model_text/, OUT/colmap/, OUT/report.json). Every input is checked "
+        "first, and all problems are reported at once. Stages whose output was made from the same inputs "
+        "(by content) and settings are skipped. One run at a time per OUT: a second one refuses.",
     )
     _scene_arguments(r)
     r.add_argument("--no-colmap", action="store_true", help="skip COLMAP's reference reconstruction")
@@ -257,7 +260,7 @@ def _add_label(sub) -> None:
 
 def _add_stage(sub, name: str, text: str) -> None:
     st = sub.add_parser(name, help=f"stage: {text}", description=f"One stage of `recon run`: {text}. "
-                        "Skipped when its output is newer than its inputs (unless --force).")
+                        "Skipped when its output was made from the same inputs (by content) and settings (unless --force).")
     _scene_arguments(st)
     _verbose_argument(st)
     st.set_defaults(func=_cmd_stage)
@@ -296,19 +299,27 @@ def _scene_arguments(r) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Run one command. Exit codes: 0 done, 2 refused (a :class:`ReconError`: bad input or
     degenerate geometry, with what to change), 1 an internal error (a bug: one line, the
-    traceback with -v), 130 interrupted."""
+    traceback with -v), 130 interrupted (Ctrl-C), 143 terminated (SIGTERM). Interrupted or
+    terminated, a stage leaves no temporary file and the workspace keeps its last complete
+    result."""
+    from .photos.interrupts import Terminated, install_handlers
+
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
+    install_handlers(after_pycolmap=args.command != "simulate")
     try:
         return args.func(args)
     except ReconError as e:
         print(f"recon: error: {e.message} [{e.reason}]", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("recon: interrupted", file=sys.stderr)
+        print("recon: interrupted (Ctrl-C); the output folder keeps its last complete result", file=sys.stderr)
         return 130
+    except Terminated:
+        print("recon: terminated (SIGTERM); the output folder keeps its last complete result", file=sys.stderr)
+        return 143
     except Exception as e:  # noqa: BLE001  never a traceback for the user: one line, the rest with -v
         where = getattr(e, "recon_stage", args.command)
         print(f"recon: internal error in stage {where}: {type(e).__name__}: {e}; rerun with -v for the traceback",

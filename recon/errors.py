@@ -19,3 +19,13 @@ class ReconError(ValueError):
         super().__init__(f"{message} [{reason}]")
         self.reason = reason
         self.message = message
+
+    def __reduce__(self):  # pickled by its fields (a child process's error is raised in recon's)
+        return _restore, (type(self), self.reason, self.message, dict(self.__dict__))
+
+
+def _restore(cls, reason: str, message: str, state: dict) -> ReconError:
+    error = cls.__new__(cls)
+    ReconError.__init__(error, reason, message)
+    error.__dict__.update(state)
+    return error

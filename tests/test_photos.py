@@ -91,8 +91,8 @@ def _refused(d, reason, capsys=None):
 
 
 class TestRefusals:
-    def test_missing_folder(self, tmp_path):
-        (tmp_path / "labels.json").write_text("{}")
+    def test_missing_folder(self, scene, tmp_path):
+        shutil.copy(scene / "labels.json", tmp_path / "labels.json")  # good labels: the one problem is the folder
         _refused(tmp_path, "missing_images")
 
     def test_too_few_images(self, scene, tmp_path):

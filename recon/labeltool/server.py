@@ -189,10 +189,11 @@ def find_pairs(scene: Scene, labels, progress=lambda message: None) -> list[dict
 
 def create_app(scene: Scene, *, max_body: int = MAX_BODY):
     """The Flask application of ``recon label`` for one scene."""
-    from flask import Flask, abort, jsonify, request, send_from_directory
+    from flask import Flask, Response, abort, jsonify, request, send_from_directory
     from werkzeug.exceptions import HTTPException
 
     from ..photos.labels import parse_labels
+    from ..photos.photoset import served_image
 
     app = Flask(__name__, static_folder=None)
     app.config["MAX_CONTENT_LENGTH"] = max_body
@@ -238,7 +239,10 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY):
     def image(name):
         if name not in sizes:  # only the photos list_images found (before/NAME for moving), by exact name
             abort(404)
-        return send_from_directory(scene.image_dir, name)
+        upright = served_image(scene.image_dir, name)  # a turned or HEIC photo: its upright pixels, as PNG
+        if upright is None:
+            return send_from_directory(scene.image_dir, name)
+        return Response(upright, mimetype="image/png")
 
     @app.get("/api/scene")
     def scene_info():

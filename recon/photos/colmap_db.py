@@ -29,9 +29,30 @@ class Features:
     image_size: tuple[int, int]
 
 
-#: peak memory of one SIFT extraction thread per megapixel of photo (COLMAP upsamples by 2 first:
-#: about 550 MB per 1600×1200 photo measured here)
+#: peak memory of one SIFT extraction thread per megapixel of the image it works on, with COLMAP's
+#: upsampled first octave (about 550 MB per 1600×1200 photo, 2.06 GB for a 6000×4000 one
+#: worked on at 3200×2133, measured here); without it a quarter of that (0.65 GB, the same photo)
 SIFT_BYTES_PER_MEGAPIXEL = 290e6
+#: the longest side COLMAP's SIFT works on (pycolmap.FeatureExtractionOptions().eff_max_image_size())
+SIFT_MAX_IMAGE_SIZE = 3200
+
+
+def sift_first_octave(image_size: tuple[int, int]) -> int:
+    """COLMAP's first SIFT octave for photos of ``image_size`` (width, height): -1 (its default:
+    the image upsampled twice, for small keypoints) unless the photo is larger than the
+    :data:`SIFT_MAX_IMAGE_SIZE` COLMAP shrinks it to; then 0. Upsampling a photo COLMAP has just
+    shrunk recovers little of the detail the shrinking dropped and costs four times the
+    memory: 2.06 GB instead of 0.65 GB per thread for a 24 MP photo, over the 2 GB a run may
+    take. Photos up to 3200 px (the samples, Sceaux's 2832×2128) keep COLMAP's default."""
+    return 0 if max(image_size) > SIFT_MAX_IMAGE_SIZE else -1
+
+
+def sift_bytes_per_thread(image_size: tuple[int, int]) -> float:
+    """Peak memory of one extraction thread on a photo of ``image_size`` (width, height)."""
+    w, h = image_size
+    shrink = min(1.0, SIFT_MAX_IMAGE_SIZE / max(w, h))
+    per_mp = SIFT_BYTES_PER_MEGAPIXEL / (4.0 if sift_first_octave(image_size) == 0 else 1.0)
+    return per_mp * (w * shrink) * (h * shrink) / 1e6
 
 
 def extraction_threads(num_images: int, image_size: tuple[int, int], cores: int | None = None,
@@ -41,15 +62,15 @@ def extraction_threads(num_images: int, image_size: tuple[int, int], cores: int 
     COLMAP extracts one photo per thread, so with as many threads as cores the last round runs
     part-empty: 3 photos on 2 cores take two photos' time. Up to two threads per core share the
     cores instead (3 photos on 2 cores: 1.5 photos' time). Among ``cores`` .. 2 ``cores``
-    threads (no more than the photos, nor than ``available_bytes`` of memory hold) the count
-    with the least modelled time is taken (full rounds of n photos at max(n, cores) / cores
-    each, then the rest likewise); ties go to fewer threads. ``cores`` and ``available_bytes``
-    default to this machine's."""
+    threads (no more than the photos, nor than ``available_bytes`` of memory hold at
+    :func:`sift_bytes_per_thread` each) the count with the least modelled time is taken (full
+    rounds of n photos at max(n, cores) / cores each, then the rest likewise); ties go to fewer
+    threads. ``cores`` and ``available_bytes`` default to this machine's."""
     if cores is None:
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     if available_bytes is None:
         available_bytes = _available_memory()
-    per_thread = SIFT_BYTES_PER_MEGAPIXEL * image_size[0] * image_size[1] / 1e6
+    per_thread = sift_bytes_per_thread(image_size)
     top = max(1, min(2 * cores, num_images, int(available_bytes // per_thread)))
     if top <= cores:
         return top
@@ -76,17 +97,29 @@ def _available_memory() -> float:
 
 def extract(
     image_dir: str, database: str, *, camera_model: str = "SIMPLE_RADIAL", max_features: int = 8192,
-    num_threads: int = -1, verbose: bool = False,
+    num_threads: int = -1, verbose: bool = False, image_size: tuple[int, int] | None = None,
 ) -> None:
     """SIFT features of every image into a COLMAP database, one camera shared by all images.
     ``num_threads``: COLMAP's extraction threads (-1, its default: one per core; recon passes
-    :func:`extraction_threads`)."""
+    :func:`extraction_threads`); ``image_size`` (width, height), when given, chooses
+    :func:`sift_first_octave`. Runs in a child process (:func:`~recon.photos.interrupts.in_child`)
+    so that Ctrl-C reaches it."""
+    from .interrupts import in_child
+
+    first_octave = -1 if image_size is None else sift_first_octave(image_size)
+    in_child(_extract, image_dir, database, camera_model=camera_model, max_features=max_features,
+             num_threads=num_threads, verbose=verbose, first_octave=first_octave)
+
+
+def _extract(image_dir: str, database: str, *, camera_model: str, max_features: int, num_threads: int,
+             verbose: bool, first_octave: int) -> None:
     import pycolmap
 
     pycolmap.logging.minloglevel = 0 if verbose else 2
     reader = pycolmap.ImageReaderOptions(camera_model=camera_model)
     extraction = pycolmap.FeatureExtractionOptions(num_threads=num_threads)
     extraction.sift.max_num_features = max_features
+    extraction.sift.first_octave = first_octave
     pycolmap.extract_features(
         database, image_dir, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
         extraction_options=extraction, device=pycolmap.Device.cpu,
@@ -119,9 +152,16 @@ def match(database: str, *, num_threads: int = 2, verbose: bool = False, seed: i
     ``multiple_models`` (recon's default) lets a pair keep several verified geometries;
     ``False`` is COLMAP's own default, used for the reference reconstruction.
     """
-    import pycolmap
+    from .interrupts import in_child
 
     check_matcher(matcher, vocab_tree)
+    in_child(_match, database, num_threads=num_threads, verbose=verbose, seed=seed, multiple_models=multiple_models,
+             matcher=matcher, overlap=overlap, vocab_tree=vocab_tree)
+
+
+def _match(database: str, *, num_threads: int, verbose: bool, seed: int, multiple_models: bool, matcher: str,
+           overlap: int, vocab_tree: str | None) -> None:
+    import pycolmap
 
     pycolmap.logging.minloglevel = 0 if verbose else 2
     verification = pycolmap.TwoViewGeometryOptions()
@@ -145,9 +185,10 @@ def match(database: str, *, num_threads: int = 2, verbose: bool = False, seed: i
 
 
 def extract_and_match(image_dir: str, database: str, *, camera_model: str = "SIMPLE_RADIAL",
-                      verbose: bool = False, multiple_models: bool = True) -> None:
+                      verbose: bool = False, multiple_models: bool = True,
+                      image_size: tuple[int, int] | None = None) -> None:
     """:func:`extract` then :func:`match`."""
-    extract(image_dir, database, camera_model=camera_model, verbose=verbose)
+    extract(image_dir, database, camera_model=camera_model, verbose=verbose, image_size=image_size)
     match(database, verbose=verbose, multiple_models=multiple_models)
 
 

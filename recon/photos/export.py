@@ -1,4 +1,4 @@
-"""Exports: a coloured PLY through Open3D, and recon's result as a COLMAP model.
+"""Exports: a coloured PLY point cloud, and recon's result as a COLMAP model.
 
 :func:`exported_model` chooses what the exports hold from the saved reconstruction;
 :func:`write_exports` writes points.ply, model/ and model_text/. A new export format is a
@@ -66,7 +66,7 @@ def opencv_k1_k2(K: np.ndarray, size, d: dict) -> tuple[float, float]:
 
 
 def write_exports(folder: str, model: ExportedModel) -> None:
-    """:data:`EXPORTS` of ``model`` into ``folder``: points.ply (Open3D), model/ (COLMAP binary)
+    """:data:`EXPORTS` of ``model`` into ``folder``: points.ply, model/ (COLMAP binary)
     and model_text/ (COLMAP text)."""
     p = model.points
     write_ply(os.path.join(folder, "points.ply"), p[:, :3] / p[:, 3:], model.colors)
@@ -94,14 +94,32 @@ def point_colors(images: list[np.ndarray], observations: np.ndarray) -> np.ndarr
 
 
 def write_ply(path: str, points: np.ndarray, colors: np.ndarray) -> None:
-    """Coloured point cloud (points (N, 3), colors (N, 3) uint8) with Open3D."""
-    import open3d as o3d
+    """A coloured point cloud (points (N, 3), colors (N, 3) uint8) as a binary little-endian PLY:
+    ``x y z`` doubles and ``red green blue`` bytes per vertex, the layout Open3D, MeshLab and
+    CloudCompare read.
 
-    pcd = o3d.geometry.PointCloud()
-    pcd.points = o3d.utility.Vector3dVector(points)
-    pcd.colors = o3d.utility.Vector3dVector(colors / 255.0)
-    if not o3d.io.write_point_cloud(path, pcd):
-        raise OSError(f"Open3D could not write {path}")
+    Written here rather than through Open3D: the file is a ten-line header and one array, and
+    importing Open3D (its web visualiser, plotly and dash) took seconds of every run and left
+    threads that could crash the interpreter as it exited, turning a clean exit code into 1 or
+    139. Nothing else in ``recon run`` needs Open3D.
+    """
+    points = np.asarray(points, float).reshape(-1, 3)
+    colors = np.asarray(colors, np.uint8).reshape(-1, 3)
+    if len(points) != len(colors):
+        raise ValueError(f"{points.shape=} but {colors.shape=}: one colour per point")
+    vertex = np.empty(len(points), dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"),
+                                          ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    for k, axis in enumerate("xyz"):
+        vertex[axis] = points[:, k]
+    for k, channel in enumerate(("red", "green", "blue")):
+        vertex[channel] = colors[:, k]
+    header = ("ply\nformat binary_little_endian 1.0\ncomment recon\n"
+              f"element vertex {len(points)}\n"
+              "property double x\nproperty double y\nproperty double z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    with open(path, "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(vertex.tobytes())
 
 
 def opencv_distortion(K: np.ndarray, image_size, proj_radial: float, center, scale: float,

@@ -1,17 +1,20 @@
 """`recon run` and its stages: photos and labels → metric point cloud, K, COLMAP comparison, exports.
 
 Every stage reads and writes one workspace (the output folder; intermediate artefacts under
-``OUT/.work/``, :mod:`recon.photos.workspace`), writes its artefact atomically (a temporary
-file or folder moved into place), and is skipped when its artefact is newer than everything it
-was made from, so stages can be re-run one at a time:
+``OUT/.work/``, :mod:`recon.photos.workspace`), holding it against other runs, writes its
+artefact atomically (a temporary file or folder moved into place with its stamp), and is
+skipped while its stamp holds the digests of what it is made from (contents, not times, and
+the settings that change its result), so stages can be re-run one at a time:
 
 ========== ============================================ =================================
 stage      makes                                        from
 ========== ============================================ =================================
-features   .work/database.db, .work/features.done       images/
+photos     .work/photos/ (upright, each file once),     images/
+           .work/photos.json
+features   .work/database.db                            photos
 match      .work/matched (verified matches in the db)   features
 reconstruct .work/reconstruction.npz                    match, labels.json
-colmap     colmap/ (COLMAP's own default pipeline;      images/
+colmap     colmap/ (COLMAP's own default pipeline;      photos
            colmap/pp_refined/: principal point refined)
 compare    .work/comparison.json                        reconstruct, colmap
 export     points.ply, model/, model_text/,             reconstruct (and compare)
@@ -19,7 +22,8 @@ export     points.ply, model/, model_text/,             reconstruct (and compare
 ========== ============================================ =================================
 
 This module holds the stages and :func:`run`, which chains them; the work of each is in the
-modules they call: :mod:`~recon.photos.images`, :mod:`~recon.photos.colmap_db`,
+modules they call: :mod:`~recon.photos.inputs` (the check before any work),
+:mod:`~recon.photos.photoset` (photos), :mod:`~recon.photos.colmap_db`,
 :mod:`~recon.photos.scenarios` and :mod:`~recon.photos.solve` (reconstruct),
 :mod:`~recon.photos.reference` (colmap), :mod:`~recon.photos.compare`,
 :mod:`~recon.photos.export`, :mod:`~recon.photos.report` and :mod:`~recon.photos.report_html`.
@@ -36,19 +40,84 @@ import time
 import numpy as np
 
 from ..errors import ReconError
-from .images import list_images
-from .labels import load_labels
+from .images import LazyImages, is_before_after
+from .inputs import check_inputs, checked_labels, labelled_names
+from .interrupts import start_child_server, uninterrupted
+from .labels import read_labels_document, restricted
+from .photoset import left_out_warnings, manifest, photo_set, raise_problems, read_manifest, write_photos
 from .scenarios import check_scenario, refined_inputs, scenario_inputs
 from .solve import save_solution, solve_scene
-from .workspace import (Workspace, current, made_with, principal_point_pixels, record_time, replace_atomic, say,
-                        stage, timings)
+from .workspace import (Workspace, digest, drop_stamp, file_digest, is_current, locked, principal_point_pixels,
+                        read_stamp, record_time, replace_atomic, say, stage, stamp_key, timings, write_stamp)
 
 log = logging.getLogger(__name__)
 
-STAGES = ("features", "match", "reconstruct", "colmap", "compare", "export")
+STAGES = ("photos", "features", "match", "reconstruct", "colmap", "compare", "export")
 #: K comes from the vanishing points there, and on the rendered buildings refining the tracks
 #: moved focal, principal point and k1 by 1-3 σ either way: their observations are not refined
 UNREFINED_SCENARIOS = ("vanishing",)
+#: SIFT features per photo (COLMAP's extraction)
+MAX_FEATURES = 8192
+
+__all__ = ["STAGES", "check_inputs", "run", "run_workspace", "stage_colmap", "stage_compare", "stage_export",
+           "stage_features", "stage_match", "stage_photos", "stage_reconstruct"]
+
+
+def _commit(ws: Workspace, stage_name: str, inputs: dict, moves: list) -> None:
+    """Move each finished (temporary, final) of ``moves`` into place and stamp the stage with
+    ``inputs``, all or nothing as far as a signal goes."""
+    with uninterrupted():
+        for tmp, final in moves:
+            replace_atomic(tmp, final)
+        write_stamp(ws, stage_name, inputs)
+
+
+def _photos(ws: Workspace) -> dict:
+    """The photos stage's manifest (names, size, digests, what was left out)."""
+    return read_manifest(ws.work_path("photos.json"))
+
+
+def _needs(ws: Workspace, before: str, maker: str | None = None) -> str:
+    """The stamp of stage ``before``, which this one is made from; refuses when it never ran."""
+    key = stamp_key(ws, before)
+    if key is None:
+        raise ReconError("missing_stage", f"The {before} stage has not run in {ws.out}; run `recon {maker or before}` "
+                                          "first (or `recon run`).")
+    return key
+
+
+@stage("photos")
+def stage_photos(ws: Workspace, force: bool = False, *, quiet: bool = False) -> str:
+    """The photos upright into ``.work/photos/`` (each file once; subfolders left out) and
+    ``.work/photos.json``; returns the folder. Every later stage reads the photos there; the
+    features and colmap stages run this one first, ``quiet`` (no lines when it is current)."""
+    document = None
+    try:
+        document = read_labels_document(ws.labels_path)
+    except ReconError:  # the photos do not need labels (recon label runs this before there are any)
+        pass
+    ps = photo_set(ws.image_dir, labelled_names(document))
+    raise_problems(ps.problems)
+    inputs = ps.inputs()
+    listed = ws.work_path("photos.json")
+    current = not force and is_current(ws, "photos", inputs, [ws.photo_dir, listed])
+    if not (current and quiet):
+        for warning in ps.warnings():
+            say(f"photos: WARNING: {warning}")
+    if current:
+        if not quiet:
+            say("photos: current, skipped")
+        return ws.photo_dir
+    say(f"photos: {len(ps.names)} photos into the workspace, upright ...")
+    os.makedirs(ws.work, exist_ok=True)
+    tmp = ws.photo_dir + ".tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    os.makedirs(tmp)
+    write_photos(ps, tmp)
+    with open(listed + ".tmp", "w") as f:
+        json.dump(manifest(ps), f, indent=1)
+    _commit(ws, "photos", inputs, [(tmp, ws.photo_dir), (listed + ".tmp", listed)])
+    return ws.photo_dir
 
 
 @stage("features")
@@ -56,51 +125,48 @@ def stage_features(ws: Workspace, force: bool = False) -> str:
     """SIFT features into ``.work/database.db``; returns its path."""
     from .colmap_db import extract, extraction_threads
 
+    stage_photos(ws, quiet=True)
     db = ws.work_path("database.db")
-    done = ws.work_path("features.done")  # reading a COLMAP database touches it: stamps decide
-    if not force and os.path.exists(db) and current([done], ws.image_files()):
+    inputs = {"photos": _needs(ws, "photos"), "camera_model": ws.camera_model, "max_features": MAX_FEATURES}
+    if not force and is_current(ws, "features", inputs, [db]):
         say("features: current, skipped")
         return db
     say("features: COLMAP SIFT ...")
-    os.makedirs(ws.work, exist_ok=True)
-    import pycolmap  # noqa: F401  loaded before the clock starts, as it is for COLMAP's own stage
+    photos = _photos(ws)
     t = time.perf_counter()
     tmp = db + ".tmp"
     if os.path.exists(tmp):
         os.remove(tmp)
-    names, _, size = list_images(ws.image_dir, read=False)
-    extract(ws.image_dir, tmp, camera_model=ws.camera_model, verbose=ws.verbose,
-            num_threads=extraction_threads(len(names), size))
-    replace_atomic(tmp, db)
-    with open(done, "w") as f:
-        f.write("ok\n")
+    size = tuple(photos["size"])
+    extract(ws.photo_dir, tmp, camera_model=ws.camera_model, verbose=ws.verbose, max_features=MAX_FEATURES,
+            num_threads=extraction_threads(len(photos["names"]), size), image_size=size)
+    _commit(ws, "features", inputs, [(tmp, db)])
     record_time(ws, "features", time.perf_counter() - t)
     return db
 
 
 @stage("match")
 def stage_match(ws: Workspace, force: bool = False) -> str:
-    """Exhaustive verified matching in the database (several models per pair)."""
+    """Verified matching in the database (several models per pair)."""
     from .colmap_db import clear_matches, match
 
     db = ws.work_path("database.db")
     stamp = ws.work_path("matched")
     if not os.path.exists(db):
         raise ReconError("missing_stage", f"{db} does not exist; run `recon features` first.")
-    same = os.path.exists(stamp) and open(stamp).read() == ws.matching()
-    if not force and same and current([stamp], [ws.work_path("features.done")]):
+    inputs = {"features": _needs(ws, "features"), "matching": ws.matching()}
+    if not force and is_current(ws, "match", inputs, [db, stamp]):
         say("match: current, skipped")
         return db
     say(f"match: {ws.matcher}, verified ...")
     t = time.perf_counter()
     tmp = db + ".tmp"
     shutil.copyfile(db, tmp)
-    if not same and os.path.exists(stamp):  # other settings: start from the features alone
-        clear_matches(tmp)
+    clear_matches(tmp)  # the matches of these features with these settings, nothing left of others
     match(tmp, verbose=ws.verbose, matcher=ws.matcher, overlap=ws.overlap, vocab_tree=ws.vocab_tree)
-    replace_atomic(tmp, db)
-    with open(stamp, "w") as f:
+    with open(stamp + ".tmp", "w") as f:
         f.write(ws.matching())
+    _commit(ws, "match", inputs, [(tmp, db), (stamp + ".tmp", stamp)])
     record_time(ws, "match", time.perf_counter() - t)
     return db
 
@@ -109,27 +175,52 @@ def stage_match(ws: Workspace, force: bool = False) -> str:
 def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     """Tracks, A/B pairs and the stratified reconstruction into ``.work/reconstruction.npz``."""
     out = ws.work_path("reconstruction.npz")
-    stamp = ws.work_path("matched")
-    if not os.path.exists(stamp):
+    if not os.path.exists(ws.work_path("matched")):
         raise ReconError("missing_stage", "No verified matches yet; run `recon match` first.")
-    if not force and current([out], [stamp, ws.labels_path]) and made_with(out) == ws.reconstruction_settings():
+    inputs = {"match": _needs(ws, "match"), "labels": digest(read_labels_document(ws.labels_path)),
+              "settings": ws.reconstruction_settings()}
+    if not force and is_current(ws, "reconstruct", inputs, [out]):
         say("reconstruct: current, skipped")
         return out
-    photos, _, size = list_images(ws.image_dir, read=False)
+    photos = _photos(ws)
+    size = tuple(photos["size"])
     principal_point = principal_point_pixels(ws.principal_point, size)
-    labels = load_labels(ws.labels_path, {n: size for n in photos})
-    check_scenario(labels, photos)
+    labels = checked_labels(ws, photos["names"], size, photos.get("duplicates", {}))
+    names, left_out = _distinct_views(ws, photos["names"])
+    labels = restricted(labels, names)
+    check_scenario(labels, names)
     t = time.perf_counter()
-    sc = scenario_inputs(ws, labels, photos)
+    sc = scenario_inputs(ws, labels, names)
     if ws.refine and labels.scenario not in UNREFINED_SCENARIOS:
-        sc = refined_inputs(ws, sc, photos)
+        sc = refined_inputs(ws, sc, names)
     solution = solve_scene(sc, labels, size, intrinsics=ws.intrinsics, principal_point=principal_point,
                            accept_implausible=ws.accept_implausible)
+    if left_out:
+        solution.diagnostics["near_duplicates"] = left_out
     tmp = out + ".tmp.npz"
     save_solution(tmp, solution, refined=ws.refine, settings=ws.reconstruction_settings())
-    replace_atomic(tmp, out)
+    _commit(ws, "reconstruct", inputs, [(tmp, out)])
     record_time(ws, "reconstruct", time.perf_counter() - t)
     return out
+
+
+def _distinct_views(ws: Workspace, photos: list) -> tuple[list, dict]:
+    """The photos without near-identical shots (:func:`~recon.photos.photoset.near_duplicates`
+    on the verified matches), and {left out: the photo it repeats}. A moving scene compares its
+    cameras' before photos and drops a camera's before and after photos together."""
+    from .colmap_db import read_features
+    from .photoset import near_duplicates
+
+    features = read_features(ws.work_path("database.db"), photos)
+    moving = is_before_after(photos)
+    groups = [n.split("/", 1)[0] for n in photos] if moving else None
+    dropped = {photos[j]: photos[i] for j, i in near_duplicates(features, groups).items()}
+    if moving:  # the cameras of the before photos, both of their photos
+        cams = {n.split("/", 1)[1]: k.split("/", 1)[1] for n, k in dropped.items() if n.startswith("before/")}
+        dropped = {f"{phase}/{c}": f"{phase}/{k}" for c, k in cams.items() for phase in ("before", "after")}
+    for warning in left_out_warnings([], {}, dropped):
+        say(f"reconstruct: WARNING: {warning}")
+    return [n for n in photos if n not in dropped], dropped
 
 
 @stage("colmap")
@@ -138,21 +229,23 @@ def stage_colmap(ws: Workspace, force: bool = False) -> str:
     from .colmap_db import extract_and_match
     from .reference import PP_REFINED, colmap_reconstruction
 
+    stage_photos(ws, quiet=True)
     final = ws.path("colmap")
-    if not force and current([os.path.join(final, "images.bin")], ws.image_files()):
+    inputs = {"photos": _needs(ws, "photos"), "camera_model": ws.camera_model}
+    if not force and is_current(ws, "colmap", inputs, [os.path.join(final, "images.bin")]):
         say("colmap: current, skipped")
         return final
     if os.path.exists(ws.work_path(COLMAP_ERROR)):
         os.remove(ws.work_path(COLMAP_ERROR))
     say("colmap: COLMAP's own pipeline (reference) ...")
     t = time.perf_counter()
-    os.makedirs(ws.work, exist_ok=True)
     tmp = ws.work_path("colmap.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     os.makedirs(tmp)
     db = os.path.join(tmp, "database.db")
-    extract_and_match(ws.image_dir, db, camera_model=ws.camera_model, verbose=ws.verbose, multiple_models=False)
-    ref = colmap_reconstruction(db, ws.image_dir, os.path.join(tmp, "sparse"), verbose=ws.verbose)
+    extract_and_match(ws.photo_dir, db, camera_model=ws.camera_model, verbose=ws.verbose, multiple_models=False,
+                      image_size=tuple(_photos(ws)["size"]))
+    ref = colmap_reconstruction(db, ws.photo_dir, os.path.join(tmp, "sparse"), verbose=ws.verbose)
     ref.write(tmp)
     ref.write_text(tmp)  # beside the binary files: cameras.txt, images.txt, points3D.txt ...
     shutil.rmtree(os.path.join(tmp, "sparse"), ignore_errors=True)
@@ -161,7 +254,7 @@ def stage_colmap(ws: Workspace, force: bool = False) -> str:
     t = time.perf_counter()
     pp_dir = os.path.join(tmp, PP_REFINED)
     try:
-        ref_pp = colmap_reconstruction(db, ws.image_dir, os.path.join(tmp, "sparse_pp"), verbose=ws.verbose,
+        ref_pp = colmap_reconstruction(db, ws.photo_dir, os.path.join(tmp, "sparse_pp"), verbose=ws.verbose,
                                        refine_principal_point=True)
         os.makedirs(pp_dir)
         ref_pp.write(pp_dir)
@@ -169,7 +262,7 @@ def stage_colmap(ws: Workspace, force: bool = False) -> str:
     except ReconError as e:
         log.warning("COLMAP with the principal point refined failed (%s); only the default reference is kept", e)
     shutil.rmtree(os.path.join(tmp, "sparse_pp"), ignore_errors=True)
-    replace_atomic(tmp, final)
+    _commit(ws, "colmap", inputs, [(tmp, final)])
     record_time(ws, "colmap", seconds)  # the default pipeline: what recon's speed is measured against
     record_time(ws, "colmap_pp_refined", time.perf_counter() - t)
     return final
@@ -189,7 +282,8 @@ def stage_compare(ws: Workspace, force: bool = False) -> str:
     for p, maker in ((rec_path, "reconstruct"), (ref_path, "colmap")):
         if not os.path.exists(p):
             raise ReconError("missing_stage", f"{p} does not exist; run `recon {maker}` first.")
-    if not force and current([out], [rec_path, os.path.join(ref_path, "images.bin")]):
+    inputs = {"reconstruct": _needs(ws, "reconstruct"), "colmap": _needs(ws, "colmap")}
+    if not force and is_current(ws, "compare", inputs, [out]):
         say("compare: current, skipped")
         return out
     say("compare: recon against COLMAP ...")
@@ -207,7 +301,7 @@ def stage_compare(ws: Workspace, force: bool = False) -> str:
             pycolmap.Reconstruction(pp_path), rec, track_of)
     with open(out + ".tmp", "w") as f:
         json.dump(data, f)
-    replace_atomic(out + ".tmp", out)
+    _commit(ws, "compare", inputs, [(out + ".tmp", out)])
     record_time(ws, "compare", time.perf_counter() - t)
     return out
 
@@ -219,9 +313,17 @@ COLMAP_ERROR = "colmap_error.json"
 EXPORTED = ("points.ply", "model", "model_text", "report.html", "report.json")
 
 
+def _comparison_of_this_result(ws: Workspace, cmp_path: str) -> bool:
+    """True when ``.work/comparison.json`` compares the current reconstruction (not an earlier one:
+    ``recon run --no-colmap`` after a run with COLMAP)."""
+    stamp = read_stamp(ws, "compare")
+    return (os.path.exists(cmp_path) and stamp is not None
+            and stamp["inputs"].get("reconstruct") == stamp_key(ws, "reconstruct"))
+
+
 @stage("export")
 def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = None) -> str:
-    """points.ply (Open3D), model/ and model_text/ (COLMAP), report.html and report.json."""
+    """points.ply, model/ and model_text/ (COLMAP), report.html and report.json."""
     from .export import exported_model, write_exports
     from .report import against_ground_truth, report_json
 
@@ -230,20 +332,23 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
         raise ReconError("missing_stage", f"{rec_path} does not exist; run `recon reconstruct` first.")
     cmp_path = ws.work_path("comparison.json")
     report_path = ws.path("report.json")
-    if os.path.exists(cmp_path) and not current([cmp_path], [rec_path]):
-        # a comparison of an earlier reconstruction (recon run --no-colmap after a run with
-        # COLMAP): not this result's
+    if os.path.exists(cmp_path) and not _comparison_of_this_result(ws, cmp_path):
         say("export: the comparison with COLMAP is older than the reconstruction; left out (run `recon compare`)")
         os.remove(cmp_path)
-    inputs = [rec_path] + [p for p in (cmp_path, ws.work_path(COLMAP_ERROR)) if os.path.exists(p)]
-    if not force and current([report_path, ws.path("points.ply"), ws.path("model")], inputs):
+        drop_stamp(ws, "compare")
+    gt_path = ground_truth or os.path.join(os.path.dirname(os.path.abspath(ws.labels_path)), "ground_truth.json")
+    error_path = ws.work_path(COLMAP_ERROR)
+    inputs = {"reconstruct": _needs(ws, "reconstruct"), "photos": _needs(ws, "photos"),
+              "compare": stamp_key(ws, "compare") if os.path.exists(cmp_path) else None,
+              "colmap_error": file_digest(error_path) if os.path.exists(error_path) else None,
+              "ground_truth": file_digest(gt_path) if os.path.exists(gt_path) else None}
+    if not force and is_current(ws, "export", inputs, [ws.path(n) for n in EXPORTED]):
         say("export: current, skipped")
         return report_path
     say("export: PLY, COLMAP model, report ...")
     t = time.perf_counter()
     rec = np.load(rec_path)
-    photos, all_images, _ = list_images(ws.image_dir)
-    images = [all_images[photos.index(str(n))] for n in rec["names"]]  # one per view
+    images = LazyImages(ws.photo_dir, [str(n) for n in rec["names"]])  # one per view, decoded when used
     model = exported_model(rec, images)
     if not model.keep.any():
         raise ReconError(
@@ -256,22 +361,29 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
     os.makedirs(tmp)
     write_exports(tmp, model)
     comparison = json.load(open(cmp_path)) if os.path.exists(cmp_path) else None
-    if comparison is None and os.path.exists(ws.work_path(COLMAP_ERROR)):
-        comparison = {"colmap": json.load(open(ws.work_path(COLMAP_ERROR)))}
+    if comparison is None and os.path.exists(error_path):
+        comparison = {"colmap": json.load(open(error_path))}
     report = report_json(rec, model, comparison)
+    report["warnings"] = report.get("warnings", []) + _photo_warnings(ws, rec)
     report["timings"] = _timings_with_export(ws, time.perf_counter() - t)
-    gt_path = ground_truth or os.path.join(os.path.dirname(os.path.abspath(ws.labels_path)), "ground_truth.json")
     if os.path.exists(gt_path):
         report["ground_truth"] = against_ground_truth(gt_path, report, model.names, model.rotations,
                                                       model.translations)
     with open(os.path.join(tmp, "report.json"), "w") as f:
         json.dump(report, f, indent=2)
-    _write_page(os.path.join(tmp, "report.html"), report, load_labels(ws.labels_path), rec, model, images)
-    for name in EXPORTED:
-        replace_atomic(os.path.join(tmp, name), ws.path(name))
+    labels = checked_labels(ws, [str(n) for n in rec["names"]], model.size, _photos(ws).get("duplicates", {}))
+    _write_page(os.path.join(tmp, "report.html"), report, labels, rec, model, images)
+    _commit(ws, "export", inputs, [(os.path.join(tmp, name), ws.path(name)) for name in EXPORTED])
     shutil.rmtree(tmp, ignore_errors=True)
     record_time(ws, "export", report["timings"]["export"])
     return report_path
+
+
+def _photo_warnings(ws: Workspace, rec) -> list[str]:
+    """The photos the result leaves out, and why (report.json ``warnings``)."""
+    photos = _photos(ws)
+    return left_out_warnings(photos.get("ignored", []), photos.get("duplicates", {}),
+                             json.loads(str(rec["diagnostics"])).get("near_duplicates", {}))
 
 
 def _timings_with_export(ws: Workspace, seconds: float) -> dict:
@@ -283,7 +395,7 @@ def _timings_with_export(ws: Workspace, seconds: float) -> dict:
     return t
 
 
-def _write_page(path: str, report: dict, labels, rec, model, images: list) -> None:
+def _write_page(path: str, report: dict, labels, rec, model, images) -> None:
     """report.html of ``report``: the views' ``images`` with the pairs ``rec`` kept, and the
     exported ``model``."""
     from .report_html import PageScene, write_report_html
@@ -315,15 +427,18 @@ def run(
 
 def run_workspace(ws: Workspace, *, colmap: bool = True, ground_truth: str | None = None,
                   force: bool = False) -> dict:
-    """:func:`run` on a workspace: its inputs checked, then every stage; returns the report."""
+    """:func:`run` on a workspace: its inputs checked (:func:`check_inputs`, nothing written on
+    a refusal), then every stage, holding the workspace throughout; returns the report."""
+    start_child_server()  # loads pycolmap for COLMAP's children while the inputs are checked
     check_inputs(ws)
-    _import_in_background("open3d")  # its web visualiser makes it slow to import, and only export needs it
-    stage_features(ws, force)
-    stage_match(ws, force)
-    stage_reconstruct(ws, force)
-    if colmap:
-        _reference(ws, force)
-    path = stage_export(ws, force, ground_truth)
+    with locked(ws):
+        stage_photos(ws, force)
+        stage_features(ws, force)
+        stage_match(ws, force)
+        stage_reconstruct(ws, force)
+        if colmap:
+            _reference(ws, force)
+        path = stage_export(ws, force, ground_truth)
     with open(path) as f:
         return json.load(f)
 
@@ -341,33 +456,7 @@ def _reference(ws: Workspace, force: bool) -> None:
         log.info("COLMAP's reference failed", exc_info=True)
         if os.path.exists(ws.work_path("comparison.json")):
             os.remove(ws.work_path("comparison.json"))
+            drop_stamp(ws, "compare")
         with open(ws.work_path(COLMAP_ERROR) + ".tmp", "w") as f:
             json.dump({"error": reason}, f)
         replace_atomic(ws.work_path(COLMAP_ERROR) + ".tmp", ws.work_path(COLMAP_ERROR))
-
-
-def check_inputs(ws: Workspace) -> None:
-    """Refuse the workspace's images, labels and settings before anything is written."""
-    from .colmap_db import check_matcher
-
-    names, _, size = list_images(ws.image_dir, read=False)
-    labels = load_labels(ws.labels_path, {n: size for n in names})
-    check_scenario(labels, names)
-    check_matcher(ws.matcher, ws.vocab_tree)
-    principal_point_pixels(ws.principal_point, size)
-
-
-def _import_in_background(module: str) -> None:
-    """Start importing ``module`` in a daemon thread, so that a later ``import`` finds it loaded
-    (or waits for the import lock) instead of paying for it then. A failure is left for the real
-    import to report."""
-    import importlib
-    import threading
-
-    def load():
-        try:
-            importlib.import_module(module)
-        except Exception:  # reported by the import that needs it
-            pass
-
-    threading.Thread(target=load, name=f"import {module}", daemon=True).start()

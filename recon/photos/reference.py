@@ -20,12 +20,26 @@ def colmap_reconstruction(
     """Incremental mapping with COLMAP's default self-calibration; the largest model.
 
     Focal length and distortion are refined; the principal point stays at the image centre
-    unless ``refine_principal_point`` (COLMAP's FAQ: ill-posed with few views).
+    unless ``refine_principal_point`` (COLMAP's FAQ: ill-posed with few views). The mapping
+    runs in a child process (:func:`~recon.photos.interrupts.in_child`, so that Ctrl-C reaches
+    it), which writes the largest model to ``out_dir/best``.
 
     Returns
     -------
     pycolmap.Reconstruction
     """
+    import pycolmap
+
+    from .interrupts import in_child
+
+    best = in_child(_map, database, image_dir, out_dir, refine_principal_point=refine_principal_point,
+                    num_threads=num_threads, verbose=verbose)
+    return pycolmap.Reconstruction(best)
+
+
+def _map(database: str, image_dir: str, out_dir: str, *, refine_principal_point: bool, num_threads: int,
+         verbose: bool) -> str:
+    """:func:`colmap_reconstruction`'s work: the largest model written to ``out_dir/best``."""
     import pycolmap
 
     pycolmap.logging.minloglevel = 0 if verbose else 2
@@ -41,4 +55,7 @@ def colmap_reconstruction(
     best = max(models.values(), key=lambda r: r.num_reg_images())
     if best.num_reg_images() < 2:
         raise ReconError("colmap_failed", "COLMAP registered fewer than two images.")
-    return best
+    path = os.path.join(out_dir, "best")
+    os.makedirs(path, exist_ok=True)
+    best.write(path)
+    return path

@@ -64,7 +64,7 @@ def align_patches(references: list, x_reference: np.ndarray, targets: list, x_ta
 
     Parameters
     ----------
-    references, targets : list of K (H, W) float32
+    references, targets : list of K (H, W) uint8 or float32
         Grey images (the same array may appear many times, and as both).
     x_reference, x_target : (K, 2)
         Pixels (OpenCV convention); ``x_target`` is the starting guess.
@@ -147,7 +147,7 @@ def refine_observations(
 
     Parameters
     ----------
-    images : list of (H, W) float32
+    images : list of (H, W) uint8 or float32
         Grey photos.
     photo : (M, N) int
         The photo (index into ``images``) of each observation; -1 for observations that are not

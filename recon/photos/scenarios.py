@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..errors import ReconError
-from .images import is_before_after, list_images
+from .images import LazyImages, is_before_after
 from .workspace import Workspace, say
 
 SUPPORTED_SCENARIOS = ("similar", "affine", "mirror", "moving", "vanishing")
@@ -107,6 +107,13 @@ def scene_pairs(ws: Workspace, labels, names: list, *, search: bool = True):
     return tracks, drop_excluded(found, tracks.observations, names, labels.excluded)
 
 
+def _photos_size(ws: Workspace) -> tuple:
+    """(width, height) of the workspace's photos (the photos stage's manifest)."""
+    from .photoset import read_manifest
+
+    return tuple(read_manifest(ws.work_path("photos.json"))["size"])
+
+
 def _views_are_photos(photos: list) -> dict:
     return {n: m for m, n in enumerate(photos)}
 
@@ -125,8 +132,7 @@ def _mirror_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     from .pairs import drop_excluded, mirror_pairs
 
     tracks, found = scene_pairs(ws, labels, photos, search=False)
-    _, images, _ = list_images(ws.image_dir)
-    mirrored, diag = mirror_pairs(images, photos, tracks, labels)
+    mirrored, diag = mirror_pairs(LazyImages(ws.photo_dir, photos), photos, tracks, labels)
     mirrored = drop_excluded(mirrored, tracks.observations, photos, labels.excluded)
     return ScenarioInputs(photos, _views_are_photos(photos), tracks.observations, mirrored.pairs,
                           list(found.faces) + list(mirrored.faces), tracks.keypoint,
@@ -157,7 +163,7 @@ def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
 
     tracks = build_tracks(read_features(ws.work_path("database.db"), photos))
     M, N = tracks.observations.shape[:2]
-    size = list_images(ws.image_dir, read=False)[2]
+    size = tuple(_photos_size(ws))
     undistort, diagnostics, proj = _lens_of_tracks(tracks.observations, size)
     if not labels.lines:
         labels, diagnostics["detected_lines"] = detect_lines(ws, labels, photos, tracks.observations, undistort,
@@ -223,7 +229,7 @@ def detect_lines(ws: Workspace, labels, photos: list, observations: np.ndarray, 
 
     _check_detection_regions(labels, photos)
     say("vanishing: no lines in labels.json, finding them with OpenCV's line segment detector inside polygon A ...")
-    grays = [cv2.imread(os.path.join(ws.image_dir, n), cv2.IMREAD_GRAYSCALE) for n in photos]
+    grays = [cv2.imread(os.path.join(ws.photo_dir, n), cv2.IMREAD_GRAYSCALE) for n in photos]
     found = detect_vanishing_lines(grays, [labels.polygons[n]["A"] for n in photos], observations,
                                    np.random.default_rng(LINE_DETECTION_SEED), undistort=undistort,
                                    cameras=None if projective is None else projective.cameras,
@@ -252,8 +258,9 @@ def refined_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> ScenarioI
     from .refine import refine_observations
 
     photo, frames = _keypoint_frames(ws, sc, photos)
-    _, images, _ = list_images(ws.image_dir)
-    grey = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY).astype(np.float32) for im in images]
+    # 8-bit grey, one photo decoded at a time: ECC takes 8-bit images as they are (it works in
+    # float inside), and 50 photos of 24 MP are then 1.2 GB, not 8 GB of colour and float copies
+    grey = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) for im in LazyImages(ws.photo_dir, photos)]
     say(f"reconstruct: refining {int((photo >= 0).sum())} observations by patch alignment ...")
     ref = refine_observations(grey, photo, sc.observations, frames, sc.pairs)
     keep = np.isfinite(ref.observations[..., 0]).sum(axis=0) >= 2

@@ -1,23 +1,34 @@
-"""The workspace of a scene: where each stage reads and writes, and when a stage is current.
+"""The workspace of a scene: where each stage reads and writes, when a stage is current, and who
+may work in it.
 
-Every artefact is written to a temporary file or folder and moved into place
-(:func:`replace_atomic`), so a stage that fails leaves nothing half-written; a stage is skipped
-when its artefacts are newer than everything they were made from (:func:`current`).
+- Every artefact is written to a temporary file or folder (a name holding ``.tmp``) and moved
+  into place with its stamp (:func:`replace_atomic`, :func:`write_stamp`, under
+  :func:`~recon.photos.interrupts.uninterrupted`), so a stage that fails or is interrupted
+  leaves the previous complete artefact and no temporary (:func:`remove_temporaries`).
+- A stage is current when its stamp (``.work/stamps/STAGE.json``) holds the digest of what it
+  was made from: the contents of its input files (SHA-256, not their modification times: a
+  photo replaced by an older file is a change) and every setting that changes its result, and
+  the stamps of the stages before it (:func:`is_current`).
+- One run at a time: :func:`locked` holds ``.work/lock``; a second run on the same output folder
+  refuses (``workspace_busy``) instead of waiting, so that two runs never mix their artefacts
+  and a script sees at once that it must wait or use another ``--out``.
 """
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import hashlib
 import json
 import os
+import re
 import shutil
 import sys
-import functools
+import threading
 from dataclasses import dataclass
 
-import numpy as np
-
 from ..errors import ReconError
-from .images import list_images
+from .interrupts import uninterrupted
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -59,30 +70,62 @@ class Workspace:
     def work_path(self, name: str) -> str:
         return os.path.join(self.work, name)
 
-    def image_files(self) -> list[str]:
-        names, _, _ = list_images(self.image_dir, read=False)
-        return [os.path.join(self.image_dir, n) for n in names]
+    @property
+    def photo_dir(self) -> str:
+        """The photos as every stage reads them (the ``photos`` stage: upright, one per view)."""
+        return self.work_path("photos")
 
 
-def _mtime(path: str) -> float:
-    if os.path.isdir(path):
-        times = [os.path.getmtime(os.path.join(r, f)) for r, _, fs in os.walk(path) for f in fs]
-        return max(times + [os.path.getmtime(path)])
-    return os.path.getmtime(path)
+def file_digest(path: str) -> str:
+    """SHA-256 of a file's bytes (hex)."""
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
-def current(outputs: list[str], inputs: list[str]) -> bool:
-    """True when every output exists and is at least as new as every input."""
-    if not all(os.path.exists(p) for p in outputs):
-        return False
-    return min(_mtime(p) for p in outputs) >= max(_mtime(p) for p in inputs)
+def digest(data) -> str:
+    """SHA-256 (hex) of a JSON-able value, keys sorted: the same content, the same digest."""
+    return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def made_with(reconstruction: str) -> str | None:
-    """The :meth:`Workspace.reconstruction_settings` the reconstruction in ``reconstruction``
-    (.npz) was made with; None for one that does not say."""
-    with np.load(reconstruction) as z:
-        return str(z["settings"]) if "settings" in z.files else None
+def _stamp_path(ws: Workspace, stage: str) -> str:
+    return ws.work_path(os.path.join("stamps", f"{stage}.json"))
+
+
+def read_stamp(ws: Workspace, stage: str) -> dict | None:
+    """``{"key": digest, "inputs": {...}}`` of the stage's last complete run, or None."""
+    try:
+        with open(_stamp_path(ws, stage)) as f:
+            stamp = json.load(f)
+    except (OSError, ValueError):
+        return None
+    return stamp if isinstance(stamp, dict) and "key" in stamp else None
+
+
+def stamp_key(ws: Workspace, stage: str) -> str | None:
+    """The digest the stage's artefacts were last made from (None: never made, or incomplete)."""
+    stamp = read_stamp(ws, stage)
+    return None if stamp is None else stamp["key"]
+
+
+def is_current(ws: Workspace, stage: str, inputs: dict, outputs: list[str]) -> bool:
+    """True when every output exists and the stage's stamp is of these ``inputs`` (digests of
+    files and stamps of earlier stages, and the settings)."""
+    return all(os.path.exists(p) for p in outputs) and stamp_key(ws, stage) == digest(inputs)
+
+
+def write_stamp(ws: Workspace, stage: str, inputs: dict) -> None:
+    """Record that the stage's artefacts, now in place, were made from ``inputs``."""
+    path = _stamp_path(ws, stage)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path + ".tmp", "w") as f:
+        json.dump({"key": digest(inputs), "inputs": inputs}, f, indent=1, sort_keys=True, default=str)
+    os.replace(path + ".tmp", path)
+
+
+def drop_stamp(ws: Workspace, stage: str) -> None:
+    """Forget the stage's stamp (its artefact is gone or no longer of its inputs)."""
+    with contextlib.suppress(FileNotFoundError):
+        os.remove(_stamp_path(ws, stage))
 
 
 def principal_point_pixels(spec: str | None, size: tuple[int, int]) -> tuple[float, float] | None:
@@ -105,15 +148,94 @@ def principal_point_pixels(spec: str | None, size: tuple[int, int]) -> tuple[flo
 
 
 def replace_atomic(tmp: str, final: str) -> None:
-    """Move a finished file or folder into place, replacing an older one."""
-    if os.path.isdir(final) and not os.path.islink(final):
-        old = final + ".old"
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(final, old)
-        os.replace(tmp, final)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, final)
+    """Move a finished file or folder into place, replacing an older one. A folder takes two
+    renames (the old one aside, the new one in); no signal lands between them."""
+    with uninterrupted():
+        if os.path.isdir(final) and not os.path.islink(final):
+            old = final + ".old"
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(final, old)
+            os.replace(tmp, final)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, final)
+
+
+#: the names of temporaries: ``X.tmp``, ``X.tmp.npz``, ``X.tmp/`` while written (and SQLite's
+#: ``X.tmp-wal``, ``X.tmp-shm`` beside a database), ``X.old`` while replaced
+_TEMPORARY = re.compile(r"\.tmp([.-][A-Za-z0-9]+)?$|\.old$")
+
+
+def remove_temporaries(ws: Workspace) -> list[str]:
+    """Remove what an interrupted or failed stage left in ``OUT/`` and ``OUT/.work/`` (and the
+    stamps folder); a folder set aside by :func:`replace_atomic` whose replacement never came is
+    moved back. Returns the names removed."""
+    removed = []
+    for folder in (ws.out, ws.work, ws.work_path("stamps")):
+        if not os.path.isdir(folder):
+            continue
+        for name in os.listdir(folder):
+            if not _TEMPORARY.search(name):
+                continue
+            path = os.path.join(folder, name)
+            if name.endswith(".old") and not os.path.exists(path[: -len(".old")]):
+                os.replace(path, path[: -len(".old")])  # the previous complete artefact, back in place
+                continue
+            if os.path.isdir(path) and not os.path.islink(path):
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                with contextlib.suppress(FileNotFoundError):
+                    os.remove(path)
+            removed.append(name)
+    return removed
+
+
+#: the workspaces this process holds: {lock path: [file descriptor, depth]}
+_held: dict = {}
+_held_guard = threading.Lock()
+
+
+@contextlib.contextmanager
+def locked(ws: Workspace):
+    """Hold the workspace for the block: ``.work/lock`` locked (``flock``, released by the
+    system however the process ends), temporaries of an earlier run removed on the way in,
+    this block's on the way out, whatever ends it. Re-entrant within a process.
+
+    A second process refuses at once with ``workspace_busy``, naming the holder's process."""
+    import fcntl
+
+    path = os.path.abspath(ws.work_path("lock"))
+    with _held_guard:
+        if path in _held:
+            _held[path][1] += 1
+            fd = None
+        else:
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "another process"
+                os.close(fd)
+                raise ReconError(
+                    "workspace_busy",
+                    f"Another recon ({holder}) is working in {ws.out}; wait for it to finish, or give another --out.",
+                ) from None
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"process {os.getpid()}\n".encode(), 0)
+            _held[path] = [fd, 1]
+    try:
+        if fd is not None:
+            remove_temporaries(ws)  # what a run killed outright (SIGKILL, power) left
+        yield
+    finally:
+        with _held_guard:
+            _held[path][1] -= 1
+            if _held[path][1] == 0:
+                remove_temporaries(ws)
+                fd = _held.pop(path)[0]
+                os.ftruncate(fd, 0)
+                os.close(fd)  # releases the flock; the file stays (removing it would race a newcomer)
 
 
 def timings(ws: Workspace) -> dict:
@@ -138,15 +260,17 @@ def say(msg: str) -> None:
 
 
 def stage(name: str):
-    """Decorate a stage function: an unexpected exception leaving it carries the stage's
-    ``name`` (``exc.recon_stage``), so the command line can say where it happened. A
+    """Decorate a stage function ``fn(ws, ...)``: it runs holding the workspace
+    (:func:`locked`), and an unexpected exception leaving it carries the stage's ``name``
+    (``exc.recon_stage``), so the command line can say where it happened. A
     :class:`ReconError` passes as it is: it already says what to do."""
 
     def wrap(fn):
         @functools.wraps(fn)
-        def run(*args, **kwargs):
+        def run(ws, *args, **kwargs):
             try:
-                return fn(*args, **kwargs)
+                with locked(ws):
+                    return fn(ws, *args, **kwargs)
             except ReconError:
                 raise
             except Exception as e:
