@@ -183,7 +183,7 @@ def test_a_near_identical_second_shot_is_left_out_with_a_warning(scene, tmp_path
     assert main(["run", str(d), "--no-colmap"]) == 0
     rep = json.loads((d / "out" / "report.json").read_text())
     assert rep["num_images_used"] == 5
-    assert "view02b.jpg is a near-identical shot of view02.jpg (their matches barely move): left out" in rep["warnings"]
+    assert "view02b.jpg is a near-identical shot of view02.jpg (their matches barely move): left out." in rep["warnings"]
     assert rep["diagnostics"]["near_duplicates"] == {"view02b.jpg": "view02.jpg"}
     assert rep["ground_truth"]["recon"]["focal_rel_error"] < FOCAL_REL_TOL
 

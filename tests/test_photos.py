@@ -185,14 +185,18 @@ def test_labels_schema_validates_the_sample():
         parse_labels({"scenario": "affine", "images": []})
 
 
-def test_stages_skip_when_current_and_redo_when_inputs_change(report, capsys):
+def test_stages_skip_when_current_and_redo_when_inputs_change(report, tmp_path, capsys):
     rep, out = report
-    scene = out.parent
+    scene = _copy_scene(out.parent, tmp_path)
+    shutil.copytree(out, scene / "out")
+    out = scene / "out"
     assert main(["run", str(scene)]) == 0
     err = capsys.readouterr().err
-    for stage in ("features", "match", "reconstruct", "colmap", "compare", "export"):
+    for stage in ("photos", "features", "match", "reconstruct", "colmap", "compare", "export"):
         assert f"{stage}: current, skipped" in err
-    os.utime(scene / "labels.json")  # newer labels: the reconstruction and what follows it redo
+    labels = json.loads((scene / "labels.json").read_text())
+    labels["$schema"] = "labels.schema.json"  # other content, the same labels: the reconstruction and what follows redo
+    (scene / "labels.json").write_text(json.dumps(labels))
     assert main(["reconstruct", str(scene)]) == 0
     assert "reconstruct: current" not in capsys.readouterr().err
     assert main(["export", str(scene)]) == 0
