@@ -30,8 +30,8 @@ class Features:
 
 
 #: peak memory of one SIFT extraction thread per megapixel of the image it works on, with COLMAP's
-#: upsampled first octave (about 550 MB per 1600×1200 photo, 2.06 GB for a 6000×4000 one
-#: worked on at 3200×2133, measured here); without it a quarter of that (0.65 GB, the same photo)
+#: upsampled first octave: a 1600×1200 photo peaks at about 550 MB, a 6000×4000 one (worked on
+#: at 3200×2133) at 2.06 GB; without that octave at a quarter of it (0.65 GB, the same photo)
 SIFT_BYTES_PER_MEGAPIXEL = 290e6
 #: the longest side COLMAP's SIFT works on (pycolmap.FeatureExtractionOptions().eff_max_image_size())
 SIFT_MAX_IMAGE_SIZE = 3200
@@ -170,7 +170,7 @@ def _match(database: str, *, num_threads: int, verbose: bool, seed: int, multipl
     verification.multiple_models = multiple_models
     if multiple_models:
         # after the models a pair holds, what is left is mostly outliers and RANSAC would run to
-        # COLMAP's 10000-trial cap for every pair; 2000 halves the matching time here
+        # COLMAP's 10000-trial cap for every pair looking for one more: 2000 bounds that search
         verification.ransac.max_num_trials = 2000
     verification.ransac.random_seed = seed  # reproducible verification
     options = dict(matching_options=pycolmap.FeatureMatchingOptions(num_threads=num_threads),

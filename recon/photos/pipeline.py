@@ -45,7 +45,7 @@ from .inputs import check_inputs, checked_labels, labelled_names
 from .interrupts import start_child_server, uninterrupted
 from .labels import read_labels_document, restricted
 from .photoset import left_out_warnings, manifest, photo_set, raise_problems, read_manifest, write_photos
-from .scenarios import check_scenario, refined_inputs, scenario_inputs
+from .scenarios import check_scenario, compared_inputs, refined_inputs, scenario_inputs, verified_pairs
 from .solve import save_solution, solve_scene
 from .workspace import (Workspace, digest, drop_stamp, file_digest, is_current, locked, principal_point_pixels,
                         read_stamp, record_time, replace_atomic, say, stage, stamp_key, timings, write_stamp)
@@ -191,8 +191,9 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     check_scenario(labels, names)
     t = time.perf_counter()
     sc = scenario_inputs(ws, labels, names)
-    if ws.refine and labels.scenario not in UNREFINED_SCENARIOS:
-        sc = refined_inputs(ws, sc, names)
+    if labels.scenario not in UNREFINED_SCENARIOS:  # (whose pairs are constructed, not matched)
+        sc = refined_inputs(ws, sc, names) if ws.refine else compared_inputs(ws, sc, names)
+        sc = verified_pairs(sc, len(labels.pairs))
     solution = solve_scene(sc, labels, size, intrinsics=ws.intrinsics, principal_point=principal_point,
                            accept_implausible=ws.accept_implausible)
     if left_out:
