@@ -81,6 +81,7 @@ bench: setup
 	$(PY) scripts/bench_homography.py
 	$(PY) scripts/bench_photos.py
 	$(PY) scripts/bench_real.py
+	$(PY) scripts/bench_memory.py
 
 clean:
 	rm -rf $(OUT) .pytest_cache

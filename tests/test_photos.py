@@ -188,6 +188,7 @@ def test_labels_schema_validates_the_sample():
 def test_stages_skip_when_current_and_redo_when_inputs_change(report, tmp_path, capsys):
     rep, out = report
     scene = _copy_scene(out.parent, tmp_path)
+    shutil.copy(out.parent / "ground_truth.json", scene / "ground_truth.json")  # the export's input too
     shutil.copytree(out, scene / "out")
     out = scene / "out"
     assert main(["run", str(scene)]) == 0
