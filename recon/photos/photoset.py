@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import ReconError
-from .images import PhotoFile, encode_png, inspect_photo, is_before_after, list_photos, read_photo, upright_exif
+from .images import encode_png, inspect_photo, is_before_after, list_photos, read_photo, upright_exif
 
 #: the version of what the photos stage writes: a change redoes it (and what follows) everywhere
 NORMALISED_VERSION = 1

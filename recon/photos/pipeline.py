@@ -17,7 +17,8 @@ reconstruct .work/reconstruction.npz                    match, labels.json
 colmap     colmap/ (COLMAP's own default pipeline;      photos
            colmap/pp_refined/: principal point refined)
 compare    .work/comparison.json                        reconstruct, colmap
-export     points.ply, model/, model_text/,             reconstruct (and compare)
+dense      dense.ply (mesh.ply), .work/dense.json       reconstruct, photos (only when asked)
+export     points.ply, model/, model_text/,             reconstruct (and compare, dense)
            report.html, report.json
 ========== ============================================ =================================
 
@@ -26,7 +27,8 @@ modules they call: :mod:`~recon.photos.inputs` (the check before any work),
 :mod:`~recon.photos.photoset` (photos), :mod:`~recon.photos.colmap_db`,
 :mod:`~recon.photos.scenarios` and :mod:`~recon.photos.solve` (reconstruct),
 :mod:`~recon.photos.reference` (colmap), :mod:`~recon.photos.compare`,
-:mod:`~recon.photos.export`, :mod:`~recon.photos.report` and :mod:`~recon.photos.report_html`.
+:mod:`~recon.photos.export`, :mod:`~recon.photos.report` and :mod:`~recon.photos.report_html`;
+the dense stage is :mod:`~recon.photos.dense_stage`'s.
 """
 
 from __future__ import annotations
@@ -40,15 +42,17 @@ import time
 import numpy as np
 
 from ..errors import ReconError
+from .dense_stage import dense_preview, dense_summary, stage_dense  # noqa: F401  (a stage of this module's)
 from .images import LazyImages, is_before_after
 from .inputs import check_inputs, checked_labels, labelled_names
-from .interrupts import start_child_server, uninterrupted
+from .interrupts import start_child_server
 from .labels import read_labels_document, restricted
 from .photoset import left_out_warnings, manifest, photo_set, raise_problems, read_manifest, write_photos
-from .scenarios import check_scenario, compared_inputs, refined_inputs, scenario_inputs, verified_pairs
+from .scenarios import (check_scenario, compared_inputs, refined_inputs, scenario_inputs, verified_pairs,
+                        widened_inputs)
 from .solve import save_solution, solve_scene
-from .workspace import (Workspace, digest, drop_stamp, file_digest, is_current, locked, principal_point_pixels,
-                        read_stamp, record_time, replace_atomic, say, stage, stamp_key, timings, write_stamp)
+from .workspace import (Workspace, commit, digest, drop_stamp, file_digest, is_current, locked, principal_point_pixels,
+                        read_stamp, record_time, replace_atomic, say, stage, stamp_key, timings)
 
 log = logging.getLogger(__name__)
 
@@ -56,20 +60,16 @@ STAGES = ("photos", "features", "match", "reconstruct", "colmap", "compare", "ex
 #: K comes from the vanishing points there, and on the rendered buildings refining the tracks
 #: moved focal, principal point and k1 by 1-3 σ either way: their observations are not refined
 UNREFINED_SCENARIOS = ("vanishing",)
+#: scenes whose pairs are searched again with affine-invariant features when the plain search's
+#: are refused for one of ``WIDEN_REASONS`` (objects turned far from each other)
+WIDENED_SCENARIOS = ("similar", "affine")
+WIDEN_REASONS = ("pairs_not_verified", "coplanar_group", "too_few_correspondences", "no_acceptable_model",
+                 "no_features_in_polygon")
 #: SIFT features per photo (COLMAP's extraction)
 MAX_FEATURES = 8192
 
-__all__ = ["STAGES", "check_inputs", "run", "run_workspace", "stage_colmap", "stage_compare", "stage_export",
-           "stage_features", "stage_match", "stage_photos", "stage_reconstruct"]
-
-
-def _commit(ws: Workspace, stage_name: str, inputs: dict, moves: list) -> None:
-    """Move each finished (temporary, final) of ``moves`` into place and stamp the stage with
-    ``inputs``, all or nothing as far as a signal goes."""
-    with uninterrupted():
-        for tmp, final in moves:
-            replace_atomic(tmp, final)
-        write_stamp(ws, stage_name, inputs)
+__all__ = ["STAGES", "check_inputs", "run", "run_workspace", "stage_colmap", "stage_compare", "stage_dense",
+           "stage_export", "stage_features", "stage_match", "stage_photos", "stage_reconstruct"]
 
 
 def _photos(ws: Workspace) -> dict:
@@ -116,7 +116,7 @@ def stage_photos(ws: Workspace, force: bool = False, *, quiet: bool = False) -> 
     write_photos(ps, tmp)
     with open(listed + ".tmp", "w") as f:
         json.dump(manifest(ps), f, indent=1)
-    _commit(ws, "photos", inputs, [(tmp, ws.photo_dir), (listed + ".tmp", listed)])
+    commit(ws, "photos", inputs, [(tmp, ws.photo_dir), (listed + ".tmp", listed)])
     return ws.photo_dir
 
 
@@ -140,7 +140,7 @@ def stage_features(ws: Workspace, force: bool = False) -> str:
     size = tuple(photos["size"])
     extract(ws.photo_dir, tmp, camera_model=ws.camera_model, verbose=ws.verbose, max_features=MAX_FEATURES,
             num_threads=extraction_threads(len(photos["names"]), size), image_size=size)
-    _commit(ws, "features", inputs, [(tmp, db)])
+    commit(ws, "features", inputs, [(tmp, db)])
     record_time(ws, "features", time.perf_counter() - t)
     return db
 
@@ -166,7 +166,7 @@ def stage_match(ws: Workspace, force: bool = False) -> str:
     match(tmp, verbose=ws.verbose, matcher=ws.matcher, overlap=ws.overlap, vocab_tree=ws.vocab_tree)
     with open(stamp + ".tmp", "w") as f:
         f.write(ws.matching())
-    _commit(ws, "match", inputs, [(tmp, db), (stamp + ".tmp", stamp)])
+    commit(ws, "match", inputs, [(tmp, db), (stamp + ".tmp", stamp)])
     record_time(ws, "match", time.perf_counter() - t)
     return db
 
@@ -193,16 +193,37 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     sc = scenario_inputs(ws, labels, names)
     if labels.scenario not in UNREFINED_SCENARIOS:  # (whose pairs are constructed, not matched)
         sc = refined_inputs(ws, sc, names) if ws.refine else compared_inputs(ws, sc, names)
-        sc = verified_pairs(sc, len(labels.pairs))
-    solution = solve_scene(sc, labels, size, intrinsics=ws.intrinsics, principal_point=principal_point,
-                           accept_implausible=ws.accept_implausible)
+    solution = _solve(ws, sc, labels, names, size, principal_point)
     if left_out:
         solution.diagnostics["near_duplicates"] = left_out
     tmp = out + ".tmp.npz"
     save_solution(tmp, solution, refined=ws.refine, settings=ws.reconstruction_settings())
-    _commit(ws, "reconstruct", inputs, [(tmp, out)])
+    commit(ws, "reconstruct", inputs, [(tmp, out)])
     record_time(ws, "reconstruct", time.perf_counter() - t)
     return out
+
+
+def _solve(ws: Workspace, sc, labels, photos: list, size: tuple, principal_point):
+    """The verified pairs of ``sc`` (:func:`~recon.photos.scenarios.verified_pairs`) solved
+    (:func:`~recon.photos.solve.solve_scene`). A similar or affine scene refused for its pairs
+    is tried once more with the pairs of an affine-invariant search added: the second refusal,
+    if any, is the one raised."""
+    def attempt(inputs):
+        if labels.scenario not in UNREFINED_SCENARIOS:
+            inputs = verified_pairs(inputs, len(labels.pairs))
+        return solve_scene(inputs, labels, size, intrinsics=ws.intrinsics, principal_point=principal_point,
+                           accept_implausible=ws.accept_implausible)
+
+    try:
+        return attempt(sc)
+    except ReconError as e:
+        if labels.scenario not in WIDENED_SCENARIOS or e.reason not in WIDEN_REASONS:
+            raise
+        say(f"reconstruct: refused ({e.reason}); matching A and B again with affine-invariant features ...")
+        wide = widened_inputs(ws, sc, labels, photos)
+        if wide is None:
+            raise
+    return attempt(wide)
 
 
 def _distinct_views(ws: Workspace, photos: list) -> tuple[list, dict]:
@@ -263,7 +284,7 @@ def stage_colmap(ws: Workspace, force: bool = False) -> str:
     except ReconError as e:
         log.warning("COLMAP with the principal point refined failed (%s); only the default reference is kept", e)
     shutil.rmtree(os.path.join(tmp, "sparse_pp"), ignore_errors=True)
-    _commit(ws, "colmap", inputs, [(tmp, final)])
+    commit(ws, "colmap", inputs, [(tmp, final)])
     record_time(ws, "colmap", seconds)  # the default pipeline: what recon's speed is measured against
     record_time(ws, "colmap_pp_refined", time.perf_counter() - t)
     return final
@@ -302,7 +323,7 @@ def stage_compare(ws: Workspace, force: bool = False) -> str:
             pycolmap.Reconstruction(pp_path), rec, track_of)
     with open(out + ".tmp", "w") as f:
         json.dump(data, f)
-    _commit(ws, "compare", inputs, [(out + ".tmp", out)])
+    commit(ws, "compare", inputs, [(out + ".tmp", out)])
     record_time(ws, "compare", time.perf_counter() - t)
     return out
 
@@ -339,7 +360,9 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
         drop_stamp(ws, "compare")
     gt_path = ground_truth or os.path.join(os.path.dirname(os.path.abspath(ws.labels_path)), "ground_truth.json")
     error_path = ws.work_path(COLMAP_ERROR)
+    dense = dense_summary(ws)  # of this reconstruction, or None
     inputs = {"reconstruct": _needs(ws, "reconstruct"), "photos": _needs(ws, "photos"),
+              "dense": stamp_key(ws, "dense") if dense else None,
               "compare": stamp_key(ws, "compare") if os.path.exists(cmp_path) else None,
               "colmap_error": file_digest(error_path) if os.path.exists(error_path) else None,
               "ground_truth": file_digest(gt_path) if os.path.exists(gt_path) else None}
@@ -370,11 +393,14 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
     if os.path.exists(gt_path):
         report["ground_truth"] = against_ground_truth(gt_path, report, model.names, model.rotations,
                                                       model.translations)
+    if dense:
+        report["dense"] = dense
     with open(os.path.join(tmp, "report.json"), "w") as f:
         json.dump(report, f, indent=2)
     labels = checked_labels(ws, [str(n) for n in rec["names"]], model.size, _photos(ws).get("duplicates", {}))
-    _write_page(os.path.join(tmp, "report.html"), report, labels, rec, model, images)
-    _commit(ws, "export", inputs, [(os.path.join(tmp, name), ws.path(name)) for name in EXPORTED])
+    _write_page(os.path.join(tmp, "report.html"), report, labels, rec, model, images,
+                dense_preview(ws) if dense else None)
+    commit(ws, "export", inputs, [(os.path.join(tmp, name), ws.path(name)) for name in EXPORTED])
     shutil.rmtree(tmp, ignore_errors=True)
     record_time(ws, "export", report["timings"]["export"])
     return report_path
@@ -396,16 +422,16 @@ def _timings_with_export(ws: Workspace, seconds: float) -> dict:
     return t
 
 
-def _write_page(path: str, report: dict, labels, rec, model, images) -> None:
-    """report.html of ``report``: the views' ``images`` with the pairs ``rec`` kept, and the
-    exported ``model``."""
+def _write_page(path: str, report: dict, labels, rec, model, images, dense: tuple | None = None) -> None:
+    """report.html of ``report``: the views' ``images`` with the pairs ``rec`` kept, the
+    exported ``model`` and a down-sampling of the ``dense`` cloud (points, colours), if any."""
     from .report_html import PageScene, write_report_html
 
     corr = rec["correspondences"]
     pairs_used = corr[rec["inliers"]] if len(corr) else corr
     write_report_html(path, report, labels, PageScene(
         images, model.names, rec["observations"], pairs_used, model.points, model.colors, model.rotations,
-        model.translations))
+        model.translations, dense))
 
 
 def run(
@@ -413,23 +439,26 @@ def run(
     camera_model: str = "SIMPLE_RADIAL", intrinsics: str | None = None, verbose: bool = False,
     ground_truth: str | None = None, force: bool = False, matcher: str = "exhaustive",
     overlap: int = 10, vocab_tree: str | None = None, refine: bool = True, principal_point: str | None = None,
+    dense=None,
 ) -> dict:
     """All stages, skipping the current ones; returns the report (also OUT/report.json).
 
     The images and labels are checked before anything is written: on bad input OUT is not
     created. A stage that fails leaves the earlier stages' complete artefacts and nothing of
-    its own. The settings are those of :class:`~recon.photos.workspace.Workspace`.
+    its own. The settings are those of :class:`~recon.photos.workspace.Workspace`; ``dense``, a
+    :class:`~recon.photos.dense.DenseRequest`, adds the dense stage.
     """
     ws = Workspace(image_dir=image_dir, labels_path=labels_path, out=out, camera_model=camera_model,
                    intrinsics=intrinsics, verbose=verbose, matcher=matcher, overlap=overlap, vocab_tree=vocab_tree,
                    refine=refine, principal_point=principal_point)
-    return run_workspace(ws, colmap=colmap, ground_truth=ground_truth, force=force)
+    return run_workspace(ws, colmap=colmap, ground_truth=ground_truth, force=force, dense=dense)
 
 
 def run_workspace(ws: Workspace, *, colmap: bool = True, ground_truth: str | None = None,
-                  force: bool = False) -> dict:
+                  force: bool = False, dense=None) -> dict:
     """:func:`run` on a workspace: its inputs checked (:func:`check_inputs`, nothing written on
-    a refusal), then every stage, holding the workspace throughout; returns the report."""
+    a refusal), then every stage (the dense one when ``dense`` asks for it, before the export
+    so that the report shows it), holding the workspace throughout; returns the report."""
     start_child_server()  # loads pycolmap for COLMAP's children while the inputs are checked
     check_inputs(ws)
     with locked(ws):
@@ -439,6 +468,8 @@ def run_workspace(ws: Workspace, *, colmap: bool = True, ground_truth: str | Non
         stage_reconstruct(ws, force)
         if colmap:
             _reference(ws, force)
+        if dense is not None:
+            stage_dense(ws, force, dense, ground_truth)
         path = stage_export(ws, force, ground_truth)
     with open(path) as f:
         return json.load(f)

@@ -161,6 +161,15 @@ def replace_atomic(tmp: str, final: str) -> None:
             os.replace(tmp, final)
 
 
+def commit(ws: Workspace, stage_name: str, inputs: dict, moves: list) -> None:
+    """Move each finished (temporary, final) of ``moves`` into place and stamp the stage with
+    ``inputs``, all or nothing as far as a signal goes."""
+    with uninterrupted():
+        for tmp, final in moves:
+            replace_atomic(tmp, final)
+        write_stamp(ws, stage_name, inputs)
+
+
 #: the names of temporaries: ``X.tmp``, ``X.tmp.npz``, ``X.tmp/`` while written (and SQLite's
 #: ``X.tmp-wal``, ``X.tmp-shm`` beside a database), ``X.old`` while replaced
 _TEMPORARY = re.compile(r"\.tmp([.-][A-Za-z0-9]+)?$|\.old$")
