@@ -250,8 +250,11 @@ def _guard(app, max_body: int) -> None:
 
 
 def _page_routes(app, scene: Scene, sizes: dict) -> None:
-    """The page, its assets and the scene's photos (only the names list_images found)."""
-    from flask import abort, send_from_directory
+    """The page, its assets and the scene's photos (only the names list_images found; a turned,
+    HEIC or TIFF photo as the PNG of its upright pixels that the pipeline's features see)."""
+    from flask import Response, abort, send_from_directory
+
+    from ..photos.photoset import served_image
 
     @app.get("/")
     def index():
@@ -265,7 +268,10 @@ def _page_routes(app, scene: Scene, sizes: dict) -> None:
     def image(name):
         if name not in sizes:  # only the photos list_images found (before/NAME for moving), by exact name
             abort(404)
-        return send_from_directory(scene.image_dir, name)
+        upright = served_image(scene.image_dir, name)
+        if upright is None:  # an upright JPEG or PNG: the file itself
+            return send_from_directory(scene.image_dir, name)
+        return Response(upright, mimetype="image/png")
 
 
 def _api_routes(app, scene: Scene, sizes: dict, max_body: int) -> None:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..errors import ReconError
-from .images import is_before_after, list_images
+from .images import LazyImages, is_before_after
 from .workspace import Workspace, say
 
 SUPPORTED_SCENARIOS = ("similar", "affine", "mirror", "moving", "vanishing")
@@ -110,6 +110,13 @@ def scene_pairs(ws: Workspace, labels, names: list, *, search: bool = True):
     return tracks, drop_excluded(found, tracks.observations, names, labels.excluded)
 
 
+def _photos_size(ws: Workspace) -> tuple:
+    """(width, height) of the workspace's photos (the photos stage's manifest)."""
+    from .photoset import read_manifest
+
+    return tuple(read_manifest(ws.work_path("photos.json"))["size"])
+
+
 def _views_are_photos(photos: list) -> dict:
     return {n: m for m, n in enumerate(photos)}
 
@@ -128,8 +135,7 @@ def _mirror_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
     from .pairs import drop_excluded, mirror_pairs
 
     tracks, found = scene_pairs(ws, labels, photos, search=False)
-    _, images, _ = list_images(ws.image_dir)
-    mirrored, diag = mirror_pairs(images, photos, tracks, labels)
+    mirrored, diag = mirror_pairs(LazyImages(ws.photo_dir, photos), photos, tracks, labels)
     mirrored = drop_excluded(mirrored, tracks.observations, photos, labels.excluded)
     return ScenarioInputs(photos, _views_are_photos(photos), tracks.observations, mirrored.pairs,
                           list(found.faces) + list(mirrored.faces), tracks.keypoint,
@@ -167,7 +173,7 @@ def _vanishing_inputs(ws: Workspace, labels, photos: list) -> ScenarioInputs:
 
     tracks = build_tracks(read_features(ws.work_path("database.db"), photos))
     M, N = tracks.observations.shape[:2]
-    size = list_images(ws.image_dir, read=False)[2]
+    size = tuple(_photos_size(ws))
     undistort, diagnostics, proj = _lens_of_tracks(tracks.observations, size)
     if not labels.lines:
         labels, diagnostics["detected_lines"] = detect_lines(ws, labels, photos, tracks.observations, undistort,
@@ -233,7 +239,7 @@ def detect_lines(ws: Workspace, labels, photos: list, observations: np.ndarray, 
 
     _check_detection_regions(labels, photos)
     say("vanishing: no lines in labels.json, finding them with OpenCV's line segment detector inside polygon A ...")
-    grays = [cv2.imread(os.path.join(ws.image_dir, n), cv2.IMREAD_GRAYSCALE) for n in photos]
+    grays = [cv2.imread(os.path.join(ws.photo_dir, n), cv2.IMREAD_GRAYSCALE) for n in photos]
     found = detect_vanishing_lines(grays, [labels.polygons[n]["A"] for n in photos], observations,
                                    np.random.default_rng(LINE_DETECTION_SEED), undistort=undistort,
                                    cameras=None if projective is None else projective.cameras,
@@ -257,13 +263,10 @@ def refined_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> ScenarioI
     (:mod:`recon.photos.refine`; its counts in ``diagnostics["refinement"]``), and without the
     columns left in fewer than two views. Photo p is a photo of view ``sc.view_of[photos[p]]``;
     an observation's photo is the first of its view holding its column's keypoint."""
-    import cv2
-
     from .refine import refine_observations
 
     photo, frames = _keypoint_frames(ws, sc, photos)
-    _, images, _ = list_images(ws.image_dir)
-    grey = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY).astype(np.float32) for im in images]
+    grey = _greys(ws, photos)
     say(f"reconstruct: refining {int((photo >= 0).sum())} observations by patch alignment ...")
     ref = refine_observations(grey, photo, sc.observations, frames, sc.pairs)
     sc = replace(sc, appearance=_appearance(ref.pairs_tried, ref.pairs_alike))
@@ -280,15 +283,20 @@ def refined_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> ScenarioI
 def compared_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> ScenarioInputs:
     """``sc`` with the pairs' appearance test (:func:`recon.photos.refine.verify_pairs`) and
     nothing moved: what ``--no-refine`` runs instead of :func:`refined_inputs`."""
-    import cv2
-
     from .refine import verify_pairs
 
     photo, frames = _keypoint_frames(ws, sc, photos)
-    _, images, _ = list_images(ws.image_dir)
-    grey = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY).astype(np.float32) for im in images]
-    first = verify_pairs(grey, photo, sc.observations, frames, sc.pairs)
+    first = verify_pairs(_greys(ws, photos), photo, sc.observations, frames, sc.pairs)
     return replace(sc, appearance=_appearance(first.tried, first.alike))
+
+
+def _greys(ws: Workspace, photos: list) -> list:
+    """The workspace's ``photos`` as 8-bit grey (H, W) images, decoded one at a time: ECC takes
+    8-bit images as they are (it works in float inside, the same alignments), and 50 photos of
+    24 MP are then 1.2 GB, not 8 GB of colour and float copies."""
+    import cv2
+
+    return [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) for im in LazyImages(ws.photo_dir, photos)]
 
 
 def widened_inputs(ws: Workspace, sc: ScenarioInputs, labels, photos: list) -> ScenarioInputs | None:
@@ -298,8 +306,7 @@ def widened_inputs(ws: Workspace, sc: ScenarioInputs, labels, photos: list) -> S
     them all; None when the search adds no pair."""
     from .pairs import AffinePairs, affine_invariant_pairs, drop_excluded
 
-    _, images, _ = list_images(ws.image_dir)
-    found = affine_invariant_pairs(images, sc.names, sc.observations, labels)
+    found = affine_invariant_pairs(LazyImages(ws.photo_dir, photos), sc.names, sc.observations, labels)
     found = drop_excluded(found, sc.observations, sc.names, labels.excluded)
     taken_a, taken_b = set(sc.pairs[:, 0].tolist()), set(sc.pairs[:, 1].tolist())
     new = np.array([(i, j) for i, j in found.pairs if i not in taken_a and j not in taken_b], int).reshape(-1, 2)
