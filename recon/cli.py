@@ -82,11 +82,29 @@ def _cmd_stage(args) -> int:
     return 0
 
 
+def _dense_request(args):
+    """The DenseRequest of the options of ``recon dense`` and ``recon run --dense``."""
+    from .photos.dense import DenseOptions, DenseRequest
+
+    return DenseRequest(options=DenseOptions(max_image_size=args.dense_size), mask=args.dense_mask, mesh=args.mesh)
+
+
+def _cmd_dense(args) -> int:
+    from .photos import pipeline
+
+    ws = _workspace(args)
+    path = pipeline.stage_dense(ws, args.force, _dense_request(args))
+    pipeline.stage_export(ws)  # report.json and report.html show the dense cloud
+    print(f"dense: {path}")
+    return 0
+
+
 def _cmd_run(args) -> int:
     from .photos.pipeline import run_workspace
 
     ws = _workspace(args)
-    report = run_workspace(ws, colmap=not args.no_colmap, force=args.force)
+    report = run_workspace(ws, colmap=not args.no_colmap, force=args.force,
+                           dense=_dense_request(args) if args.dense else None)
     _print_summary(report, ws.out)
     return 0
 
@@ -135,6 +153,10 @@ def _print_summary(report: dict, out: str) -> None:
                 pp_sigma = f" ({sigma:.1f} σ)" if sigma is not None else ""
                 print(f"vs ground truth, {who}: focal {100 * g[who]['focal_rel_error']:.2f} %, principal point "
                       f"{g[who]['principal_point_error_px']:.1f} px{pp_sigma}{extra}")
+    if "dense" in report:
+        d = report["dense"]
+        print(f"dense: {d['num_points']} points from {len(d['pairs'])} pairs in {d['seconds']:.1f} s "
+              f"({', '.join(d['files'])})")
     with_colmap = "K" in report.get("colmap", {})
     print(f"results in {out}/ (points.ply, model/, model_text/, report.json, report.html" + (", colmap/)" if with_colmap else ")"))
 
@@ -158,6 +180,8 @@ def _write_json_atomic(path: str, data: dict) -> None:
 
 #: the stages, each a subcommand of its own: what it makes
 STAGE_HELP = {
+    "photos": "the photos checked and written upright into OUT/.work/photos/ (EXIF orientation applied, HEIC "
+              "converted, the same file once, subfolders left out), where every later stage reads them",
     "features": "COLMAP SIFT features into OUT/.work/database.db",
     "match": "verified matching in the workspace database (--matcher exhaustive|sequential|vocab_tree)",
     "reconstruct": "tracks, A/B pairs and the stratified reconstruction (OUT/.work/reconstruction.npz)",
@@ -181,6 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_label(sub)
     for name, text in STAGE_HELP.items():
         _add_stage(sub, name, text)
+    _add_dense(sub)
     return p
 
 
@@ -226,13 +251,45 @@ def _add_run(sub) -> None:
         "(the two objects' outlines): COLMAP SIFT features and matches, automatic A/B point pairs (for "
         "the vanishing scenario: the drawn lines, or lines found inside polygon A when none are drawn), the "
         "stratified reconstruction, COLMAP's own reconstruction for comparison, and exports "
-        "(OUT/points.ply, OUT/model/, OUT/model_text/, OUT/colmap/, OUT/report.json). Stages whose "
-        "output is newer than their inputs are skipped.",
+        "(OUT/points.ply, OUT/model/, OUT/model_text/, OUT/colmap/, OUT/report.json). Every input is checked "
+        "first, and all problems are reported at once. Stages whose output was made from the same inputs "
+        "(by content) and settings are skipped. One run at a time per OUT: a second one refuses.",
     )
     _scene_arguments(r)
     r.add_argument("--no-colmap", action="store_true", help="skip COLMAP's reference reconstruction")
+    r.add_argument("--dense", action="store_true", help="run the dense stage too (see `recon dense`)")
+    _dense_arguments(r)
     _verbose_argument(r)
     r.set_defaults(func=_cmd_run)
+
+
+def _add_dense(sub) -> None:
+    d = sub.add_parser(
+        "dense",
+        help="stage: dense metric point cloud OUT/dense.ply from recon's cameras (after `recon run`)",
+        description="Dense point cloud from recon's calibrated cameras: stereo pairs chosen by baseline and "
+        "viewing angle, undistorted and rectified with recon's K and k1, matched by OpenCV's semi-global block "
+        "matcher with a left-right check, the depth maps fused with Open3D (points two depth maps agree on, "
+        "voxel down-sampling, outlier removal, normals) into OUT/dense.ply; with --mesh a Poisson mesh "
+        "OUT/mesh.ply. report.json and report.html are refreshed to show it. Skipped when its output is newer "
+        "than its inputs (unless --force).",
+    )
+    _scene_arguments(d)
+    _dense_arguments(d)
+    _verbose_argument(d)
+    d.set_defaults(func=_cmd_dense)
+
+
+def _dense_arguments(r) -> None:
+    """The options of the dense stage (``recon dense`` and ``recon run --dense``)."""
+    from .photos.dense import MASKS, DenseOptions
+
+    r.add_argument("--dense-mask", choices=MASKS, default="none",
+                   help="dense matching everywhere (none, the default) or only inside the labelled polygons (objects)")
+    r.add_argument("--mesh", action="store_true", help="dense: a Poisson mesh too (OUT/mesh.ply)")
+    r.add_argument("--dense-size", type=_positive_int, default=DenseOptions().max_image_size, metavar="PX",
+                   help="dense: photos are reduced to this longer side before matching (default %(default)s; larger "
+                   "is denser and slower)")
 
 
 def _add_label(sub) -> None:
@@ -257,7 +314,7 @@ def _add_label(sub) -> None:
 
 def _add_stage(sub, name: str, text: str) -> None:
     st = sub.add_parser(name, help=f"stage: {text}", description=f"One stage of `recon run`: {text}. "
-                        "Skipped when its output is newer than its inputs (unless --force).")
+                        "Skipped when its output was made from the same inputs (by content) and settings (unless --force).")
     _scene_arguments(st)
     _verbose_argument(st)
     st.set_defaults(func=_cmd_stage)
@@ -296,19 +353,27 @@ def _scene_arguments(r) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Run one command. Exit codes: 0 done, 2 refused (a :class:`ReconError`: bad input or
     degenerate geometry, with what to change), 1 an internal error (a bug: one line, the
-    traceback with -v), 130 interrupted."""
+    traceback with -v), 130 interrupted (Ctrl-C), 143 terminated (SIGTERM). Interrupted or
+    terminated, a stage leaves no temporary file and the workspace keeps its last complete
+    result."""
+    from .photos.interrupts import Terminated, install_handlers
+
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
+    install_handlers(after_pycolmap=args.command != "simulate")
     try:
         return args.func(args)
     except ReconError as e:
         print(f"recon: error: {e.message} [{e.reason}]", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("recon: interrupted", file=sys.stderr)
+        print("recon: interrupted (Ctrl-C); the output folder keeps its last complete result", file=sys.stderr)
         return 130
+    except Terminated:
+        print("recon: terminated (SIGTERM); the output folder keeps its last complete result", file=sys.stderr)
+        return 143
     except Exception as e:  # noqa: BLE001  never a traceback for the user: one line, the rest with -v
         where = getattr(e, "recon_stage", args.command)
         print(f"recon: internal error in stage {where}: {type(e).__name__}: {e}; rerun with -v for the traceback",
