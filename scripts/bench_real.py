@@ -112,7 +112,7 @@ def herzjesu_rows(data: str, out_dir: str, tmp: str) -> list[str]:
     """The Herz-Jesu table (see the module docstring)."""
     K_true = np.loadtxt(os.path.join(data, "K.txt"))
     rows = ["| Herz-Jesu-P8 | views | lines | fu, fv (vs K.txt) | principal point: error | max rotation error "
-            "(aligned) | max centre error (of spread) | recon's 1 σ: f, u0, v0 px | result, seconds |",
+            "(aligned) | max centre error (of spread) | recon's 1 σ: f, u0, v0 px | result |",
             "|---|---|---|---|---|---|---|---|---|"]
     for views_name, views, labels_file in HERZJESU_SETS:
         first = None
@@ -132,7 +132,7 @@ def herzjesu_rows(data: str, out_dir: str, tmp: str) -> list[str]:
             first = first or out
             g = rep["ground_truth"]
             rows.append(herzjesu_row("recon", views_name, lines, np.array(rep["K"]), K_true, g["recon"], std_text(rep),
-                                     f"solved, {rep['timings']['recon_total']:.0f} s"))
+                                     "solved"))
             if found:
                 for key, what in (("colmap", "COLMAP (focal, k refined)"),
                                   ("colmap_pp_refined", "COLMAP (focal, k, principal point refined)")):

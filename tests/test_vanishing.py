@@ -203,8 +203,8 @@ def test_too_few_lines_are_refused(building, tmp_path):
 HERZJESU = os.path.join(real_data(), "strecha_herzjesu_p8")
 HERZJESU_LABELS = os.path.join(os.path.dirname(__file__), "data", "strecha_herzjesu_p8", "labels.json")
 #: issue 19's targets on Herz-Jesu-P8 views 0000-0003 (3072×2048, K.txt calibrated to a fraction
-#: of a pixel), lines found by recon inside polygon A / the shipped drawn lines; measured: 0.23 %,
-#: 4.6 px and 0.30 %, 5.6 px, rotations within 0.06° (recon's own 1 σ of the principal point is
+#: of a pixel), lines found by recon inside polygon A / the shipped drawn lines; measured: 0.24 %,
+#: 4.8 px and 0.30 %, 5.6 px, rotations within 0.06° (recon's own 1 σ of the principal point is
 #: 1.2 px, the adjustment's σ assumes independent keypoint errors)
 HERZJESU_FOUND = {"focal": 0.01, "principal_point_px": 12.0}
 HERZJESU_DRAWN = {"focal": 0.005, "principal_point_px": 8.0}
