@@ -397,7 +397,8 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
         report["dense"] = dense
     with open(os.path.join(tmp, "report.json"), "w") as f:
         json.dump(report, f, indent=2)
-    labels = checked_labels(ws, [str(n) for n in rec["names"]], model.size, _photos(ws).get("duplicates", {}))
+    photos = _photos(ws)  # every photo: a moving scene's labels name its after/ photos, not views
+    labels = checked_labels(ws, photos["names"], model.size, photos.get("duplicates", {}))
     _write_page(os.path.join(tmp, "report.html"), report, labels, rec, model, images,
                 dense_preview(ws) if dense else None)
     commit(ws, "export", inputs, [(os.path.join(tmp, name), ws.path(name)) for name in EXPORTED])
