@@ -74,6 +74,52 @@ OUTCOMES = ("correct", "refused", "WRONG", "traceback", "timeout")
 REFUSAL = re.compile(r"^recon: error: (.*) \[([a-z0-9_]+)\]\s*$")
 
 
+#: a face of A (and its copy on B) can give pairs when it is seen in at least two views at an
+#: incidence of at most MATCHABLE_INCIDENCE_DEG (affine-invariant matching simulates tilts to
+#: about 80°; the renders' prints blur past 70°) and covers at least MATCHABLE_AREA of the image
+MATCHABLE_INCIDENCE_DEG = 70.0
+MATCHABLE_AREA = 0.005
+
+
+def matchable_faces(truth: dict) -> list[int] | None:
+    """The faces k (0-5: the box's coordinate planes x=0, y=0, z=0, x=1, y=1, z=1 in the frame
+    of its corners) whose print can be matched between A and B: each of the two copies seen in
+    two views or more (see MATCHABLE_INCIDENCE_DEG, MATCHABLE_AREA). Pairs on fewer than two
+    faces lie on one plane, which does not determine the 3-D map (ZWH05 needs points in general
+    position). None for scenes without boxes (vanishing)."""
+    if "A_corners" not in truth or "B_corners" not in truth:
+        return None
+    K = np.array(truth["K"], float)
+    width, height = truth["image_size"]
+    cams = [(np.array(c["cam_from_world_R"], float), np.array(c["cam_from_world_t"], float))
+            for c in truth["cameras"]]
+
+    def views_seeing(C: np.ndarray, corners: list) -> int:
+        P = C[corners]
+        centre = P.mean(0)
+        normal = np.linalg.svd(P - centre)[2][-1]
+        normal *= np.sign(normal @ (centre - C.mean(0)))
+        count = 0
+        for R, t in cams:
+            ray = -R.T @ t - centre
+            if normal @ ray < np.cos(np.radians(MATCHABLE_INCIDENCE_DEG)) * np.linalg.norm(ray):
+                continue
+            x = K @ (R @ P.T + t[:, None])
+            q = (x[:2] / x[2]).T[[0, 1, 3, 2]]  # the face's corners in order around it
+            area = 0.5 * abs(q[:, 0] @ np.roll(q[:, 1], 1) - q[:, 1] @ np.roll(q[:, 0], 1))
+            c = q.mean(0)
+            count += area >= MATCHABLE_AREA * width * height and 0 <= c[0] < width and 0 <= c[1] < height
+        return count
+
+    A, B = np.array(truth["A_corners"], float), np.array(truth["B_corners"], float)
+    faces = []
+    for k in range(6):
+        corners = [i for i in range(8) if (i >> (k % 3)) & 1 == (k >= 3)]
+        if views_seeing(A, corners) >= 2 and views_seeing(B, corners) >= 2:
+            faces.append(k)
+    return faces
+
+
 def scene_folder(out: str, size, seed: int) -> str:
     return os.path.join(out, "scenes", f"{size[0]}x{size[1]}", f"seed-{seed:07d}")
 
@@ -174,7 +220,8 @@ def bench_scene(out: str, seed: int, kind: str, size, timeout: float | None, kee
     with open(os.path.join(scene, "scene.json")) as f:
         summary = json.load(f)
     with open(os.path.join(scene, "ground_truth.json")) as f:
-        K_true = np.array(json.load(f)["K"], float)
+        truth = json.load(f)
+    K_true = np.array(truth["K"], float)
     run_dir = os.path.join(out, "runs", f"{size[0]}x{size[1]}", f"seed-{seed:07d}")
     run = run_recon(scene, run_dir, summary["recon_args"], timeout)
     report_path = os.path.join(run_dir, "out", "report.json")
@@ -188,7 +235,7 @@ def bench_scene(out: str, seed: int, kind: str, size, timeout: float | None, kee
     return {"seed": seed, "kind": kind, "scenario": summary["scenario"], "expect": summary["expect"],
             "expected_reasons": summary["expected_reasons"], "parameters": summary["parameters"],
             "seconds": round(run["seconds"], 1), "cpu_seconds": round(run["cpu_seconds"], 1),
-            "returncode": run["returncode"], "scene": scene,
+            "returncode": run["returncode"], "scene": scene, "matchable_faces": matchable_faces(truth),
             **classify(summary, run, report, K_true)}
 
 
@@ -222,6 +269,16 @@ def table(records: list[dict]) -> list[str]:
         rows.append(f"Correct on {good} of {len(solvable)} solvable scenes ({100 * good / len(solvable):.0f} %; "
                     f"target ≥ 90 %); WRONG {n['WRONG']} (target 0); traceback {n['traceback']} (target 0); "
                     f"timeout {n['timeout']}.")
+    two = [r for r in solvable if r.get("matchable_faces") is None or len(r["matchable_faces"]) >= 2]
+    if solvable:
+        good = sum(r["outcome"] == "correct" for r in two)
+        one = Counter(r["outcome"] for r in solvable if r not in two)
+        rows.append(f"Of the solvable scenes, {len(two)} show two faces or more that can be matched between A and B "
+                    f"(each copy seen in two views at ≤ {MATCHABLE_INCIDENCE_DEG:.0f}° incidence and ≥ "
+                    f"{100 * MATCHABLE_AREA:.1f} % of the image; vanishing scenes counted): correct on {good} of "
+                    f"{len(two)} ({100 * good / max(len(two), 1):.0f} %). In the other {len(solvable) - len(two)} "
+                    f"every pair lies on one face in practice (correct {one['correct']}, refused "
+                    f"{one['refused']}, WRONG {one['WRONG']}).")
     rows.append(f"recon's CPU time over all scenes: {sum(r['cpu_seconds'] for r in records) / 60:.0f} min (all "
                 "threads; on N idle cores the set takes about that over N).")
     return rows
@@ -230,7 +287,7 @@ def table(records: list[dict]) -> list[str]:
 def write_records(records: list[dict], out: str, suffix: str = "") -> None:
     with open(os.path.join(out, f"scenes{suffix}.json"), "w") as f:
         json.dump(records, f, indent=1)
-    cols = ["seed", "kind", "scenario", "expect", "outcome", "seconds", "cpu_seconds", "returncode", "focal_error",
+    cols = ["seed", "kind", "scenario", "expect", "matchable_faces", "outcome", "seconds", "cpu_seconds", "returncode", "focal_error",
             "principal_point_error_px", "reason", "reason_expected", "stderr_last_line", "parameters"]
     with open(os.path.join(out, f"scenes{suffix}.csv"), "w", newline="") as f:
         w = csv.writer(f)
@@ -260,7 +317,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per recon run, 0 for none (default 1800)")
     ap.add_argument("--out", default="out/robustness", help="output folder (default out/robustness)")
     ap.add_argument("--keep-workspaces", action="store_true", help="keep each run's recon output folder")
+    ap.add_argument("--tabulate", nargs="+", metavar="JSON",
+                    help="no runs: the table of these scenes*.json records together (the last record of a seed wins)")
     a = ap.parse_args(argv)
+    if a.tabulate:
+        return tabulate(a.tabulate, a.out, a.size)
     if a.scenes < 1 or a.jobs < 1:
         ap.error("--scenes and --jobs must be at least 1")
     numbers = a.only if a.only else range(len(SCHEDULE) if a.quick else a.scenes)
@@ -294,6 +355,30 @@ def main(argv: list[str] | None = None) -> int:
     emit_table([title, "", *rows], a.out, f"robustness{suffix}.md")
     bad = sum(r["outcome"] in ("WRONG", "traceback") for r in records)
     return 1 if bad else 0
+
+
+def tabulate(paths: list[str], out: str, size) -> int:
+    """The table of earlier runs' records (``scenes*.json``), later files overriding earlier
+    ones seed by seed, into OUT/robustness-combined.md; exit status as a run's."""
+    by_seed = {}
+    for path in paths:
+        with open(path) as f:
+            for r in json.load(f):
+                # the scene beside the records (their paths are relative to where that run started)
+                r["scene"] = os.path.join(os.path.dirname(os.path.abspath(path)), "scenes",
+                                          *os.path.normpath(r["scene"]).split(os.sep)[-2:])
+                by_seed[r["seed"]] = r
+    records = [by_seed[k] for k in sorted(by_seed)]
+    for r in records:
+        if "matchable_faces" not in r:
+            with open(os.path.join(r["scene"], "ground_truth.json")) as f:
+                r["matchable_faces"] = matchable_faces(json.load(f))
+    os.makedirs(out, exist_ok=True)
+    write_records(records, out, "-combined")
+    title = f"Robustness benchmark, {len(records)} scenes (seeds {records[0]['seed']}-{records[-1]['seed']}), " \
+            f"{size[0]}×{size[1]}"
+    emit_table([title, "", *table(records)], out, "robustness-combined.md")
+    return 1 if any(r["outcome"] in ("WRONG", "traceback") for r in records) else 0
 
 
 if __name__ == "__main__":
