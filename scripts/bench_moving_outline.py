@@ -19,7 +19,7 @@ from benchlib import emit_table
 from recon.photos.colmap_db import read_features
 from recon.photos.labels import load_labels
 from recon.photos.moving import BEFORE, missing_outlines, propose_outlines
-from recon.photos.images import list_images
+from recon.photos.photoset import list_images
 from recon.photos.pairs import inside
 from recon.photos.pipeline import stage_features, stage_match
 from recon.photos.workspace import Workspace

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from recon import ReconError
-from recon.photos.images import list_images
+from recon.photos.photoset import list_images
 from recon.photos.pipeline import run
 from recon.photos.render import make_moving
 

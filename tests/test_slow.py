@@ -45,7 +45,7 @@ def test_sceaux_mirror_agrees_with_colmap_and_nominal_K(tmp_path):
     import numpy as np
 
     from recon.photos.labels import load_labels
-    from recon.photos.images import list_images
+    from recon.photos.photoset import list_images
     from recon.photos.pipeline import run
 
     if not os.path.isdir(SCEAUX):

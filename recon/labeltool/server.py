@@ -50,7 +50,7 @@ class Scene:
 def open_scene(scene_dir: str | None, images: str | None = None, labels: str | None = None,
                out: str | None = None) -> Scene:
     """Check the scene's images and say where its labels go; raises ReconError on bad input."""
-    from ..photos.images import list_images
+    from ..photos.photoset import list_images
 
     if scene_dir is None and images is None:
         raise ReconError("missing_images", "Give a scene folder (holding images/) or --images DIR.")

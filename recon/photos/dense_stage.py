@@ -31,7 +31,7 @@ def stage_dense(ws: Workspace, force: bool = False, request=None, ground_truth: 
     OUT/dense.ply, its summary into ``.work/dense.json``; skipped when its stamp is of this
     reconstruction, these photos, the same request and ground truth. Returns dense.ply's path."""
     from .dense import DenseRequest
-    from .pipeline import stage_photos
+    from .photos_stage import stage_photos
 
     request = request or DenseRequest()
     stage_photos(ws, quiet=True)  # the photos as they are now, upright in the workspace

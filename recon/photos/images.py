@@ -236,16 +236,3 @@ class LazyImages:
 
     def __iter__(self):
         return (self[k] for k in range(len(self)))
-
-
-def list_images(image_dir: str, *, read: bool = True):
-    """The photos a run uses (:func:`recon.photos.photoset.photo_set`: the same file once):
-    sorted names, the images (BGR upright, decoded when used; None each when ``read`` is
-    False) and their common size (width, height). Refuses photos that do not decode or differ
-    in size."""
-    from .photoset import photo_set, raise_problems
-
-    ps = photo_set(image_dir)
-    raise_problems(ps.problems)
-    images = LazyImages(image_dir, ps.names, as_taken=True) if read else [None] * len(ps.names)
-    return ps.names, images, ps.size

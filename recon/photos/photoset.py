@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import ReconError
-from .images import encode_png, inspect_photo, is_before_after, list_photos, read_photo, upright_exif
+from .images import LazyImages, encode_png, inspect_photo, is_before_after, list_photos, read_photo, upright_exif
 
 #: the version of what the photos stage writes: a change redoes it (and what follows) everywhere
 NORMALISED_VERSION = 1
@@ -229,3 +229,14 @@ def near_duplicates(features, groups: list | None = None) -> dict:
         if np.median(moved) < limit:
             dropped[j] = i
     return dropped
+
+
+def list_images(image_dir: str, *, read: bool = True):
+    """The photos a run uses (:func:`photo_set`: the same file once):
+    sorted names, the images (BGR upright, decoded when used; None each when ``read`` is
+    False) and their common size (width, height). Refuses photos that do not decode or differ
+    in size."""
+    ps = photo_set(image_dir)
+    raise_problems(ps.problems)
+    images = LazyImages(image_dir, ps.names, as_taken=True) if read else [None] * len(ps.names)
+    return ps.names, images, ps.size

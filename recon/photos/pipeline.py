@@ -24,7 +24,7 @@ export     points.ply, model/, model_text/,             reconstruct (and compare
 
 This module holds the stages and :func:`run`, which chains them; the work of each is in the
 modules they call: :mod:`~recon.photos.inputs` (the check before any work),
-:mod:`~recon.photos.photoset` (photos), :mod:`~recon.photos.colmap_db`,
+:mod:`~recon.photos.photos_stage` and :mod:`~recon.photos.photoset` (photos), :mod:`~recon.photos.colmap_db`,
 :mod:`~recon.photos.scenarios` and :mod:`~recon.photos.solve` (reconstruct),
 :mod:`~recon.photos.reference` (colmap), :mod:`~recon.photos.compare`,
 :mod:`~recon.photos.export`, :mod:`~recon.photos.report` and :mod:`~recon.photos.report_html`;
@@ -43,11 +43,12 @@ import numpy as np
 
 from ..errors import ReconError
 from .dense_stage import dense_preview, dense_summary, stage_dense  # noqa: F401  (a stage of this module's)
+from .photos_stage import stage_photos
 from .images import LazyImages, is_before_after
-from .inputs import check_inputs, checked_labels, labelled_names
+from .inputs import check_inputs, checked_labels
 from .interrupts import start_child_server
 from .labels import read_labels_document, restricted
-from .photoset import left_out_warnings, manifest, photo_set, raise_problems, read_manifest, write_photos
+from .photoset import left_out_warnings, read_manifest
 from .scenarios import (check_scenario, compared_inputs, refined_inputs, scenario_inputs, verified_pairs,
                         widened_inputs)
 from .solve import save_solution, solve_scene
@@ -84,40 +85,6 @@ def _needs(ws: Workspace, before: str, maker: str | None = None) -> str:
         raise ReconError("missing_stage", f"The {before} stage has not run in {ws.out}; run `recon {maker or before}` "
                                           "first (or `recon run`).")
     return key
-
-
-@stage("photos")
-def stage_photos(ws: Workspace, force: bool = False, *, quiet: bool = False) -> str:
-    """The photos upright into ``.work/photos/`` (each file once; subfolders left out) and
-    ``.work/photos.json``; returns the folder. Every later stage reads the photos there; the
-    features and colmap stages run this one first, ``quiet`` (no lines when it is current)."""
-    document = None
-    try:
-        document = read_labels_document(ws.labels_path)
-    except ReconError:  # the photos do not need labels (recon label runs this before there are any)
-        pass
-    ps = photo_set(ws.image_dir, labelled_names(document))
-    raise_problems(ps.problems)
-    inputs = ps.inputs()
-    listed = ws.work_path("photos.json")
-    current = not force and is_current(ws, "photos", inputs, [ws.photo_dir, listed])
-    if not (current and quiet):
-        for warning in ps.warnings():
-            say(f"photos: WARNING: {warning}")
-    if current:
-        if not quiet:
-            say("photos: current, skipped")
-        return ws.photo_dir
-    say(f"photos: {len(ps.names)} photos into the workspace, upright ...")
-    os.makedirs(ws.work, exist_ok=True)
-    tmp = ws.photo_dir + ".tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
-    os.makedirs(tmp)
-    write_photos(ps, tmp)
-    with open(listed + ".tmp", "w") as f:
-        json.dump(manifest(ps), f, indent=1)
-    commit(ws, "photos", inputs, [(tmp, ws.photo_dir), (listed + ".tmp", listed)])
-    return ws.photo_dir
 
 
 @stage("features")
