@@ -97,10 +97,12 @@ def scene_pairs(ws: Workspace, labels, names: list, *, search: bool = True):
     from .colmap_db import read_features
     from .pairs import (AffinePairs, correspondences_from_polygons, distinct_groups, drop_excluded,
                         object_faces, split_cross_object_matches)
+    from .object_matches import with_object_matches
     from .tracks import build_tracks
 
     features = read_features(ws.work_path("database.db"), names)
     scene_features, cross = split_cross_object_matches(features, labels)
+    scene_features = with_object_matches(scene_features, labels)  # what A's copy hid from COLMAP's ratio test
     tracks = build_tracks(scene_features)
     found = (correspondences_from_polygons(scene_features, tracks, labels, cross_matches=cross) if search
              else AffinePairs(np.zeros((0, 2), int), []))
