@@ -948,22 +948,27 @@ def run(
     principal_point_pixels(principal_point, size)
     ws = Workspace(image_dir, labels_path, out, camera_model, intrinsics, verbose, matcher, overlap, vocab_tree, refine,
                    principal_point)
-    _import_in_background("open3d")  # 0.6 s of imports (its web visualiser), needed by export only
-    stage_features(ws, force)
-    stage_match(ws, force)
-    stage_reconstruct(ws, force)
-    if colmap:
-        stage_colmap(ws, force)
-        stage_compare(ws, force)
-    path = stage_export(ws, force, ground_truth)
+    loading = _import_in_background("open3d")  # 0.6 s of imports (its web visualiser), needed by export only
+    try:
+        stage_features(ws, force)
+        stage_match(ws, force)
+        stage_reconstruct(ws, force)
+        if colmap:
+            stage_colmap(ws, force)
+            stage_compare(ws, force)
+        path = stage_export(ws, force, ground_truth)
+    finally:
+        # the process must not end while open3d loads (every stage current, or one refusing):
+        # the interpreter then aborts, or exits 1 after open3d's allocator report
+        loading.join()
     with open(path) as f:
         return json.load(f)
 
 
-def _import_in_background(module: str) -> None:
+def _import_in_background(module: str):
     """Start importing ``module`` in a daemon thread, so that a later ``import`` finds it loaded
-    (or waits for the import lock) instead of paying for it then. A failure is left for the real
-    import to report."""
+    (or waits for the import lock) instead of paying for it then; returns the thread. A failure
+    is left for the real import to report."""
     import importlib
     import threading
 
@@ -973,7 +978,9 @@ def _import_in_background(module: str) -> None:
         except Exception:  # reported by the import that needs it
             pass
 
-    threading.Thread(target=load, name=f"import {module}", daemon=True).start()
+    thread = threading.Thread(target=load, name=f"import {module}", daemon=True)
+    thread.start()
+    return thread
 
 
 def _check_scenario(labels, photos: list[str] | None = None) -> None:
