@@ -224,14 +224,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="outline objects A and B in the browser and save labels.json",
         description="Start a local web page (127.0.0.1 only) showing the scene's images: draw, move and "
         "delete the polygons of objects A and B, choose the scenario, click manual point pairs (with "
-        "zoom), run the automatic pair search and remove wrong pairs, and save labels.json (validated, "
-        "written atomically). The search reuses and fills the same workspace as `recon run` "
-        "(SCENE_DIR/out unless --out).",
+        "zoom), run the automatic pair search and remove wrong pairs, save labels.json (validated, "
+        "written atomically) and run `recon run` on it. The search and the run use the same workspace "
+        "as `recon run` with the same arguments (SCENE_DIR/out unless --out), so each reuses the "
+        "other's stages.",
     )
     lb.add_argument("scene", nargs="?", metavar="SCENE_DIR", help="folder with images/ (labels.json is written there)")
     lb.add_argument("--images", metavar="DIR", help="image folder, instead of SCENE_DIR/images")
     lb.add_argument("--labels", metavar="FILE", help="labels file to read and write, instead of SCENE_DIR/labels.json")
-    lb.add_argument("--out", help="workspace of the automatic pair search (default: SCENE_DIR/out)")
+    lb.add_argument("--out", help="output folder and workspace, as for `recon run` (default: SCENE_DIR/out): the "
+                    "pair search and the Run button use it")
     lb.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default: a free one)")
     lb.add_argument("--no-browser", action="store_true", help="print the address only; do not open a browser")
     lb.set_defaults(func=_cmd_label)

@@ -3,27 +3,16 @@
 import json
 import os
 import shutil
-import threading
 
 import numpy as np
 import pytest
 
 from recon import ReconError
-from recon.labeltool.server import create_app, open_scene, serve
+from recon.labeltool.server import create_app, open_scene
 from recon.photos.labels import load_labels
 
-#: a click lands within one screen pixel of the requested image pixel: at the fitted zoom of an
-#: 800×600 image in the test's viewport that is under 1 image pixel
-CLICK_TOL_PX = 1.0
-CHROMIUM = os.environ.get("RECON_CHROMIUM", "/usr/bin/chromium")
-
-
-@pytest.fixture
-def fresh_scene(scene, tmp_path):
-    """The rendered scene's images without labels.json."""
-    d = tmp_path / "fresh"
-    shutil.copytree(scene / "images", d / "images")
-    return d
+from .labelpage import (CLICK_TOL_PX, SIZES, browser, click_image, fresh_scene, open_page,  # noqa: F401 (fixtures)
+                        served, settled, status)
 
 
 @pytest.fixture
@@ -84,9 +73,10 @@ class TestServer:
 
     @pytest.mark.parametrize("doc, words", [
         (_doc(scenario="teleport"), "scenario"),
-        (_doc({"A": [[1, 1], [5, 5]]}), "images/0/polygons/A"),
+        (_doc({"A": [[1, 1], [5, 5]]}), "Polygon A in view01.jpg has 2 vertices; give it three or more"),
         (_doc({"A": [[1, 1], [5000, 5], [9, 90]]}), "outside"),
-        (_doc(pairs=[{"A": {"view01.jpg": [1, 2]}, "B": {"view01.jpg": [3, 4], "view02.jpg": [5, 6]}}]), "pairs/0/A"),
+        (_doc(pairs=[{"A": {"view01.jpg": [1, 2]}, "B": {"view01.jpg": [3, 4], "view02.jpg": [5, 6]}}]),
+         "Pair 1 has its A point in 1 image and its B point in 2 images"),
         (_doc(pairs=[{"A": {"view01.jpg": [1, 2], "nope.jpg": [1, 1]}, "B": {"view01.jpg": [3, 4], "view02.jpg": [5, 6]}}]), "nope.jpg"),
     ])
     def test_invalid_labels_are_400_and_not_written(self, client, doc, words):
@@ -101,7 +91,7 @@ class TestServer:
                            "B": {"view01.jpg": [450, 60], "view03.jpg": [460, 70]}}])
         r = c.post("/api/labels", json=doc)
         assert r.status_code == 200, r.get_json()
-        labels = load_labels(str(d / "labels.json"), {f"view0{k}.jpg": (800, 600) for k in range(1, 6)})
+        labels = load_labels(str(d / "labels.json"), SIZES)
         assert labels.scenario == "affine" and np.allclose(labels.polygons["view01.jpg"]["B"][2], [600, 200])
         assert np.allclose(labels.pairs[0][1]["view03.jpg"], [460, 70])
         assert [n for n in os.listdir(d) if n.endswith(".tmp")] == []
@@ -196,67 +186,17 @@ def _search(c, doc, timeout=120.0, key="pairs"):
 
 # ---- in a real browser ------------------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    if not os.path.exists(CHROMIUM):
-        pytest.fail(f"{CHROMIUM} is missing: `make test` installs Debian's chromium (scripts/install_system_deps.sh --browser)")
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
-        yield b
-        b.close()
-
-
-@pytest.fixture
-def served():
-    """Start `recon label` on a free port for a scene; yields a function scene -> URL."""
-    servers = []
-
-    def start(scene_obj):
-        ready = threading.Event()
-        box = {}
-
-        def on_ready(url, server):
-            box.update(url=url, server=server)
-            ready.set()
-
-        threading.Thread(target=serve, args=(scene_obj,), kwargs={"open_browser": False, "ready": on_ready},
-                         daemon=True).start()
-        assert ready.wait(10)
-        servers.append(box["server"])
-        return box["url"]
-
-    yield start
-    for s in servers:
-        s.shutdown()
-
-
-def _page(browser, url):
-    page = browser.new_page(viewport={"width": 1400, "height": 900})
-    errors = []
-    page.on("pageerror", lambda e: errors.append(str(e)))
-    page.goto(url)
-    page.wait_for_selector("body[data-ready='1']")
-    return page, errors
-
-
-def _click(page, x, y, **kw):
-    cx, cy = page.evaluate(f"recon.imageToClient({x}, {y})")
-    page.mouse.click(cx, cy, **kw)
-
-
 def test_label_in_browser(browser, served, fresh_scene, tmp_path):
     """Draw both polygons, add one manual pair over two images, choose the scenario, save."""
-    page, errors = _page(browser, served(open_scene(str(fresh_scene))))
+    page, errors = open_page(browser, served(open_scene(str(fresh_scene))))
     a = [(150, 200), (350, 190), (360, 420), (160, 450)]
     b = [(450, 200), (650, 190), (660, 420), (460, 450)]
     page.click("#mode-A")
     for x, y in a:
-        _click(page, x, y)
+        click_image(page, x, y)
     page.click("#mode-B")
     for x, y in b:
-        _click(page, x, y)
+        click_image(page, x, y)
     # a vertex dragged: the last vertex of B moves to (470, 440)
     v = page.evaluate("recon.imageToClient(460, 450)")
     w = page.evaluate("recon.imageToClient(470, 440)")
@@ -266,25 +206,25 @@ def test_label_in_browser(browser, served, fresh_scene, tmp_path):
     page.mouse.up()
     b[-1] = (470, 440)
     page.click("#new-pair")
-    _click(page, 250, 300)
+    click_image(page, 250, 300)
     page.click("#mode-pairB")
-    _click(page, 550, 300)
+    click_image(page, 550, 300)
     page.click("#save")  # refused on the page: the pair is in one image only
     page.wait_for_function("document.getElementById('status').className === 'error'")
     assert "two or more" in page.inner_text("#status")
     assert not (fresh_scene / "labels.json").exists()
     page.click("nav#images button[data-index='1']")
     page.click("#mode-pairA")
-    _click(page, 260, 310)
+    click_image(page, 260, 310)
     page.click("#mode-pairB")
-    _click(page, 560, 310)
+    click_image(page, 560, 310)
     page.select_option("#scenario", "similar")
     page.screenshot(path=str(tmp_path / "label.png"))
     page.click("#save")
     page.wait_for_function("document.getElementById('status').className === 'ok'")
     assert errors == []
 
-    labels = load_labels(str(fresh_scene / "labels.json"), {f"view0{k}.jpg": (800, 600) for k in range(1, 6)})
+    labels = load_labels(str(fresh_scene / "labels.json"), SIZES)
     assert labels.scenario == "similar"
     assert list(labels.polygons) == ["view01.jpg"]
     assert np.abs(labels.polygons["view01.jpg"]["A"] - np.array(a)).max() < CLICK_TOL_PX
@@ -299,7 +239,7 @@ def test_label_in_browser(browser, served, fresh_scene, tmp_path):
 def test_review_automatic_pairs_in_browser(browser, served, report, scene, tmp_path):
     """Find pairs on the page, remove one by clicking its line, save: it is excluded."""
     shutil.copy(scene / "labels.json", tmp_path / "labels.json")
-    page, errors = _page(browser, served(open_scene(str(scene), labels=str(tmp_path / "labels.json"))))
+    page, errors = open_page(browser, served(open_scene(str(scene), labels=str(tmp_path / "labels.json"))))
     page.click("#find-pairs")
     page.wait_for_function("recon.state.auto.length > 0", timeout=120_000)
     # the midpoint of the first pair's line in an image that shows both of its ends
@@ -312,8 +252,8 @@ def test_review_automatic_pairs_in_browser(browser, served, report, scene, tmp_p
     }""")
     page.click(f"nav#images button[data-index='{i}']")
     page.click("#mode-prune")
-    _click(page, *mid)
-    assert page.evaluate("recon.state.auto.filter(p => p.removed).length") == 1
+    click_image(page, *mid)
+    assert page.evaluate("recon.state.excluded.length") == 1
     page.screenshot(path=str(tmp_path / "pairs.png"))
     page.click("#save")
     page.wait_for_function("document.getElementById('status').className === 'ok'")
@@ -348,14 +288,14 @@ def test_draw_vanishing_lines_in_browser(browser, served, tmp_path):
     d = tmp_path / "building"
     make_vanishing(str(d), (800, 600), 3, 0)
     kept = json.loads((d / "labels.json").read_text())
-    page, errors = _page(browser, served(open_scene(str(d))))
+    page, errors = open_page(browser, served(open_scene(str(d))))
     assert page.evaluate("Object.keys(recon.state.lines).length") == 3  # loaded from labels.json
     page.click("#mode-line1")
     page.evaluate("recon.state.lines['view01.jpg'][1] = []")  # redraw direction 2 by hand
     segs = [(100, 500, 300, 450), (120, 550, 330, 520)]
     for x1, y1, x2, y2 in segs:
-        _click(page, x1, y1)
-        _click(page, x2, y2)
+        click_image(page, x1, y1)
+        click_image(page, x2, y2)
     page.screenshot(path=str(tmp_path / "lines.png"))
     page.click("#save")
     page.wait_for_function("document.getElementById('status').className === 'ok'")
@@ -393,16 +333,15 @@ def test_page_find_lines_fills_the_three_directions(browser, served, tmp_path):
     src = Path(__file__).resolve().parents[1] / "sample_data" / "facade"
     shutil.copytree(src / "images", tmp_path / "facade" / "images")
     shutil.copy(src / "labels.json", tmp_path / "facade" / "labels.json")
-    page, errors = _page(browser, served(open_scene(str(tmp_path / "facade"))))
+    page, errors = open_page(browser, served(open_scene(str(tmp_path / "facade"))))
     assert page.inner_text("#find-pairs") == "Find lines"
     page.click("#find-pairs")
-    page.wait_for_function("document.getElementById('status').className !== '' && "
-                           "!document.getElementById('status').textContent.startsWith('finding')", timeout=120_000)
-    assert "lines found" in page.inner_text("#status")
+    page.wait_for_function("document.getElementById('progress').className !== ''", timeout=120_000)
+    assert "Lines found" in page.inner_text("#progress")
     counts = page.evaluate("Object.values(recon.state.lines).map((l) => l.map((d) => d.length))")
     assert len(counts) == 3 and all(len(c) == 3 and sum(c) > 20 for c in counts)
     page.keyboard.press("Control+s")
-    page.wait_for_function("document.getElementById('status').textContent.startsWith('saved')")
+    page.wait_for_function("document.getElementById('status').textContent.startsWith('Saved')")
     saved = load_labels(str(tmp_path / "facade" / "labels.json"))
     assert all(sum(len(d) for d in saved.lines[n]) > 20 for n in saved.lines) and len(saved.lines) == 3
     assert not errors

@@ -1,42 +1,60 @@
-"""`recon label`: a local web page to outline objects A and B, click manual pairs and save labels.json.
+"""`recon label`: a local web page to outline objects A and B, click manual pairs, save
+labels.json and run ``recon run`` on it.
 
 The server is a Flask application bound to 127.0.0.1. It serves the page's own assets (in
-``recon/labeltool/static/``), the scene's images (only the names found in ``images/``) and a
-small JSON API:
+``recon/labeltool/static/``), the scene's images (only the names found in ``images/``), the
+report of the last run and a small JSON API:
 
 =========================== ===========================================================
-GET  /api/scene             images (name, size, url), the current labels, the scenarios
-POST /api/labels            validate a labels document and write labels.json atomically
-POST /api/pairs             start the automatic A/B pair search on a labels document
-GET  /api/pairs/<job>       the search's state, message and pairs found
+GET  /api/scene             images (name, size, url), the current labels, the scenarios,
+                            the labels file and the workspace (``out``)
+POST /api/check             a labels document: why it cannot be saved (``problem``) and
+                            why ``recon run`` would refuse it (``refusal``), or nulls
+POST /api/labels            validate a labels document and write labels.json atomically;
+                            ``refusal`` as for /api/check
+POST /api/pairs             start the automatic A/B pair search (the vanishing scenario:
+                            the line search) on a labels document
+POST /api/run               start ``recon run`` on the saved labels, in the workspace
+GET  /api/jobs/<job>        a job's state, its progress lines (``log``), its result
+GET  /api/pairs/<job>       the same (the search's ``pairs`` / ``lines`` at the top level)
+GET  /results/report.html   the workspace's report.html
 =========================== ===========================================================
 
 Every error is JSON ``{"error": message}``: 400 for a body that is not JSON or not a valid
-labels document, 404 for anything outside the page and the scene's images, 413 for a body over
+labels document, 404 for anything outside the page, the scene's images and the report, 409
+while another job runs (or for a run ``recon run`` would refuse), 413 for a body over
 ``max_body`` bytes, 403 for a Host other than 127.0.0.1/localhost (DNS rebinding).
+
+The workspace is ``recon run``'s for the same arguments (``SCENE_DIR/out`` unless ``--out``),
+so the page's searches, its Run button and ``recon run`` in a terminal reuse each other's
+stages.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import sys
+import tempfile
 import threading
 import uuid
 from dataclasses import dataclass
 
 from ..errors import ReconError
+from .jobs import Busy, Jobs, python_command
 
 STATIC = os.path.join(os.path.dirname(__file__), "static")
 #: request bodies larger than this (bytes) are refused with 413; a labels document is a few kB
 MAX_BODY = 2 * 1024 * 1024
 LOCAL_HOSTS = ("127.0.0.1", "localhost")
+JOB_NAMES = {"run": "the run", "pairs": "the pair search", "lines": "the line search"}
 
 
 @dataclass(frozen=True)
 class Scene:
-    """What the tool labels: images (names sorted, common size), the labels file, the workspace
-    the automatic search uses (the same as ``recon run``'s, so its features are reused)."""
+    """What the tool labels: images (names sorted, common size), the labels file, and the
+    workspace and output folder (``recon run``'s for the same arguments)."""
 
     image_dir: str
     labels_path: str
@@ -47,7 +65,8 @@ class Scene:
 
 def open_scene(scene_dir: str | None, images: str | None = None, labels: str | None = None,
                out: str | None = None) -> Scene:
-    """Check the scene's images and say where its labels go; raises ReconError on bad input."""
+    """Check the scene's images and say where its labels and results go, as ``recon run``
+    does for the same arguments; raises ReconError on bad input."""
     from ..photos.pipeline import list_images
 
     if scene_dir is None and images is None:
@@ -55,7 +74,8 @@ def open_scene(scene_dir: str | None, images: str | None = None, labels: str | N
     image_dir = images or os.path.join(scene_dir, "images")
     labels_path = labels or os.path.join(scene_dir or os.path.dirname(os.path.abspath(image_dir)), "labels.json")
     names, _, size = list_images(image_dir, read=False)
-    out = out or os.path.join(scene_dir or os.path.dirname(os.path.abspath(image_dir)), "out")
+    # recon run's rule (cli._scene_paths): SCENE_DIR/out, else beside the labels file
+    out = out or os.path.join(scene_dir or os.path.dirname(os.path.abspath(labels_path)), "out")
     return Scene(os.path.abspath(image_dir), os.path.abspath(labels_path), os.path.abspath(out), tuple(names), size)
 
 
@@ -73,131 +93,40 @@ def _write_atomic(path: str, data: dict) -> None:
     os.replace(tmp, path)
 
 
-class _Jobs:
-    """The automatic pair searches: one at a time, in a background thread."""
-
-    def __init__(self):
-        self.lock = threading.Lock()
-        self.jobs: dict[str, dict] = {}
-        self.running: str | None = None
-
-    def start(self, scene: Scene, labels) -> str:
-        with self.lock:
-            if self.running is not None:
-                return self.running
-            job = uuid.uuid4().hex[:12]
-            self.jobs[job] = {"state": "running", "message": "starting"}
-            self.running = job
-        threading.Thread(target=self._run, args=(job, scene, labels), daemon=True).start()
-        return job
-
-    def _set(self, job: str, **kw) -> None:
-        with self.lock:
-            self.jobs[job].update(kw)
-
-    def _run(self, job: str, scene: Scene, labels) -> None:
-        try:
-            progress = lambda m: self._set(job, message=m)  # noqa: E731
-            if labels.scenario == "vanishing":
-                self._set(job, pairs=[], lines=find_lines(scene, labels, progress=progress))
-            else:
-                self._set(job, pairs=find_pairs(scene, labels, progress=progress))
-            self._set(job, state="done", message="done")
-        except ReconError as e:
-            self._set(job, state="error", message=e.message)
-        except Exception as e:  # noqa: BLE001 - reported to the page, which cannot see the log
-            self._set(job, state="error", message=f"{type(e).__name__}: {e}")
-        finally:
-            with self.lock:
-                self.running = None
-
-    def get(self, job: str) -> dict | None:
-        with self.lock:
-            j = self.jobs.get(job)
-            return dict(j) if j is not None else None
-
-
-def find_lines(scene: Scene, labels, progress=lambda message: None) -> dict:
-    """The lines ``recon reconstruct`` would find for the vanishing scenario (drawn lines
-    ignored; polygon A in every image is the region), as the page draws them.
-
-    Runs (or reuses) the ``features`` and ``match`` stages in the scene's workspace (the tracks
-    give the epipolar geometry that joins one direction across the images).
-
-    Returns
-    -------
-    {image: [[[x1, y1, x2, y2], ...] per direction, three directions]}
-    """
-    import dataclasses
-
-    from ..photos.colmap_db import read_features
-    from ..photos.pipeline import Workspace, detect_lines, stage_features, stage_match
-    from ..photos.tracks import build_tracks
-
-    ws = Workspace(scene.image_dir, scene.labels_path, scene.out)
-    progress("COLMAP SIFT features")
-    stage_features(ws)
-    progress("verified matching")
-    stage_match(ws)
-    progress("line segments and vanishing points")
-    photos = list(scene.names)
-    tracks = build_tracks(read_features(ws.work_path("database.db"), photos))
-    _, found = detect_lines(ws, dataclasses.replace(labels, lines={}), photos, tracks.observations)
-    return found["lines"]
-
-
-def find_pairs(scene: Scene, labels, progress=lambda message: None) -> list[dict]:
-    """The pipeline's automatic A/B pairs for ``labels``, as the page draws them.
-
-    Runs (or reuses) the ``features`` and ``match`` stages in the scene's workspace, then the
-    same search ``recon reconstruct`` does, with the user's exclusions applied.
-
-    Returns
-    -------
-    list of {"tracks": [i, j], "A": {image: [x, y]}, "B": {image: [x, y]}}: where track i (on A)
-    and track j (on B) are seen.
-    """
-    from ..photos.pipeline import Workspace, scenario_inputs, stage_features, stage_match
-
-    ws = Workspace(scene.image_dir, scene.labels_path, scene.out)
-    progress("COLMAP SIFT features")
-    stage_features(ws)
-    progress("verified matching")
-    stage_match(ws)
-    progress("A/B pairs")
-    if labels.scenario == "vanishing":
-        return []  # no A/B pairs: vanishing points and four tracks (see find_lines)
-    sc = scenario_inputs(ws, labels, list(scene.names))
-    # the photo each view's A and B points are seen in (moving: before and after photos)
-    photo = {"A": {m: n for n, m in reversed(list(sc.view_of.items()))}, "B": {m: n for n, m in sc.view_of.items()}}
-    obs = sc.observations
-    out = []
-    for i, j in sc.pairs:
-        seen = {}
-        for g, t in (("A", i), ("B", j)):
-            seen[g] = {photo[g][m]: [round(float(obs[m, t, 0]), 2), round(float(obs[m, t, 1]), 2)]
-                       for m in range(obs.shape[0]) if obs[m, t, 0] == obs[m, t, 0]}
-        out.append({"tracks": [int(i), int(j)], **seen})
-    return out
+def _start_search(jobs: Jobs, scene: Scene, kind: str, document: dict) -> str:
+    """Start the pair (or line) search of :mod:`.worker` on ``document``; returns the job id."""
+    tmp = tempfile.mkdtemp(prefix="recon-label-")
+    doc, result = os.path.join(tmp, "labels.json"), os.path.join(tmp, "result.json")
+    with open(doc, "w") as f:
+        json.dump(document, f)
+    argv = python_command("recon.labeltool.worker", kind, "--images", scene.image_dir, "--labels", scene.labels_path,
+                          "--out", scene.out, "--document", doc, "--result", result)
+    try:
+        return jobs.start(kind, argv, result, cleanup=lambda: shutil.rmtree(tmp, ignore_errors=True))
+    except Busy:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def create_app(scene: Scene, *, max_body: int = MAX_BODY):
-    """The Flask application of ``recon label`` for one scene."""
+    """The Flask application of ``recon label`` for one scene (its jobs in
+    ``app.extensions["recon_jobs"]``)."""
     from flask import Flask, abort, jsonify, request, send_from_directory
     from werkzeug.exceptions import HTTPException
 
-    from ..photos.labels import parse_labels
+    from .checks import parse_document, run_refusal
 
     app = Flask(__name__, static_folder=None)
     app.config["MAX_CONTENT_LENGTH"] = max_body
     app.url_map.merge_slashes = False  # "//etc/passwd" is a 404, not a redirect
     app.json.sort_keys = False
     sizes = {n: scene.size for n in scene.names}
-    jobs = _Jobs()
+    jobs = app.extensions["recon_jobs"] = Jobs()
 
     @app.errorhandler(HTTPException)
     def _error(e):
-        messages = {413: f"request body over {max_body} bytes", 404: "not found: only the page and the scene's images are served"}
+        messages = {413: f"request body over {max_body} bytes",
+                    404: "not found: only the page, the scene's images and the report are served"}
         return jsonify(error=messages.get(e.code, e.description)), e.code
 
     @app.before_request
@@ -205,7 +134,7 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY):
         if request.host.rsplit(":", 1)[0].strip("[]") not in LOCAL_HOSTS:
             abort(403, "recon label answers only to 127.0.0.1 and localhost")
 
-    def body_labels():
+    def body_document() -> dict:
         if request.content_length is not None and request.content_length > max_body:
             abort(413)
         if not request.is_json:
@@ -215,10 +144,23 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY):
             abort(400, "the request body is not valid JSON")
         if not isinstance(data, dict):
             abort(400, "a labels document is a JSON object")
+        return data
+
+    def body_labels():
+        data = body_document()
         try:
-            return data, parse_labels(data, sizes)
+            return data, parse_document(data, sizes)
         except ReconError as e:
             abort(400, e.message)
+
+    def busy(kind: str):
+        return jsonify(error=f"{JOB_NAMES[kind].capitalize()} is still running; wait for it to finish."), 409
+
+    def job_state(job: str) -> dict:
+        j = jobs.get(job)
+        if j is None:
+            abort(404)
+        return {**{k: v for k, v in j.items() if k != "result"}, **j.get("result", {})}
 
     @app.get("/")
     def index():
@@ -234,55 +176,93 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY):
             abort(404)
         return send_from_directory(scene.image_dir, name)
 
+    @app.get("/results/report.html")
+    def report():
+        if not os.path.exists(os.path.join(scene.out, "report.html")):
+            abort(404)
+        return send_from_directory(scene.out, "report.html")
+
     @app.get("/api/scene")
     def scene_info():
-        labels = None
+        labels, problem, refusal = None, None, None
         if os.path.exists(scene.labels_path):
             try:
                 with open(scene.labels_path) as f:
                     labels = json.load(f)
-                parse_labels(labels, sizes)
-                problem = None
+                refusal = run_refusal(parse_document(labels, sizes), scene.names)
             except (json.JSONDecodeError, ReconError) as e:
                 problem = getattr(e, "message", str(e))
                 labels = None
-        else:
-            problem = None
         return jsonify(
-            labels_path=scene.labels_path,
+            labels_path=scene.labels_path, out=scene.out,
             images=[{"name": n, "width": scene.size[0], "height": scene.size[1], "url": f"/images/{n}"}
                     for n in scene.names],
-            labels=labels, labels_problem=problem, scenarios=_scenarios(),
+            labels=labels, labels_problem=problem, refusal=refusal, scenarios=_scenarios(),
+            report="/results/report.html" if os.path.exists(os.path.join(scene.out, "report.html")) else None,
         )
+
+    @app.post("/api/check")
+    def check():
+        data = body_document()
+        try:
+            return jsonify(problem=None, refusal=run_refusal(parse_document(data, sizes), scene.names))
+        except ReconError as e:
+            return jsonify(problem=e.message, refusal=None)
 
     @app.post("/api/labels")
     def save():
-        data, _ = body_labels()
-        data = {"$schema": "https://recon.invalid/labels.schema.json", **{k: v for k, v in data.items() if k != "$schema"}}
+        data, labels = body_labels()
+        data = {"$schema": "https://recon.invalid/labels.schema.json",
+                **{k: v for k, v in data.items() if k != "$schema"}}
         _write_atomic(scene.labels_path, data)
-        return jsonify(saved=scene.labels_path)
+        return jsonify(saved=scene.labels_path, refusal=run_refusal(labels, scene.names))
 
     @app.post("/api/pairs")
     def pairs_start():
-        _, labels = body_labels()
-        return jsonify(job=jobs.start(scene, labels)), 202
+        data, labels = body_labels()
+        kind = "lines" if labels.scenario == "vanishing" else "pairs"
+        try:
+            return jsonify(job=_start_search(jobs, scene, kind, data)), 202
+        except Busy as e:
+            return busy(str(e))
+
+    @app.post("/api/run")
+    def run_start():
+        from ..photos.labels import load_labels
+
+        try:
+            refusal = run_refusal(load_labels(scene.labels_path, sizes), scene.names)
+        except ReconError as e:
+            refusal = f"recon run will refuse these labels: {e.message}"
+        if refusal:
+            return jsonify(error=refusal), 409
+        argv = python_command("recon.cli", "run", "--images", scene.image_dir, "--labels", scene.labels_path,
+                              "--out", scene.out)
+        try:
+            return jsonify(job=jobs.start("run", argv)), 202
+        except Busy as e:
+            return busy(str(e))
+
+    @app.get("/api/jobs/<job>")
+    def job(job):
+        return jsonify(job_state(job))
 
     @app.get("/api/pairs/<job>")
     def pairs_state(job):
-        j = jobs.get(job)
-        if j is None:
-            abort(404)
-        return jsonify(j)
+        return jsonify(job_state(job))
 
     return app
 
 
 def serve(scene: Scene, port: int = 0, open_browser: bool = True, ready=None) -> None:
-    """Serve the tool on 127.0.0.1:``port`` (0: a free port) until interrupted.
+    """Serve the tool on 127.0.0.1:``port`` (0: a free port) until interrupted (Ctrl-C, SIGTERM).
 
-    ``ready``, when given, is called with the server's URL once it listens (tests use it).
+    Stopping kills a running job and prints one line; the workspace keeps its last complete
+    results (every stage moves its artefacts into place only when complete). ``ready``, when
+    given, is called with the server's URL and the server once it listens (tests use it).
     """
     import logging
+    import signal
     import webbrowser
 
     from werkzeug.serving import make_server
@@ -290,19 +270,33 @@ def serve(scene: Scene, port: int = 0, open_browser: bool = True, ready=None) ->
     if not logging.getLogger().isEnabledFor(logging.INFO):  # request lines only with --verbose
         logging.getLogger("werkzeug").setLevel(logging.WARNING)
 
+    app = create_app(scene)
     try:
-        server = make_server("127.0.0.1", port, create_app(scene), threaded=True)
+        server = make_server("127.0.0.1", port, app, threaded=True)
     except OSError as e:
         raise ReconError("port_in_use", f"Cannot listen on 127.0.0.1:{port} ({e.strerror}); choose another --port.") from None
+    previous = {}
+    if threading.current_thread() is threading.main_thread():  # before the address is out
+        # the handler may not call shutdown() itself: it runs in this thread, inside serve_forever
+        def stop(signum, frame):
+            threading.Thread(target=server.shutdown, daemon=True).start()
+
+        previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     url = f"http://127.0.0.1:{server.server_port}/"
-    print(f"recon label: {url}  (labels go to {scene.labels_path}; Ctrl-C stops)", file=sys.stderr, flush=True)
+    print(f"recon label: {url}  (labels: {scene.labels_path}; results and workspace: {scene.out}; Ctrl-C stops)",
+          file=sys.stderr, flush=True)
     if open_browser:
         threading.Timer(0.3, webbrowser.open, args=(url,)).start()
     if ready is not None:
         ready(url, server)
     try:
         server.serve_forever()
-    except KeyboardInterrupt:
-        pass
     finally:
+        cancelled = app.extensions["recon_jobs"].stop()
         server.server_close()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if previous:  # stopped by a signal (a test's server.shutdown() says nothing)
+        print("recon label: stopped" + (f"; {JOB_NAMES[cancelled]} in progress was cancelled, {scene.out} keeps "
+                                        "its last complete results" if cancelled else "") + ".",
+              file=sys.stderr, flush=True)

@@ -1,525 +1,422 @@
-// recon label: outline objects A and B, click manual pairs, review the automatic pairs, save labels.json.
-// Plain JavaScript, no network beyond this tool's own server. Coordinates are image pixels
-// (x right, y down); the view maps them to canvas pixels as ox + x * scale.
-"use strict";
-(() => {
-  const $ = (id) => document.getElementById(id);
-  const canvas = $("canvas");
-  const ctx = canvas.getContext("2d");
-  const COLOR = { A: "#e0402a", B: "#2a6ee0", auto: "#18c84a", removed: "#999999" };
-  const LINE_COLORS = ["#ff2d2d", "#2dd12d", "#3d7dff"];
-  const HIT_PX = 8;
-  const S = {
-    images: [], current: 0, scenario: "affine", polygons: {}, pairs: [], excluded: [], auto: [],
-    lines: {}, pending: null,
-    mode: "A", active: -1, scale: 1, ox: 0, oy: 0, press: null, dirty: false,
-  };
-  const bitmaps = {};
+// recon label: outline objects A and B, click manual pairs, review the automatic pairs, save
+// labels.json and run `recon run` on it. Plain JavaScript modules, no network beyond this
+// tool's own server.
+import { acceptProposal, click, clampToImage, deleteSelection, describe, edit, history, hooks, insidePolygon,
+  newPair, redo, rightClick, select, undo, vertexAt } from "./edit.js";
+import { renderHelp, scenarioLines } from "./help.js";
+import { GROUPS, S, count, dirty, documentSnapshot, labelsDocument, load, name, polygon, snapshot } from "./state.js";
+import { canvas, draw, fit, imageToClient, local, pan, resize, showImage, toImage, zoom } from "./view.js";
 
-  const name = () => S.images[S.current].name;
-  const round2 = (v) => Math.round(v * 100) / 100;
-  const polygon = (g, create) => {
-    const n = name();
-    S.polygons[n] = S.polygons[n] || {};
-    if (create && !S.polygons[n][g]) S.polygons[n][g] = [];
-    return S.polygons[n][g];
-  };
-  const toCanvas = (p) => [S.ox + p[0] * S.scale, S.oy + p[1] * S.scale];
-  const toImage = (cx, cy) => [(cx - S.ox) / S.scale, (cy - S.oy) / S.scale];
-  const local = (ev) => { const r = canvas.getBoundingClientRect(); return [ev.clientX - r.left, ev.clientY - r.top]; };
+const $ = (id) => document.getElementById(id);
+const SEARCH = { pairs: "pair search", lines: "line search", run: "run" };
 
-  function status(text, kind) {
-    const el = $("status");
-    el.textContent = text;
-    el.className = kind || "";
+// ---- the status line: the message of the last action, cleared by the next one -------------
+let said = 0;
+function say(text, kind) {
+  const el = $("status");
+  el.textContent = text;
+  el.className = kind || "";
+  return ++said;
+}
+// a later message of the action that said `token`, unless another action has spoken since
+const sayIf = (token, text, kind) => { if (token === said) say(text, kind); };
+hooks.say = say;
+
+// an action of the user: the previous action's message goes
+const act = (fn) => (...args) => { say(""); return fn(...args); };
+
+// ---- keys: one table for the handler and the help ---------------------------------------
+const lineMode = () => setMode(S.mode.startsWith("line") ? `line${(Number(S.mode.slice(4)) + 1) % 3}` : "line0");
+const step = (d) => showImageAt((S.current + d + S.images.length) % S.images.length);
+const SHORTCUTS = [
+  { keys: ["a"], label: "a", what: "Polygon A mode", run: () => setMode("A") },
+  { keys: ["b"], label: "b", what: "Polygon B mode", run: () => setMode("B") },
+  { keys: ["1"], label: "1", what: "Pair: A point mode", run: () => setMode("pairA") },
+  { keys: ["2"], label: "2", what: "Pair: B point mode", run: () => setMode("pairB") },
+  { keys: ["l"], label: "l", what: "Line 1 mode; again: Line 2, Line 3", run: lineMode },
+  { keys: ["r"], label: "r", what: "Remove pairs mode", run: () => setMode("prune") },
+  { keys: ["n"], label: "n", what: "new manual pair (Pair: A point mode)", run: () => { newPair(); if (!S.mode.startsWith("pair")) setMode("pairA"); } },
+  { keys: ["Delete", "Backspace"], label: "Delete / Backspace", what: "delete the selection (drawn in yellow)", run: deleteSelection },
+  { keys: ["Escape"], label: "Escape", what: "clear the selection and a line's first end; close the help", run: escape },
+  { keys: ["Ctrl+z"], label: "Ctrl-Z", what: "undo the last edit", run: undo },
+  { keys: ["Ctrl+Shift+z", "Ctrl+y"], label: "Ctrl-Shift-Z / Ctrl-Y", what: "redo", run: redo },
+  { keys: ["Ctrl+s"], label: "Ctrl-S", what: "save labels.json", run: () => save() },
+  { keys: ["Ctrl+Enter"], label: "Ctrl-Enter", what: "run recon run (saves first)", run: () => runPipeline() },
+  { keys: ["f"], label: "f", what: "fit the image to the window", run: fit },
+  { keys: ["+", "="], label: "+", what: "zoom in", run: () => zoom(1.25) },
+  { keys: ["-"], label: "-", what: "zoom out", run: () => zoom(0.8) },
+  { keys: ["ArrowRight", "ArrowDown", "PageDown"], label: "→ / ↓", what: "next image", run: () => step(1) },
+  { keys: ["ArrowLeft", "ArrowUp", "PageUp"], label: "← / ↑", what: "previous image", run: () => step(-1) },
+  { keys: ["?"], label: "?", what: "show or hide this help", run: () => toggleHelp() },
+];
+
+function combo(ev) {
+  const ctrl = ev.ctrlKey || ev.metaKey;
+  const k = ev.key.length === 1 ? ev.key.toLowerCase() : ev.key;
+  return (ctrl ? "Ctrl+" : "") + (ev.shiftKey && (ctrl || ev.key.length > 1) ? "Shift+" : "") + k;
+}
+
+const isTextField = (t) => t && (t.isContentEditable || t.tagName === "TEXTAREA" ||
+  (t.tagName === "INPUT" && !["button", "checkbox", "radio", "range", "submit", "reset", "file", "color"].includes(t.type)));
+
+// on the document, first: a shortcut works whatever has focus (the scenario menu, a button), but
+// not while typing in a text field
+document.addEventListener("keydown", (ev) => {
+  if (isTextField(ev.target) || !S.images.length) return;
+  const c = combo(ev);
+  const s = SHORTCUTS.find((x) => x.keys.includes(c));
+  if (!s) return;
+  ev.preventDefault();
+  ev.stopPropagation();
+  if (ev.target instanceof HTMLElement && ev.target.tagName === "SELECT") ev.target.blur();
+  act(s.run)();
+}, true);
+
+// ---- after every change ---------------------------------------------------------------------
+function changed(documentChanged = true) {
+  draw();
+  listPairs();
+  listImages();
+  showButtons();
+  if (documentChanged) scheduleCheck();
+}
+hooks.changed = changed;
+
+function setMode(m) {
+  S.mode = m;
+  S.pending = null;
+  document.querySelectorAll("[data-mode]").forEach((b) => b.classList.toggle("active", b.dataset.mode === m));
+  draw();
+}
+
+function showImageAt(i) {
+  if (S.sel && S.sel.image !== undefined && S.sel.image !== S.images[i].name) S.sel = null;  // no longer visible
+  S.pending = null;
+  showImage(i);
+  changed(false);
+}
+
+function escape() {
+  if (!$("help").hidden) { toggleHelp(false); return; }
+  S.sel = null;
+  S.pending = null;
+  changed(false);
+}
+
+function toggleHelp(show) {
+  const h = $("help");
+  h.hidden = show === undefined ? !h.hidden : !show;
+  if (!h.hidden) renderHelp(h, SHORTCUTS, S.scenario);
+}
+
+function showButtons() {
+  $("undo").disabled = !history.canUndo;
+  $("undo").title = history.canUndo ? `undo: ${history.nextUndo} (Ctrl-Z)` : "nothing to undo (Ctrl-Z)";
+  $("redo").disabled = !history.canRedo;
+  $("redo").title = history.canRedo ? `redo: ${history.nextRedo} (Ctrl-Shift-Z)` : "nothing to redo (Ctrl-Shift-Z)";
+  const what = describe(S.sel);
+  $("delete").disabled = !S.sel;
+  $("delete").title = S.sel ? `delete ${what} (Delete)` : "select a vertex, polygon, pair or line first";
+  $("selection").textContent = S.sel ? `selected: ${what}` : "";
+  $("accept").hidden = !Object.keys(S.proposed[name()] || {}).length;
+  const busy = S.job ? `the ${SEARCH[S.job.kind]} is running` : null;
+  $("find-pairs").disabled = !!busy;
+  $("find-pairs").textContent = S.scenario === "vanishing" ? "Find lines" : "Find pairs";
+  const blocked = busy || S.problem || S.refusal;
+  $("run").disabled = !!blocked;
+  $("run").title = blocked || `run recon run on the labels (saved first) into ${S.out} (Ctrl-Enter)`;
+  scenarioLines($("scenario-help"), S.scenario);
+  document.title = `${dirty() ? "* " : ""}recon label`;
+}
+
+// ---- the mouse ------------------------------------------------------------------------------
+canvas.addEventListener("mousedown", act((ev) => {
+  if (ev.button !== 0) return;
+  const c = local(ev);
+  const g = GROUPS.includes(S.mode) ? S.mode : null;
+  const k = g ? vertexAt(c, g) : -1;
+  const P = g ? polygon(g) : null;
+  let kind = "pan";
+  if (k >= 0) kind = "vertex";
+  else if (ev.shiftKey && P && P.length >= 3 && insidePolygon(P, toImage(c[0], c[1]))) kind = "polygon";
+  S.press = { kind, g, k, start: c, last: c, moved: false, shift: ev.shiftKey, ox: S.view.ox, oy: S.view.oy };
+}));
+
+window.addEventListener("mousemove", (ev) => {
+  const pr = S.press;
+  if (!pr) return;
+  const c = local(ev);
+  if (!pr.moved && Math.hypot(c[0] - pr.start[0], c[1] - pr.start[1]) > 3) {
+    pr.moved = true;
+    if (pr.kind !== "pan") {  // one undo step for the whole drag
+      const what = pr.kind === "vertex" ? `move vertex ${pr.k + 1} of polygon ${pr.g}` : `move polygon ${pr.g}`;
+      history.push(snapshot(), what);
+      S.sel = pr.kind === "vertex" ? { kind: "vertex", image: name(), g: pr.g, k: pr.k } : { kind: "polygon", image: name(), g: pr.g };
+    }
   }
-
-  function changed() { S.dirty = true; draw(); listPairs(); listImages(); }
-
-  // ---- view -----------------------------------------------------------------------------
-  function resize() {
-    const r = canvas.getBoundingClientRect();
-    const d = window.devicePixelRatio || 1;
-    canvas.width = Math.max(1, Math.round(r.width * d));
-    canvas.height = Math.max(1, Math.round(r.height * d));
-    ctx.setTransform(d, 0, 0, d, 0, 0);
+  if (!pr.moved) return;
+  if (pr.kind === "vertex") {
+    polygon(pr.g)[pr.k] = clampToImage(toImage(c[0], c[1]));
     draw();
-  }
-
-  function fit() {
-    const r = canvas.getBoundingClientRect();
-    const im = S.images[S.current];
-    S.scale = Math.min(r.width / im.width, r.height / im.height);
-    S.ox = (r.width - im.width * S.scale) / 2;
-    S.oy = (r.height - im.height * S.scale) / 2;
+  } else if (pr.kind === "polygon") {
+    const dx = (c[0] - pr.last[0]) / S.view.scale, dy = (c[1] - pr.last[1]) / S.view.scale;
+    const P = polygon(pr.g);
+    P.forEach((v, i) => { P[i] = clampToImage([v[0] + dx, v[1] + dy]); });
     draw();
+  } else {
+    pan(pr.ox + c[0] - pr.start[0], pr.oy + c[1] - pr.start[1]);
   }
+  pr.last = c;
+});
 
-  function zoom(factor, cx, cy) {
-    if (cx === undefined) { const r = canvas.getBoundingClientRect(); cx = r.width / 2; cy = r.height / 2; }
-    const s = Math.min(40, Math.max(0.02, S.scale * factor));
-    S.ox = cx - (cx - S.ox) * (s / S.scale);
-    S.oy = cy - (cy - S.oy) * (s / S.scale);
-    S.scale = s;
-    draw();
-  }
+window.addEventListener("mouseup", () => {
+  const pr = S.press;
+  S.press = null;
+  if (!pr) return;
+  if (!pr.moved && pr.kind === "vertex") select({ kind: "vertex", image: name(), g: pr.g, k: pr.k });
+  else if (!pr.moved) click(pr.start, pr.shift);
+  else if (pr.kind !== "pan") changed();
+});
 
-  function select(i) {
-    S.current = i;
-    const n = name();
-    if (!bitmaps[n]) {
-      const img = new Image();
-      img.onload = draw;
-      img.src = S.images[i].url;
-      bitmaps[n] = img;
-    }
-    fit();
-    listImages();
-  }
+canvas.addEventListener("contextmenu", act((ev) => { ev.preventDefault(); rightClick(local(ev)); }));
+canvas.addEventListener("wheel", (ev) => {
+  ev.preventDefault();
+  const c = local(ev);
+  zoom(Math.exp(-ev.deltaY * 0.0015), c[0], c[1]);
+}, { passive: false });
 
-  // ---- drawing --------------------------------------------------------------------------
-  function dot(p, color, r, label) {
-    const c = toCanvas(p);
-    ctx.beginPath();
-    ctx.arc(c[0], c[1], r, 0, 2 * Math.PI);
-    ctx.fillStyle = color;
-    ctx.fill();
-    ctx.lineWidth = 1.5;
-    ctx.strokeStyle = "#fff";
-    ctx.stroke();
-    if (label) {
-      ctx.font = "bold 12px system-ui, sans-serif";
-      ctx.lineWidth = 3;
-      ctx.strokeStyle = "#000";
-      ctx.strokeText(label, c[0] + r + 2, c[1] - r - 2);
-      ctx.fillStyle = "#fff";
-      ctx.fillText(label, c[0] + r + 2, c[1] - r - 2);
-    }
-  }
-
-  function draw() {
-    const r = canvas.getBoundingClientRect();
-    ctx.clearRect(0, 0, r.width, r.height);
-    if (!S.images.length) return;
-    const im = S.images[S.current];
-    const n = name();
-    const bm = bitmaps[n];
-    if (bm && bm.complete && bm.naturalWidth) {
-      ctx.imageSmoothingEnabled = S.scale < 2;
-      ctx.drawImage(bm, S.ox, S.oy, im.width * S.scale, im.height * S.scale);
-    }
-    for (const p of S.auto) {
-      const a = p.A[n], b = p.B[n];
-      if (!a || !b) continue;
-      const ca = toCanvas(a), cb = toCanvas(b);
-      ctx.beginPath();
-      ctx.moveTo(ca[0], ca[1]);
-      ctx.lineTo(cb[0], cb[1]);
-      ctx.setLineDash(p.removed ? [4, 4] : []);
-      ctx.strokeStyle = p.removed ? COLOR.removed : COLOR.auto;
-      ctx.lineWidth = 1.2;
-      ctx.stroke();
-      ctx.setLineDash([]);
-    }
-    for (const g of ["A", "B"]) {
-      const P = (S.polygons[n] || {})[g];
-      if (!P || !P.length) continue;
-      const active = S.mode === g;
-      ctx.beginPath();
-      P.forEach((p, k) => { const c = toCanvas(p); k ? ctx.lineTo(c[0], c[1]) : ctx.moveTo(c[0], c[1]); });
-      ctx.closePath();
-      ctx.globalAlpha = 0.18;
-      ctx.fillStyle = COLOR[g];
-      ctx.fill();
-      ctx.globalAlpha = 1;
-      ctx.lineWidth = active ? 2.5 : 1.5;
-      ctx.strokeStyle = COLOR[g];
-      ctx.stroke();
-      P.forEach((p) => {
-        const c = toCanvas(p);
-        ctx.fillStyle = active ? "#fff" : COLOR[g];
-        ctx.fillRect(c[0] - 4, c[1] - 4, 8, 8);
-        ctx.strokeStyle = COLOR[g];
-        ctx.lineWidth = 1.5;
-        ctx.strokeRect(c[0] - 4, c[1] - 4, 8, 8);
-      });
-      const c = toCanvas(P[0]);
-      ctx.font = "bold 16px system-ui, sans-serif";
-      ctx.fillStyle = COLOR[g];
-      ctx.fillText(g, c[0] + 8, c[1] - 8);
-    }
-    (S.lines[n] || [[], [], []]).forEach((segs, d) => {
-      for (const sg of segs) {
-        const a = toCanvas([sg[0], sg[1]]), b = toCanvas([sg[2], sg[3]]);
-        ctx.beginPath();
-        ctx.moveTo(a[0], a[1]);
-        ctx.lineTo(b[0], b[1]);
-        ctx.strokeStyle = LINE_COLORS[d];
-        ctx.lineWidth = S.mode === `line${d}` ? 3 : 2;
-        ctx.stroke();
-      }
+// ---- side panels ----------------------------------------------------------------------------
+function listImages() {
+  const nav = $("images");
+  if (nav.children.length !== S.images.length) {
+    nav.replaceChildren();
+    S.images.forEach((im, i) => {
+      const b = document.createElement("button");
+      b.dataset.index = i;
+      b.title = im.name;
+      b.innerHTML = `<img loading="lazy" alt="" src="${im.thumb || im.url}"><small></small>`;
+      b.onclick = act(() => showImageAt(i));
+      nav.appendChild(b);
     });
-    if (S.pending && S.pending.image === n) dot(S.pending.p, LINE_COLORS[S.pending.d], 4, "");
-    S.pairs.forEach((pr, k) => {
-      const big = k === S.active ? 6 : 4.5;
-      if (pr.A[n]) dot(pr.A[n], COLOR.A, big, `${k + 1}A`);
-      if (pr.B[n]) dot(pr.B[n], COLOR.B, big, `${k + 1}B`);
-    });
   }
-
-  // ---- side panels ----------------------------------------------------------------------
-  function listImages() {
-    const nav = $("images");
-    if (nav.children.length !== S.images.length) {
-      nav.innerHTML = "";
-      S.images.forEach((im, i) => {
-        const b = document.createElement("button");
-        b.dataset.index = i;
-        b.title = im.name;
-        b.innerHTML = `<img loading="lazy" alt="" src="${im.url}"><small></small>`;
-        b.onclick = () => select(i);
-        nav.appendChild(b);
-      });
-    }
-    [...nav.children].forEach((b, i) => {
-      const n = S.images[i].name;
-      const p = S.polygons[n] || {};
-      const marks = ["A", "B"].filter((g) => p[g] && p[g].length).join(" ");
-      b.className = i === S.current ? "current" : "";
-      b.querySelector("small").textContent = `${n}${marks ? "  [" + marks + "]" : ""}`;
-    });
-  }
-
-  function listPairs() {
-    const ol = $("pairs");
-    ol.innerHTML = "";
-    S.pairs.forEach((pr, k) => {
-      const na = Object.keys(pr.A).length, nb = Object.keys(pr.B).length;
-      const li = document.createElement("li");
-      li.className = (k === S.active ? "active " : "") + (na < 2 || nb < 2 ? "incomplete" : "");
-      li.innerHTML = `A in ${na}, B in ${nb} image${nb === 1 ? "" : "s"} `;
-      const use = document.createElement("button");
-      use.textContent = "select";
-      use.onclick = () => { S.active = k; setMode("pairA"); listPairs(); draw(); };
-      const del = document.createElement("button");
-      del.textContent = "delete";
-      del.onclick = () => { S.pairs.splice(k, 1); S.active = Math.min(S.active, S.pairs.length - 1); changed(); };
-      li.append(use, " ", del);
-      ol.appendChild(li);
-    });
-    const removed = S.auto.filter((p) => p.removed).length;
-    const s = $("auto-summary");
-    if (S.auto.length) {
-      s.textContent = `${S.auto.length} found, ${removed} removed by you` +
-        (S.excluded.length ? `; ${S.excluded.length} removed earlier` : "");
-    } else if (S.excluded.length) {
-      s.textContent = `${S.excluded.length} removed earlier; press Find pairs to review`;
-    }
-  }
-
-  function setMode(m) {
-    S.mode = m;
-    document.querySelectorAll("[data-mode]").forEach((b) => b.classList.toggle("active", b.dataset.mode === m));
-    draw();
-  }
-
-  // ---- editing --------------------------------------------------------------------------
-  function vertexAt(c) {
-    if (S.mode !== "A" && S.mode !== "B") return -1;
-    const P = polygon(S.mode) || [];
-    for (let k = P.length - 1; k >= 0; k--) {
-      const v = toCanvas(P[k]);
-      if (Math.hypot(v[0] - c[0], v[1] - c[1]) <= HIT_PX) return k;
-    }
-    return -1;
-  }
-
-  function insidePolygon(P, p) {
-    let inside = false;
-    for (let i = 0, j = P.length - 1; i < P.length; j = i++) {
-      if ((P[i][1] > p[1]) !== (P[j][1] > p[1]) &&
-          p[0] < ((P[j][0] - P[i][0]) * (p[1] - P[i][1])) / (P[j][1] - P[i][1]) + P[i][0]) inside = !inside;
-    }
-    return inside;
-  }
-
-  function clampToImage(p) {
-    const im = S.images[S.current];
-    return [round2(Math.min(im.width, Math.max(0, p[0]))), round2(Math.min(im.height, Math.max(0, p[1])))];
-  }
-
-  function segmentDistance(p, a, b) {
-    const dx = b[0] - a[0], dy = b[1] - a[1];
-    const t = Math.max(0, Math.min(1, ((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / (dx * dx + dy * dy || 1)));
-    return Math.hypot(p[0] - a[0] - t * dx, p[1] - a[1] - t * dy);
-  }
-
-  function click(c) {
-    const im = S.images[S.current];
-    const p = toImage(c[0], c[1]);
-    if (p[0] < 0 || p[1] < 0 || p[0] > im.width || p[1] > im.height) {
-      status("That click is outside the image.", "error");
-      return;
-    }
-    const q = clampToImage(p);
-    if (S.mode === "A" || S.mode === "B") {
-      polygon(S.mode, true).push(q);
-    } else if (S.mode === "pairA" || S.mode === "pairB") {
-      if (S.active < 0) newPair();
-      S.pairs[S.active][S.mode === "pairA" ? "A" : "B"][name()] = q;
-    } else if (S.mode.startsWith("line")) {
-      const d = Number(S.mode.slice(4));
-      const n = name();
-      if (S.pending && S.pending.image === n && S.pending.d === d) {
-        S.lines[n] = S.lines[n] || [[], [], []];
-        S.lines[n][d].push([...S.pending.p, ...q]);
-        S.pending = null;
-      } else {
-        S.pending = { image: n, d, p: q };
-      }
-    } else if (S.mode === "prune") {
-      const n = name();
-      let best = -1, bestD = HIT_PX;
-      S.auto.forEach((pr, k) => {
-        if (!pr.A[n] || !pr.B[n]) return;
-        const d = segmentDistance(c, toCanvas(pr.A[n]), toCanvas(pr.B[n]));
-        if (d < bestD) { bestD = d; best = k; }
-      });
-      if (best < 0) return;
-      S.auto[best].removed = !S.auto[best].removed;
-    }
-    changed();
-  }
-
-  function newPair() {
-    S.pairs.push({ A: {}, B: {} });
-    S.active = S.pairs.length - 1;
-    if (S.mode !== "pairA" && S.mode !== "pairB") setMode("pairA");
-    changed();
-  }
-
-  canvas.addEventListener("mousedown", (ev) => {
-    if (ev.button !== 0) return;
-    const c = local(ev);
-    const k = vertexAt(c);
-    const P = (S.mode === "A" || S.mode === "B") ? polygon(S.mode) : null;
-    let kind = "pan";
-    if (k >= 0) kind = "vertex";
-    else if (ev.shiftKey && P && P.length >= 3 && insidePolygon(P, toImage(c[0], c[1]))) kind = "polygon";
-    S.press = { kind, k, start: c, last: c, moved: false, ox: S.ox, oy: S.oy };
+  [...nav.children].forEach((b, i) => {
+    const n = S.images[i].name;
+    const p = S.polygons[n] || {};
+    const marks = GROUPS.filter((g) => p[g] && p[g].length).join(" ");
+    b.className = i === S.current ? "current" : "";
+    b.querySelector("small").textContent = `${n}${marks ? "  [" + marks + "]" : ""}`;
   });
+}
 
-  window.addEventListener("mousemove", (ev) => {
-    const pr = S.press;
-    if (!pr) return;
-    const c = local(ev);
-    if (Math.hypot(c[0] - pr.start[0], c[1] - pr.start[1]) > 3) pr.moved = true;
-    if (!pr.moved) return;
-    if (pr.kind === "vertex") {
-      polygon(S.mode)[pr.k] = clampToImage(toImage(c[0], c[1]));
-      S.dirty = true;
-    } else if (pr.kind === "polygon") {
-      const dx = (c[0] - pr.last[0]) / S.scale, dy = (c[1] - pr.last[1]) / S.scale;
-      const P = polygon(S.mode);
-      P.forEach((v, i) => { P[i] = clampToImage([v[0] + dx, v[1] + dy]); });
-      S.dirty = true;
-    } else {
-      S.ox = pr.ox + c[0] - pr.start[0];
-      S.oy = pr.oy + c[1] - pr.start[1];
-    }
-    pr.last = c;
-    draw();
+function button(text, title, fn) {
+  const b = document.createElement("button");
+  b.textContent = text;
+  b.title = title;
+  b.onclick = act(fn);
+  return b;
+}
+
+function listPairs() {
+  const ol = $("pairs");
+  ol.replaceChildren();
+  S.pairs.forEach((pr, k) => {
+    const na = Object.keys(pr.A).length, nb = Object.keys(pr.B).length;
+    const li = document.createElement("li");
+    const sel = S.sel && S.sel.kind === "pair" && S.sel.k === k;
+    li.className = [k === S.active ? "active" : "", sel ? "selected" : "", na < 2 || nb < 2 ? "incomplete" : ""].join(" ").trim();
+    li.append(`A in ${count(na, "image")}, B in ${count(nb, "image")} `);
+    li.append(button("select", "select this pair: pair clicks go to it, Delete removes it", () => {
+      select({ kind: "pair", k });
+      if (!S.mode.startsWith("pair")) setMode("pairA");
+    }), " ", button("delete", "delete this pair", () => { select({ kind: "pair", k }); deleteSelection(); }));
+    ol.appendChild(li);
   });
-
-  window.addEventListener("mouseup", (ev) => {
-    const pr = S.press;
-    S.press = null;
-    if (!pr) return;
-    if (!pr.moved && pr.kind !== "polygon") click(pr.start);
-    else if (pr.kind !== "pan") changed();
+  const shown = S.auto.filter((p) => !S.excluded.some((e) => e.key && p.tracks && e.key === p.tracks.join("-"))).length;
+  $("auto-summary").textContent = (S.auto.length ? `${count(shown, "automatic pair")} (green)` : "no search yet: press Find pairs") +
+    `; ${count(S.excluded.length, "pair")} excluded (grey)`;
+  $("restore-all").hidden = !S.excluded.length;
+  const ex = $("excluded");
+  ex.replaceChildren();
+  S.excluded.forEach((e, k) => {
+    const li = document.createElement("li");
+    const seen = [...new Set([...Object.keys(e.A), ...Object.keys(e.B)])];
+    li.append(`in ${seen.join(", ")} `);
+    li.append(button("restore", "restore this pair: recon run uses it again", () => {
+      edit("restore an excluded pair", () => { S.excluded.splice(k, 1); });
+      say(`Restored an excluded pair; ${count(S.excluded.length, "pair")} still excluded.`);
+    }));
+    ex.appendChild(li);
   });
+}
 
-  canvas.addEventListener("contextmenu", (ev) => {
-    ev.preventDefault();
-    const c = local(ev);
-    if (S.mode.startsWith("line")) {  // delete the nearest segment of this direction
-      const d = Number(S.mode.slice(4));
-      const segs = (S.lines[name()] || [[], [], []])[d];
-      let best = -1, bestD = HIT_PX;
-      segs.forEach((sg, k) => {
-        const dd = segmentDistance(c, toCanvas([sg[0], sg[1]]), toCanvas([sg[2], sg[3]]));
-        if (dd < bestD) { bestD = dd; best = k; }
-      });
-      if (best >= 0) { segs.splice(best, 1); changed(); }
-      return;
-    }
-    const k = vertexAt(c);
-    if (k >= 0) { polygon(S.mode).splice(k, 1); changed(); }
-  });
+// ---- the server -----------------------------------------------------------------------------
+async function post(url, body) {
+  const r = await fetch(url, { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+  let data = {};
+  try { data = await r.json(); } catch (e) { data = { error: `${r.status} ${r.statusText}` }; }
+  if (!r.ok) throw new Error(data.error || `${r.status} ${r.statusText}`);
+  return data;
+}
 
-  canvas.addEventListener("wheel", (ev) => {
-    ev.preventDefault();
-    const c = local(ev);
-    zoom(Math.exp(-ev.deltaY * 0.0015), c[0], c[1]);
-  }, { passive: false });
-
-  // ---- labels document ------------------------------------------------------------------
-  function labelsDocument() {
-    const images = [];
-    for (const im of S.images) {
-      const p = S.polygons[im.name] || {};
-      const polygons = {};
-      for (const g of ["A", "B"]) if (p[g] && p[g].length) polygons[g] = p[g];
-      const entry = { name: im.name };
-      if (Object.keys(polygons).length) entry.polygons = polygons;
-      const lines = S.lines[im.name];
-      if (lines && lines.some((d) => d.length)) entry.lines = lines;
-      if (entry.polygons || entry.lines) images.push(entry);
-    }
-    const doc = { version: 1, scenario: S.scenario, images };
-    const pairs = S.pairs.filter((pr) => Object.keys(pr.A).length || Object.keys(pr.B).length);
-    if (pairs.length) doc.pairs = pairs.map((pr) => ({ A: pr.A, B: pr.B }));
-    const excluded = S.excluded.concat(S.auto.filter((p) => p.removed).map((p) => ({ A: p.A, B: p.B })));
-    if (excluded.length) doc.excluded_pairs = excluded;
-    return doc;
-  }
-
-  function problems() {
-    for (const [n, p] of Object.entries(S.polygons)) {
-      for (const g of ["A", "B"]) {
-        if (p[g] && p[g].length && p[g].length < 3) {
-          return `Polygon ${g} in ${n} has ${p[g].length} vertex${p[g].length === 1 ? "" : "es"}; give it 3 or more, or delete it.`;
-        }
-      }
-    }
-    const anyLines = Object.values(S.lines).some((l) => l.some((d) => d.length));
-    if (!Object.values(S.polygons).some((p) => (p.A || []).length || (p.B || []).length) && !anyLines) {
-      return "Outline object A and object B in at least one image first (or draw lines, for the vanishing scenario).";
-    }
-    for (const [k, pr] of S.pairs.entries()) {
-      const na = Object.keys(pr.A).length, nb = Object.keys(pr.B).length;
-      if ((na || nb) && (na < 2 || nb < 2)) {
-        return `Pair ${k + 1} has its A point in ${na} and its B point in ${nb} image(s); each needs two or more.`;
-      }
-    }
-    return null;
-  }
-
-  async function post(url, body) {
-    const r = await fetch(url, { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
-    let data = {};
-    try { data = await r.json(); } catch (e) { data = { error: `${r.status} ${r.statusText}` }; }
-    if (!r.ok) throw new Error(data.error || `${r.status} ${r.statusText}`);
-    return data;
-  }
-
-  async function save() {
-    const bad = problems();
-    if (bad) { status(bad, "error"); return; }
-    status("saving …");
+// whether the document can be saved and run, as the server (recon run's own checks) says
+let checks = 0, checkTimer = null;
+function scheduleCheck() {
+  clearTimeout(checkTimer);
+  document.body.dataset.checking = "1";  // until the answer is shown (tests wait for it)
+  checkTimer = setTimeout(async () => {
+    const n = ++checks;
     try {
-      const r = await post("/api/labels", labelsDocument());
-      S.dirty = false;
-      status(`saved ${r.saved}`, "ok");
+      const r = await post("/api/check", labelsDocument());
+      if (n !== checks) return;  // a later check is on its way
+      S.problem = r.problem;
+      S.refusal = r.refusal;
     } catch (e) {
-      status(`not saved: ${e.message}`, "error");
+      S.problem = `The server did not answer (${e.message}).`;
     }
-  }
+    showButtons();
+    delete document.body.dataset.checking;
+  }, 150);
+}
 
-  async function findPairs() {
-    const bad = problems();
-    if (bad) { status(bad, "error"); return; }
-    $("find-pairs").disabled = true;
-    try {
-      const { job } = await post("/api/pairs", labelsDocument());
-      for (;;) {
-        await new Promise((ok) => setTimeout(ok, 500));
-        const r = await fetch(`/api/pairs/${job}`);
-        const j = await r.json();
-        if (j.state === "running") { status(`${S.scenario === "vanishing" ? "finding lines" : "finding pairs"}: ${j.message} …`); continue; }
-        if (j.state === "error") throw new Error(j.message);
-        if (j.lines) {
-          const drawn = Object.values(S.lines).some((l) => l.some((d) => d.length));
-          if (drawn && !window.confirm("Replace the lines drawn with those recon finds?")) { status("lines kept as drawn"); break; }
-          S.lines = j.lines;
-          const n = Object.values(j.lines).map((l) => l.map((d) => d.length).join("/")).join(", ");
-          status(`lines found (segments per direction: ${n}); right-click a wrong one to delete it, then Save`, "ok");
-          changed();
-          break;
-        }
-        S.excluded = labelsDocument().excluded_pairs || [];
-        S.auto = j.pairs.map((p) => ({ A: p.A, B: p.B, tracks: p.tracks, removed: false }));
-        status(`${S.auto.length} automatic pairs (green); remove wrong ones with "Remove pairs"`, "ok");
-        setMode("prune");
-        changed();
-        break;
-      }
-    } catch (e) {
-      status(`pair search failed: ${e.message}`, "error");
-    } finally {
-      $("find-pairs").disabled = false;
+async function save() {
+  const doc = labelsDocument(), snap = documentSnapshot();
+  const t = say("Saving …");
+  try {
+    const r = await post("/api/labels", doc);
+    S.saved = snap;
+    S.problem = null;
+    S.refusal = r.refusal;
+    showButtons();
+    sayIf(t, r.refusal ? `Saved ${r.saved}, but ${r.refusal}` : `Saved ${r.saved}.`, r.refusal ? "warn" : "ok");
+    return true;
+  } catch (e) {
+    sayIf(t, `Not saved: ${e.message}`, "error");
+    return false;
+  }
+}
+
+function progress(text, kind, log) {
+  $("progress").textContent = text;
+  $("progress").className = kind || "";
+  if (log) $("log").textContent = log.join("\n");
+}
+
+async function follow(job, kind) {
+  S.job = { id: job, kind };
+  showButtons();
+  progress(`${SEARCH[kind]}: starting …`, "", []);
+  try {
+    for (;;) {
+      await new Promise((ok) => setTimeout(ok, 400));
+      const j = await (await fetch(`/api/jobs/${job}`)).json();
+      if (j.state === "running") { progress(`${SEARCH[kind]}: ${j.message}`, "", j.log); continue; }
+      progress("", "", j.log);
+      return j;
     }
+  } finally {
+    S.job = null;
+    showButtons();
   }
+}
 
-  function load(labels) {
-    if (!labels) return;
-    S.scenario = labels.scenario || S.scenario;
-    for (const e of labels.images || []) {
-      if (e.polygons) S.polygons[e.name] = JSON.parse(JSON.stringify(e.polygons));
-      if (e.lines) S.lines[e.name] = JSON.parse(JSON.stringify(e.lines));
-    }
-    S.pairs = (labels.pairs || []).map((p) => ({ A: { ...p.A }, B: { ...p.B } }));
-    S.excluded = labels.excluded_pairs || [];
+async function findPairs() {
+  const kind = S.scenario === "vanishing" ? "lines" : "pairs";
+  let job;
+  try {
+    job = (await post("/api/pairs", labelsDocument())).job;
+  } catch (e) {
+    say(`The ${SEARCH[kind]} did not start: ${e.message}`, "error");
+    return;
   }
+  const j = await follow(job, kind);
+  if (j.state !== "done") { progress(`The ${SEARCH[kind]} ${j.state === "error" ? "failed" : "was cancelled"}: ${j.message}`, "error"); return; }
+  if (kind === "lines") {
+    const drawn = Object.values(S.lines).some((l) => l.some((d) => d.length));
+    if (drawn && !window.confirm("Replace the lines drawn with those recon finds?")) { progress("Lines found; the drawn ones are kept."); return; }
+    edit("replace the lines with those found", () => { S.lines = j.lines; S.sel = null; });
+    const n = Object.entries(j.lines).map(([im, l]) => `${im}: ${l.map((d) => d.length).join("/")}`).join(", ");
+    progress(`Lines found (segments per direction: ${n}); right-click a wrong one to delete it, then save.`, "ok");
+    return;
+  }
+  S.auto = j.pairs;
+  setMode("prune");
+  changed(false);
+  progress(`${count(S.auto.length, "automatic pair")} found (green); a click on one in Remove pairs mode excludes it.`, "ok");
+}
 
-  // ---- start ----------------------------------------------------------------------------
-  document.querySelectorAll("[data-mode]").forEach((b) => { b.onclick = () => setMode(b.dataset.mode); });
-  $("delete-polygon").onclick = () => {
-    const g = S.mode === "B" || S.mode === "pairB" ? "B" : "A";
-    const p = S.polygons[name()];
-    if (p && p[g]) { delete p[g]; status(`deleted polygon ${g} of ${name()}`); changed(); }
-  };
-  $("new-pair").onclick = newPair;
-  $("find-pairs").onclick = findPairs;
-  $("save").onclick = save;
-  $("zoom-in").onclick = () => zoom(1.25);
-  $("zoom-out").onclick = () => zoom(0.8);
-  $("zoom-fit").onclick = fit;
-  const searchLabel = () => { $("find-pairs").textContent = S.scenario === "vanishing" ? "Find lines" : "Find pairs"; };
-  $("scenario").onchange = (ev) => { S.scenario = ev.target.value; S.dirty = true; searchLabel(); };
-  window.addEventListener("resize", resize);
-  window.addEventListener("keydown", (ev) => {
-    if (ev.target.tagName === "SELECT") return;
-    if ((ev.ctrlKey || ev.metaKey) && ev.key === "s") { ev.preventDefault(); save(); return; }
-    const keys = { a: "A", b: "B", 1: "pairA", 2: "pairB", l: "line0" };
-    if (keys[ev.key]) setMode(keys[ev.key]);
-    else if (ev.key === "n") newPair();
-    else if (ev.key === "f") fit();
-    else if (ev.key === "ArrowRight" || ev.key === "ArrowDown") select((S.current + 1) % S.images.length);
-    else if (ev.key === "ArrowLeft" || ev.key === "ArrowUp") select((S.current + S.images.length - 1) % S.images.length);
-  });
-  window.addEventListener("beforeunload", (ev) => { if (S.dirty) { ev.preventDefault(); ev.returnValue = ""; } });
+async function runPipeline() {
+  if (S.job) { say(`Wait for the ${SEARCH[S.job.kind]} to finish.`, "error"); return; }
+  if (dirty() && !(await save())) return;
+  if (S.refusal) { say(S.refusal, "error"); return; }
+  let job;
+  try {
+    job = (await post("/api/run", {})).job;
+  } catch (e) {
+    say(`The run did not start: ${e.message}`, "error");
+    return;
+  }
+  const j = await follow(job, "run");
+  if (j.state !== "done") { progress(`The run ${j.state === "error" ? "failed" : "was cancelled"}: ${j.message}`, "error"); return; }
+  const k = j.log.find((l) => l.startsWith("recon: K = ")) || "finished";
+  progress(`Run finished: ${k.replace(/^recon: /, "")}`, "ok");
+  showReport("/results/report.html");
+}
 
-  fetch("/api/scene").then((r) => r.json()).then((scene) => {
-    S.images = scene.images;
-    const sel = $("scenario");
-    for (const s of scene.scenarios) sel.add(new Option(s, s));
-    load(scene.labels);
-    sel.value = S.scenario;
-    searchLabel();
-    setMode("A");
-    listImages();
-    resize();
-    select(0);
-    listPairs();
-    status(scene.labels_problem ? `labels.json not loaded: ${scene.labels_problem}` : `labels go to ${scene.labels_path}`,
-           scene.labels_problem ? "error" : "");
-    document.body.dataset.ready = "1";
-  });
+function showReport(url) {
+  $("report").hidden = !url;
+  if (url) $("report").href = `${url}?t=${Date.now()}`;
+}
 
-  // for scripted use and tests: where an image pixel is on the screen, and the state
-  window.recon = {
-    state: S, select, labelsDocument,
-    imageToClient(x, y) { const r = canvas.getBoundingClientRect(); const c = toCanvas([x, y]); return [r.left + c[0], r.top + c[1]]; },
-  };
-})();
+// ---- start ----------------------------------------------------------------------------------
+document.querySelectorAll("[data-mode]").forEach((b) => { b.onclick = act(() => setMode(b.dataset.mode)); });
+$("delete").onclick = act(deleteSelection);
+$("undo").onclick = act(undo);
+$("redo").onclick = act(redo);
+$("new-pair").onclick = act(() => { newPair(); if (!S.mode.startsWith("pair")) setMode("pairA"); });
+$("accept").onclick = act(acceptProposal);
+$("find-pairs").onclick = act(findPairs);
+$("save").onclick = act(save);
+$("run").onclick = act(runPipeline);
+$("help-button").onclick = act(() => toggleHelp());
+$("restore-all").onclick = act(() => {
+  const n = S.excluded.length;
+  edit("restore every excluded pair", () => { S.excluded = []; });
+  say(`Restored ${count(n, "excluded pair")}.`);
+});
+$("zoom-in").onclick = () => zoom(1.25);
+$("zoom-out").onclick = () => zoom(0.8);
+$("zoom-fit").onclick = () => fit();
+$("scenario").onchange = act((ev) => {
+  const s = ev.target.value;
+  edit(`choose the ${s} scenario`, () => { S.scenario = s; });
+  ev.target.blur();  // the keys are the page's again
+  if (!$("help").hidden) renderHelp($("help"), SHORTCUTS, S.scenario);
+});
+new ResizeObserver(() => resize()).observe($("stage"));
+window.addEventListener("beforeunload", (ev) => { if (dirty()) { ev.preventDefault(); ev.returnValue = ""; } });
+
+fetch("/api/scene").then((r) => r.json()).then((scene) => {
+  S.images = scene.images;
+  S.labelsPath = scene.labels_path;
+  S.out = scene.out;
+  const sel = $("scenario");
+  for (const s of scene.scenarios) sel.add(new Option(s, s));
+  load(scene.labels);
+  S.saved = documentSnapshot();
+  S.refusal = scene.refusal;
+  sel.value = S.scenario;
+  $("labels-path").textContent = scene.labels_path;
+  $("out-path").textContent = scene.out;
+  showReport(scene.report);
+  setMode("A");
+  listImages();
+  resize();
+  showImageAt(0);
+  if (scene.labels_problem) say(`labels.json not loaded: ${scene.labels_problem}`, "error");
+  scheduleCheck();
+  document.body.dataset.ready = "1";
+});
+
+// for scripted use and tests: where an image pixel is on the screen, and the state
+window.recon = { state: S, labelsDocument, imageToClient, shortcuts: SHORTCUTS, history,
+  propose(image, g, P) { S.proposed[image] = { ...(S.proposed[image] || {}), [g]: P }; changed(false); } };
