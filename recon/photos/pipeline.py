@@ -218,6 +218,17 @@ def _replace(tmp: str, final: str) -> None:
         os.replace(tmp, final)
 
 
+def _fresh_database_tmp(db: str) -> str:
+    """``db``.tmp with nothing left of an earlier attempt: a stage killed while writing it (Ctrl-C
+    in recon label) leaves its SQLite ``-wal`` and ``-shm`` beside it, and SQLite would replay that
+    stale log into the next file of the same name."""
+    tmp = db + ".tmp"
+    for path in (tmp, tmp + "-wal", tmp + "-shm", tmp + "-journal"):
+        if os.path.exists(path):
+            os.remove(path)
+    return tmp
+
+
 def _timed(ws: Workspace, stage: str, seconds: float) -> None:
     path = ws.work_path("timings.json")
     t = json.load(open(path)) if os.path.exists(path) else {}
@@ -244,9 +255,7 @@ def stage_features(ws: Workspace, force: bool = False) -> str:
     os.makedirs(ws.work, exist_ok=True)
     import pycolmap  # noqa: F401  loaded before the clock starts, as it is for COLMAP's own stage
     t = time.perf_counter()
-    tmp = db + ".tmp"
-    if os.path.exists(tmp):
-        os.remove(tmp)
+    tmp = _fresh_database_tmp(db)
     names, _, size = list_images(ws.image_dir, read=False)
     extract(ws.image_dir, tmp, camera_model=ws.camera_model, verbose=ws.verbose,
             num_threads=extraction_threads(len(names), size))
@@ -271,7 +280,7 @@ def stage_match(ws: Workspace, force: bool = False) -> str:
         return db
     _say(f"match: {ws.matcher}, verified ...")
     t = time.perf_counter()
-    tmp = db + ".tmp"
+    tmp = _fresh_database_tmp(db)
     shutil.copyfile(db, tmp)
     if not same and os.path.exists(stamp):  # other settings: start from the features alone
         _clear_matches(tmp)
