@@ -50,10 +50,11 @@ def browser():
 
 @pytest.fixture
 def served():
-    """Start `recon label` on a free port for a scene; yields a function scene -> URL."""
+    """Start `recon label` on a free port for a scene; yields a function (scene, create_app's
+    options) -> URL."""
     servers = []
 
-    def start(scene_obj):
+    def start(scene_obj, **options):
         ready = threading.Event()
         box = {}
 
@@ -61,7 +62,7 @@ def served():
             box.update(url=url, server=server)
             ready.set()
 
-        threading.Thread(target=serve, args=(scene_obj,), kwargs={"open_browser": False, "ready": on_ready},
+        threading.Thread(target=serve, args=(scene_obj,), kwargs={"open_browser": False, "ready": on_ready, **options},
                          daemon=True).start()
         assert ready.wait(10)
         servers.append(box["server"])

@@ -96,6 +96,18 @@ class TestServer:
         assert np.allclose(labels.pairs[0][1]["view03.jpg"], [460, 70])
         assert [n for n in os.listdir(d) if n.endswith(".tmp")] == []
 
+    def test_thumbnails_and_previews_are_scaled_copies(self, client):
+        import cv2
+
+        c, _ = client
+        for url, size in (("/thumbs/view02.jpg", (256, 192)), ("/previews/view02.jpg", (800, 600))):
+            img = cv2.imdecode(np.frombuffer(c.get(url).data, np.uint8), cv2.IMREAD_COLOR)
+            assert (img.shape[1], img.shape[0]) == size
+        info = c.get("/api/scene").get_json()["images"][1]
+        assert info["thumb"] == "/thumbs/view02.jpg" and info["preview"] == "/images/view02.jpg"  # not enlarged
+        for path in ("/thumbs/missing.jpg", "/previews/../labels.json", "/thumbs/%2e%2e/labels.json"):
+            assert c.get(path).status_code == 404
+
     def test_other_hosts_are_refused(self, client):
         c, _ = client
         r = c.get("/api/scene", headers={"Host": "attacker.example:80"})

@@ -312,6 +312,24 @@ def test_view_follows_the_window_and_keeps_polygons_on_their_pixels(browser, ser
     assert errors == []
 
 
+def test_previews_until_zoomed_in_then_the_photo(browser, served, fresh_scene):
+    """Down-scaled copies: 256 px thumbnails in the list; the canvas draws a preview (here 400 px)
+    while it has the pixels the zoom needs, then the photo, each on the same image pixels."""
+    page, errors = open_page(browser, served(open_scene(str(fresh_scene)), preview_side=400),
+                             viewport={"width": 700, "height": 500})
+    thumbs = page.evaluate("[...document.querySelectorAll('nav img')].map((i) => [i.naturalWidth, i.naturalHeight])")
+    assert thumbs == [[256, 192]] * 5
+    outline(page, "A", A)
+    squares = {**{v: "#ffffff" for v in A[:3]}, A[3]: SELECTED}
+    page.wait_for_function("document.getElementById('canvas').dataset.drawn === 'preview'")
+    _view_shows_image(page, fresh_scene / "images" / "view01.jpg", squares)
+    page.mouse.move(*page.evaluate("recon.imageToClient(255, 320)"))
+    page.mouse.wheel(0, -500)
+    page.wait_for_function("document.getElementById('canvas').dataset.drawn === 'photo'")
+    _view_shows_image(page, fresh_scene / "images" / "view01.jpg", {v: "#ffffff" for v in A[:3]})
+    assert errors == []
+
+
 # ---- 6. the help -----------------------------------------------------------------------------
 
 def test_help_lists_every_mouse_action_key_and_scenario(browser, served, fresh_scene):
@@ -464,6 +482,26 @@ def test_stopping_while_colmap_runs_is_one_line(ran_scene, signum, job):
     with pytest.raises(ProcessLookupError):
         os.kill(state["pid"], 0)
     assert all(p.read_bytes() == b for p, b in kept.items())
+
+
+def test_a_killed_stage_leaves_nothing_the_next_one_reads(ran_scene):
+    """A job killed while COLMAP writes database.db.tmp leaves SQLite's -wal beside it; the next
+    match stage starts from a clean copy (SQLite would replay the killed job's log into it: here
+    one that deleted the keypoints)."""
+    from recon.photos.colmap_db import read_features
+    from recon.photos.pipeline import Workspace, stage_match
+
+    work = ran_scene / "out" / ".work"
+    shutil.copyfile(work / "database.db", work / "database.db.tmp")
+    subprocess.run([sys.executable, "-c", "import os, sqlite3; c = sqlite3.connect(os.sys.argv[1]); "
+                    "c.execute('pragma journal_mode=wal'); c.execute('delete from keypoints'); c.commit(); os._exit(0)",
+                    str(work / "database.db.tmp")], check=True)  # killed after a commit: the log stays
+    assert (work / "database.db.tmp-wal").exists()
+    stage_match(Workspace(str(ran_scene / "images"), str(ran_scene / "labels.json"), str(ran_scene / "out")),
+                force=True)
+    features = read_features(str(work / "database.db"), NAMES)
+    assert all(len(k) > 100 for k in features.keypoints)
+    assert not [p.name for p in work.iterdir() if p.name.startswith("database.db.tmp")]
 
 
 def test_stopping_when_idle_is_one_line(fresh_scene):

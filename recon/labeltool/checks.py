@@ -37,8 +37,10 @@ def _page_sentence(data: dict) -> str | None:
     for e in errors:
         path = list(e.absolute_path)
         if path == ["images"] and e.validator == "minItems":
-            return ("Nothing is labelled yet: outline object A and object B (for the vanishing scenario, draw "
-                    "lines or outline the building as A).")
+            if data.get("scenario") == "vanishing":
+                return ("Nothing is labelled yet: draw two or more edges per direction with Line 1, 2 and 3, or "
+                        "outline the building as A in every image.")
+            return "Nothing is labelled yet: outline object A and object B in the images that show them."
         if len(path) == 4 and path[0] == "images" and path[2] == "polygons" and e.validator == "minItems":
             n = len(e.instance)
             name = data["images"][path[1]].get("name", "?")

@@ -61,7 +61,7 @@ class Jobs:
             job = uuid.uuid4().hex[:12]
             proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                     text=True, bufsize=1, env=_environment(), start_new_session=True)
-            self.jobs[job] = {"kind": kind, "state": "running", "message": "starting", "log": [], "pid": proc.pid}
+            self.jobs[job] = {"kind": kind, "state": "running", "message": "starting ...", "log": [], "pid": proc.pid}
             self.running, self.process = job, proc
         threading.Thread(target=self._follow, args=(job, proc, result, cleanup), daemon=True,
                          name=f"recon label {kind}").start()

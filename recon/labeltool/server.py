@@ -18,6 +18,9 @@ POST /api/run               start ``recon run`` on the saved labels, in the work
 GET  /api/jobs/<job>        a job's state, its progress lines (``log``), its result
 GET  /api/pairs/<job>       the same (the search's ``pairs`` / ``lines`` at the top level)
 GET  /results/report.html   the workspace's report.html
+GET  /thumbs/<image>        the image scaled to fit ``thumb_side`` pixels (the list)
+GET  /previews/<image>      the image scaled to fit ``preview_side`` pixels: what the page
+                            draws until it is zoomed in past it (then /images/<image>)
 =========================== ===========================================================
 
 Every error is JSON ``{"error": message}``: 400 for a body that is not JSON or not a valid
@@ -49,6 +52,9 @@ STATIC = os.path.join(os.path.dirname(__file__), "static")
 MAX_BODY = 2 * 1024 * 1024
 LOCAL_HOSTS = ("127.0.0.1", "localhost")
 JOB_NAMES = {"run": "the run", "pairs": "the pair search", "lines": "the line search"}
+#: pixels of the longer side of the list's thumbnails and of the previews the page draws first:
+#: a 3072×2048 JPEG takes a few hundred ms to fetch and decode, its 1600 px preview a tenth of that
+THUMB_SIDE, PREVIEW_SIDE = 256, 1600
 
 
 @dataclass(frozen=True)
@@ -108,12 +114,14 @@ def _start_search(jobs: Jobs, scene: Scene, kind: str, document: dict) -> str:
         raise
 
 
-def create_app(scene: Scene, *, max_body: int = MAX_BODY):
+def create_app(scene: Scene, *, max_body: int = MAX_BODY, thumb_side: int = THUMB_SIDE,
+               preview_side: int = PREVIEW_SIDE):
     """The Flask application of ``recon label`` for one scene (its jobs in
     ``app.extensions["recon_jobs"]``)."""
-    from flask import Flask, abort, jsonify, request, send_from_directory
+    from flask import Flask, Response, abort, jsonify, request, send_from_directory
     from werkzeug.exceptions import HTTPException
 
+    from ..photos.preview import jpeg_preview
     from .checks import parse_document, run_refusal
 
     app = Flask(__name__, static_folder=None)
@@ -122,6 +130,38 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY):
     app.json.sort_keys = False
     sizes = {n: scene.size for n in scene.names}
     jobs = app.extensions["recon_jobs"] = Jobs()
+    scaled: dict[tuple[str, int], bytes] = {}  # (image, side) -> JPEG, made once per server
+
+    def make_scaled(name: str, side: int) -> bytes:
+        if (name, side) not in scaled:  # two requests at once make it twice: harmless
+            scaled[(name, side)] = jpeg_preview(os.path.join(scene.image_dir, name), scene.size, side)
+        return scaled[(name, side)]
+
+    def warm():
+        """Every thumbnail, then every preview, before the page asks (serve() starts it)."""
+        for side in (thumb_side, preview_side):
+            if max(scene.size) > side:
+                for n in scene.names:
+                    try:
+                        make_scaled(n, side)
+                    except ReconError:  # the request for it will say so
+                        pass
+
+    app.extensions["recon_warm"] = warm
+
+    def urls(n: str) -> dict:
+        small = {side: f"/{kind}/{n}" if max(scene.size) > side else f"/images/{n}"
+                 for kind, side in (("thumbs", thumb_side), ("previews", preview_side))}
+        return {"url": f"/images/{n}", "thumb": small[thumb_side], "preview": small[preview_side]}
+
+    def scaled_image(name: str, side: int):
+        if name not in sizes:
+            abort(404)
+        try:
+            data = make_scaled(name, side)
+        except ReconError as e:
+            abort(404, e.message)
+        return Response(data, mimetype="image/jpeg", headers={"Cache-Control": "max-age=3600"})
 
     @app.errorhandler(HTTPException)
     def _error(e):
@@ -176,6 +216,14 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY):
             abort(404)
         return send_from_directory(scene.image_dir, name)
 
+    @app.get("/thumbs/<path:name>")
+    def thumb(name):
+        return scaled_image(name, thumb_side)
+
+    @app.get("/previews/<path:name>")
+    def preview(name):
+        return scaled_image(name, preview_side)
+
     @app.get("/results/report.html")
     def report():
         if not os.path.exists(os.path.join(scene.out, "report.html")):
@@ -195,8 +243,7 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY):
                 labels = None
         return jsonify(
             labels_path=scene.labels_path, out=scene.out,
-            images=[{"name": n, "width": scene.size[0], "height": scene.size[1], "url": f"/images/{n}"}
-                    for n in scene.names],
+            images=[{"name": n, "width": scene.size[0], "height": scene.size[1], **urls(n)} for n in scene.names],
             labels=labels, labels_problem=problem, refusal=refusal, scenarios=_scenarios(),
             report="/results/report.html" if os.path.exists(os.path.join(scene.out, "report.html")) else None,
         )
@@ -254,12 +301,13 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY):
     return app
 
 
-def serve(scene: Scene, port: int = 0, open_browser: bool = True, ready=None) -> None:
+def serve(scene: Scene, port: int = 0, open_browser: bool = True, ready=None, **app_options) -> None:
     """Serve the tool on 127.0.0.1:``port`` (0: a free port) until interrupted (Ctrl-C, SIGTERM).
 
     Stopping kills a running job and prints one line; the workspace keeps its last complete
     results (every stage moves its artefacts into place only when complete). ``ready``, when
-    given, is called with the server's URL and the server once it listens (tests use it).
+    given, is called with the server's URL and the server once it listens (tests use it);
+    ``app_options`` go to :func:`create_app`.
     """
     import logging
     import signal
@@ -270,7 +318,7 @@ def serve(scene: Scene, port: int = 0, open_browser: bool = True, ready=None) ->
     if not logging.getLogger().isEnabledFor(logging.INFO):  # request lines only with --verbose
         logging.getLogger("werkzeug").setLevel(logging.WARNING)
 
-    app = create_app(scene)
+    app = create_app(scene, **app_options)
     try:
         server = make_server("127.0.0.1", port, app, threaded=True)
     except OSError as e:
@@ -289,6 +337,7 @@ def serve(scene: Scene, port: int = 0, open_browser: bool = True, ready=None) ->
         threading.Timer(0.3, webbrowser.open, args=(url,)).start()
     if ready is not None:
         ready(url, server)
+    threading.Thread(target=app.extensions["recon_warm"], daemon=True, name="recon label previews").start()
     try:
         server.serve_forever()
     finally:

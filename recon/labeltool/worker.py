@@ -50,7 +50,6 @@ def find_lines(ws, labels, names: list) -> dict:
 
     stage_features(ws)
     stage_match(ws)
-    say("lines: line segments and vanishing points ...")
     tracks = build_tracks(read_features(ws.work_path("database.db"), names))
     _, found = detect_lines(ws, dataclasses.replace(labels, lines={}), names, tracks.observations)
     return found["lines"]

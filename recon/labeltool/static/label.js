@@ -280,7 +280,7 @@ function scheduleCheck() {
 
 async function save() {
   const doc = labelsDocument(), snap = documentSnapshot();
-  const t = say("Saving …");
+  const t = say("Saving ...");
   try {
     const r = await post("/api/labels", doc);
     S.saved = snap;
@@ -298,13 +298,16 @@ async function save() {
 function progress(text, kind, log) {
   $("progress").textContent = text;
   $("progress").className = kind || "";
-  if (log) $("log").textContent = log.join("\n");
+  if (log) {
+    $("log").textContent = log.join("\n");
+    $("log").scrollTop = $("log").scrollHeight;  // the latest line in view
+  }
 }
 
 async function follow(job, kind) {
   S.job = { id: job, kind };
   showButtons();
-  progress(`${SEARCH[kind]}: starting …`, "", []);
+  progress(`${SEARCH[kind]}: starting ...`, "", []);
   try {
     for (;;) {
       await new Promise((ok) => setTimeout(ok, 400));

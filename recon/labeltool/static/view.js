@@ -7,7 +7,7 @@ export const canvas = document.getElementById("canvas");
 const ctx = canvas.getContext("2d");
 export const COLOR = { A: "#e0402a", B: "#2a6ee0", auto: "#18c84a", excluded: "#b4b4b4", selected: "#ffd400" };
 export const LINE_COLORS = ["#ff2d2d", "#2dd12d", "#3d7dff"];
-const bitmaps = {};
+const bitmaps = {};  // {image: {preview: Image, full: Image (once zoomed in past the preview)}}
 let size = [0, 0];  // the canvas's CSS size the view was made for
 
 export const toCanvas = (p) => [S.view.ox + (p[0] + 0.5) * S.view.scale, S.view.oy + (p[1] + 0.5) * S.view.scale];
@@ -60,16 +60,35 @@ export function resize() {
   draw();
 }
 
+function loaded(url) {
+  const img = new Image();
+  img.onload = draw;
+  img.src = url;
+  return img;
+}
+
+const ready = (img) => img && img.complete && img.naturalWidth > 0;
+
 export function showImage(i) {
   S.current = i;
-  const n = name();
-  if (!bitmaps[n]) {
-    const img = new Image();
-    img.onload = draw;
-    img.src = S.images[i].url;
-    bitmaps[n] = img;
+  const im = S.images[i];
+  bitmaps[im.name] = bitmaps[im.name] || { preview: loaded(im.preview || im.url), full: null };
+  for (const k of [i + 1, i - 1]) {  // the neighbours' previews, for the arrow keys
+    const nb = S.images[(k + S.images.length) % S.images.length];
+    bitmaps[nb.name] = bitmaps[nb.name] || { preview: loaded(nb.preview || nb.url), full: null };
   }
   fit();
+}
+
+// the picture of the image shown at the view's zoom: its preview (any size, drawn over the
+// image's whole extent) until the zoom asks for more pixels than it has, then the photo itself
+function picture(im) {
+  const b = bitmaps[im.name];
+  if (!b) return null;
+  const short = ready(b.preview) && b.preview.naturalWidth < im.width * S.view.scale * (window.devicePixelRatio || 1);
+  if (short && !b.full) b.full = loaded(im.url);
+  if (ready(b.full)) return b.full;
+  return ready(b.preview) ? b.preview : null;
 }
 
 function dot(p, color, r, label, ring) {
@@ -172,10 +191,11 @@ export function draw() {
   if (!S.images.length) return;
   const im = S.images[S.current];
   const n = name();
-  const bm = bitmaps[n];
-  if (bm && bm.complete && bm.naturalWidth) {
-    ctx.imageSmoothingEnabled = S.view.scale < 2;
+  const bm = picture(im);
+  if (bm) {
+    ctx.imageSmoothingEnabled = S.view.scale * (bm.naturalWidth / im.width) < 2;
     ctx.drawImage(bm, S.view.ox, S.view.oy, im.width * S.view.scale, im.height * S.view.scale);
+    canvas.dataset.drawn = bm === bitmaps[n].full || bm.src.endsWith(im.url) ? "photo" : "preview";
   }
   drawPairs(n);
   for (const [g, P] of Object.entries(S.proposed[n] || {})) outline(P, COLOR[g], 2, [8, 5]);
