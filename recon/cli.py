@@ -54,8 +54,6 @@ def _cmd_simulate(args) -> int:
 
 
 def _scene_paths(args):
-    import os
-
     if args.scene is None and (args.images is None or args.labels is None):
         raise ReconError("bad_arguments", "Give SCENE_DIR (holding images/ and labels.json), or --images and --labels.")
     images = args.images or os.path.join(args.scene, "images")
@@ -64,25 +62,37 @@ def _scene_paths(args):
     return images, labels, out
 
 
+def _workspace(args):
+    """The workspace of ``recon run`` and of each stage, from the scene options."""
+    from .photos.workspace import Workspace
+
+    images, labels, out = _scene_paths(args)
+    return Workspace(image_dir=images, labels_path=labels, out=out, camera_model=args.camera_model,
+                     intrinsics=args.intrinsics, verbose=args.verbose, matcher=args.matcher, overlap=args.overlap,
+                     vocab_tree=args.vocab_tree, refine=not args.no_refine, principal_point=args.principal_point,
+                     accept_implausible=args.accept_implausible)
+
+
 def _cmd_stage(args) -> int:
     from .photos import pipeline
 
-    images, labels, out = _scene_paths(args)
-    ws = pipeline.Workspace(images, labels, out, args.camera_model, args.intrinsics, args.verbose,
-                            args.matcher, args.overlap, args.vocab_tree, not args.no_refine, args.principal_point)
+    ws = _workspace(args)
     path = getattr(pipeline, f"stage_{args.command}")(ws, args.force)
     print(f"{args.command}: {path}")
     return 0
 
 
 def _cmd_run(args) -> int:
-    from .photos.pipeline import run
+    from .photos.pipeline import run_workspace
 
-    images, labels, out = _scene_paths(args)
-    report = run(images, labels, out, colmap=not args.no_colmap, camera_model=args.camera_model,
-                 intrinsics=args.intrinsics, verbose=args.verbose, force=args.force,
-                 matcher=args.matcher, overlap=args.overlap, vocab_tree=args.vocab_tree, refine=not args.no_refine,
-                 principal_point=args.principal_point)
+    ws = _workspace(args)
+    report = run_workspace(ws, colmap=not args.no_colmap, force=args.force)
+    _print_summary(report, ws.out)
+    return 0
+
+
+def _print_summary(report: dict, out: str) -> None:
+    """recon's K, its precision, COLMAP's and the ground truth's, as `recon run` ends."""
     K = np.array(report["K"])
     print(f"\nrecon: K = [[{K[0, 0]:.1f}, {K[0, 1]:.2f}, {K[0, 2]:.1f}], [0, {K[1, 1]:.1f}, {K[1, 2]:.1f}]]  "
           f"k1 = {report['distortion']['k1']:.4f}  rms = {report['reprojection_rms_px']:.3f} px  "
@@ -97,7 +107,11 @@ def _cmd_run(args) -> int:
     hint = report.get("diagnostics", {}).get("intrinsics_hint")
     if hint:
         print(f"note: {hint}")
-    if "colmap" in report:
+    for warning in report.get("warnings", []):
+        print(f"WARNING: {warning}")
+    if "error" in report.get("colmap", {}):
+        print(f"COLMAP: its reference failed ({report['colmap']['error']}): no comparison")
+    elif "colmap" in report:
         Kc = np.array(report["colmap"]["K"])
         print(f"COLMAP: K = [[{Kc[0, 0]:.1f}, 0, {Kc[0, 2]:.1f}], [0, {Kc[1, 1]:.1f}, {Kc[1, 2]:.1f}]]  "
               f"{report['colmap']['distortion']}  ({report['colmap']['num_images_registered']} images)")
@@ -121,8 +135,8 @@ def _cmd_run(args) -> int:
                 pp_sigma = f" ({sigma:.1f} σ)" if sigma is not None else ""
                 print(f"vs ground truth, {who}: focal {100 * g[who]['focal_rel_error']:.2f} %, principal point "
                       f"{g[who]['principal_point_error_px']:.1f} px{pp_sigma}{extra}")
-    print(f"results in {out}/ (points.ply, model/, model_text/, report.json, report.html" + (", colmap/)" if "colmap" in report else ")"))
-    return 0
+    with_colmap = "K" in report.get("colmap", {})
+    print(f"results in {out}/ (points.ply, model/, model_text/, report.json, report.html" + (", colmap/)" if with_colmap else ")"))
 
 
 def _cmd_label(args) -> int:
@@ -142,16 +156,44 @@ def _write_json_atomic(path: str, data: dict) -> None:
     os.replace(tmp, path)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from .simulate import NOISE_LEVELS, SCENARIOS
+#: the stages, each a subcommand of its own: what it makes
+STAGE_HELP = {
+    "features": "COLMAP SIFT features into OUT/.work/database.db",
+    "match": "verified matching in the workspace database (--matcher exhaustive|sequential|vocab_tree)",
+    "reconstruct": "tracks, A/B pairs and the stratified reconstruction (OUT/.work/reconstruction.npz)",
+    "colmap": "COLMAP's own default pipeline into OUT/colmap/ (the reference), and again with the "
+              "principal point refined into OUT/colmap/pp_refined/",
+    "compare": "recon against COLMAP (OUT/.work/comparison.json)",
+    "export": "OUT/points.ply, OUT/model/, OUT/model_text/, OUT/report.json",
+}
 
+
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="recon",
         description="Calibrated camera and metric 3-D points from uncalibrated photographs of two "
         "objects related by a 3-D affine map (stratified reconstruction, Zhang, Wu & Hu 2005).",
     )
-    p.add_argument("--verbose", "-v", action="store_true", help="log what each stage does")
+    _verbose_argument(p, default=False)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_simulate(sub)
+    _add_run(sub)
+    _add_label(sub)
+    for name, text in STAGE_HELP.items():
+        _add_stage(sub, name, text)
+    return p
+
+
+def _verbose_argument(parser, default=argparse.SUPPRESS) -> None:
+    """-v/--verbose, on the top-level parser and on every subcommand (before or after it: the
+    subcommand's copy leaves the top-level value alone unless given)."""
+    parser.add_argument("--verbose", "-v", action="store_true", default=default,
+                        help="log what each stage does, and print the traceback of an internal error")
+
+
+def _add_simulate(sub) -> None:
+    from .simulate import NOISE_LEVELS, SCENARIOS
+
     s = sub.add_parser(
         "simulate",
         help="reproduce the paper's simulation (DESIGN.md §6)",
@@ -172,31 +214,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", metavar="PATH", help="write the summary as JSON")
     s.add_argument("--plots", metavar="DIR", help="write PNG plots of std against noise")
     s.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    _verbose_argument(s)
     s.set_defaults(func=_cmd_simulate)
-    def scene_arguments(r):
-        r.add_argument("scene", nargs="?", metavar="SCENE_DIR", help="folder with images/ and labels.json")
-        r.add_argument("--out", help="output folder and workspace (default: SCENE_DIR/out)")
-        r.add_argument("--images", metavar="DIR", help="image folder, instead of SCENE_DIR/images")
-        r.add_argument("--labels", metavar="FILE", help="labels file, instead of SCENE_DIR/labels.json")
-        r.add_argument("--camera-model", default="SIMPLE_RADIAL",
-                       help="COLMAP camera model for feature extraction and the reference (default SIMPLE_RADIAL)")
-        r.add_argument("--intrinsics", choices=("general", "zero_skew", "square_pixels"),
-                       help="recon's intrinsics model (default: general from 3 views, square_pixels from 2)")
-        r.add_argument("--principal-point", metavar="centre|U,V",
-                       help="hold the principal point known instead of estimating it: 'centre' (the image centre, "
-                       "what COLMAP's default self-calibration assumes) or pixels 'U,V' (default: estimated)")
-        r.add_argument("--force", action="store_true", help="redo stages even when their output is current")
-        r.add_argument("--matcher", choices=("exhaustive", "sequential", "vocab_tree"), default="exhaustive",
-                       help="which image pairs COLMAP matches: every pair (default; small sets), each with the "
-                       "next --overlap in name order (sequences), or the most similar by a vocabulary tree "
-                       "(large sets; needs --vocab-tree)")
-        r.add_argument("--overlap", type=_positive_int, default=10, help="sequential matching: neighbours per image (default 10)")
-        r.add_argument("--vocab-tree", metavar="FILE", help="COLMAP vocabulary tree file for --matcher vocab_tree")
-        r.add_argument("--no-refine", action="store_true",
-                       help="use COLMAP's keypoints as they are: no sub-pixel alignment of the observations' "
-                       "patches, and no dropping of those that do not match their track (a reconstruction "
-                       "made the other way is redone; the vanishing scenario is never refined)")
 
+
+def _add_run(sub) -> None:
     r = sub.add_parser(
         "run",
         help="photos + labels -> calibrated camera and metric point cloud (all stages)",
@@ -207,18 +229,13 @@ def build_parser() -> argparse.ArgumentParser:
         "(OUT/points.ply, OUT/model/, OUT/model_text/, OUT/colmap/, OUT/report.json). Stages whose "
         "output is newer than their inputs are skipped.",
     )
-    scene_arguments(r)
+    _scene_arguments(r)
     r.add_argument("--no-colmap", action="store_true", help="skip COLMAP's reference reconstruction")
+    _verbose_argument(r)
     r.set_defaults(func=_cmd_run)
-    helps = {
-        "features": "COLMAP SIFT features into OUT/.work/database.db",
-        "match": "verified matching in the workspace database (--matcher exhaustive|sequential|vocab_tree)",
-        "reconstruct": "tracks, A/B pairs and the stratified reconstruction (OUT/.work/reconstruction.npz)",
-        "colmap": "COLMAP's own default pipeline into OUT/colmap/ (the reference), and again with the "
-                  "principal point refined into OUT/colmap/pp_refined/",
-        "compare": "recon against COLMAP (OUT/.work/comparison.json)",
-        "export": "OUT/points.ply, OUT/model/, OUT/model_text/, OUT/report.json",
-    }
+
+
+def _add_label(sub) -> None:
     lb = sub.add_parser(
         "label",
         help="outline objects A and B in the browser and save labels.json",
@@ -236,16 +253,52 @@ def build_parser() -> argparse.ArgumentParser:
                     "pair search and the Run button use it")
     lb.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default: a free one)")
     lb.add_argument("--no-browser", action="store_true", help="print the address only; do not open a browser")
+    _verbose_argument(lb)
     lb.set_defaults(func=_cmd_label)
-    for name, text in helps.items():
-        st = sub.add_parser(name, help=f"stage: {text}", description=f"One stage of `recon run`: {text}. "
-                            "Skipped when its output is newer than its inputs (unless --force).")
-        scene_arguments(st)
-        st.set_defaults(func=_cmd_stage)
-    return p
+
+
+def _add_stage(sub, name: str, text: str) -> None:
+    st = sub.add_parser(name, help=f"stage: {text}", description=f"One stage of `recon run`: {text}. "
+                        "Skipped when its output is newer than its inputs (unless --force).")
+    _scene_arguments(st)
+    _verbose_argument(st)
+    st.set_defaults(func=_cmd_stage)
+
+
+def _scene_arguments(r) -> None:
+    """The options of ``recon run`` and of every stage: the scene, the workspace's settings."""
+    r.add_argument("scene", nargs="?", metavar="SCENE_DIR", help="folder with images/ and labels.json")
+    r.add_argument("--out", help="output folder and workspace (default: SCENE_DIR/out)")
+    r.add_argument("--images", metavar="DIR", help="image folder, instead of SCENE_DIR/images")
+    r.add_argument("--labels", metavar="FILE", help="labels file, instead of SCENE_DIR/labels.json")
+    r.add_argument("--camera-model", default="SIMPLE_RADIAL",
+                   help="COLMAP camera model for feature extraction and the reference (default SIMPLE_RADIAL)")
+    r.add_argument("--intrinsics", choices=("general", "zero_skew", "square_pixels"),
+                   help="recon's intrinsics model (default: general from 3 views, square_pixels from 2)")
+    r.add_argument("--principal-point", metavar="centre|U,V",
+                   help="hold the principal point known instead of estimating it: 'centre' (the image centre, "
+                   "what COLMAP's default self-calibration assumes) or pixels 'U,V' (default: estimated)")
+    r.add_argument("--force", action="store_true", help="redo stages even when their output is current")
+    r.add_argument("--matcher", choices=("exhaustive", "sequential", "vocab_tree"), default="exhaustive",
+                   help="which image pairs COLMAP matches: every pair (default; small sets), each with the "
+                   "next --overlap in name order (sequences), or the most similar by a vocabulary tree "
+                   "(large sets; needs --vocab-tree)")
+    r.add_argument("--overlap", type=_positive_int, default=10, help="sequential matching: neighbours per image (default 10)")
+    r.add_argument("--vocab-tree", metavar="FILE", help="COLMAP vocabulary tree file for --matcher vocab_tree")
+    r.add_argument("--no-refine", action="store_true",
+                   help="use COLMAP's keypoints as they are: no sub-pixel alignment of the observations' "
+                   "patches, and no dropping of those that do not match their track (a reconstruction "
+                   "made the other way is redone; the vanishing scenario is never refined)")
+    r.add_argument("--accept-implausible", action="store_true",
+                   help="write a result that fails the self-check (a K no real camera has, too few agreeing "
+                   "pairs, a metric model far worse than the projective one, ...) instead of refusing it; "
+                   "report.json and report.html then carry the warnings")
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command. Exit codes: 0 done, 2 refused (a :class:`ReconError`: bad input or
+    degenerate geometry, with what to change), 1 an internal error (a bug: one line, the
+    traceback with -v), 130 interrupted."""
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
@@ -255,6 +308,18 @@ def main(argv: list[str] | None = None) -> int:
     except ReconError as e:
         print(f"recon: error: {e.message} [{e.reason}]", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("recon: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001  never a traceback for the user: one line, the rest with -v
+        where = getattr(e, "recon_stage", args.command)
+        print(f"recon: internal error in stage {where}: {type(e).__name__}: {e}; rerun with -v for the traceback",
+              file=sys.stderr)
+        if args.verbose:
+            import traceback
+
+            traceback.print_exc()
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -93,14 +93,16 @@ def test_objects_missing_is_what_the_pair_search_refuses(report, scene):
     import dataclasses
 
     from recon.labeltool.checks import objects_missing
-    from recon.photos.pipeline import Workspace, scene_pairs
+    from recon.photos.scenarios import scene_pairs
+    from recon.photos.workspace import Workspace
 
     labels = load_labels(str(scene / "labels.json"))
     assert objects_missing(labels, NAMES) is None
     no_b = dataclasses.replace(labels, polygons={n: {"A": p["A"]} for n, p in labels.polygons.items()})
     assert objects_missing(no_b, NAMES).startswith("object B is outlined in no image")
     with pytest.raises(ReconError) as e:
-        scene_pairs(Workspace(str(scene / "images"), str(scene / "labels.json"), str(scene / "out")), no_b, NAMES)
+        scene_pairs(Workspace(image_dir=str(scene / "images"), labels_path=str(scene / "labels.json"),
+                              out=str(scene / "out")), no_b, NAMES)
     assert e.value.reason == "no_features_in_polygon" and "polygon B" in e.value.message
 
 
@@ -489,7 +491,8 @@ def test_a_killed_stage_leaves_nothing_the_next_one_reads(ran_scene):
     match stage starts from a clean copy (SQLite would replay the killed job's log into it: here
     one that deleted the keypoints)."""
     from recon.photos.colmap_db import read_features
-    from recon.photos.pipeline import Workspace, stage_match
+    from recon.photos.pipeline import stage_match
+    from recon.photos.workspace import Workspace
 
     work = ran_scene / "out" / ".work"
     shutil.copyfile(work / "database.db", work / "database.db.tmp")
@@ -497,8 +500,8 @@ def test_a_killed_stage_leaves_nothing_the_next_one_reads(ran_scene):
                     "c.execute('pragma journal_mode=wal'); c.execute('delete from keypoints'); c.commit(); os._exit(0)",
                     str(work / "database.db.tmp")], check=True)  # killed after a commit: the log stays
     assert (work / "database.db.tmp-wal").exists()
-    stage_match(Workspace(str(ran_scene / "images"), str(ran_scene / "labels.json"), str(ran_scene / "out")),
-                force=True)
+    stage_match(Workspace(image_dir=str(ran_scene / "images"), labels_path=str(ran_scene / "labels.json"),
+                          out=str(ran_scene / "out")), force=True)
     features = read_features(str(work / "database.db"), NAMES)
     assert all(len(k) > 100 for k in features.keypoints)
     assert not [p.name for p in work.iterdir() if p.name.startswith("database.db.tmp")]

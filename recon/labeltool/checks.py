@@ -8,10 +8,11 @@ Two questions, one source of truth each:
   page can break while the user is still drawing (a polygon of one or two vertices, a pair
   clicked in one image, nothing labelled) the schema's own error is put in the page's words.
 - *Will ``recon run`` refuse it?* The pipeline's up-front check of the labels against the
-  photos (``_check_scenario``: layout, vanishing lines or regions, scenario), which ``recon
-  run`` applies before anything is written, then :func:`objects_missing`: the polygons the
-  pair search of the ``reconstruct`` stage cannot do without (it refuses with
-  ``no_features_in_polygon`` or ``too_few_correspondences``, after COLMAP has run).
+  photos (:func:`recon.photos.scenarios.check_scenario`: layout, vanishing lines or regions,
+  scenario), which ``recon run`` applies before anything is written (``check_inputs``), then
+  :func:`objects_missing`: the polygons the pair search of the ``reconstruct`` stage cannot do
+  without (it refuses with ``no_features_in_polygon`` or ``too_few_correspondences``, after
+  COLMAP has run).
 """
 
 from __future__ import annotations
@@ -99,10 +100,10 @@ def run_refusal(labels, names: list) -> str | None:
     """The sentence saying that and why ``recon run`` will refuse ``labels`` (valid ones, from
     :func:`parse_document`) on the photos ``names``; None when nothing known stops it (the photos
     may still show too little)."""
-    from ..photos.pipeline import _check_scenario
+    from ..photos.scenarios import check_scenario
 
     try:
-        _check_scenario(labels, list(names))
+        check_scenario(labels, list(names))
         reason = objects_missing(labels, names)
     except ReconError as e:
         reason = e.message

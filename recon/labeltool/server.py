@@ -73,7 +73,7 @@ def open_scene(scene_dir: str | None, images: str | None = None, labels: str | N
                out: str | None = None) -> Scene:
     """Check the scene's images and say where its labels and results go, as ``recon run``
     does for the same arguments; raises ReconError on bad input."""
-    from ..photos.pipeline import list_images
+    from ..photos.images import list_images
 
     if scene_dir is None and images is None:
         raise ReconError("missing_images", "Give a scene folder (holding images/) or --images DIR.")
@@ -114,54 +114,63 @@ def _start_search(jobs: Jobs, scene: Scene, kind: str, document: dict) -> str:
         raise
 
 
+class _Scaled:
+    """Down-scaled JPEG copies of the scene's photos (the list's thumbnails, the canvas's
+    previews), each made once per server; a photo no larger than a side is its own copy."""
+
+    def __init__(self, scene: Scene, thumb_side: int, preview_side: int):
+        self.scene, self.sides = scene, {"thumbs": thumb_side, "previews": preview_side}
+        self.made: dict[tuple[str, int], bytes] = {}
+
+    def urls(self, name: str) -> dict:
+        small = {kind: f"/{kind}/{name}" if max(self.scene.size) > side else f"/images/{name}"
+                 for kind, side in self.sides.items()}
+        return {"url": f"/images/{name}", "thumb": small["thumbs"], "preview": small["previews"]}
+
+    def jpeg(self, name: str, kind: str) -> bytes:
+        from ..photos.preview import jpeg_preview
+
+        key = (name, self.sides[kind])
+        if key not in self.made:  # two requests at once make it twice: harmless
+            self.made[key] = jpeg_preview(os.path.join(self.scene.image_dir, name), self.scene.size, key[1])
+        return self.made[key]
+
+    def warm(self) -> None:
+        """Every thumbnail, then every preview, before the page asks (serve() starts it)."""
+        for kind, side in self.sides.items():
+            if max(self.scene.size) > side:
+                for n in self.scene.names:
+                    try:
+                        self.jpeg(n, kind)
+                    except ReconError:  # the request for it will say so
+                        pass
+
+
 def create_app(scene: Scene, *, max_body: int = MAX_BODY, thumb_side: int = THUMB_SIDE,
                preview_side: int = PREVIEW_SIDE):
     """The Flask application of ``recon label`` for one scene (its jobs in
-    ``app.extensions["recon_jobs"]``)."""
-    from flask import Flask, Response, abort, jsonify, request, send_from_directory
-    from werkzeug.exceptions import HTTPException
-
-    from ..photos.preview import jpeg_preview
-    from .checks import parse_document, run_refusal
+    ``app.extensions["recon_jobs"]``, the making of the scaled photos in ``["recon_warm"]``)."""
+    from flask import Flask
 
     app = Flask(__name__, static_folder=None)
     app.config["MAX_CONTENT_LENGTH"] = max_body
     app.url_map.merge_slashes = False  # "//etc/passwd" is a 404, not a redirect
     app.json.sort_keys = False
     sizes = {n: scene.size for n in scene.names}
+    scaled = _Scaled(scene, thumb_side, preview_side)
+    app.extensions["recon_warm"] = scaled.warm
     jobs = app.extensions["recon_jobs"] = Jobs()
-    scaled: dict[tuple[str, int], bytes] = {}  # (image, side) -> JPEG, made once per server
+    _guard(app, max_body)
+    _page_routes(app, scene, sizes, scaled)
+    _label_routes(app, scene, sizes, scaled, max_body)
+    _job_routes(app, scene, sizes, jobs, max_body)
+    return app
 
-    def make_scaled(name: str, side: int) -> bytes:
-        if (name, side) not in scaled:  # two requests at once make it twice: harmless
-            scaled[(name, side)] = jpeg_preview(os.path.join(scene.image_dir, name), scene.size, side)
-        return scaled[(name, side)]
 
-    def warm():
-        """Every thumbnail, then every preview, before the page asks (serve() starts it)."""
-        for side in (thumb_side, preview_side):
-            if max(scene.size) > side:
-                for n in scene.names:
-                    try:
-                        make_scaled(n, side)
-                    except ReconError:  # the request for it will say so
-                        pass
-
-    app.extensions["recon_warm"] = warm
-
-    def urls(n: str) -> dict:
-        small = {side: f"/{kind}/{n}" if max(scene.size) > side else f"/images/{n}"
-                 for kind, side in (("thumbs", thumb_side), ("previews", preview_side))}
-        return {"url": f"/images/{n}", "thumb": small[thumb_side], "preview": small[preview_side]}
-
-    def scaled_image(name: str, side: int):
-        if name not in sizes:
-            abort(404)
-        try:
-            data = make_scaled(name, side)
-        except ReconError as e:
-            abort(404, e.message)
-        return Response(data, mimetype="image/jpeg", headers={"Cache-Control": "max-age=3600"})
+def _guard(app, max_body: int) -> None:
+    """Errors as JSON, and only requests addressed to 127.0.0.1 or localhost (DNS rebinding)."""
+    from flask import abort, jsonify, request
+    from werkzeug.exceptions import HTTPException
 
     @app.errorhandler(HTTPException)
     def _error(e):
@@ -174,33 +183,11 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY, thumb_side: int = THUM
         if request.host.rsplit(":", 1)[0].strip("[]") not in LOCAL_HOSTS:
             abort(403, "recon label answers only to 127.0.0.1 and localhost")
 
-    def body_document() -> dict:
-        if request.content_length is not None and request.content_length > max_body:
-            abort(413)
-        if not request.is_json:
-            abort(400, "send the labels as JSON (Content-Type: application/json)")
-        data = request.get_json(silent=True)
-        if data is None:
-            abort(400, "the request body is not valid JSON")
-        if not isinstance(data, dict):
-            abort(400, "a labels document is a JSON object")
-        return data
 
-    def body_labels():
-        data = body_document()
-        try:
-            return data, parse_document(data, sizes)
-        except ReconError as e:
-            abort(400, e.message)
-
-    def busy(kind: str):
-        return jsonify(error=f"{JOB_NAMES[kind].capitalize()} is still running; wait for it to finish."), 409
-
-    def job_state(job: str) -> dict:
-        j = jobs.get(job)
-        if j is None:
-            abort(404)
-        return {**{k: v for k, v in j.items() if k != "result"}, **j.get("result", {})}
+def _page_routes(app, scene: Scene, sizes: dict, scaled: _Scaled) -> None:
+    """The page, its assets, the scene's photos (only the names list_images found, by exact
+    name; before/NAME for moving) and their scaled copies, and the workspace's report.html."""
+    from flask import Response, abort, send_from_directory
 
     @app.get("/")
     def index():
@@ -212,23 +199,61 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY, thumb_side: int = THUM
 
     @app.get("/images/<path:name>")
     def image(name):
-        if name not in sizes:  # only the photos list_images found (before/NAME for moving), by exact name
+        if name not in sizes:
             abort(404)
         return send_from_directory(scene.image_dir, name)
 
-    @app.get("/thumbs/<path:name>")
-    def thumb(name):
-        return scaled_image(name, thumb_side)
-
-    @app.get("/previews/<path:name>")
-    def preview(name):
-        return scaled_image(name, preview_side)
+    @app.get("/<any(thumbs, previews):kind>/<path:name>")
+    def scaled_image(kind, name):
+        if name not in sizes:
+            abort(404)
+        try:
+            data = scaled.jpeg(name, kind)
+        except ReconError as e:
+            abort(404, e.message)
+        return Response(data, mimetype="image/jpeg", headers={"Cache-Control": "max-age=3600"})
 
     @app.get("/results/report.html")
     def report():
         if not os.path.exists(os.path.join(scene.out, "report.html")):
             abort(404)
         return send_from_directory(scene.out, "report.html")
+
+
+def _body_document(max_body: int) -> dict:
+    """The request's JSON object, or an HTTP error saying what is wrong with it."""
+    from flask import abort, request
+
+    if request.content_length is not None and request.content_length > max_body:
+        abort(413)
+    if not request.is_json:
+        abort(400, "send the labels as JSON (Content-Type: application/json)")
+    data = request.get_json(silent=True)
+    if data is None:
+        abort(400, "the request body is not valid JSON")
+    if not isinstance(data, dict):
+        abort(400, "a labels document is a JSON object")
+    return data
+
+
+def _body_labels(max_body: int, sizes: dict):
+    """The request's labels document and its :class:`~recon.photos.labels.Labels`, or a 400."""
+    from flask import abort
+
+    from .checks import parse_document
+
+    data = _body_document(max_body)
+    try:
+        return data, parse_document(data, sizes)
+    except ReconError as e:
+        abort(400, e.message)
+
+
+def _label_routes(app, scene: Scene, sizes: dict, scaled: _Scaled, max_body: int) -> None:
+    """The scene and its labels: what the page loads, checks and saves."""
+    from flask import jsonify
+
+    from .checks import parse_document, run_refusal
 
     @app.get("/api/scene")
     def scene_info():
@@ -243,14 +268,14 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY, thumb_side: int = THUM
                 labels = None
         return jsonify(
             labels_path=scene.labels_path, out=scene.out,
-            images=[{"name": n, "width": scene.size[0], "height": scene.size[1], **urls(n)} for n in scene.names],
+            images=[{"name": n, "width": scene.size[0], "height": scene.size[1], **scaled.urls(n)} for n in scene.names],
             labels=labels, labels_problem=problem, refusal=refusal, scenarios=_scenarios(),
             report="/results/report.html" if os.path.exists(os.path.join(scene.out, "report.html")) else None,
         )
 
     @app.post("/api/check")
     def check():
-        data = body_document()
+        data = _body_document(max_body)
         try:
             return jsonify(problem=None, refusal=run_refusal(parse_document(data, sizes), scene.names))
         except ReconError as e:
@@ -258,15 +283,31 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY, thumb_side: int = THUM
 
     @app.post("/api/labels")
     def save():
-        data, labels = body_labels()
+        data, labels = _body_labels(max_body, sizes)
         data = {"$schema": "https://recon.invalid/labels.schema.json",
                 **{k: v for k, v in data.items() if k != "$schema"}}
         _write_atomic(scene.labels_path, data)
         return jsonify(saved=scene.labels_path, refusal=run_refusal(labels, scene.names))
 
+
+def _job_routes(app, scene: Scene, sizes: dict, jobs: Jobs, max_body: int) -> None:
+    """The pair (line) search and the run: started, and followed by the page."""
+    from flask import abort, jsonify
+
+    from .checks import run_refusal
+
+    def busy(kind: str):
+        return jsonify(error=f"{JOB_NAMES[kind].capitalize()} is still running; wait for it to finish."), 409
+
+    def job_state(job: str) -> dict:
+        j = jobs.get(job)
+        if j is None:
+            abort(404)
+        return {**{k: v for k, v in j.items() if k != "result"}, **j.get("result", {})}
+
     @app.post("/api/pairs")
     def pairs_start():
-        data, labels = body_labels()
+        data, labels = _body_labels(max_body, sizes)
         kind = "lines" if labels.scenario == "vanishing" else "pairs"
         try:
             return jsonify(job=_start_search(jobs, scene, kind, data)), 202
@@ -297,8 +338,6 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY, thumb_side: int = THUM
     @app.get("/api/pairs/<job>")
     def pairs_state(job):
         return jsonify(job_state(job))
-
-    return app
 
 
 def serve(scene: Scene, port: int = 0, open_browser: bool = True, ready=None, **app_options) -> None:

@@ -34,7 +34,7 @@ def find_lines(ws, labels, names: list) -> dict:
     """The lines ``recon reconstruct`` would find for the vanishing scenario (drawn lines
     ignored; polygon A in every image is the region), as the page draws them.
 
-    ``ws`` a :class:`recon.photos.pipeline.Workspace`; runs (or reuses) its ``features`` and
+    ``ws`` a :class:`recon.photos.workspace.Workspace`; runs (or reuses) its ``features`` and
     ``match`` stages (the tracks give the epipolar geometry that joins one direction across the
     images).
 
@@ -45,7 +45,8 @@ def find_lines(ws, labels, names: list) -> dict:
     import dataclasses
 
     from ..photos.colmap_db import read_features
-    from ..photos.pipeline import detect_lines, stage_features, stage_match
+    from ..photos.pipeline import stage_features, stage_match
+    from ..photos.scenarios import detect_lines
     from ..photos.tracks import build_tracks
 
     stage_features(ws)
@@ -68,7 +69,8 @@ def find_pairs(ws, labels, names: list) -> list[dict]:
     """
     import numpy as np
 
-    from ..photos.pipeline import scenario_inputs, stage_features, stage_match
+    from ..photos.pipeline import stage_features, stage_match
+    from ..photos.scenarios import scenario_inputs
 
     stage_features(ws)
     stage_match(ws)
@@ -104,13 +106,14 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument(flag, required=True)
     args = p.parse_args(argv)
     from ..photos.labels import parse_labels
-    from ..photos.pipeline import Workspace, list_images
+    from ..photos.images import list_images
+    from ..photos.workspace import Workspace
 
     try:
         names, _, size = list_images(args.images, read=False)
         with open(args.document) as f:
             labels = parse_labels(json.load(f), {n: size for n in names})
-        ws = Workspace(args.images, args.labels, args.out)
+        ws = Workspace(image_dir=args.images, labels_path=args.labels, out=args.out)
         if args.search == "lines":
             result = {"pairs": [], "lines": find_lines(ws, labels, names)}
         else:
