@@ -14,6 +14,9 @@ from recon.labeltool.server import serve
 #: 800×600 image in the test's viewport that is under 1 image pixel
 CLICK_TOL_PX = 1.0
 CHROMIUM = os.environ.get("RECON_CHROMIUM", "/usr/bin/chromium")
+#: how long a test waits for a pair search or a run (COLMAP on a machine others share): a guard
+#: against a hang, not a bound on their speed
+JOB_TIMEOUT_MS = 600_000
 VIEWPORT = {"width": 1400, "height": 900}
 NAMES = [f"view0{k}.jpg" for k in range(1, 6)]
 SIZES = {n: (800, 600) for n in NAMES}
@@ -82,6 +85,12 @@ def open_page(browser, url, viewport=None):
     page.wait_for_selector("body[data-ready='1']")
     settled(page)
     return page, errors
+
+
+def resized(page):
+    """Wait until the view has followed the canvas's new size (the page's resize observer)."""
+    page.wait_for_function("""() => { const c = document.getElementById('canvas'), r = c.getBoundingClientRect();
+        return c.dataset.size === `${Math.round(r.width)}x${Math.round(r.height)}`; }""")
 
 
 def settled(page):

@@ -11,8 +11,8 @@ from recon import ReconError
 from recon.labeltool.server import create_app, open_scene
 from recon.photos.labels import load_labels
 
-from .labelpage import (CLICK_TOL_PX, SIZES, browser, click_image, fresh_scene, open_page,  # noqa: F401 (fixtures)
-                        served, settled, status)
+from .labelpage import (CLICK_TOL_PX, JOB_TIMEOUT_MS, SIZES, browser, click_image, fresh_scene,  # noqa: F401
+                        open_page, served, settled, status)
 
 
 @pytest.fixture
@@ -178,7 +178,7 @@ def test_page_finds_the_vanishing_lines(tmp_path):
     assert c.get("/api/scene").status_code == 200
 
 
-def _search(c, doc, timeout=120.0, key="pairs"):
+def _search(c, doc, timeout=JOB_TIMEOUT_MS / 1000, key="pairs"):
     import time
 
     r = c.post("/api/pairs", json=doc)
@@ -253,7 +253,7 @@ def test_review_automatic_pairs_in_browser(browser, served, report, scene, tmp_p
     shutil.copy(scene / "labels.json", tmp_path / "labels.json")
     page, errors = open_page(browser, served(open_scene(str(scene), labels=str(tmp_path / "labels.json"))))
     page.click("#find-pairs")
-    page.wait_for_function("recon.state.auto.length > 0", timeout=120_000)
+    page.wait_for_function("recon.state.auto.length > 0", timeout=JOB_TIMEOUT_MS)
     # the midpoint of the first pair's line in an image that shows both of its ends
     i, mid = page.evaluate("""() => {
         const S = recon.state;
@@ -348,7 +348,7 @@ def test_page_find_lines_fills_the_three_directions(browser, served, tmp_path):
     page, errors = open_page(browser, served(open_scene(str(tmp_path / "facade"))))
     assert page.inner_text("#find-pairs") == "Find lines"
     page.click("#find-pairs")
-    page.wait_for_function("document.getElementById('progress').className !== ''", timeout=120_000)
+    page.wait_for_function("document.getElementById('progress').className !== ''", timeout=JOB_TIMEOUT_MS)
     assert "Lines found" in page.inner_text("#progress")
     counts = page.evaluate("Object.values(recon.state.lines).map((l) => l.map((d) => d.length))")
     assert len(counts) == 3 and all(len(c) == 3 and sum(c) > 20 for c in counts)

@@ -20,8 +20,8 @@ from recon.cli import _scene_paths, build_parser
 from recon.labeltool.server import open_scene
 from recon.photos.labels import load_labels
 
-from .labelpage import (CLICK_TOL_PX, NAMES, SIZES, browser, canvas_rgb, click_image, fresh_scene,  # noqa: F401
-                        hex_rgb, open_page, outline, ran_scene, served, settled, status)
+from .labelpage import (CLICK_TOL_PX, JOB_TIMEOUT_MS, NAMES, SIZES, browser, canvas_rgb, click_image,  # noqa: F401
+                        fresh_scene, hex_rgb, open_page, outline, ran_scene, resized, served, settled, status)
 
 A = [(150, 200), (350, 190), (360, 420), (160, 450)]
 B = [(450, 200), (650, 190), (660, 420), (460, 450)]
@@ -287,7 +287,7 @@ def test_view_follows_the_window_and_keeps_polygons_on_their_pixels(browser, ser
     for size in ({"width": 900, "height": 640}, {"width": 1600, "height": 1000}):
         page.set_viewport_size(size)
         page.wait_for_function(f"document.getElementById('canvas').getBoundingClientRect().right <= {size['width']}")
-        page.wait_for_timeout(100)  # the resize observer's callback
+        resized(page)
         assert fitted(), size
         _view_shows_image(page, image, squares)
     # zoomed about a point and panned: the polygon stays on its pixels, and a resize keeps the zoom
@@ -304,7 +304,7 @@ def test_view_follows_the_window_and_keeps_polygons_on_their_pixels(browser, ser
     centre = page.evaluate("""() => { const r = document.getElementById('canvas').getBoundingClientRect();
         const v = recon.state.view; return [(r.width / 2 - v.ox) / v.scale, (r.height / 2 - v.oy) / v.scale]; }""")
     page.set_viewport_size({"width": 1200, "height": 800})
-    page.wait_for_timeout(200)
+    resized(page)
     assert page.evaluate("recon.state.view.scale") == scale and not fitted()
     after = page.evaluate("""() => { const r = document.getElementById('canvas').getBoundingClientRect();
         const v = recon.state.view; return [(r.width / 2 - v.ox) / v.scale, (r.height / 2 - v.oy) / v.scale]; }""")
@@ -387,7 +387,7 @@ def test_excluded_pairs_are_grey_counted_and_restorable(browser, served, fresh_s
     saved = json.loads((fresh_scene / "labels.json").read_text())
     assert saved["excluded_pairs"] == doc["excluded_pairs"][:1]
     page.click("#restore-all")
-    assert "no pair excluded" in page.inner_text("#auto-summary")
+    assert "none excluded now" in page.inner_text("#auto-summary")
     assert errors == []
 
 
@@ -415,7 +415,7 @@ def test_run_button_uses_recon_runs_workspace_and_progress(browser, served, ran_
     page, errors = open_page(browser, served(open_scene(str(ran_scene))))
     assert page.inner_text("#out-path") == str(ran_scene / "out")
     page.click("#run")
-    page.wait_for_function("document.getElementById('progress').className !== ''", timeout=120_000)
+    page.wait_for_function("document.getElementById('progress').className !== ''", timeout=JOB_TIMEOUT_MS)
     assert status(page)[1] != "error" and page.get_attribute("#progress", "class") == "ok", page.inner_text("#progress")
     shown = page.inner_text("#log").splitlines()
     cli = subprocess.run([sys.executable, "-m", "recon.cli", "run", str(ran_scene)], capture_output=True, text=True,
@@ -467,7 +467,7 @@ def test_stopping_while_colmap_runs_is_one_line(ran_scene, signum, job):
             state = json.load(urllib.request.urlopen(url + f"api/jobs/{j}"))
             if state["log"] and state["log"][-1].startswith("features: COLMAP SIFT"):
                 break
-            assert state["state"] == "running" and time.monotonic() - t < 120, state
+            assert state["state"] == "running" and time.monotonic() - t < JOB_TIMEOUT_MS / 1000, state
             time.sleep(0.05)
         if signum == signal.SIGINT:
             os.killpg(proc.pid, signum)  # what the terminal does on Ctrl-C

@@ -76,15 +76,22 @@ class Jobs:
                         j = self.jobs[job]
                         j["log"] = (j["log"] + [line])[-MAX_LOG_LINES:]
                         j["message"] = line
-            code = proc.wait()
+            code, found, missing = proc.wait(), None, None
+            if code == 0 and result is not None:
+                try:
+                    with open(result) as f:
+                        found = json.load(f)
+                except (OSError, ValueError) as e:
+                    missing = f"recon: error: the job ended without its result ({e})"
             with self.lock:
                 j = self.jobs[job]
+                if missing:
+                    j["log"].append(missing)
                 if j["state"] == "cancelled":
                     pass
-                elif code == 0:
-                    if result is not None:
-                        with open(result) as f:
-                            j["result"] = json.load(f)
+                elif code == 0 and not missing:
+                    if found is not None:
+                        j["result"] = found
                     j["state"] = "done"
                 else:
                     j["state"], j["message"] = "error", _error_line(j["log"])

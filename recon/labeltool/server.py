@@ -116,11 +116,18 @@ def _start_search(jobs: Jobs, scene: Scene, kind: str, document: dict) -> str:
 
 class _Scaled:
     """Down-scaled JPEG copies of the scene's photos (the list's thumbnails, the canvas's
-    previews), each made once per server; a photo no larger than a side is its own copy."""
+    previews), each made once per server; a photo no larger than a side is its own copy.
+
+    :meth:`close` waits for the copies being made: the process must not end while a thread is
+    inside OpenCV (the C++ runtime then aborts with "terminate called without an active
+    exception")."""
 
     def __init__(self, scene: Scene, thumb_side: int, preview_side: int):
         self.scene, self.sides = scene, {"thumbs": thumb_side, "previews": preview_side}
         self.made: dict[tuple[str, int], bytes] = {}
+        self.state = threading.Condition()
+        self.making = 0  # copies being made now
+        self.closed = False
 
     def urls(self, name: str) -> dict:
         small = {kind: f"/{kind}/{name}" if max(self.scene.size) > side else f"/images/{name}"
@@ -131,9 +138,21 @@ class _Scaled:
         from ..photos.preview import jpeg_preview
 
         key = (name, self.sides[kind])
-        if key not in self.made:  # two requests at once make it twice: harmless
-            self.made[key] = jpeg_preview(os.path.join(self.scene.image_dir, name), self.scene.size, key[1])
-        return self.made[key]
+        with self.state:
+            if key in self.made:
+                return self.made[key]
+            if self.closed:
+                raise ReconError("stopping", "recon label is stopping.")
+            self.making += 1
+        try:  # two requests at once make it twice: harmless
+            data = jpeg_preview(os.path.join(self.scene.image_dir, name), self.scene.size, key[1])
+        finally:
+            with self.state:
+                self.making -= 1
+                self.state.notify_all()
+        with self.state:
+            self.made[key] = data
+        return data
 
     def warm(self) -> None:
         """Every thumbnail, then every preview, before the page asks (serve() starts it)."""
@@ -142,14 +161,21 @@ class _Scaled:
                 for n in self.scene.names:
                     try:
                         self.jpeg(n, kind)
-                    except ReconError:  # the request for it will say so
-                        pass
+                    except ReconError:  # unreadable (the request for it will say so), or stopping
+                        if self.closed:
+                            return
+
+    def close(self) -> None:
+        """Make no more copies, and wait for those being made."""
+        with self.state:
+            self.closed = True
+            self.state.wait_for(lambda: self.making == 0)
 
 
 def create_app(scene: Scene, *, max_body: int = MAX_BODY, thumb_side: int = THUMB_SIDE,
                preview_side: int = PREVIEW_SIDE):
     """The Flask application of ``recon label`` for one scene (its jobs in
-    ``app.extensions["recon_jobs"]``, the making of the scaled photos in ``["recon_warm"]``)."""
+    ``app.extensions["recon_jobs"]``, its scaled photos in ``["recon_scaled"]``)."""
     from flask import Flask
 
     app = Flask(__name__, static_folder=None)
@@ -157,8 +183,7 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY, thumb_side: int = THUM
     app.url_map.merge_slashes = False  # "//etc/passwd" is a 404, not a redirect
     app.json.sort_keys = False
     sizes = {n: scene.size for n in scene.names}
-    scaled = _Scaled(scene, thumb_side, preview_side)
-    app.extensions["recon_warm"] = scaled.warm
+    scaled = app.extensions["recon_scaled"] = _Scaled(scene, thumb_side, preview_side)
     jobs = app.extensions["recon_jobs"] = Jobs()
     _guard(app, max_body)
     _page_routes(app, scene, sizes, scaled)
@@ -376,11 +401,12 @@ def serve(scene: Scene, port: int = 0, open_browser: bool = True, ready=None, **
         threading.Timer(0.3, webbrowser.open, args=(url,)).start()
     if ready is not None:
         ready(url, server)
-    threading.Thread(target=app.extensions["recon_warm"], daemon=True, name="recon label previews").start()
+    threading.Thread(target=app.extensions["recon_scaled"].warm, daemon=True, name="recon label previews").start()
     try:
         server.serve_forever()
     finally:
         cancelled = app.extensions["recon_jobs"].stop()
+        app.extensions["recon_scaled"].close()
         server.server_close()
         for s, handler in previous.items():
             signal.signal(s, handler)

@@ -1,7 +1,7 @@
 // Editing the document: every edit goes through edit() (undo, redo, "unsaved"), and Delete
 // acts on the selection alone, which is always drawn highlighted.
 import { History } from "./history.js";
-import { GROUPS, S, count, name, pairKey, polygon, restore, round2, snapshot } from "./state.js";
+import { GROUPS, S, excludedNow, name, pairKey, polygon, restore, round2, snapshot } from "./state.js";
 import { draw, toCanvas, toImage } from "./view.js";
 
 export const history = new History();
@@ -135,14 +135,14 @@ function togglePair(c) {
   const g = nearest(c, greys);
   if (g >= 0) {  // a grey (excluded) pair under the cursor: restore it
     edit("restore an excluded pair", () => { S.excluded.splice(g, 1); });
-    hooks.say(`Restored an excluded pair; ${count(S.excluded.length, "pair")} still excluded.`);
+    hooks.say(`Restored an excluded pair; ${excludedNow()}.`);
     return;
   }
   const k = nearest(c, shown.map((p) => [p.A[n], p.B[n]]));
   if (k < 0) { hooks.say("No automatic pair there: click on a green (or grey) line.", "error"); return; }
   const p = shown[k];
   edit("exclude an automatic pair", () => { S.excluded.push({ A: p.A, B: p.B, key: pairKey(p) }); });
-  hooks.say(`Excluded an automatic pair (now grey); ${count(S.excluded.length, "pair")} excluded.`);
+  hooks.say(`Excluded an automatic pair (now grey); ${excludedNow()}.`);
 }
 
 function addLineEnd(q) {

@@ -4,7 +4,8 @@
 import { acceptProposal, click, clampToImage, deleteSelection, describe, edit, history, hooks, insidePolygon,
   newPair, redo, rightClick, select, undo, vertexAt } from "./edit.js";
 import { renderHelp, scenarioLines } from "./help.js";
-import { GROUPS, S, count, dirty, documentSnapshot, labelsDocument, load, name, polygon, snapshot } from "./state.js";
+import { GROUPS, S, count, dirty, documentSnapshot, excludedNow, labelsDocument, load, name, polygon,
+  snapshot } from "./state.js";
 import { canvas, draw, fit, imageToClient, local, pan, resize, showImage, toImage, zoom } from "./view.js";
 
 const $ = (id) => document.getElementById(id);
@@ -233,7 +234,7 @@ function listPairs() {
   });
   const shown = S.auto.filter((p) => !S.excluded.some((e) => e.key && p.tracks && e.key === p.tracks.join("-"))).length;
   $("auto-summary").textContent = (S.auto.length ? `${count(shown, "automatic pair")} (green)` : "no search yet: press Find pairs") +
-    `; ${count(S.excluded.length, "pair")} excluded (grey)`;
+    `; ${excludedNow()}${S.excluded.length ? " (grey)" : ""}`;
   $("restore-all").hidden = !S.excluded.length;
   const ex = $("excluded");
   ex.replaceChildren();
@@ -243,7 +244,7 @@ function listPairs() {
     li.append(`in ${seen.join(", ")} `);
     li.append(button("restore", "restore this pair: recon run uses it again", () => {
       edit("restore an excluded pair", () => { S.excluded.splice(k, 1); });
-      say(`Restored an excluded pair; ${count(S.excluded.length, "pair")} still excluded.`);
+      say(`Restored an excluded pair; ${excludedNow()}.`);
     }));
     ex.appendChild(li);
   });
@@ -322,6 +323,11 @@ async function follow(job, kind) {
   }
 }
 
+// a job that failed or was cancelled
+function ended(kind, j) {
+  progress(j.state === "error" ? `The ${SEARCH[kind]} failed: ${j.message}` : `The ${SEARCH[kind]} was cancelled.`, "error");
+}
+
 async function findPairs() {
   const kind = S.scenario === "vanishing" ? "lines" : "pairs";
   let job;
@@ -332,7 +338,7 @@ async function findPairs() {
     return;
   }
   const j = await follow(job, kind);
-  if (j.state !== "done") { progress(`The ${SEARCH[kind]} ${j.state === "error" ? "failed" : "was cancelled"}: ${j.message}`, "error"); return; }
+  if (j.state !== "done") { ended(kind, j); return; }
   if (kind === "lines") {
     const drawn = Object.values(S.lines).some((l) => l.some((d) => d.length));
     if (drawn && !window.confirm("Replace the lines drawn with those recon finds?")) { progress("Lines found; the drawn ones are kept."); return; }
@@ -344,7 +350,8 @@ async function findPairs() {
   S.auto = j.pairs;
   setMode("prune");
   changed(false);
-  progress(`${count(S.auto.length, "automatic pair")} found (green); a click on one in Remove pairs mode excludes it.`, "ok");
+  progress(S.auto.length ? `${count(S.auto.length, "automatic pair")} found (green); a click on one in Remove pairs mode excludes it.`
+    : "No automatic pair found: outline the objects more generously, or click manual pairs.", S.auto.length ? "ok" : "error");
 }
 
 async function runPipeline() {
@@ -359,7 +366,7 @@ async function runPipeline() {
     return;
   }
   const j = await follow(job, "run");
-  if (j.state !== "done") { progress(`The run ${j.state === "error" ? "failed" : "was cancelled"}: ${j.message}`, "error"); return; }
+  if (j.state !== "done") { ended("run", j); return; }
   const k = j.log.find((l) => l.startsWith("recon: K = ")) || "finished";
   progress(`Run finished: ${k.replace(/^recon: /, "")}`, "ok");
   showReport("/results/report.html");
@@ -405,6 +412,7 @@ fetch("/api/scene").then((r) => r.json()).then((scene) => {
   const sel = $("scenario");
   for (const s of scene.scenarios) sel.add(new Option(s, s));
   load(scene.labels);
+  S.proposed = scene.proposed || {};  // {image: {A|B: polygon}} a server may offer (issue 22)
   S.saved = documentSnapshot();
   S.refusal = scene.refusal;
   sel.value = S.scenario;

@@ -89,3 +89,5 @@ export function load(labels) {
 
 // a sentence's count of things: "no image", "1 image", "3 images"
 export const count = (n, one, many) => (n === 0 ? `no ${one}` : n === 1 ? `1 ${one}` : `${n} ${many || one + "s"}`);
+// how many pairs are excluded now, as the end of a sentence
+export const excludedNow = () => (S.excluded.length ? `${count(S.excluded.length, "pair")} excluded` : "none excluded now");

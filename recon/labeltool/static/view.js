@@ -53,6 +53,7 @@ export function resize() {
   ctx.setTransform(d, 0, 0, d, 0, 0);
   const old = size;
   size = [r.width, r.height];
+  canvas.dataset.size = `${Math.round(r.width)}x${Math.round(r.height)}`;  // what the view follows (tests wait for it)
   if (!S.images.length) return;
   if (S.view.fitted || !old[0]) { fit(); return; }
   S.view.ox += (size[0] - old[0]) / 2;
