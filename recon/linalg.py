@@ -130,6 +130,27 @@ def project(cameras: np.ndarray, points: np.ndarray) -> np.ndarray:
         return x[..., :2] / x[..., 2:3]
 
 
+def projection_jacobian(x: np.ndarray) -> np.ndarray:
+    """d pi(x) / d x for pi(x) = x[:2] / x[2]: x (..., 3) -> (..., 2, 3)."""
+    inv = 1.0 / x[..., 2]
+    J = np.zeros(x.shape[:-1] + (2, 3))
+    J[..., 0, 0] = inv
+    J[..., 1, 1] = inv
+    J[..., 0, 2] = -x[..., 0] * inv**2
+    J[..., 1, 2] = -x[..., 1] * inv**2
+    return J
+
+
+def whitening_from_covariance(cov: np.ndarray) -> np.ndarray:
+    """L (..., 2, 2) with Lᵀ L = cov⁻¹ for covariances (..., 2, 2); the identity where cov is
+    not finite (an observation of nominal precision)."""
+    cov = np.asarray(cov, float)
+    ok = np.all(np.isfinite(cov), axis=(-2, -1))
+    safe = np.where(ok[..., None, None], cov, np.eye(2))
+    # cov = C Cᵀ (Cholesky), so L = C⁻¹ has Lᵀ L = C⁻ᵀ C⁻¹ = cov⁻¹
+    return np.linalg.inv(np.linalg.cholesky(safe))
+
+
 def rms_px(predicted: np.ndarray, observations: np.ndarray) -> float:
     """RMS of the 2-D error between (M, N, 2) arrays over the observed (finite) entries."""
     seen = np.all(np.isfinite(observations), axis=-1)
@@ -197,9 +218,24 @@ def ransac(
     model, inliers (num,) bool
         With ``num == sample_size`` the model is fitted on everything.
     """
-    best, best_model = np.ones(num, bool), None
-    if num > sample_size:
-        best_count, needed, it = -1, max_iterations, 0
+    def local_optimisation(model, inl, c):
+        """Refit a new best model on its inliers under twice the threshold while that gathers
+        more (the LO step)."""
+        for _ in range(local_refits if c > sample_size else 0):
+            wide = errors(model) < 2.0 * threshold
+            refit = fit(wide) if wide.sum() > sample_size else None
+            if refit is None:
+                break
+            inl_r = errors(refit) < threshold
+            if inl_r.sum() <= c:
+                break
+            model, inl, c = refit, inl_r, int(inl_r.sum())
+        return model, inl, c
+
+    def best_sample():
+        """The best consensus (num,) of the samples and its model (None if none was
+        acceptable), sampling until the adaptive count says the best is found."""
+        best, best_count, best_model, needed, it = np.ones(num, bool), -1, None, max_iterations, 0
         while it < min(max(needed, min_iterations), max_iterations):
             it += 1
             model = fit(rng.choice(num, sample_size, replace=False))
@@ -208,33 +244,31 @@ def ransac(
             inl = errors(model) < threshold
             c = int(inl.sum())
             if c > best_count:
-                for _ in range(local_refits if c > sample_size else 0):
-                    wide = errors(model) < 2.0 * threshold
-                    refit = fit(wide) if wide.sum() > sample_size else None
-                    if refit is None:
-                        break
-                    inl_r = errors(refit) < threshold
-                    if inl_r.sum() <= c:
-                        break
-                    model, inl, c = refit, inl_r, int(inl_r.sum())
+                model, inl, c = local_optimisation(model, inl, c)
                 if accept is not None and not accept(model):
                     continue
                 best, best_count, best_model = inl, c, model
                 if c == num:
                     break
                 needed = ransac_iterations(c / num, sample_size, confidence)
-    if accept is not None and best_model is None and num > sample_size:
-        raise ReconError("no_acceptable_model", "No sample of the data gave a model of the expected kind.")
+        return best, best_model
+
+    def acceptable(model):
+        return model is not None and (accept is None or accept(model))
+
+    best, best_model = np.ones(num, bool), None
+    if num > sample_size:
+        best, best_model = best_sample()
+        if accept is not None and best_model is None:
+            raise ReconError("no_acceptable_model", "No sample of the data gave a model of the expected kind.")
     model = fit(best) if best.sum() >= sample_size else None
-    if model is not None and accept is not None and not accept(model):
-        model = None
-    model = best_model if model is None else model
+    model = model if acceptable(model) else best_model
     if model is None:
         raise ReconError("degenerate_data", "Every sample of the data is degenerate; nothing can be fitted.")
-    for _ in range(refits):
+    for _ in range(refits):  # refit on the inliers while they change
         inl = errors(model) < threshold
         refit = fit(inl) if inl.sum() >= sample_size and not np.array_equal(inl, best) else None
-        if refit is None or (accept is not None and not accept(refit)):
+        if not acceptable(refit):
             break
         best, model = inl, refit
     return model, best

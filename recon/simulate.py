@@ -470,6 +470,26 @@ def random_scene(
     K = PAPER_K.copy() if K is None else K
     half = num_points // 2
     X3 = rng.uniform(-1.0, 1.0, (half, 3)) + np.array([-1.2, 0.0, 0.0])
+    B, b = _random_affine_map(scenario, X3, rng)
+    Y3 = X3 @ B.T + b
+    A = np.eye(4)
+    A[:3, :3], A[:3, 3] = B, b
+    pts = homogeneous(np.vstack([X3, Y3]))
+    R, t = _ring_poses(num_views, rng)
+    pts, A, R, t = _in_camera0_frame(pts, A, R, t)
+    obs = project(K @ np.concatenate([R, t[:, :, None]], axis=2), pts)
+    if missing > 0:
+        drop = rng.random(obs.shape[:2]) < missing
+        drop[:2] = False  # views 0 and 1 see everything: the start pair always exists
+        obs[drop] = np.nan
+    corr = np.stack([np.arange(half), half + np.arange(half)], axis=1)
+    return Scene(K, R, t, pts, obs, corr, np.zeros(len(pts), bool), A, np.zeros((0, 25), int), scenario)
+
+
+def _random_affine_map(scenario: str, X3: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The linear part B (3, 3) and translation b (3,) of a random A of the scenario that
+    places Y = B X + b (X3 (n, 3)) right of the origin; for ``"reflection"``, a pure
+    reflection in a plane through the origin."""
     if scenario == "reflection":  # a pure reflection in a plane through the origin (a plane mirror)
         n = np.array([1.0, rng.normal(0, 0.2), rng.normal(0, 0.2)])
         n /= np.linalg.norm(n)
@@ -480,14 +500,15 @@ def random_scene(
         while abs(np.linalg.det(B)) < 0.2:
             B = _linear_part(scenario, rng)
         b = np.array([1.2, 0.0, 0.0]) - B @ X3.mean(0)
-    Y3 = X3 @ B.T + b
-    A = np.eye(4)
-    A[:3, :3], A[:3, 3] = B, b
-    pts = homogeneous(np.vstack([X3, Y3]))
+    return B, b
+
+
+def _ring_poses(num_views: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations (M, 3, 3) and translations (M, 3) of cameras on a ring of radius 10 looking at
+    the origin. Azimuth, elevation and roll all vary, so that the rotation axes differ:
+    rotations about one axis only are a critical motion for self-calibration."""
     R, t = [], []
     for m in range(num_views):
-        # azimuth, elevation and roll all vary, so that the rotation axes differ: rotations
-        # about one axis only are a critical motion for self-calibration.
         az = -0.6 + 1.2 * m / max(num_views - 1, 1) + rng.normal(0, 0.05)
         el = rng.uniform(-0.5, 0.5) if m else 0.0
         C = 10.0 * np.array([np.sin(az) * np.cos(el), np.sin(el), -np.cos(az) * np.cos(el)])
@@ -500,24 +521,16 @@ def random_scene(
         Rm = np.stack([x, y, z])
         R.append(Rm)
         t.append(-Rm @ C)
-    R, t = np.array(R), np.array(t)
-    # world frame = camera 0
-    R0, t0 = R[0], t[0]
+    return np.array(R), np.array(t)
+
+
+def _in_camera0_frame(pts: np.ndarray, A: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple:
+    """Points (N, 4), A (4, 4) and poses (M, 3, 3), (M, 3) with camera 0's frame as the world."""
     G = np.eye(4)
-    G[:3, :3], G[:3, 3] = R0, t0  # cam0_from_world
+    G[:3, :3], G[:3, 3] = R[0], t[0]  # cam0_from_world
     Ginv = np.linalg.inv(G)
-    pts = pts @ G.T
-    A = G @ A @ Ginv
-    R = R @ R0.T
-    t = t - np.einsum("mij,j->mi", R, t0)
-    cams = K @ np.concatenate([R, t[:, :, None]], axis=2)
-    obs = project(cams, pts)
-    if missing > 0:
-        drop = rng.random(obs.shape[:2]) < missing
-        drop[:2] = False  # views 0 and 1 see everything: the start pair always exists
-        obs[drop] = np.nan
-    corr = np.stack([np.arange(half), half + np.arange(half)], axis=1)
-    return Scene(K, R, t, pts, obs, corr, np.zeros(len(pts), bool), A, np.zeros((0, 25), int), scenario)
+    R0, t0 = R[0], t[0]
+    return pts @ G.T, G @ A @ Ginv, R @ R0.T, t - np.einsum("mij,j->mi", R @ R0.T, t0)
 
 
 def random_planes(rng: np.random.Generator, k: int) -> np.ndarray:
@@ -556,3 +569,40 @@ def planar_patch_scene(
         pairs.append((x1 + rng.normal(0, noise, x1.shape), x2 + rng.normal(0, noise, x2.shape)))
         true.append(H)
     return true, pairs
+
+
+def moved_patch_scene(
+    rng: np.random.Generator, *, K: np.ndarray, k: int = 8, points=12, radius: float = 30.0,
+    noise: float = 1.0, moved: int = 1, turn_deg=(2.0, 10.0), shift=(0.02, 0.1),
+) -> tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray]], tuple]:
+    """:func:`planar_patch_scene` where ``moved`` of the k planes moved between the two views.
+
+    A moved plane turned by ``turn_deg`` (uniform, degrees) about a random axis through its
+    patch's centre on the plane and shifted by ``shift`` (uniform) times that point's depth in
+    a random direction; its homography is still a standard one, of the motion composed with
+    its own. ``points`` is one count or k counts (one per plane).
+
+    Returns the true homographies (k of (3, 3)), the noisy matches (k (x1, x2) pairs of
+    (points_p, 2)) and the moved planes' indices (ascending).
+    """
+    R, t = random_motion(rng)
+    t = t / np.linalg.norm(t)
+    counts = np.broadcast_to(np.asarray(points, int), (k,))
+    which = tuple(sorted(int(p) for p in rng.choice(k, moved, replace=False)))
+    true, pairs = [], []
+    for p, n in enumerate(random_planes(rng, k)):
+        c = rng.uniform([150, 150], [850, 600])
+        Rp, tp = R, t
+        if p in which:
+            ray = np.linalg.solve(K, np.array([c[0], c[1], 1.0]))
+            X = ray / (n @ ray)  # the patch centre on the plane, camera-1 frame
+            w = rng.normal(size=3)
+            turn = rotation_from_axis_angle(w * np.deg2rad(rng.uniform(*turn_deg)) / np.linalg.norm(w))
+            step = unit_rows(rng.normal(size=3)) * rng.uniform(*shift) * X[2]
+            Rp, tp = R @ turn, R @ (X - turn @ X + step) + t  # X' = turn (X - Xc) + Xc + step
+        H = standard_homography(K, Rp, tp, n)
+        x1 = c + rng.uniform(-radius, radius, (counts[p], 2))
+        x2 = apply_homography(H, x1)
+        pairs.append((x1 + rng.normal(0, noise, x1.shape), x2 + rng.normal(0, noise, x2.shape)))
+        true.append(H)
+    return true, pairs, which

@@ -33,7 +33,7 @@ def fresh_scene(scene, tmp_path):
 @pytest.fixture
 def ran_scene(report, scene, tmp_path):
     """A copy of the rendered scene after `recon run` (images/, labels.json, out/ with every
-    stage current: copytree keeps the files' times, which say what is current)."""
+    stage current: freshness is by content, and the workspace names no absolute path)."""
     d = tmp_path / "ran"
     shutil.copytree(scene, d)
     return d

@@ -422,7 +422,9 @@ def test_run_button_uses_recon_runs_workspace_and_progress(browser, served, ran_
                          env={**os.environ, "PYTHONUNBUFFERED": "1"}, check=True)
     printed = [line.rstrip() for line in cli.stderr.splitlines() + cli.stdout.splitlines() if line.strip()]
     skipped = [line for line in printed if line.endswith(": current, skipped")]
-    assert [line for line in shown if line.endswith(": current, skipped")] == skipped and len(skipped) == 6  # every stage
+    assert [line for line in shown if line.endswith(": current, skipped")] == skipped
+    assert [line.split(":")[0] for line in skipped] == ["photos", "features", "match", "reconstruct", "colmap",
+                                                         "compare", "export"]  # every stage
     assert sorted(shown) == sorted(printed)
     assert page.is_visible("#report")
     report = page.context.request.get(page.url + "results/report.html")
@@ -442,6 +444,16 @@ def _start_label(scene, out):
     return proc, url
 
 
+def _retouch(path):
+    """The photo at ``path`` with other content (one pixel brighter, saved again): freshness is
+    by content, so the stages made from it are no longer current."""
+    import cv2
+
+    img = cv2.imread(str(path))
+    img[0, 0] = np.minimum(img[0, 0].astype(int) + 40, 255)
+    cv2.imwrite(str(path), img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+
+
 def _post(url, body):
     req = urllib.request.Request(url, data=json.dumps(body).encode(), headers={"Content-Type": "application/json"})
     return json.load(urllib.request.urlopen(req))
@@ -455,7 +467,7 @@ def test_stopping_while_colmap_runs_is_one_line(ran_scene, signum, job):
     previous complete results byte for byte as they were."""
     out = ran_scene / "out"
     kept = {p: p.read_bytes() for p in [out / "report.json", out / "points.ply", *sorted((out / "model").iterdir())]}
-    os.utime(ran_scene / "images" / "view03.jpg")  # newer than the features: they are redone
+    _retouch(ran_scene / "images" / "view03.jpg")  # a photo changed: the features are redone
     proc, url = _start_label(ran_scene, out)
     try:
         if job == "run":

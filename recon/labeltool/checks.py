@@ -34,7 +34,8 @@ def _page_sentence(data: dict) -> str | None:
 
     from ..photos.labels import schema
 
-    errors = sorted(jsonschema.Draft202012Validator(schema()).iter_errors(data), key=lambda e: list(e.path))
+    errors = sorted(jsonschema.Draft202012Validator(schema()).iter_errors(data),
+                    key=lambda e: [str(p) for p in e.absolute_path])
     for e in errors:
         path = list(e.absolute_path)
         if path == ["images"] and e.validator == "minItems":
@@ -64,7 +65,8 @@ def parse_document(data: dict, sizes: dict):
     try:
         return parse_labels(data, sizes)
     except ReconError as e:
-        sentence = _page_sentence(data) if e.message.startswith("labels.json at ") else None
+        # a schema error (or several: parse_labels lists them all) is the page's to word
+        sentence = _page_sentence(data) if e.message.startswith("labels.json") else None
         raise ReconError(e.reason, sentence or e.message) from None
 
 
@@ -75,9 +77,11 @@ def objects_missing(labels, names: list) -> str | None:
     (``correspondences_from_polygons`` refuses when either is drawn in no image, manual pairs
     or not). mirror: between the two polygons of one image, so without an image holding both
     only manual pairs remain, and fewer than :data:`MIN_PAIRS` are refused. vanishing: the
-    pipeline's own check covers it.
+    pipeline's own check covers it. moving: ``recon run`` proposes the moved object's outline in
+    every photo left without one (:func:`recon.photos.moving.with_proposed_outlines`), so only
+    the photos can show whether it finds one.
     """
-    if labels.scenario == "vanishing":
+    if labels.scenario in ("vanishing", "moving"):
         return None
     seen = {g: [n for n in names if g in labels.polygons.get(n, {})] for g in ("A", "B")}
     if labels.scenario == "mirror":
@@ -89,10 +93,8 @@ def objects_missing(labels, names: list) -> str | None:
                     f"{MIN_PAIRS} or more pairs.")
     for g in ("A", "B"):
         if not seen[g]:
-            where = {"moving": {"A": " (A in the before photos)", "B": " (B in the after photos)"}}
-            return (f"object {g} is outlined in no image; outline it in one or more images"
-                    f"{where.get(labels.scenario, {}).get(g, '')}, as the pair search pairs points of A with "
-                    "points of B.")
+            return (f"object {g} is outlined in no image; outline it in one or more images, as the pair search "
+                    "pairs points of A with points of B.")
     return None
 
 

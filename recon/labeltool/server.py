@@ -17,6 +17,8 @@ POST /api/pairs             start the automatic A/B pair search (the vanishing s
 POST /api/run               start ``recon run`` on the saved labels, in the workspace
 GET  /api/jobs/<job>        a job's state, its progress lines (``log``), its result
 GET  /api/pairs/<job>       the same (the search's ``pairs`` / ``lines`` at the top level)
+POST /api/outlines          moving: start recon's proposal of the moved object's outline
+GET  /api/outlines/<job>    its state, message and outlines {photo: {"A" | "B": polygon}}
 GET  /results/report.html   the workspace's report.html
 GET  /thumbs/<image>        the image scaled to fit ``thumb_side`` pixels (the list)
 GET  /previews/<image>      the image scaled to fit ``preview_side`` pixels: what the page
@@ -51,7 +53,8 @@ STATIC = os.path.join(os.path.dirname(__file__), "static")
 #: request bodies larger than this (bytes) are refused with 413; a labels document is a few kB
 MAX_BODY = 2 * 1024 * 1024
 LOCAL_HOSTS = ("127.0.0.1", "localhost")
-JOB_NAMES = {"run": "the run", "pairs": "the pair search", "lines": "the line search"}
+JOB_NAMES = {"run": "the run", "pairs": "the pair search", "lines": "the line search",
+             "outlines": "the outline proposal"}
 #: pixels of the longer side of the list's thumbnails and of the previews the page draws first:
 #: a 3072×2048 JPEG takes a few hundred ms to fetch and decode, its 1600 px preview a tenth of that
 THUMB_SIDE, PREVIEW_SIDE = 256, 1600
@@ -100,7 +103,7 @@ def _write_atomic(path: str, data: dict) -> None:
 
 
 def _start_search(jobs: Jobs, scene: Scene, kind: str, document: dict) -> str:
-    """Start the pair (or line) search of :mod:`.worker` on ``document``; returns the job id."""
+    """Start the pair (line, outline) search of :mod:`.worker` on ``document``; returns the job id."""
     tmp = tempfile.mkdtemp(prefix="recon-label-")
     doc, result = os.path.join(tmp, "labels.json"), os.path.join(tmp, "result.json")
     with open(doc, "w") as f:
@@ -211,8 +214,11 @@ def _guard(app, max_body: int) -> None:
 
 def _page_routes(app, scene: Scene, sizes: dict, scaled: _Scaled) -> None:
     """The page, its assets, the scene's photos (only the names list_images found, by exact
-    name; before/NAME for moving) and their scaled copies, and the workspace's report.html."""
+    name; before/NAME for moving; a turned, HEIC or TIFF photo as the PNG of its upright pixels
+    that the pipeline's features see) and their scaled copies, and the workspace's report.html."""
     from flask import Response, abort, send_from_directory
+
+    from ..photos.photoset import served_image
 
     @app.get("/")
     def index():
@@ -226,7 +232,10 @@ def _page_routes(app, scene: Scene, sizes: dict, scaled: _Scaled) -> None:
     def image(name):
         if name not in sizes:
             abort(404)
-        return send_from_directory(scene.image_dir, name)
+        upright = served_image(scene.image_dir, name)
+        if upright is None:  # an upright JPEG or PNG: the file itself
+            return send_from_directory(scene.image_dir, name)
+        return Response(upright, mimetype="image/png")
 
     @app.get("/<any(thumbs, previews):kind>/<path:name>")
     def scaled_image(kind, name):
@@ -361,8 +370,19 @@ def _job_routes(app, scene: Scene, sizes: dict, jobs: Jobs, max_body: int) -> No
         return jsonify(job_state(job))
 
     @app.get("/api/pairs/<job>")
-    def pairs_state(job):
+    @app.get("/api/outlines/<job>")
+    def search_state(job):
         return jsonify(job_state(job))
+
+    @app.post("/api/outlines")
+    def outlines_start():
+        data, labels = _body_labels(max_body, sizes)
+        if labels.scenario != "moving":
+            abort(400, f"outline proposals are for the moving scenario, not {labels.scenario!r}")
+        try:
+            return jsonify(job=_start_search(jobs, scene, "outlines", data)), 202
+        except Busy as e:
+            return busy(str(e))
 
 
 def serve(scene: Scene, port: int = 0, open_browser: bool = True, ready=None, **app_options) -> None:

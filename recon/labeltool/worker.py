@@ -1,14 +1,15 @@
 """The page's pipeline searches, run as a child process of ``recon label`` (see :mod:`.jobs`).
 
-    python -m recon.labeltool.worker pairs|lines --images DIR --labels FILE --out OUT \\
+    python -m recon.labeltool.worker pairs|lines|outlines --images DIR --labels FILE --out OUT \\
         --document DOC.json --result RESULT.json
 
 runs the ``features`` and ``match`` stages in the workspace OUT (the one ``recon run`` uses,
-so each reuses the other's), then the automatic A/B pair search (``pairs``) or the line search
-of the vanishing scenario (``lines``) on the labels document DOC.json (the page's, not yet
-saved as FILE), and writes what the page draws to RESULT.json (atomically). Progress goes to
-stderr as ``recon run`` prints it; a refusal is one line ``recon: error: MESSAGE [reason]``
-and exit status 2, as from the CLI.
+so each reuses the other's), then the automatic A/B pair search (``pairs``), the line search
+of the vanishing scenario (``lines``) or the moving scenario's proposal of the moved object's
+outline (``outlines``) on the labels document DOC.json (the page's, not yet saved as FILE), and
+writes what the page draws to RESULT.json (atomically). Progress goes to stderr as ``recon run``
+prints it; a refusal is one line ``recon: error: MESSAGE [reason]`` and exit status 2, as from
+the CLI.
 
 A child process, not a thread: COLMAP cannot be interrupted from Python, and a thread inside it
 when the server stops aborts the interpreter with a C++ stack trace. A process is killed
@@ -56,6 +57,31 @@ def find_lines(ws, labels, names: list) -> dict:
     return found["lines"]
 
 
+def find_outlines(ws, labels, names: list) -> dict:
+    """moving: recon's proposed outline of the moved object in each photo ``labels`` leave
+    without one (:func:`recon.photos.moving.propose_outlines`, what ``recon run`` would use).
+
+    Runs (or reuses) the ``features`` and ``match`` stages of the workspace ``ws``.
+
+    Returns
+    -------
+    {photo: {"A" (before photos) | "B" (after photos): [[x, y], ...]}}; a photo where no plane
+    left the static scene's family is missing.
+    """
+    from ..photos.colmap_db import read_features
+    from ..photos.moving import missing_outlines, propose_outlines
+    from ..photos.pipeline import stage_features, stage_match
+
+    stage_features(ws)
+    stage_match(ws)
+    say("outlines: planes that left the static scene ...")
+    proposal = propose_outlines(read_features(ws.work_path("database.db"), list(names)))
+    found = {n: {g: P.round(1).tolist() for g, P in proposal.polygons[n].items()}
+             for n in missing_outlines(labels, list(names)) if n in proposal.polygons}
+    say(f"outlines: proposed in {len(found)} photos")
+    return found
+
+
 def find_pairs(ws, labels, names: list) -> list[dict]:
     """The pipeline's automatic A/B pairs for ``labels``, as the page draws them.
 
@@ -101,7 +127,7 @@ def _write_atomic(path: str, data) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m recon.labeltool.worker")
-    p.add_argument("search", choices=("pairs", "lines"))
+    p.add_argument("search", choices=("pairs", "lines", "outlines"))
     for flag in ("--images", "--labels", "--out", "--document", "--result"):
         p.add_argument(flag, required=True)
     args = p.parse_args(argv)
@@ -116,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         ws = Workspace(image_dir=args.images, labels_path=args.labels, out=args.out)
         if args.search == "lines":
             result = {"pairs": [], "lines": find_lines(ws, labels, names)}
+        elif args.search == "outlines":
+            result = {"outlines": find_outlines(ws, labels, names)}
         else:
             result = {"pairs": find_pairs(ws, labels, names)}
     except ReconError as e:

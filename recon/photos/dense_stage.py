@@ -16,9 +16,9 @@ import time
 import numpy as np
 
 from ..errors import ReconError
-from .images import list_images
+from .images import LazyImages
 from .labels import load_labels
-from .workspace import Workspace, current, record_time, replace_atomic, say, stage
+from .workspace import Workspace, commit, file_digest, is_current, read_stamp, record_time, say, stage, stamp_key
 
 #: the dense points report.html shows at most (a seeded random choice)
 PREVIEW_POINTS = 30000
@@ -28,17 +28,21 @@ PREVIEW_POINTS = 30000
 def stage_dense(ws: Workspace, force: bool = False, request=None, ground_truth: str | None = None) -> str:
     """The dense cloud of recon's metric cameras (``request``, a
     :class:`~recon.photos.dense.DenseRequest`: the options, the masks, the mesh) into
-    OUT/dense.ply, its summary into ``.work/dense.json``; skipped when both are newer than the
-    reconstruction and the photos and were made with the same request. Returns dense.ply's path."""
+    OUT/dense.ply, its summary into ``.work/dense.json``; skipped when its stamp is of this
+    reconstruction, these photos, the same request and ground truth. Returns dense.ply's path."""
     from .dense import DenseRequest
+    from .pipeline import stage_photos
 
     request = request or DenseRequest()
+    stage_photos(ws, quiet=True)  # the photos as they are now, upright in the workspace
     rec_path, summary_path = ws.work_path("reconstruction.npz"), ws.work_path("dense.json")
     if not os.path.exists(rec_path):
         raise ReconError("missing_stage", f"{rec_path} does not exist; run `recon reconstruct` first.")
     outputs = [summary_path, ws.path("dense.ply")] + ([ws.path("mesh.ply")] if request.mesh else [])
-    if not force and current(outputs, [rec_path, *ws.image_files()]) and \
-            json.load(open(summary_path)).get("settings") == request.settings():
+    gt_path = _truth_path(ws, ground_truth)
+    inputs = {"reconstruct": stamp_key(ws, "reconstruct"), "photos": stamp_key(ws, "photos"),
+              "request": request.settings(), "ground_truth": file_digest(gt_path) if os.path.exists(gt_path) else None}
+    if not force and is_current(ws, "dense", inputs, outputs):
         say("dense: current, skipped")
         return ws.path("dense.ply")
     t = time.perf_counter()
@@ -55,9 +59,8 @@ def stage_dense(ws: Workspace, force: bool = False, request=None, ground_truth: 
     except BaseException:  # a refusal, an error or an interruption: nothing half-written
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    for name in summary["files"]:
-        replace_atomic(os.path.join(tmp, name), ws.path(name))
-    replace_atomic(os.path.join(tmp, "dense.json"), summary_path)  # last: its presence says "done"
+    commit(ws, "dense", inputs, [(os.path.join(tmp, name), ws.path(name)) for name in summary["files"]]
+           + [(os.path.join(tmp, "dense.json"), summary_path)])
     shutil.rmtree(tmp, ignore_errors=True)
     record_time(ws, "dense", summary["seconds"])
     a = summary["accuracy"]
@@ -76,8 +79,7 @@ def _dense_into(folder: str, ws: Workspace, rec, request) -> tuple[dict, np.ndar
 
     names, size, K = [str(n) for n in rec["names"]], tuple(int(v) for v in rec["size"]), rec["K"]
     dist = opencv_k1_k2(K, size, json.loads(str(rec["diagnostics"]))["distortion"])
-    photos, all_images, _ = list_images(ws.image_dir)
-    images = [all_images[photos.index(n)] for n in names]
+    images = LazyImages(ws.photo_dir, names)  # the workspace's upright photos, decoded when used
     masks = object_masks(load_labels(ws.labels_path).polygons, names, size) if request.mask == "objects" else None
     say(f"dense: {len(names)} views, matching at most {request.options.max_image_size} px ...")
     cloud, diag = dense_cloud(images, K, dist, rec["rotations"], rec["translations"], masks,
@@ -98,7 +100,7 @@ def _accuracy(ws: Workspace, ground_truth: str | None, rec, points: np.ndarray) 
     """The cloud against ground_truth.json (``ground_truth``, else beside the labels), or None."""
     from .dense_truth import dense_accuracy
 
-    path = ground_truth or os.path.join(os.path.dirname(os.path.abspath(ws.labels_path)), "ground_truth.json")
+    path = _truth_path(ws, ground_truth)
     if not os.path.exists(path):
         return None
     say("dense: against the ground truth's surfaces ...")
@@ -106,10 +108,14 @@ def _accuracy(ws: Workspace, ground_truth: str | None, rec, points: np.ndarray) 
                           rec["translations"], points)
 
 
+def _truth_path(ws: Workspace, ground_truth: str | None) -> str:
+    return ground_truth or os.path.join(os.path.dirname(os.path.abspath(ws.labels_path)), "ground_truth.json")
+
+
 def dense_summary(ws: Workspace) -> dict | None:
     """``.work/dense.json`` when it is of the workspace's current reconstruction, else None."""
-    path = ws.work_path("dense.json")
-    if os.path.exists(path) and current([path], [ws.work_path("reconstruction.npz")]):
+    path, stamp = ws.work_path("dense.json"), read_stamp(ws, "dense")
+    if os.path.exists(path) and stamp is not None and stamp["inputs"].get("reconstruct") == stamp_key(ws, "reconstruct"):
         return json.load(open(path))
     return None
 
