@@ -25,8 +25,9 @@ from .labelpage import (CLICK_TOL_PX, JOB_TIMEOUT_MS, NAMES, SIZES, browser, can
 
 A = [(150, 200), (350, 190), (360, 420), (160, 450)]
 B = [(450, 200), (650, 190), (660, 420), (460, 450)]
-#: the page's colours (view.js COLOR): a selected vertex is filled with it, an excluded pair drawn in it
-SELECTED, EXCLUDED = "#ffd400", "#b4b4b4"
+#: the page's colours (view.js COLOR): a selected vertex is filled with it, an excluded pair drawn in it, a
+#: proposed outline of B dashed in it
+SELECTED, EXCLUDED, PROPOSED_B = "#ffd400", "#b4b4b4", "#2a6ee0"
 #: screen pixels between the canvas and the photo warped by the page's view: measured 0.03 when
 #: smoothed, 0.3 zoomed past 2x (nearest-neighbour pixels); a view off by 1 px measures 0.9-1.1
 ALIGNED_PX = 0.5
@@ -537,4 +538,44 @@ def test_a_proposed_outline_is_dashed_until_accepted(browser, served, fresh_scen
     assert np.allclose(polygons(page)["B"], B) and page.is_hidden("#accept")
     page.keyboard.press("Control+z")
     assert "B" not in polygons(page) and page.is_visible("#accept")
+    assert errors == []
+
+
+def test_propose_outlines_draws_recons_dashed_until_accepted(browser, served, tmp_path):
+    """moving, only the before photos outlined: Propose outlines draws recon's outline of the
+    moved object dashed in each after photo (the server's proposal, on the object: its centroid
+    inside the rendered outline), one undo step; Accept makes it polygon B, which Save writes."""
+    from recon.photos.pairs import inside
+    from recon.photos.render import make_moving
+
+    make_moving(str(tmp_path / "mv"), (640, 480), 2, 0)
+    doc = json.loads((tmp_path / "mv" / "labels.json").read_text())
+    truth = {e["name"]: np.array(e["polygons"]["B"]) for e in doc["images"] if "B" in e["polygons"]}
+    doc["images"] = [e for e in doc["images"] if e["name"].startswith("before/")]
+    (tmp_path / "mv" / "labels.json").write_text(json.dumps(doc))
+    page, errors = open_page(browser, served(open_scene(str(tmp_path / "mv"))))
+    assert page.is_visible("#propose") and page.is_hidden("#accept")
+    page.click("#propose")
+    page.wait_for_function("document.getElementById('progress').className !== ''", timeout=JOB_TIMEOUT_MS)
+    assert page.get_attribute("#progress", "class") == "ok", page.inner_text("#progress")
+    proposed = page.evaluate("recon.state.proposed")
+    assert sorted(proposed) == sorted(truth) and all(list(o) == ["B"] for o in proposed.values())
+    for name, o in proposed.items():
+        assert inside(truth[name], np.array(o["B"]).mean(axis=0, keepdims=True))[0], name
+    # shown on the first photo with a proposal, dashed: along its first edge the outline's colour
+    # covers the dashes (8 of every 13 screen px), not the gaps; solid would be ~100 %
+    assert page.evaluate("recon.state.images[recon.state.current].name") == sorted(truth)[0] == "after/cam1.jpg"
+    P = np.array(proposed["after/cam1.jpg"]["B"])
+    along = [P[0] + t * (P[1] - P[0]) for t in np.linspace(0.1, 0.9, 80)]
+    on = np.mean([np.abs(canvas_rgb(page, *p) - hex_rgb(PROPOSED_B)).max() < 40 for p in along])
+    assert 0.3 < on < 0.85, on
+    page.keyboard.press("Control+z")  # the proposal was one step
+    assert page.evaluate("recon.state.proposed") == {}
+    page.keyboard.press("Control+Shift+z")
+    page.click("#accept")
+    assert np.abs(np.array(polygons(page, "after/cam1.jpg")["B"]) - P).max() < 0.01  # the document rounds to 0.01 px
+    page.keyboard.press("Control+s")
+    page.wait_for_function("['ok', 'warn'].includes(document.getElementById('status').className)")
+    saved = load_labels(str(tmp_path / "mv" / "labels.json"))
+    assert np.abs(saved.polygons["after/cam1.jpg"]["B"] - P).max() < 0.01 and "after/cam2.jpg" not in saved.polygons
     assert errors == []

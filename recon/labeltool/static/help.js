@@ -16,6 +16,7 @@ export const MOUSE = [
   ["drag (elsewhere)", "pan the image"],
   ["wheel", "zoom about the cursor"],
   ["click a thumbnail", "show that image"],
+  ["Propose outlines (button)", "moving: recon's outline of the moved object, dashed, in every photo left without one"],
   ["Accept (button)", "a dashed proposed outline becomes this image's polygon"],
 ];
 
@@ -33,8 +34,8 @@ export const SCENARIOS = {
     "Pairs are found between the two outlines of one image; a manual pair is a point and its mirror image.",
   ],
   moving: [
-    "images/before/ and images/after/ hold photos from the same fixed cameras. Outline the object as A in the before photos and as B in the after photos.",
-    "Keep the static background out of the outlines; a manual pair is one point of the object before and after the motion.",
+    "images/before/ and images/after/ hold photos from the same fixed cameras. Outline the object as A in the before photos and as B in the after photos, the static background left out.",
+    "Or press Propose outlines and Accept recon's (dashed) where it fits; recon run proposes one for any photo left without. A manual pair is one point of the object before and after the motion.",
   ],
   vanishing: [
     "Three scene directions at right angles (a building's edges): draw two or more edges per direction with Line 1 / 2 / 3, in two or more images,",

@@ -9,7 +9,7 @@ import { GROUPS, S, count, dirty, documentSnapshot, excludedNow, labelsDocument,
 import { canvas, draw, fit, imageToClient, local, pan, resize, showImage, toImage, zoom } from "./view.js";
 
 const $ = (id) => document.getElementById(id);
-const SEARCH = { pairs: "pair search", lines: "line search", run: "run" };
+const SEARCH = { pairs: "pair search", lines: "line search", outlines: "outline proposal", run: "run" };
 
 // ---- the status line: the message of the last action, cleared by the next one -------------
 let said = 0;
@@ -123,6 +123,8 @@ function showButtons() {
   const busy = S.job ? `the ${SEARCH[S.job.kind]} is running` : null;
   $("find-pairs").disabled = !!busy;
   $("find-pairs").textContent = S.scenario === "vanishing" ? "Find lines" : "Find pairs";
+  $("propose").hidden = S.scenario !== "moving";
+  $("propose").disabled = !!busy;
   const blocked = busy || S.problem || S.refusal;
   $("run").disabled = !!blocked;
   $("run").title = blocked || `run recon run on the labels (saved first) into ${S.out} (Ctrl-Enter)`;
@@ -354,6 +356,31 @@ async function findPairs() {
     : "No automatic pair found: outline the objects more generously, or click manual pairs.", S.auto.length ? "ok" : "error");
 }
 
+// moving: recon's outline of the moved object in each photo left without one, drawn dashed
+// until the user accepts it (one undo step, so that undoing an earlier edit keeps it)
+async function proposeOutlines() {
+  let job;
+  try {
+    job = (await post("/api/outlines", labelsDocument())).job;
+  } catch (e) {
+    say(`The outline proposal did not start: ${e.message}`, "error");
+    return;
+  }
+  const j = await follow(job, "outlines");
+  if (j.state !== "done") { ended("outlines", j); return; }
+  const photos = Object.keys(j.outlines);
+  if (!photos.length) {
+    progress("recon found no outline of a moved object in the photos left without one: outline it yourself.", "error");
+    return;
+  }
+  edit("propose outlines", () => {
+    for (const [n, o] of Object.entries(j.outlines)) S.proposed[n] = { ...(S.proposed[n] || {}), ...o };
+  });
+  if (!S.proposed[name()]) showImageAt(S.images.findIndex((im) => im.name === photos[0]));
+  progress(`Outlines proposed in ${count(photos.length, "photo")} (dashed): Accept makes one the photo's polygon; ` +
+    "or draw your own.", "ok");
+}
+
 async function runPipeline() {
   if (S.job) { say(`Wait for the ${SEARCH[S.job.kind]} to finish.`, "error"); return; }
   if (dirty() && !(await save())) return;
@@ -385,6 +412,7 @@ $("redo").onclick = act(redo);
 $("new-pair").onclick = act(() => { newPair(); if (!S.mode.startsWith("pair")) setMode("pairA"); });
 $("accept").onclick = act(acceptProposal);
 $("find-pairs").onclick = act(findPairs);
+$("propose").onclick = act(proposeOutlines);
 $("save").onclick = act(save);
 $("run").onclick = act(runPipeline);
 $("help-button").onclick = act(() => toggleHelp());
