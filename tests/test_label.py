@@ -14,6 +14,11 @@ from recon.photos.labels import load_labels
 from .labelpage import (CLICK_TOL_PX, JOB_TIMEOUT_MS, SIZES, browser, click_image, fresh_scene,  # noqa: F401
                         open_page, served, settled, status)
 
+#: mean difference (grey levels) between a served thumbnail or preview and the upright photo
+#: scaled: the JPEG re-encodings of the rendered textures measure 5-6.5, the picture turned
+#: upside down 39-42
+UPRIGHT_DIFF = 12
+
 
 @pytest.fixture
 def client(fresh_scene):
@@ -107,6 +112,32 @@ class TestServer:
         assert info["thumb"] == "/thumbs/view02.jpg" and info["preview"] == "/images/view02.jpg"  # not enlarged
         for path in ("/thumbs/missing.jpg", "/previews/../labels.json", "/thumbs/%2e%2e/labels.json"):
             assert c.get(path).status_code == 404
+
+    def test_thumbnails_show_the_upright_pixels_of_heic_and_turned_photos(self, scene, tmp_path):
+        """A HEIC photo (which OpenCV cannot read) and one stored turned (EXIF orientation 6):
+        their thumbnails and previews are the upright photo scaled, as /images/ shows it."""
+        import cv2
+        from PIL import Image
+
+        pillow_heif = pytest.importorskip("pillow_heif")
+        d = tmp_path / "s"
+        shutil.copytree(scene / "images", d / "images")
+        upright = {n: cv2.imread(str(d / "images" / n)) for n in ("view02.jpg", "view04.jpg")}
+        pillow_heif.from_pillow(Image.open(d / "images" / "view02.jpg")).save(str(d / "images" / "view02.heic"),
+                                                                              quality=-1)  # lossless
+        os.remove(d / "images" / "view02.jpg")
+        exif = Image.Exif()
+        exif[0x0112] = 6  # the viewer turns the stored picture back upright
+        Image.open(d / "images" / "view04.jpg").transpose(Image.Transpose.ROTATE_90).save(
+            d / "images" / "view04.jpg", quality=95, exif=exif.tobytes())
+        c = create_app(open_scene(str(d)), preview_side=400).test_client()
+        for name, truth in (("view02.heic", upright["view02.jpg"]), ("view04.jpg", upright["view04.jpg"])):
+            for kind, size in (("thumbs", (256, 192)), ("previews", (400, 300))):
+                r = c.get(f"/{kind}/{name}")
+                assert r.status_code == 200, (kind, name, r.get_json())
+                shown = cv2.imdecode(np.frombuffer(r.data, np.uint8), cv2.IMREAD_COLOR).astype(float)
+                scaled = cv2.resize(truth, size, interpolation=cv2.INTER_AREA).astype(float)
+                assert np.abs(shown - scaled).mean() < UPRIGHT_DIFF, (kind, name, np.abs(shown - scaled).mean())
 
     def test_other_hosts_are_refused(self, client):
         c, _ = client
