@@ -12,7 +12,7 @@ from recon.labeltool.server import create_app, open_scene
 from recon.photos.labels import load_labels
 
 from .labelpage import (CLICK_TOL_PX, JOB_TIMEOUT_MS, SIZES, browser, click_image, fresh_scene,  # noqa: F401
-                        open_page, served, settled, status)
+                        open_page, served)
 
 #: mean difference (grey levels) between a served thumbnail or preview and the upright photo
 #: scaled: the JPEG re-encodings of the rendered textures measure 5-6.5, the picture turned
