@@ -87,6 +87,17 @@ def _needs(ws: Workspace, before: str, maker: str | None = None) -> str:
     return key
 
 
+def _fresh_database_tmp(db: str) -> str:
+    """``db``.tmp with nothing left of an earlier attempt: a stage killed while writing it (Ctrl-C
+    in recon label) leaves its SQLite ``-wal`` and ``-shm`` beside it, and SQLite would replay that
+    stale log into the next file of the same name."""
+    tmp = db + ".tmp"
+    for path in (tmp, tmp + "-wal", tmp + "-shm", tmp + "-journal"):
+        if os.path.exists(path):
+            os.remove(path)
+    return tmp
+
+
 @stage("features")
 def stage_features(ws: Workspace, force: bool = False) -> str:
     """SIFT features into ``.work/database.db``; returns its path."""
@@ -101,9 +112,7 @@ def stage_features(ws: Workspace, force: bool = False) -> str:
     say("features: COLMAP SIFT ...")
     photos = _photos(ws)
     t = time.perf_counter()
-    tmp = db + ".tmp"
-    if os.path.exists(tmp):
-        os.remove(tmp)
+    tmp = _fresh_database_tmp(db)
     size = tuple(photos["size"])
     extract(ws.photo_dir, tmp, camera_model=ws.camera_model, verbose=ws.verbose, max_features=MAX_FEATURES,
             num_threads=extraction_threads(len(photos["names"]), size), image_size=size)
@@ -127,7 +136,7 @@ def stage_match(ws: Workspace, force: bool = False) -> str:
         return db
     say(f"match: {ws.matcher}, verified ...")
     t = time.perf_counter()
-    tmp = db + ".tmp"
+    tmp = _fresh_database_tmp(db)
     shutil.copyfile(db, tmp)
     clear_matches(tmp)  # the matches of these features with these settings, nothing left of others
     match(tmp, verbose=ws.verbose, matcher=ws.matcher, overlap=ws.overlap, vocab_tree=ws.vocab_tree)
@@ -460,3 +469,4 @@ def _reference(ws: Workspace, force: bool) -> None:
         with open(ws.work_path(COLMAP_ERROR) + ".tmp", "w") as f:
             json.dump({"error": reason}, f)
         replace_atomic(ws.work_path(COLMAP_ERROR) + ".tmp", ws.work_path(COLMAP_ERROR))
+
