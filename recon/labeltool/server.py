@@ -1,44 +1,69 @@
-"""`recon label`: a local web page to outline objects A and B, click manual pairs and save labels.json.
+"""`recon label`: a local web page to outline objects A and B, click manual pairs, save
+labels.json and run ``recon run`` on it.
 
 The server is a Flask application bound to 127.0.0.1. It serves the page's own assets (in
-``recon/labeltool/static/``), the scene's images (only the names found in ``images/``) and a
-small JSON API:
+``recon/labeltool/static/``), the scene's images (only the names found in ``images/``), the
+report of the last run and a small JSON API:
 
 =========================== ===========================================================
-GET  /api/scene             images (name, size, url), the current labels, the scenarios
-POST /api/labels            validate a labels document and write labels.json atomically
-POST /api/pairs             start the automatic A/B pair search on a labels document
-GET  /api/pairs/<job>       the search's state, message and pairs found
+GET  /api/scene             images (name, size, url), the current labels, the scenarios,
+                            the labels file and the workspace (``out``)
+POST /api/check             a labels document: why it cannot be saved (``problem``) and
+                            why ``recon run`` would refuse it (``refusal``), or nulls
+POST /api/labels            validate a labels document and write labels.json atomically;
+                            ``refusal`` as for /api/check
+POST /api/pairs             start the automatic A/B pair search (the vanishing scenario:
+                            the line search) on a labels document
+POST /api/run               start ``recon run`` on the saved labels, in the workspace
+GET  /api/jobs/<job>        a job's state, its progress lines (``log``), its result
+GET  /api/pairs/<job>       the same (the search's ``pairs`` / ``lines`` at the top level)
 POST /api/outlines          moving: start recon's proposal of the moved object's outline
 GET  /api/outlines/<job>    its state, message and outlines {photo: {"A" | "B": polygon}}
+GET  /results/report.html   the workspace's report.html
+GET  /thumbs/<image>        the image scaled to fit ``thumb_side`` pixels (the list)
+GET  /previews/<image>      the image scaled to fit ``preview_side`` pixels: what the page
+                            draws until it is zoomed in past it (then /images/<image>)
 =========================== ===========================================================
 
 Every error is JSON ``{"error": message}``: 400 for a body that is not JSON or not a valid
-labels document, 404 for anything outside the page and the scene's images, 413 for a body over
+labels document, 404 for anything outside the page, the scene's images and the report, 409
+while another job runs (or for a run ``recon run`` would refuse), 413 for a body over
 ``max_body`` bytes, 403 for a Host other than 127.0.0.1/localhost (DNS rebinding).
+
+The workspace is ``recon run``'s for the same arguments (``SCENE_DIR/out`` unless ``--out``),
+so the page's searches, its Run button and ``recon run`` in a terminal reuse each other's
+stages.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import sys
+import tempfile
 import threading
 import uuid
 from dataclasses import dataclass
 
 from ..errors import ReconError
+from .jobs import Busy, Jobs, python_command
 
 STATIC = os.path.join(os.path.dirname(__file__), "static")
 #: request bodies larger than this (bytes) are refused with 413; a labels document is a few kB
 MAX_BODY = 2 * 1024 * 1024
 LOCAL_HOSTS = ("127.0.0.1", "localhost")
+JOB_NAMES = {"run": "the run", "pairs": "the pair search", "lines": "the line search",
+             "outlines": "the outline proposal"}
+#: pixels of the longer side of the list's thumbnails and of the previews the page draws first:
+#: a 3072×2048 JPEG takes a few hundred ms to fetch and decode, its 1600 px preview a tenth of that
+THUMB_SIDE, PREVIEW_SIDE = 256, 1600
 
 
 @dataclass(frozen=True)
 class Scene:
-    """What the tool labels: images (names sorted, common size), the labels file, the workspace
-    the automatic search uses (the same as ``recon run``'s, so its features are reused)."""
+    """What the tool labels: images (names sorted, common size), the labels file, and the
+    workspace and output folder (``recon run``'s for the same arguments)."""
 
     image_dir: str
     labels_path: str
@@ -49,15 +74,17 @@ class Scene:
 
 def open_scene(scene_dir: str | None, images: str | None = None, labels: str | None = None,
                out: str | None = None) -> Scene:
-    """Check the scene's images and say where its labels go; raises ReconError on bad input."""
-    from ..photos.images import list_images
+    """Check the scene's images and say where its labels and results go, as ``recon run``
+    does for the same arguments; raises ReconError on bad input."""
+    from ..photos.photoset import list_images
 
     if scene_dir is None and images is None:
         raise ReconError("missing_images", "Give a scene folder (holding images/) or --images DIR.")
     image_dir = images or os.path.join(scene_dir, "images")
     labels_path = labels or os.path.join(scene_dir or os.path.dirname(os.path.abspath(image_dir)), "labels.json")
     names, _, size = list_images(image_dir, read=False)
-    out = out or os.path.join(scene_dir or os.path.dirname(os.path.abspath(image_dir)), "out")
+    # recon run's rule (cli._scene_paths): SCENE_DIR/out, else beside the labels file
+    out = out or os.path.join(scene_dir or os.path.dirname(os.path.abspath(labels_path)), "out")
     return Scene(os.path.abspath(image_dir), os.path.abspath(labels_path), os.path.abspath(out), tuple(names), size)
 
 
@@ -75,151 +102,83 @@ def _write_atomic(path: str, data: dict) -> None:
     os.replace(tmp, path)
 
 
-class _Jobs:
-    """The automatic pair searches: one at a time, in a background thread."""
+def _start_search(jobs: Jobs, scene: Scene, kind: str, document: dict) -> str:
+    """Start the pair (line, outline) search of :mod:`.worker` on ``document``; returns the job id."""
+    tmp = tempfile.mkdtemp(prefix="recon-label-")
+    doc, result = os.path.join(tmp, "labels.json"), os.path.join(tmp, "result.json")
+    with open(doc, "w") as f:
+        json.dump(document, f)
+    argv = python_command("recon.labeltool.worker", kind, "--images", scene.image_dir, "--labels", scene.labels_path,
+                          "--out", scene.out, "--document", doc, "--result", result)
+    try:
+        return jobs.start(kind, argv, result, cleanup=lambda: shutil.rmtree(tmp, ignore_errors=True))
+    except Busy:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
-    def __init__(self):
-        self.lock = threading.Lock()
-        self.jobs: dict[str, dict] = {}
-        self.running: str | None = None
 
-    def start(self, scene: Scene, labels, work=None) -> str:
-        """Start ``work(scene, labels, progress) -> dict`` of results (default: the pair search)."""
-        with self.lock:
-            if self.running is not None:
-                return self.running
-            job = uuid.uuid4().hex[:12]
-            self.jobs[job] = {"state": "running", "message": "starting"}
-            self.running = job
-        threading.Thread(target=self._run, args=(job, scene, labels, work or _search_work), daemon=True).start()
-        return job
+class _Scaled:
+    """Down-scaled JPEG copies of the scene's photos (the list's thumbnails, the canvas's
+    previews), each made once per server; a photo no larger than a side is its own copy.
 
-    def _set(self, job: str, **kw) -> None:
-        with self.lock:
-            self.jobs[job].update(kw)
+    :meth:`close` waits for the copies being made: the process must not end while a thread is
+    inside OpenCV (the C++ runtime then aborts with "terminate called without an active
+    exception")."""
 
-    def _run(self, job: str, scene: Scene, labels, work) -> None:
-        try:
-            self._set(job, **work(scene, labels, lambda m: self._set(job, message=m)))
-            self._set(job, state="done", message="done")
-        except ReconError as e:
-            self._set(job, state="error", message=e.message)
-        except Exception as e:  # noqa: BLE001 - reported to the page, which cannot see the log
-            self._set(job, state="error", message=f"{type(e).__name__}: {e}")
+    def __init__(self, scene: Scene, thumb_side: int, preview_side: int):
+        self.scene, self.sides = scene, {"thumbs": thumb_side, "previews": preview_side}
+        self.made: dict[tuple[str, int], bytes] = {}
+        self.state = threading.Condition()
+        self.making = 0  # copies being made now
+        self.closed = False
+
+    def urls(self, name: str) -> dict:
+        small = {kind: f"/{kind}/{name}" if max(self.scene.size) > side else f"/images/{name}"
+                 for kind, side in self.sides.items()}
+        return {"url": f"/images/{name}", "thumb": small["thumbs"], "preview": small["previews"]}
+
+    def jpeg(self, name: str, kind: str) -> bytes:
+        from ..photos.preview import jpeg_preview
+
+        key = (name, self.sides[kind])
+        with self.state:
+            if key in self.made:
+                return self.made[key]
+            if self.closed:
+                raise ReconError("stopping", "recon label is stopping.")
+            self.making += 1
+        try:  # two requests at once make it twice: harmless
+            data = jpeg_preview(os.path.join(self.scene.image_dir, name), self.scene.size, key[1])
         finally:
-            with self.lock:
-                self.running = None
+            with self.state:
+                self.making -= 1
+                self.state.notify_all()
+        with self.state:
+            self.made[key] = data
+        return data
 
-    def get(self, job: str) -> dict | None:
-        with self.lock:
-            j = self.jobs.get(job)
-            return dict(j) if j is not None else None
+    def warm(self) -> None:
+        """Every thumbnail, then every preview, before the page asks (serve() starts it)."""
+        for kind, side in self.sides.items():
+            if max(self.scene.size) > side:
+                for n in self.scene.names:
+                    try:
+                        self.jpeg(n, kind)
+                    except ReconError:  # unreadable (the request for it will say so), or stopping
+                        if self.closed:
+                            return
 
-
-def _search_work(scene: Scene, labels, progress) -> dict:
-    if labels.scenario == "vanishing":
-        return {"pairs": [], "lines": find_lines(scene, labels, progress=progress)}
-    return {"pairs": find_pairs(scene, labels, progress=progress)}
-
-
-def _outline_work(scene: Scene, labels, progress) -> dict:
-    return {"outlines": find_outlines(scene, labels, progress=progress)}
-
-
-def _matched_workspace(scene: Scene, progress):
-    """The scene's workspace (``recon run``'s defaults) with its ``features`` and ``match``
-    stages run or reused, saying so through ``progress``."""
-    from ..photos.pipeline import stage_features, stage_match
-    from ..photos.workspace import Workspace
-
-    ws = Workspace(image_dir=scene.image_dir, labels_path=scene.labels_path, out=scene.out)
-    progress("COLMAP SIFT features")
-    stage_features(ws)
-    progress("verified matching")
-    stage_match(ws)
-    return ws
+    def close(self) -> None:
+        """Make no more copies, and wait for those being made."""
+        with self.state:
+            self.closed = True
+            self.state.wait_for(lambda: self.making == 0)
 
 
-def find_outlines(scene: Scene, labels, progress=lambda message: None) -> dict:
-    """moving: recon's proposed outline of the moved object in each photo ``labels`` leave
-    without one (:func:`recon.photos.moving.propose_outlines`, what ``recon run`` would use).
-
-    Runs (or reuses) the ``features`` and ``match`` stages in the scene's workspace.
-
-    Returns
-    -------
-    {photo: {"A" (before photos) | "B" (after photos): [[x, y], ...]}}; a photo where no plane
-    left the static scene's family is missing.
-    """
-    from ..photos.colmap_db import read_features
-    from ..photos.moving import missing_outlines, propose_outlines
-
-    ws = _matched_workspace(scene, progress)
-    progress("planes that left the static scene")
-    photos = list(scene.names)
-    proposal = propose_outlines(read_features(ws.work_path("database.db"), photos))
-    return {n: {g: P.round(1).tolist() for g, P in proposal.polygons[n].items()}
-            for n in missing_outlines(labels, photos) if n in proposal.polygons}
-
-
-def find_lines(scene: Scene, labels, progress=lambda message: None) -> dict:
-    """The lines ``recon reconstruct`` would find for the vanishing scenario (drawn lines
-    ignored; polygon A in every image is the region), as the page draws them.
-
-    Runs (or reuses) the ``features`` and ``match`` stages in the scene's workspace (the tracks
-    give the epipolar geometry that joins one direction across the images).
-
-    Returns
-    -------
-    {image: [[[x1, y1, x2, y2], ...] per direction, three directions]}
-    """
-    import dataclasses
-
-    from ..photos.colmap_db import read_features
-    from ..photos.scenarios import detect_lines
-    from ..photos.tracks import build_tracks
-
-    ws = _matched_workspace(scene, progress)
-    progress("line segments and vanishing points")
-    photos = list(scene.names)
-    tracks = build_tracks(read_features(ws.work_path("database.db"), photos))
-    _, found = detect_lines(ws, dataclasses.replace(labels, lines={}), photos, tracks.observations)
-    return found["lines"]
-
-
-def find_pairs(scene: Scene, labels, progress=lambda message: None) -> list[dict]:
-    """The pipeline's automatic A/B pairs for ``labels``, as the page draws them.
-
-    Runs (or reuses) the ``features`` and ``match`` stages in the scene's workspace, then the
-    same search ``recon reconstruct`` does, with the user's exclusions applied.
-
-    Returns
-    -------
-    list of {"tracks": [i, j], "A": {image: [x, y]}, "B": {image: [x, y]}}: where track i (on A)
-    and track j (on B) are seen.
-    """
-    from ..photos.scenarios import scenario_inputs
-
-    ws = _matched_workspace(scene, progress)
-    progress("A/B pairs")
-    if labels.scenario == "vanishing":
-        return []  # no A/B pairs: vanishing points and four tracks (see find_lines)
-    sc = scenario_inputs(ws, labels, list(scene.names))
-    # the photo each view's A and B points are seen in (moving: before and after photos)
-    photo = {"A": {m: n for n, m in reversed(list(sc.view_of.items()))}, "B": {m: n for n, m in sc.view_of.items()}}
-    obs = sc.observations
-    out = []
-    for i, j in sc.pairs:
-        seen = {}
-        for g, t in (("A", i), ("B", j)):
-            seen[g] = {photo[g][m]: [round(float(obs[m, t, 0]), 2), round(float(obs[m, t, 1]), 2)]
-                       for m in range(obs.shape[0]) if obs[m, t, 0] == obs[m, t, 0]}
-        out.append({"tracks": [int(i), int(j)], **seen})
-    return out
-
-
-def create_app(scene: Scene, *, max_body: int = MAX_BODY):
-    """The Flask application of ``recon label`` for one scene."""
+def create_app(scene: Scene, *, max_body: int = MAX_BODY, thumb_side: int = THUMB_SIDE,
+               preview_side: int = PREVIEW_SIDE):
+    """The Flask application of ``recon label`` for one scene (its jobs in
+    ``app.extensions["recon_jobs"]``, its scaled photos in ``["recon_scaled"]``)."""
     from flask import Flask
 
     app = Flask(__name__, static_folder=None)
@@ -227,9 +186,12 @@ def create_app(scene: Scene, *, max_body: int = MAX_BODY):
     app.url_map.merge_slashes = False  # "//etc/passwd" is a 404, not a redirect
     app.json.sort_keys = False
     sizes = {n: scene.size for n in scene.names}
+    scaled = app.extensions["recon_scaled"] = _Scaled(scene, thumb_side, preview_side)
+    jobs = app.extensions["recon_jobs"] = Jobs()
     _guard(app, max_body)
-    _page_routes(app, scene, sizes)
-    _api_routes(app, scene, sizes, max_body)
+    _page_routes(app, scene, sizes, scaled)
+    _label_routes(app, scene, sizes, scaled, max_body)
+    _job_routes(app, scene, sizes, jobs, max_body)
     return app
 
 
@@ -240,7 +202,8 @@ def _guard(app, max_body: int) -> None:
 
     @app.errorhandler(HTTPException)
     def _error(e):
-        messages = {413: f"request body over {max_body} bytes", 404: "not found: only the page and the scene's images are served"}
+        messages = {413: f"request body over {max_body} bytes",
+                    404: "not found: only the page, the scene's images and the report are served"}
         return jsonify(error=messages.get(e.code, e.description)), e.code
 
     @app.before_request
@@ -249,9 +212,10 @@ def _guard(app, max_body: int) -> None:
             abort(403, "recon label answers only to 127.0.0.1 and localhost")
 
 
-def _page_routes(app, scene: Scene, sizes: dict) -> None:
-    """The page, its assets and the scene's photos (only the names list_images found; a turned,
-    HEIC or TIFF photo as the PNG of its upright pixels that the pipeline's features see)."""
+def _page_routes(app, scene: Scene, sizes: dict, scaled: _Scaled) -> None:
+    """The page, its assets, the scene's photos (only the names list_images found, by exact
+    name; before/NAME for moving; a turned, HEIC or TIFF photo as the PNG of its upright pixels
+    that the pipeline's features see) and their scaled copies, and the workspace's report.html."""
     from flask import Response, abort, send_from_directory
 
     from ..photos.photoset import served_image
@@ -266,99 +230,171 @@ def _page_routes(app, scene: Scene, sizes: dict) -> None:
 
     @app.get("/images/<path:name>")
     def image(name):
-        if name not in sizes:  # only the photos list_images found (before/NAME for moving), by exact name
+        if name not in sizes:
             abort(404)
         upright = served_image(scene.image_dir, name)
         if upright is None:  # an upright JPEG or PNG: the file itself
             return send_from_directory(scene.image_dir, name)
         return Response(upright, mimetype="image/png")
 
-
-def _api_routes(app, scene: Scene, sizes: dict, max_body: int) -> None:
-    """The JSON API of the module docstring."""
-    from flask import abort, jsonify, request
-
-    from ..photos.labels import parse_labels
-
-    jobs = _Jobs()
-
-    def body_labels():
-        if request.content_length is not None and request.content_length > max_body:
-            abort(413)
-        if not request.is_json:
-            abort(400, "send the labels as JSON (Content-Type: application/json)")
-        data = request.get_json(silent=True)
-        if data is None:
-            abort(400, "the request body is not valid JSON")
-        if not isinstance(data, dict):
-            abort(400, "a labels document is a JSON object")
+    @app.get("/<any(thumbs, previews):kind>/<path:name>")
+    def scaled_image(kind, name):
+        if name not in sizes:
+            abort(404)
         try:
-            return data, parse_labels(data, sizes)
+            data = scaled.jpeg(name, kind)
         except ReconError as e:
-            abort(400, e.message)
+            abort(404, e.message)
+        return Response(data, mimetype="image/jpeg", headers={"Cache-Control": "max-age=3600"})
+
+    @app.get("/results/report.html")
+    def report():
+        if not os.path.exists(os.path.join(scene.out, "report.html")):
+            abort(404)
+        return send_from_directory(scene.out, "report.html")
+
+
+def _body_document(max_body: int) -> dict:
+    """The request's JSON object, or an HTTP error saying what is wrong with it."""
+    from flask import abort, request
+
+    if request.content_length is not None and request.content_length > max_body:
+        abort(413)
+    if not request.is_json:
+        abort(400, "send the labels as JSON (Content-Type: application/json)")
+    data = request.get_json(silent=True)
+    if data is None:
+        abort(400, "the request body is not valid JSON")
+    if not isinstance(data, dict):
+        abort(400, "a labels document is a JSON object")
+    return data
+
+
+def _body_labels(max_body: int, sizes: dict):
+    """The request's labels document and its :class:`~recon.photos.labels.Labels`, or a 400."""
+    from flask import abort
+
+    from .checks import parse_document
+
+    data = _body_document(max_body)
+    try:
+        return data, parse_document(data, sizes)
+    except ReconError as e:
+        abort(400, e.message)
+
+
+def _label_routes(app, scene: Scene, sizes: dict, scaled: _Scaled, max_body: int) -> None:
+    """The scene and its labels: what the page loads, checks and saves."""
+    from flask import jsonify
+
+    from .checks import parse_document, run_refusal
 
     @app.get("/api/scene")
     def scene_info():
-        labels, problem = _saved_labels(scene, sizes)
+        labels, problem, refusal = None, None, None
+        if os.path.exists(scene.labels_path):
+            try:
+                with open(scene.labels_path) as f:
+                    labels = json.load(f)
+                refusal = run_refusal(parse_document(labels, sizes), scene.names)
+            except (json.JSONDecodeError, ReconError) as e:
+                problem = getattr(e, "message", str(e))
+                labels = None
         return jsonify(
-            labels_path=scene.labels_path,
-            images=[{"name": n, "width": scene.size[0], "height": scene.size[1], "url": f"/images/{n}"}
-                    for n in scene.names],
-            labels=labels, labels_problem=problem, scenarios=_scenarios(),
+            labels_path=scene.labels_path, out=scene.out,
+            images=[{"name": n, "width": scene.size[0], "height": scene.size[1], **scaled.urls(n)} for n in scene.names],
+            labels=labels, labels_problem=problem, refusal=refusal, scenarios=_scenarios(),
+            report="/results/report.html" if os.path.exists(os.path.join(scene.out, "report.html")) else None,
         )
+
+    @app.post("/api/check")
+    def check():
+        data = _body_document(max_body)
+        try:
+            return jsonify(problem=None, refusal=run_refusal(parse_document(data, sizes), scene.names))
+        except ReconError as e:
+            return jsonify(problem=e.message, refusal=None)
 
     @app.post("/api/labels")
     def save():
-        data, _ = body_labels()
-        data = {"$schema": "https://recon.invalid/labels.schema.json", **{k: v for k, v in data.items() if k != "$schema"}}
+        data, labels = _body_labels(max_body, sizes)
+        data = {"$schema": "https://recon.invalid/labels.schema.json",
+                **{k: v for k, v in data.items() if k != "$schema"}}
         _write_atomic(scene.labels_path, data)
-        return jsonify(saved=scene.labels_path)
+        return jsonify(saved=scene.labels_path, refusal=run_refusal(labels, scene.names))
 
-    @app.post("/api/pairs")
-    def pairs_start():
-        _, labels = body_labels()
-        return jsonify(job=jobs.start(scene, labels)), 202
 
-    @app.get("/api/pairs/<job>")
-    @app.get("/api/outlines/<job>")
-    def pairs_state(job):
+def _job_routes(app, scene: Scene, sizes: dict, jobs: Jobs, max_body: int) -> None:
+    """The pair (line) search and the run: started, and followed by the page."""
+    from flask import abort, jsonify
+
+    from .checks import run_refusal
+
+    def busy(kind: str):
+        return jsonify(error=f"{JOB_NAMES[kind].capitalize()} is still running; wait for it to finish."), 409
+
+    def job_state(job: str) -> dict:
         j = jobs.get(job)
         if j is None:
             abort(404)
-        return jsonify(j)
+        return {**{k: v for k, v in j.items() if k != "result"}, **j.get("result", {})}
+
+    @app.post("/api/pairs")
+    def pairs_start():
+        data, labels = _body_labels(max_body, sizes)
+        kind = "lines" if labels.scenario == "vanishing" else "pairs"
+        try:
+            return jsonify(job=_start_search(jobs, scene, kind, data)), 202
+        except Busy as e:
+            return busy(str(e))
+
+    @app.post("/api/run")
+    def run_start():
+        from ..photos.labels import load_labels
+
+        try:
+            refusal = run_refusal(load_labels(scene.labels_path, sizes), scene.names)
+        except ReconError as e:
+            refusal = f"recon run will refuse these labels: {e.message}"
+        if refusal:
+            return jsonify(error=refusal), 409
+        argv = python_command("recon.cli", "run", "--images", scene.image_dir, "--labels", scene.labels_path,
+                              "--out", scene.out)
+        try:
+            return jsonify(job=jobs.start("run", argv)), 202
+        except Busy as e:
+            return busy(str(e))
+
+    @app.get("/api/jobs/<job>")
+    def job(job):
+        return jsonify(job_state(job))
+
+    @app.get("/api/pairs/<job>")
+    @app.get("/api/outlines/<job>")
+    def search_state(job):
+        return jsonify(job_state(job))
 
     @app.post("/api/outlines")
     def outlines_start():
-        _, labels = body_labels()
+        data, labels = _body_labels(max_body, sizes)
         if labels.scenario != "moving":
             abort(400, f"outline proposals are for the moving scenario, not {labels.scenario!r}")
-        return jsonify(job=jobs.start(scene, labels, _outline_work)), 202
-
-    return app
-
-
-def _saved_labels(scene: Scene, sizes: dict) -> tuple[dict | None, str | None]:
-    """The scene's labels.json as a document, and why it cannot be used (None, the problem)
-    when it is not valid JSON or not valid labels; (None, None) when there is none yet."""
-    from ..photos.labels import parse_labels
-
-    if not os.path.exists(scene.labels_path):
-        return None, None
-    try:
-        with open(scene.labels_path) as f:
-            labels = json.load(f)
-        parse_labels(labels, sizes)
-        return labels, None
-    except (json.JSONDecodeError, ReconError) as e:
-        return None, getattr(e, "message", str(e))
+        try:
+            return jsonify(job=_start_search(jobs, scene, "outlines", data)), 202
+        except Busy as e:
+            return busy(str(e))
 
 
-def serve(scene: Scene, port: int = 0, open_browser: bool = True, ready=None) -> None:
-    """Serve the tool on 127.0.0.1:``port`` (0: a free port) until interrupted.
+def serve(scene: Scene, port: int = 0, open_browser: bool = True, ready=None, **app_options) -> None:
+    """Serve the tool on 127.0.0.1:``port`` (0: a free port) until interrupted (Ctrl-C, SIGTERM).
 
-    ``ready``, when given, is called with the server's URL once it listens (tests use it).
+    Stopping kills a running job and prints one line; the workspace keeps its last complete
+    results (every stage moves its artefacts into place only when complete). ``ready``, when
+    given, is called with the server's URL and the server once it listens (tests use it);
+    ``app_options`` go to :func:`create_app`.
     """
     import logging
+    import signal
     import webbrowser
 
     from werkzeug.serving import make_server
@@ -366,19 +402,35 @@ def serve(scene: Scene, port: int = 0, open_browser: bool = True, ready=None) ->
     if not logging.getLogger().isEnabledFor(logging.INFO):  # request lines only with --verbose
         logging.getLogger("werkzeug").setLevel(logging.WARNING)
 
+    app = create_app(scene, **app_options)
     try:
-        server = make_server("127.0.0.1", port, create_app(scene), threaded=True)
+        server = make_server("127.0.0.1", port, app, threaded=True)
     except OSError as e:
         raise ReconError("port_in_use", f"Cannot listen on 127.0.0.1:{port} ({e.strerror}); choose another --port.") from None
+    previous = {}
+    if threading.current_thread() is threading.main_thread():  # before the address is out
+        # the handler may not call shutdown() itself: it runs in this thread, inside serve_forever
+        def stop(signum, frame):
+            threading.Thread(target=server.shutdown, daemon=True).start()
+
+        previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     url = f"http://127.0.0.1:{server.server_port}/"
-    print(f"recon label: {url}  (labels go to {scene.labels_path}; Ctrl-C stops)", file=sys.stderr, flush=True)
+    print(f"recon label: {url}  (labels: {scene.labels_path}; results and workspace: {scene.out}; Ctrl-C stops)",
+          file=sys.stderr, flush=True)
     if open_browser:
         threading.Timer(0.3, webbrowser.open, args=(url,)).start()
     if ready is not None:
         ready(url, server)
+    threading.Thread(target=app.extensions["recon_scaled"].warm, daemon=True, name="recon label previews").start()
     try:
         server.serve_forever()
-    except KeyboardInterrupt:
-        pass
     finally:
+        cancelled = app.extensions["recon_jobs"].stop()
+        app.extensions["recon_scaled"].close()
         server.server_close()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if previous:  # stopped by a signal (a test's server.shutdown() says nothing)
+        print("recon label: stopped" + (f"; {JOB_NAMES[cancelled]} in progress was cancelled, {scene.out} keeps "
+                                        "its last complete results" if cancelled else "") + ".",
+              file=sys.stderr, flush=True)

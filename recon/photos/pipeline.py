@@ -24,7 +24,7 @@ export     points.ply, model/, model_text/,             reconstruct (and compare
 
 This module holds the stages and :func:`run`, which chains them; the work of each is in the
 modules they call: :mod:`~recon.photos.inputs` (the check before any work),
-:mod:`~recon.photos.photoset` (photos), :mod:`~recon.photos.colmap_db`,
+:mod:`~recon.photos.photos_stage` and :mod:`~recon.photos.photoset` (photos), :mod:`~recon.photos.colmap_db`,
 :mod:`~recon.photos.scenarios` and :mod:`~recon.photos.solve` (reconstruct),
 :mod:`~recon.photos.reference` (colmap), :mod:`~recon.photos.compare`,
 :mod:`~recon.photos.export`, :mod:`~recon.photos.report` and :mod:`~recon.photos.report_html`;
@@ -43,11 +43,12 @@ import numpy as np
 
 from ..errors import ReconError
 from .dense_stage import dense_preview, dense_summary, stage_dense  # noqa: F401  (a stage of this module's)
+from .photos_stage import stage_photos
 from .images import LazyImages, is_before_after
-from .inputs import check_inputs, checked_labels, labelled_names
+from .inputs import check_inputs, checked_labels
 from .interrupts import start_child_server
 from .labels import read_labels_document, restricted
-from .photoset import left_out_warnings, manifest, photo_set, raise_problems, read_manifest, write_photos
+from .photoset import left_out_warnings, read_manifest
 from .scenarios import (check_scenario, compared_inputs, refined_inputs, scenario_inputs, verified_pairs,
                         widened_inputs)
 from .solve import save_solution, solve_scene
@@ -86,38 +87,15 @@ def _needs(ws: Workspace, before: str, maker: str | None = None) -> str:
     return key
 
 
-@stage("photos")
-def stage_photos(ws: Workspace, force: bool = False, *, quiet: bool = False) -> str:
-    """The photos upright into ``.work/photos/`` (each file once; subfolders left out) and
-    ``.work/photos.json``; returns the folder. Every later stage reads the photos there; the
-    features and colmap stages run this one first, ``quiet`` (no lines when it is current)."""
-    document = None
-    try:
-        document = read_labels_document(ws.labels_path)
-    except ReconError:  # the photos do not need labels (recon label runs this before there are any)
-        pass
-    ps = photo_set(ws.image_dir, labelled_names(document))
-    raise_problems(ps.problems)
-    inputs = ps.inputs()
-    listed = ws.work_path("photos.json")
-    current = not force and is_current(ws, "photos", inputs, [ws.photo_dir, listed])
-    if not (current and quiet):
-        for warning in ps.warnings():
-            say(f"photos: WARNING: {warning}")
-    if current:
-        if not quiet:
-            say("photos: current, skipped")
-        return ws.photo_dir
-    say(f"photos: {len(ps.names)} photos into the workspace, upright ...")
-    os.makedirs(ws.work, exist_ok=True)
-    tmp = ws.photo_dir + ".tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
-    os.makedirs(tmp)
-    write_photos(ps, tmp)
-    with open(listed + ".tmp", "w") as f:
-        json.dump(manifest(ps), f, indent=1)
-    commit(ws, "photos", inputs, [(tmp, ws.photo_dir), (listed + ".tmp", listed)])
-    return ws.photo_dir
+def _fresh_database_tmp(db: str) -> str:
+    """``db``.tmp with nothing left of an earlier attempt: a stage killed while writing it (Ctrl-C
+    in recon label) leaves its SQLite ``-wal`` and ``-shm`` beside it, and SQLite would replay that
+    stale log into the next file of the same name."""
+    tmp = db + ".tmp"
+    for path in (tmp, tmp + "-wal", tmp + "-shm", tmp + "-journal"):
+        if os.path.exists(path):
+            os.remove(path)
+    return tmp
 
 
 @stage("features")
@@ -134,9 +112,7 @@ def stage_features(ws: Workspace, force: bool = False) -> str:
     say("features: COLMAP SIFT ...")
     photos = _photos(ws)
     t = time.perf_counter()
-    tmp = db + ".tmp"
-    if os.path.exists(tmp):
-        os.remove(tmp)
+    tmp = _fresh_database_tmp(db)
     size = tuple(photos["size"])
     extract(ws.photo_dir, tmp, camera_model=ws.camera_model, verbose=ws.verbose, max_features=MAX_FEATURES,
             num_threads=extraction_threads(len(photos["names"]), size), image_size=size)
@@ -160,7 +136,7 @@ def stage_match(ws: Workspace, force: bool = False) -> str:
         return db
     say(f"match: {ws.matcher}, verified ...")
     t = time.perf_counter()
-    tmp = db + ".tmp"
+    tmp = _fresh_database_tmp(db)
     shutil.copyfile(db, tmp)
     clear_matches(tmp)  # the matches of these features with these settings, nothing left of others
     match(tmp, verbose=ws.verbose, matcher=ws.matcher, overlap=ws.overlap, vocab_tree=ws.vocab_tree)
@@ -397,7 +373,8 @@ def stage_export(ws: Workspace, force: bool = False, ground_truth: str | None = 
         report["dense"] = dense
     with open(os.path.join(tmp, "report.json"), "w") as f:
         json.dump(report, f, indent=2)
-    labels = checked_labels(ws, [str(n) for n in rec["names"]], model.size, _photos(ws).get("duplicates", {}))
+    photos = _photos(ws)  # every photo: a moving scene's labels name its after/ photos, not views
+    labels = checked_labels(ws, photos["names"], model.size, photos.get("duplicates", {}))
     _write_page(os.path.join(tmp, "report.html"), report, labels, rec, model, images,
                 dense_preview(ws) if dense else None)
     commit(ws, "export", inputs, [(os.path.join(tmp, name), ws.path(name)) for name in EXPORTED])
@@ -492,3 +469,4 @@ def _reference(ws: Workspace, force: bool) -> None:
         with open(ws.work_path(COLMAP_ERROR) + ".tmp", "w") as f:
             json.dump({"error": reason}, f)
         replace_atomic(ws.work_path(COLMAP_ERROR) + ".tmp", ws.work_path(COLMAP_ERROR))
+
