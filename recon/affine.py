@@ -232,7 +232,8 @@ def _coplanar_in_images(obs: np.ndarray, threshold: float, *, min_points: int = 
             if both.sum() < min_points:
                 continue
             on_plane = _plane_consensus(obs[a, both], obs[b, both], threshold,
-                                        np.random.default_rng(COPLANARITY_SEED))
+                                        np.random.default_rng(COPLANARITY_SEED),
+                                        decisive=int(both.sum()) - min_off_plane + 1)
             if on_plane is None or both.sum() - on_plane >= min_off_plane:
                 return False
             tested = True
@@ -240,7 +241,8 @@ def _coplanar_in_images(obs: np.ndarray, threshold: float, *, min_points: int = 
 
 
 def _plane_consensus(x1: np.ndarray, x2: np.ndarray, threshold: float, rng: np.random.Generator, *,
-                     confidence: float = 0.999, max_samples: int = 2000, batch: int = 64) -> int | None:
+                     confidence: float = 0.999, max_samples: int = 2000, batch: int = 64,
+                     decisive: int | None = None, min_samples: int = 100) -> int | None:
     """The most matches (x1, x2 (n, 2)) one homography maps within ``threshold`` (x2 against
     H x1), or None when no sample can come from a plane.
 
@@ -249,9 +251,17 @@ def _plane_consensus(x1: np.ndarray, x2: np.ndarray, threshold: float, rng: np.r
     best is refitted on the matches within twice the threshold while that gathers more. A
     minimal sample of noisy matches fits far from itself badly, so a plane's full consensus
     is found only this way. Samples are drawn in batches and counted in order, one by one.
+
+    With ``decisive`` the caller only asks whether a consensus of that many exists: the search
+    then stops once one is found, and after the samples that would find one with the given
+    confidence (at least ``min_samples``, a margin for noisy minimal samples), however small
+    the best so far. On a scene of thousands of matches off any one plane this is a hundred
+    samples instead of ``max_samples``, each scored on every match.
     """
     n = len(x1)
     best, drawn, needed = 0, 0, max_samples
+    if decisive is not None:
+        needed = min(max_samples, max(min_samples, ransac_iterations(min(decisive / n, 1.0), 4, confidence)))
     for _ in range(100 * max_samples // batch):  # bounded even if nearly every sample is degenerate
         if drawn >= needed:
             break
@@ -265,6 +275,8 @@ def _plane_consensus(x1: np.ndarray, x2: np.ndarray, threshold: float, rng: np.r
             if count > max(best, 3):
                 best = _refitted_consensus(H[k], x1, x2, threshold, int(count))
                 needed = min(needed, ransac_iterations(best / n, 4, confidence))
+                if decisive is not None and best >= decisive:
+                    needed = drawn
             if drawn >= needed:
                 break
     return best if best > 0 else None
@@ -329,7 +341,8 @@ def _homographies_dlt(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     A[:, 0::2, 6:9] = b[:, :, 1:2] * a
     A[:, 1::2, 0:3] = b[:, :, 2:3] * a
     A[:, 1::2, 6:9] = -b[:, :, 0:1] * a
-    Hn = np.linalg.svd(A)[2][:, -1].reshape(-1, 3, 3)
+    # Only V is wanted: the full U of a refit on thousands of matches would be (2k, 2k).
+    Hn = np.linalg.svd(A, full_matrices=A.shape[1] < 9)[2][:, -1].reshape(-1, 3, 3)
     return np.linalg.inv(T2) @ Hn @ T1
 
 
