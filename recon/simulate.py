@@ -108,13 +108,41 @@ def _linear_part(scenario: str, rng: np.random.Generator) -> np.ndarray:
     raise ReconError("bad_scenario", f"scenario={scenario!r} is not one of {SCENARIOS}.")
 
 
-def _inside(cams: np.ndarray, X3: np.ndarray) -> bool:
-    x = np.einsum("mij,nj->mni", cams, homogeneous(X3))
-    if (x[..., 2] <= 0.1).any():
-        return False
-    uv = x[..., :2] / x[..., 2:]
+def _inside(cams: np.ndarray, X3: np.ndarray) -> np.ndarray:
+    """Whether each of C placements of n points, X3 (C, n, 3), is in front of all cameras
+    (M, 3, 4) and projects inside all images -> (C,) bool."""
+    x = X3[:, None] @ np.swapaxes(cams[:, :, :3], 1, 2) + cams[None, :, None, :, 3]  # (C, M, n, 3)
+    front = (x[..., 2] > 0.1).all(axis=(1, 2))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = x[..., :2] / x[..., 2:]
     W, H = IMAGE_SIZE
-    return bool((uv[..., 0] >= 0).all() and (uv[..., 0] < W).all() and (uv[..., 1] >= 0).all() and (uv[..., 1] < H).all())
+    inside = (uv[..., 0] >= 0) & (uv[..., 0] < W) & (uv[..., 1] >= 0) & (uv[..., 1] < H)
+    return front & inside.all(axis=(1, 2))
+
+
+def _placement(cams: np.ndarray, Yc: np.ndarray, centre_offset: np.ndarray, rng: np.random.Generator,
+               moving_axis: np.ndarray | None, tries: int = 200) -> np.ndarray | None:
+    """The first of ``tries`` random centres c that puts the centred points Yc (n, 3) inside
+    every image, as b = c - ``centre_offset``; None when none does. With ``moving_axis`` a
+    translation b too close to orthogonal to it is skipped (the motion must stay non-planar).
+
+    The candidates are tested together, and the stream ``rng`` is left as drawing them one at a
+    time until the first that fits would leave it.
+    """
+    state = rng.bit_generator.state
+    lo, hi = [-3.0, -3.0, 6.0], [3.0, 3.0, 16.0]
+    c = rng.uniform(lo, hi, (tries, 3))
+    b = c - centre_offset
+    ok = np.ones(tries, bool)
+    if moving_axis is not None:
+        ok = np.abs(b @ moving_axis) >= 0.3 * np.linalg.norm(b, axis=1)
+    ok[ok] = _inside(cams, Yc[None] + c[ok, None, :])
+    if not ok.any():
+        return None
+    k = int(np.argmax(ok))
+    rng.bit_generator.state = state
+    rng.uniform(lo, hi, (k + 1, 3))
+    return b[k]
 
 
 def make_scene(scenario: str = "affine", rng: np.random.Generator | int | None = 0) -> Scene:
@@ -153,22 +181,18 @@ def make_scene(scenario: str = "affine", rng: np.random.Generator | int | None =
         if scenario == "moving":
             axis = _axis(np.real(np.linalg.eig(B)[1][:, np.argmin(np.abs(np.linalg.eigvals(B) - 1))]))
         Yc = (X3 - X3.mean(0)) @ B.T
-        for _ in range(200):
-            c = rng.uniform([-3.0, -3.0, 6.0], [3.0, 3.0, 16.0])
-            b = c - B @ X3.mean(0)
-            if scenario == "moving" and abs(axis @ b) < 0.3 * np.linalg.norm(b):
-                continue  # keep the motion clearly non-planar
-            if _inside(cams, Yc + c):
-                A = np.eye(4)
-                A[:3, :3], A[:3, 3] = B, b
-                Y3 = X3 @ B.T + b
-                pts = homogeneous(np.vstack([X3, Y3]))
-                corr = np.stack([np.arange(n), n + np.arange(n)], axis=1)
-                obs = project(cams, pts)
-                return Scene(
-                    K, R, t, pts, obs, corr, np.zeros(2 * n, bool), A,
-                    np.arange(n).reshape(3, 25), scenario,
-                )
+        b = _placement(cams, Yc, B @ X3.mean(0), rng, axis if scenario == "moving" else None)
+        if b is not None:
+            A = np.eye(4)
+            A[:3, :3], A[:3, 3] = B, b
+            Y3 = X3 @ B.T + b
+            pts = homogeneous(np.vstack([X3, Y3]))
+            corr = np.stack([np.arange(n), n + np.arange(n)], axis=1)
+            obs = project(cams, pts)
+            return Scene(
+                K, R, t, pts, obs, corr, np.zeros(2 * n, bool), A,
+                np.arange(n).reshape(3, 25), scenario,
+            )
     raise ReconError("scene_not_found", "Could not place 𝒴 inside all three images; try another seed.")
 
 
