@@ -21,6 +21,13 @@ from scipy.sparse import csr_matrix
 
 log = logging.getLogger(__name__)
 
+#: the damping at the start, relative to the Gauss-Newton matrix's diagonal; and the most an
+#: accepted step lowers it (Nielsen's rule lowers it by 3 at best). The adjustments start from
+#: linear estimates where the Gauss-Newton model is good: with H&Z's 1e-3 and a factor 3 the
+#: damping, not the model, set the pace of the last iterations (11 of them on a 20k-point
+#: metric adjustment, 5 without), and a step that the damping lets fail costs one evaluation
+LAMBDA_START = 1e-5
+LAMBDA_MAX_DECREASE = 10.0
 #: the stall test's absolute floor (squared nominal pixels, summed over the last k steps): a
 #: cost lower by 0.01 moves the parameters by about 0.1 of their σ
 STALL_ABS = 1e-2
@@ -167,7 +174,7 @@ def schur_levenberg_marquardt(
     """
     layout = _Layout.of(problem)
     theta, points = problem.theta, problem.points
-    lam, nu = 1e-3, 2.0
+    lam, nu = LAMBDA_START, 2.0
     groups = problem.groups(theta, points, True)
     w, cost = _robust_weights(groups, huber)
     initial_cost = cost
@@ -216,8 +223,9 @@ def schur_levenberg_marquardt(
 
 def _nielsen_damping(lam: float, gain: float) -> float:
     """λ after an accepted step whose decrease was ``gain`` times the one the damped model
-    predicted (Nielsen's update: down by up to 3 when the model is good)."""
-    return max(lam * max(1.0 / 3.0, 1.0 - (2.0 * min(gain, 1.0) - 1.0) ** 3), 1e-12)
+    predicted (Nielsen's update, down by up to :data:`LAMBDA_MAX_DECREASE` when the model is
+    good)."""
+    return max(lam * max(1.0 / LAMBDA_MAX_DECREASE, 1.0 - (2.0 * min(gain, 1.0) - 1.0) ** 3), 1e-12)
 
 
 def _stalled(history: list, stall: tuple[int, float]) -> bool:
