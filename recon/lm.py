@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Callable, NamedTuple
 
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
 from scipy.sparse import csr_matrix
 
 log = logging.getLogger(__name__)
@@ -266,7 +267,8 @@ def _whiten(group: tuple, L: np.ndarray, jac: bool) -> tuple:
 class _Normal(NamedTuple):
     """Gauss-Newton normal equations split for the Schur complement: U (p, p), g_a (p,) of the
     global parameters, V (N, d, d), g_b (N, d) of the point blocks, and their coupling W
-    (N, p, d)."""
+    (N, d, p) = (∂r/∂point)ᵀ ∂r/∂theta per block. That layout makes W.reshape(N d, p) a view,
+    so the Schur complement is one matrix product with no transposed copy."""
 
     U: np.ndarray
     g_a: np.ndarray
@@ -278,40 +280,41 @@ class _Normal(NamedTuple):
 @dataclass(frozen=True)
 class _Layout:
     """Where each group's local Jacobian columns go among the p global parameters: ``idxs``
-    the slot indices with p (a dummy column, dropped) for none, ``runs`` their contiguous runs
-    (:func:`_contiguous_runs`)."""
+    the slot indices with p (a dummy column, dropped) for none, ``blocks`` their contiguous
+    runs grouped by block type (:func:`_column_blocks`)."""
 
     p: int
     num_points: int
     idxs: list
-    runs: list
+    blocks: list
 
     @classmethod
     def of(cls, problem: BundleProblem) -> _Layout:
         p = problem.num_params
         return cls(p, len(problem.points), [np.where(si < 0, p, si) for si in problem.slot_index],
-                   [_contiguous_runs(si) for si in problem.slot_index])
+                   [_column_blocks(_contiguous_runs(si)) for si in problem.slot_index])
 
     def normal_equations(self, groups: list, weights: list) -> _Normal:
         """The groups' normal equations summed; group g's blocks are the first N_g points."""
         p, N, d = self.p, self.num_points, groups[0][2].shape[-1]
         Ug, gag = np.zeros((p, p)), np.zeros(p)
-        V, gb, Wg = np.zeros((N, d, d)), np.zeros((N, d)), np.zeros((N, p, d))
-        for (r_, A_, B_, _), w_, idx, run in zip(groups, weights, self.idxs, self.runs):
-            U1, g1, V1, gb1, W1 = _normal_equations(r_, A_, B_, w_, idx, run, p)
-            n = len(V1)
+        V, gb, Wt = np.zeros((N, d, d)), np.zeros((N, d)), np.zeros((N, p, d))
+        for (r_, A_, B_, _), w_, idx, blocks in zip(groups, weights, self.idxs, self.blocks):
+            n = B_.shape[1]
+            U1, g1, V1, gb1 = _normal_equations(r_, A_, B_, w_, idx, blocks, Wt[:n])
             Ug += U1
             gag += g1
             V[:n] += V1
             gb[:n] += gb1
-            Wg[:n] += W1
-        return _Normal(Ug, gag, V, gb, Wg)
+        # assembled as (N, p, d), where a block type's columns are one run of length x d numbers
+        # per point (the cheaper scatter), then laid out once as (N, d, p) for the solves
+        return _Normal(Ug, gag, V, gb, np.ascontiguousarray(np.swapaxes(Wt, 1, 2)))
 
 
 @dataclass(frozen=True)
 class _DampedSystem:
     """The normal equations of one linearisation, ready for damped solves: diagonals and their
-    means (the damping is λ (diag + 1e-9 mean)), and W flattened to (p, N d)."""
+    means (the damping is λ (diag + 1e-9 mean)), and W as (N d, p) (a view)."""
 
     eq: _Normal
     diagU: np.ndarray
@@ -322,31 +325,30 @@ class _DampedSystem:
 
     @classmethod
     def of(cls, eq: _Normal) -> _DampedSystem:
-        N, p, d = eq.W.shape
+        N, d, p = eq.W.shape
         diagV = np.einsum("nii->ni", eq.V)
         diagU = np.diag(eq.U).copy()
         return cls(eq, diagU, max(float(diagU.mean()), 1e-12), diagV, max(float(diagV.mean()), 1e-12),
-                   np.transpose(eq.W, (1, 0, 2)).reshape(p, N * d))
+                   eq.W.reshape(N * d, p))
 
     def solve(self, lam: float) -> tuple[np.ndarray, np.ndarray] | None:
         """The damped Gauss-Newton step (dtheta (p,), dpoints (N, d)) by the Schur complement of
         the point blocks, or None when a system is singular at this λ."""
-        Ug, gag, V, gb, Wg = self.eq
-        N, p, d = Wg.shape
+        Ug, gag, V, gb, W = self.eq
+        N, d, p = W.shape
         Vd = V + (lam * (self.diagV + 1e-9 * self.scaleV))[:, :, None] * np.eye(d)
         try:
             Vinv = np.linalg.inv(Vd)
         except np.linalg.LinAlgError:
             return None
-        Yg = Wg @ Vinv  # (N, p, d)
-        Sg = Ug - np.transpose(Yg, (1, 0, 2)).reshape(p, N * d) @ self.Wf.T
+        Yf = (Vinv @ W).reshape(N * d, p)  # V⁻¹ W per block (V symmetric)
+        Sg = Ug - Yf.T @ self.Wf
         Sg[np.diag_indices(p)] += lam * (self.diagU + 1e-9 * self.scaleU)
-        rhs = gag - np.transpose(Yg, (1, 0, 2)).reshape(p, N * d) @ gb.reshape(N * d)
-        try:
-            dtheta = -np.linalg.solve(Sg, rhs) if p else np.zeros(0)
-        except np.linalg.LinAlgError:
+        rhs = gag - Yf.T @ gb.reshape(N * d)
+        dtheta = _solve_reduced(Sg, rhs)
+        if dtheta is None:
             return None
-        dpoints = -(Vinv @ (gb + (dtheta @ self.Wf).reshape(N, d))[..., None])[..., 0]
+        dpoints = -(Vinv @ (gb + (self.Wf @ dtheta).reshape(N, d))[..., None])[..., 0]
         return dtheta, dpoints
 
     def predicted_decrease(self, lam: float, dtheta: np.ndarray, dpoints: np.ndarray) -> float:
@@ -356,17 +358,32 @@ class _DampedSystem:
         return -(dtheta @ self.eq.g_a + np.sum(dpoints * self.eq.g_b)) + damping
 
 
+def _solve_reduced(S: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+    """-S⁻¹ rhs for the damped reduced camera system S (p, p): dense Cholesky (S is symmetric
+    positive definite with λ > 0, and cameras are few), LU where rounding leaves it indefinite
+    (a gauge direction at a tiny λ); None when it is singular."""
+    if not len(S):
+        return np.zeros(0)
+    try:
+        return -cho_solve(cho_factor(S, check_finite=False), rhs, check_finite=False)
+    except np.linalg.LinAlgError:
+        pass
+    try:
+        return -np.linalg.solve(S, rhs)
+    except np.linalg.LinAlgError:
+        return None
+
+
 def _covariance(problem: BundleProblem, layout: _Layout, theta, points, huber) -> tuple[np.ndarray, float]:
     """Covariance (p, p) of the global parameters at (theta, points), and the cost there (see
     :func:`schur_levenberg_marquardt`)."""
     groups = problem.groups(theta, points, True)
     w, cost = _robust_weights(groups, huber)
-    Ug, _, V, _, Wg = layout.normal_equations(groups, w)
+    Ug, _, V, _, W = layout.normal_equations(groups, w)
     p = layout.p
     Vinv = np.linalg.pinv(V)  # a point seen once has a singular block: it carries no information
     N, d = V.shape[0], V.shape[-1]
-    Yg = np.transpose(Wg @ Vinv, (1, 0, 2)).reshape(p, N * d)
-    reduced = Ug - Yg @ np.transpose(Wg, (1, 0, 2)).reshape(p, N * d).T
+    reduced = Ug - (Vinv @ W).reshape(N * d, p).T @ W.reshape(N * d, p)
     dof = max(2 * sum(int(g[3].sum()) for g in groups) - p - d * N, 1)
     # Jacobi scaling first: pixels, radians and unit-sphere steps differ by orders of magnitude,
     # and the cut-off must only drop the gauge directions.
@@ -393,13 +410,27 @@ def _contiguous_runs(slot_index: np.ndarray) -> list[tuple[int, int, int, int]]:
     return runs
 
 
-def _normal_equations(r, A, B, w, idx, runs, p):
+def _column_blocks(runs: list) -> list[tuple[slice, int, int, int]]:
+    """The runs of :func:`_contiguous_runs` grouped by block type: (slots, local start, global
+    start, length), ``slots`` a slice of consecutive slots that share those columns (the
+    intrinsics, or the affine map, of every view; a pose is one slot's own)."""
+    merged: dict = {}
+    for s, local, glob, length in runs:  # slot by slot
+        sls = merged.setdefault((local, glob, length), [])
+        if sls and sls[-1].stop == s:
+            sls[-1] = slice(sls[-1].start, s + 1)
+        else:
+            sls.append(slice(s, s + 1))
+    return [(sl, local, glob, length) for (local, glob, length), sls in merged.items() for sl in sls]
+
+
+def _normal_equations(r, A, B, w, idx, blocks, W_out):
     """Gauss-Newton normal equations of weighted residuals, split for the Schur complement.
 
     r (S, N, 2), A (S, N, 2, q), B (S, N, 2, d), IRLS weights w (S, N); ``idx`` (S, q) global
-    column of each local one (p for none) and ``runs`` from :func:`_contiguous_runs`.
-    Returns Ug (p, p), gag (p,) for the global parameters, V (N, d, d), gb (N, d) for the
-    point blocks and their coupling Wg (N, p, d).
+    column of each local one (p for none) and ``blocks`` from :func:`_column_blocks`.
+    Returns Ug (p, p), gag (p,) for the global parameters and V (N, d, d), gb (N, d) for the
+    point blocks; their coupling is added into ``W_out`` (N, p, d).
     """
     S, _, _, q = A.shape
     # w is 0 outside the mask and evaluate() keeps A, B finite there, so a product masks.
@@ -416,12 +447,15 @@ def _normal_equations(r, A, B, w, idx, runs, p):
     V = np.swapaxes(Bn, 1, 2) @ Bn  # (N, d, d)
     gb = (np.swapaxes(Bn, 1, 2) @ np.transpose(rw, (1, 0, 2)).reshape(N, S * 2, 1))[..., 0]  # (N, d)
     W = np.swapaxes(Aw, -1, -2) @ Bw  # (S, N, q, d)
-    # Point-to-global coupling in global coordinates: Wg[n] = sum_s G_s^T W[s, n].
-    Wg = np.zeros((N, p, d))
-    for s_, local, glob, length in runs:
-        Wg[:, glob : glob + length] += W[s_, :, local : local + length]
+    # Point-to-global coupling in global coordinates, W_out[n] += sum_s G_s^T W[s, n]: one add
+    # per block type, the slots that share its columns summed first (one pass over W_out each,
+    # not one per slot).
+    for slots, local, glob, length in blocks:
+        part = W[slots, :, local : local + length]
+        W_out[:, glob : glob + length] += part[0] if len(part) == 1 else part.sum(axis=0)
+    p = W_out.shape[1]
     Ug = np.zeros((p + 1, p + 1))
     np.add.at(Ug, (idx[:, :, None], idx[:, None, :]), U)
     gag = np.zeros(p + 1)
     np.add.at(gag, idx, ga)
-    return Ug[:p, :p], gag[:p], V, gb, Wg
+    return Ug[:p, :p], gag[:p], V, gb
