@@ -372,6 +372,14 @@ def run_simulation(
 
 
 def _map(tasks, workers, progress):
+    """The trials' results in the order of ``tasks``, over ``workers`` processes.
+
+    Every trial draws from its own seed sequence and runs with one BLAS thread, in the parent
+    or in a worker alike, so its sums are taken in one order: the results do not depend on
+    the number of workers.
+    """
+    from threadpoolctl import threadpool_limits
+
     bar = None
     if progress:
         from tqdm import tqdm
@@ -379,15 +387,17 @@ def _map(tasks, workers, progress):
         bar = tqdm(total=len(tasks), unit="trial", desc="simulate")
     out = []
     if workers == 1:
-        for t in tasks:
-            out.append(_task(t))
-            if bar:
-                bar.update()
+        with threadpool_limits(1):
+            for t in tasks:
+                out.append(_task(t))
+                if bar:
+                    bar.update()
     else:
         import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
 
-        with mp.get_context("fork").Pool(workers, initializer=_single_thread) as pool:
-            for r in pool.imap(_task, tasks, chunksize=4):
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=_single_thread) as pool:
+            for r in pool.map(_task, tasks, chunksize=4):
                 out.append(r)
                 if bar:
                     bar.update()

@@ -312,6 +312,16 @@ def test_simulate_is_reproducible():
     assert a["levels"][0]["intrinsics"] == b["levels"][0]["intrinsics"]
 
 
+def test_simulate_does_not_depend_on_the_number_of_workers():
+    """Trial k at level l draws from the seed sequence (seed, l, k) with one BLAS thread
+    wherever it runs: one process and two give the same numbers, to the last bit."""
+    a = run_simulation([0.5, 1.5], trials=3, seed=4, workers=1)
+    b = run_simulation([0.5, 1.5], trials=3, seed=4, workers=2)
+    for La, Lb in zip(a["levels"], b["levels"]):
+        for key in ("failures", "failure_reasons", "intrinsics", "parallel_deg", "perpendicular_deg"):
+            assert La[key] == Lb[key], key
+
+
 def test_cli_simulate_end_to_end(tmp_path, capsys):
     from recon.cli import main
 
