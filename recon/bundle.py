@@ -99,6 +99,7 @@ def projective_bundle_adjustment(
     radial_center: np.ndarray | None = None,
     radial_scale: float = 1.0,
     undistorted: np.ndarray | None = None,
+    progress=None,
 ) -> tuple[np.ndarray, np.ndarray, LMResult, float]:
     """Projective bundle adjustment with the gauge P_0 fixed.
 
@@ -122,6 +123,8 @@ def projective_bundle_adjustment(
     undistorted : (N,) bool, optional
         Columns observed free of distortion (vanishing points of undistorted lines): λ does
         not apply to them.
+    progress : callable, optional
+        ``progress(iteration, cost)`` after every accepted step.
 
     Returns
     -------
@@ -131,7 +134,7 @@ def projective_bundle_adjustment(
     scale = np.linalg.norm(cameras.reshape(M, 12), axis=1)
     problem = projective_problem(cameras, points, observations, radial_center=radial_center,
                                  radial_scale=radial_scale, undistorted=undistorted)
-    res = schur_levenberg_marquardt(problem, max_iterations=max_iterations, huber=huber)
+    res = schur_levenberg_marquardt(problem, max_iterations=max_iterations, huber=huber, progress=progress)
     cams, lam = res.theta
     cams = cams * scale[:, None, None]
     cams[0] = cameras[0]
@@ -536,6 +539,7 @@ def metric_bundle_adjustment(
     observation_covariance: np.ndarray | None = None,
     undistorted: np.ndarray | None = None,
     max_iterations: int = 100,
+    progress=None,
 ) -> tuple[MetricModel, LMResult]:
     """Metric bundle adjustment with one shared K and, optionally, the affine constraint.
 
@@ -569,6 +573,8 @@ def metric_bundle_adjustment(
     undistorted : (N,) bool, optional
         Columns observed free of distortion (vanishing points of undistorted lines): k1 does
         not apply to them.
+    progress : callable, optional
+        ``progress(iteration, cost)`` after every accepted step.
 
     Returns
     -------
@@ -576,7 +582,8 @@ def metric_bundle_adjustment(
     """
     mp = metric_problem(model, observations, pairs=pairs, at_infinity=at_infinity, options=options,
                         observation_covariance=observation_covariance, undistorted=undistorted)
-    res = schur_levenberg_marquardt(mp.problem, max_iterations=max_iterations, huber=huber, covariance=covariance)
+    res = schur_levenberg_marquardt(mp.problem, max_iterations=max_iterations, huber=huber, covariance=covariance,
+                                    progress=progress)
     return mp.model(res.theta, res.points), res
 
 

@@ -147,6 +147,7 @@ def schur_levenberg_marquardt(
     huber: float | None = None,
     stall: tuple[int, float] = (5, 5e-6),
     covariance: bool = False,
+    progress: Callable[[int, float], None] | None = None,
 ) -> LMResult:
     """Minimise a bundle-adjustment cost with the Schur complement on point blocks.
 
@@ -168,6 +169,9 @@ def schur_levenberg_marquardt(
         weights included) and σ̂² the cost over its degrees of freedom. The pseudo-inverse
         leaves the gauge freedoms out; parameters they do not touch (the intrinsics) are
         unaffected by them.
+    progress : callable, optional
+        ``progress(iteration, cost)`` after every accepted step (a long adjustment's sign of
+        life).
 
     Returns
     -------
@@ -204,6 +208,8 @@ def schur_levenberg_marquardt(
                 theta, points = theta_new, points_new
                 cost = cost_new
                 history.append(cost)
+                if progress is not None:
+                    progress(it, cost)
                 converged = rel < ftol or (huber is not None and _stalled(history, stall))
             else:
                 lam *= nu

@@ -55,12 +55,14 @@ class MetricInputs:
 @dataclass(frozen=True)
 class MetricStageOptions:
     """How the metric stage runs: the adjustment's model, whether to refine at all, its Huber
-    threshold (px) and whether to drop the observations far off its first fit."""
+    threshold (px), whether to drop the observations far off its first fit, and whom to tell of
+    the adjustment's steps (``progress(iteration, cost)``)."""
 
     model: MetricOptions = MetricOptions()
     refine: bool = True
     huber: float | None = None
     reject_outliers: bool = False
+    progress: object = None
 
 
 class _Metric(NamedTuple):
@@ -196,7 +198,7 @@ def _adjusted(start: MetricModel, data: np.ndarray, inl: np.ndarray, inputs: Met
     def adjust(model, data):
         return metric_bundle_adjustment(
             model, data, pairs=inl, at_infinity=inf, options=options.model, huber=options.huber, covariance=True,
-            observation_covariance=inputs.covariance, undistorted=und,
+            observation_covariance=inputs.covariance, undistorted=und, progress=options.progress,
         )
 
     observed = data

@@ -173,6 +173,7 @@ def projective_reconstruction(
     reject_outliers: bool = False,
     undistorted: np.ndarray | None = None,
     covariance: np.ndarray | None = None,
+    progress=None,
 ) -> ProjectiveReconstruction:
     """Projective cameras and points from M >= 2 views with missing observations.
 
@@ -212,6 +213,8 @@ def projective_reconstruction(
     covariance : (M, N, 2, 2), optional
         Pixels²; NaN where an observation has nominal precision. The points at infinity with
         covariances are triangulated by :func:`weighted_triangulation`.
+    progress : callable, optional
+        ``progress(iteration, cost)`` after every accepted step of the bundle adjustment.
 
     Returns
     -------
@@ -242,7 +245,7 @@ def projective_reconstruction(
             huber=None if huber is None else huber * s,
             center=None if radial_center is None else np.asarray(radial_center, float) * s + T[:2, 2],
             scale=radial_scale * s, undistorted=undistorted, reject_outliers=reject_outliers,
-            max_points=max_ba_points, pixel=s,
+            max_points=max_ba_points, pixel=s, progress=progress,
         )
         cands = np.flatnonzero(finite & ~single & (seen.sum(axis=0) >= 2))
         cams, X, obs_n, seen, outlier_mask, radial, iterations = _bundle_adjusted(
@@ -323,8 +326,8 @@ def _camera0_gauge(cams: np.ndarray) -> np.ndarray:
 class _Refinement:
     """How the projective bundle adjustment runs, in the normalised image frame (``pixel``
     normalised units per pixel): the Huber threshold, the radial model (centre (2,) or None,
-    radius scale, the columns it leaves alone), a first round that finds outliers, and at most
-    ``max_points`` points."""
+    radius scale, the columns it leaves alone), a first round that finds outliers, at most
+    ``max_points`` points, and whom to tell of its steps (``progress(iteration, cost)``)."""
 
     huber: float | None
     center: np.ndarray | None
@@ -333,6 +336,7 @@ class _Refinement:
     reject_outliers: bool
     max_points: int
     pixel: float
+    progress: object = None
 
     def undistort(self, obs_n: np.ndarray, radial: float) -> np.ndarray:
         """Observations (M, N, 2) with the radial model λ = ``radial`` removed."""
@@ -359,6 +363,7 @@ def _bundle_adjusted(cams, X, obs_n, seen, finite, cands, rng, settings: _Refine
             cams, X[sub], obs_n[:, sub], huber=settings.huber, radial_center=settings.center,
             radial_scale=settings.scale, undistorted=None if undistorted is None else np.asarray(undistorted, bool)[sub],
             max_iterations=20 if round_ == 0 and settings.reject_outliers else 100,  # round 0 finds outliers
+            progress=settings.progress,
         )
         X[sub] = X_sub
         if round_ == 0 and settings.reject_outliers:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import time
 from contextlib import contextmanager
+from typing import Callable
 
 import numpy as np
 
@@ -107,6 +108,7 @@ def stratified_reconstruction(
     undistorted: np.ndarray | None = None,
     rigid: bool = False,
     principal_point: tuple[float, float] | None = None,
+    progress: Callable[[str], None] | None = None,
 ) -> StratifiedReconstruction:
     """Metric reconstruction and K from images of two objects related by a 3-D affine map.
 
@@ -183,6 +185,10 @@ def stratified_reconstruction(
         A known principal point (pixels), such as the image centre that COLMAP's default
         self-calibration assumes: the linear K is solved with it (one or two unknowns fewer)
         and the metric adjustment holds it there. None (the default) estimates it.
+    progress : callable, optional
+        ``progress(message)`` at the start of every stratum and after every step of the two
+        bundle adjustments (the metric one takes seconds on tens of thousands of points): one
+        line of text each, such as ``"metric adjustment: step 3, RMS 0.68 px"``.
     planes : list of int arrays, optional
         Columns of ``observations`` known to lie on one plane each (faces of the objects). With
         4 or more, ``diagnostics["affine"]["infinite_homography_in_plane_span"]`` gives, per
@@ -214,7 +220,8 @@ def stratified_reconstruction(
     undistorted = _validate_undistorted(undistorted, obs)
     rng = np.random.default_rng(rng)
     timings = {}
-    with _timed(timings, "projective"):
+    tell = _Progress(progress, obs)
+    with _timed(timings, "projective", tell):
         radial_center, radial_scale = _lens_centre(distortion, image_size)
         if reuse is not None and reuse.projective.points.shape[0] != obs.shape[1]:
             raise ReconError("bad_shape", "`reuse` is a reconstruction of other observations.")
@@ -225,20 +232,21 @@ def stratified_reconstruction(
                 obs, rng=rng, at_infinity=inf, huber=huber, radial_center=radial_center,
                 radial_scale=radial_scale if radial_scale else 1.0, reject_outliers=reject_outliers,
                 undistorted=undistorted if distortion else None, covariance=obs_cov,
+                progress=tell.adjustment("projective adjustment", proj_scale=True),
             )
         raw = proj.without_outliers(obs)  # the observed pixels
         obs = proj.undistort(obs)
-    with _timed(timings, "quasi_affine"):
+    with _timed(timings, "quasi_affine", tell):
         qa = (reuse.quasi_affine if reuse is not None else
               quasi_affine_from_projective(proj, obs, at_infinity=inf, max_outlier_fraction=max_outlier_fraction))
-    with _timed(timings, "affine"):
+    with _timed(timings, "affine", tell):
         aff, aff_diag = affine_from_quasi_affine(
             qa, obs, corr, at_infinity=inf, rng=rng,
             pair_threshold=max(3.0, 4.0 * proj.rms) if pair_threshold is None else pair_threshold,
             intrinsics=intrinsics, similarity=similarity,
         )
         spans = _plane_span_check(aff, obs, planes, reuse, aff_diag)
-    with _timed(timings, "metric"):
+    with _timed(timings, "metric", tell):
         metric, metric_diag = metric_stage(
             aff,
             MetricInputs(obs=obs, raw=raw if distortion else None, at_infinity=inf,
@@ -248,6 +256,7 @@ def stratified_reconstruction(
                 model=MetricOptions(intrinsics=intrinsics, refine_radial=refine_radial, principal_point=pp,
                                     affine_model=("rigid" if rigid else "similarity") if similarity else "affine"),
                 refine=refine, huber=huber, reject_outliers=reject_outliers,
+                progress=tell.adjustment("metric adjustment"),
             ),
             proj=proj, warm=None if reuse is None else reuse.metric,
         )
@@ -261,11 +270,40 @@ def stratified_reconstruction(
 
 
 @contextmanager
-def _timed(timings: dict, stage: str):
-    """Seconds spent in the block, as ``timings[stage]``."""
+def _timed(timings: dict, stage: str, tell: _Progress):
+    """Seconds spent in the block, as ``timings[stage]``; ``tell`` hears of its start."""
+    tell(f"{stage.replace('_', '-')} stratum")
     t = time.perf_counter()
     yield
     timings[stage] = time.perf_counter() - t
+
+
+class _Progress:
+    """The ``progress`` callable of :func:`stratified_reconstruction` (or None), and the
+    per-step callbacks of its bundle adjustments, which turn a cost into an RMS over the
+    observations (M, N, 2)."""
+
+    def __init__(self, progress, obs: np.ndarray):
+        self.progress = progress
+        self.num_observations = max(int(np.isfinite(obs[..., 0]).sum()), 1)
+
+    def __call__(self, message: str) -> None:
+        if self.progress is not None:
+            self.progress(message)
+
+    def adjustment(self, name: str, proj_scale: bool = False):
+        """``step(iteration, cost)`` for one adjustment, or None without ``progress``; the
+        projective one's cost is in normalised image units, so it reports the cost only."""
+        if self.progress is None:
+            return None
+
+        def step(iteration: int, cost: float) -> None:
+            if proj_scale:
+                self.progress(f"{name}: step {iteration}")
+            else:
+                self.progress(f"{name}: step {iteration}, RMS {np.sqrt(cost / self.num_observations):.3g} px")
+
+        return step
 
 
 def _lens_centre(distortion: bool, image_size) -> tuple[np.ndarray | None, float | None]:

@@ -452,3 +452,17 @@ def test_points_seen_in_one_view_are_dropped_not_refused():
     assert d["affine"]["num_pairs_unseen"] == uses.sum() and not res.affine.inliers[uses].any()
     np.testing.assert_allclose(res.K, scene.K, atol=1e-5)
     assert np.isnan(res.metric_observations(obs)[:, lonely]).all()  # not explained, not exported
+
+
+def test_progress_hears_of_every_stratum_and_adjustment_step():
+    """``progress`` is told of the four strata in order and of every accepted step of the metric
+    adjustment, whose last RMS is the result's (the cost over the observations, no Huber)."""
+    scene = make_scene("affine", rng=5)
+    obs = scene.observations + np.random.default_rng(0).normal(0.0, 0.5, scene.observations.shape)
+    messages = []
+    res = stratified_reconstruction(obs, scene.correspondences, rng=0, progress=messages.append)
+    strata = [m for m in messages if m.endswith("stratum")]
+    assert strata == ["projective stratum", "quasi-affine stratum", "affine stratum", "metric stratum"]
+    steps = [m for m in messages if m.startswith("metric adjustment: step")]
+    assert len(steps) >= 1 and messages.index(steps[0]) > messages.index("metric stratum")
+    assert steps[-1].endswith(f"RMS {res.diagnostics['metric']['rms_px']:.3g} px")
