@@ -306,10 +306,13 @@ def _registered_cameras(obs_n: np.ndarray, seen: np.ndarray, thr: float, rng: np
         sel = np.flatnonzero(seen[m] & known)
         cams[m] = _robust_resection(X[sel], obs_n[m, sel], thr, rng)
         registered[m] = True
-        new = ~known & ((seen & registered[:, None]).sum(axis=0) >= 2)
-        if new.any():
+        # the points view m sees gain a view: triangulated again with all registered views, they
+        # place the next view better than their first two-view estimates, whose depth error
+        # along a short baseline shows as pixels of error in a new view
+        redo = seen[m] & ((seen & registered[:, None]).sum(axis=0) >= 2)
+        if redo.any():
             views = np.flatnonzero(registered)
-            X[new] = triangulate(cams[views], obs_n[views][:, new])
+            X[redo] = triangulate(cams[views], obs_n[views][:, redo])
     return cams
 
 
