@@ -16,7 +16,7 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
+from scipy.special import chdtrc, fdtrc
 from scipy.optimize import least_squares
 
 from .errors import ReconError
@@ -460,10 +460,10 @@ class _Judge:
         increase = max(with_q.rss - rss_without - own, 0.0) / self.s ** 2
         d = min(5, 2 * self.sizes[q] - 3)
         if self.sigma is not None:
-            return stats.chi2.sf(increase / self.sigma ** 2, d), increase / self.sigma ** 2, self.sigma, np.inf
+            return chdtrc(d, increase / self.sigma ** 2), increase / self.sigma ** 2, self.sigma, np.inf
         nu = float(np.sum(2 * self.sizes[rest] - 3) - 7)
         sig2 = rss_without / self.s ** 2 / nu
-        return stats.f.sf(increase / sig2 / d, d, nu), increase / sig2, np.sqrt(sig2), nu
+        return fdtrc(d, nu, increase / sig2 / d), increase / sig2, np.sqrt(sig2), nu
 
     def outside(self, members, fit: FamilyFit, q):
         """Plane q (not a member) joins the family, refitted from the members' fit."""
@@ -488,7 +488,7 @@ class _Judge:
         H = fit.H0 + np.outer(fit.e, plane_vector_from_points(fit.H0, fit.e, x1, x2))
         r = sampson_residuals(np.broadcast_to(H, (len(x1), 3, 3)), homogeneous(x1), x2)
         nu = np.sum(2 * self.sizes[members] - 3) - 7
-        return stats.chi2.sf(float(np.sum(r ** 2)) / (fit.rss / nu), 2 * self.sizes[q] - 3)
+        return chdtrc(2 * self.sizes[q] - 3, float(np.sum(r ** 2)) / (fit.rss / nu))
 
     def forward_search(self, triple, fit: FamilyFit):
         """Grow the consensus from a triple one plane at a time, the family refitted each time
