@@ -387,7 +387,9 @@ def _covariance(problem: BundleProblem, layout: _Layout, theta, points, huber) -
     w, cost = _robust_weights(groups, huber)
     Ug, _, V, _, W = layout.normal_equations(groups, w)
     p = layout.p
-    Vinv = np.linalg.pinv(V)  # a point seen once has a singular block: it carries no information
+    # a point seen once has a singular block: it carries no information (V is symmetric
+    # positive semi-definite, so its eigen-decomposition gives the pseudo-inverse, faster)
+    Vinv = np.linalg.pinv(V, hermitian=True)
     N, d = V.shape[0], V.shape[-1]
     reduced = Ug - (Vinv @ W).reshape(N * d, p).T @ W.reshape(N * d, p)
     dof = max(2 * sum(int(g[3].sum()) for g in groups) - p - d * N, 1)
