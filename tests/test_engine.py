@@ -312,6 +312,16 @@ def test_simulate_is_reproducible():
     assert a["levels"][0]["intrinsics"] == b["levels"][0]["intrinsics"]
 
 
+def test_simulate_does_not_depend_on_the_number_of_workers():
+    """Trial k at level l draws from the seed sequence (seed, l, k) with one BLAS thread
+    wherever it runs: one process and two give the same numbers, to the last bit."""
+    a = run_simulation([0.5, 1.5], trials=3, seed=4, workers=1)
+    b = run_simulation([0.5, 1.5], trials=3, seed=4, workers=2)
+    for La, Lb in zip(a["levels"], b["levels"]):
+        for key in ("failures", "failure_reasons", "intrinsics", "parallel_deg", "perpendicular_deg"):
+            assert La[key] == Lb[key], key
+
+
 def test_cli_simulate_end_to_end(tmp_path, capsys):
     from recon.cli import main
 
@@ -442,3 +452,17 @@ def test_points_seen_in_one_view_are_dropped_not_refused():
     assert d["affine"]["num_pairs_unseen"] == uses.sum() and not res.affine.inliers[uses].any()
     np.testing.assert_allclose(res.K, scene.K, atol=1e-5)
     assert np.isnan(res.metric_observations(obs)[:, lonely]).all()  # not explained, not exported
+
+
+def test_progress_hears_of_every_stratum_and_adjustment_step():
+    """``progress`` is told of the four strata in order and of every accepted step of the metric
+    adjustment, whose last RMS is the result's (the cost over the observations, no Huber)."""
+    scene = make_scene("affine", rng=5)
+    obs = scene.observations + np.random.default_rng(0).normal(0.0, 0.5, scene.observations.shape)
+    messages = []
+    res = stratified_reconstruction(obs, scene.correspondences, rng=0, progress=messages.append)
+    strata = [m for m in messages if m.endswith("stratum")]
+    assert strata == ["projective stratum", "quasi-affine stratum", "affine stratum", "metric stratum"]
+    steps = [m for m in messages if m.startswith("metric adjustment: step")]
+    assert len(steps) >= 1 and messages.index(steps[0]) > messages.index("metric stratum")
+    assert steps[-1].endswith(f"RMS {res.diagnostics['metric']['rms_px']:.3g} px")
