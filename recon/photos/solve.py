@@ -10,6 +10,7 @@ read.
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -197,6 +198,7 @@ def _solver(inp: EngineInputs, faces: list, scenario: str, size: tuple, model: s
             planes=faces if len(faces) >= 4 else None,  # WH02 check on H_inf (Prop. 5)
             similarity=scenario in SIMILARITY_SCENARIOS, rigid=scenario in RIGID_SCENARIOS,
             reuse=reuse, observation_covariance=inp.covariance, principal_point=principal_point,
+            progress=_throttled_progress(),
         )
 
     return solve
@@ -361,3 +363,21 @@ def save_solution(path: str, sol: Solution, *, refined: bool, settings: str) -> 
         refined=np.array(bool(refined)), settings=np.array(settings),
         diagnostics=np.array(json.dumps(sol.diagnostics)),
     )
+
+
+#: seconds between two progress lines of one solve
+PROGRESS_EVERY_S = 2.0
+
+
+def _throttled_progress():
+    """The engine's ``progress(message)`` for the command line: a line on stderr at most every
+    PROGRESS_EVERY_S seconds, so that a long solve is never silent and a short one adds none."""
+    last = time.monotonic()
+
+    def tell(message: str) -> None:
+        nonlocal last
+        if time.monotonic() - last >= PROGRESS_EVERY_S:
+            say(f"reconstruct: {message}")
+            last = time.monotonic()
+
+    return tell
