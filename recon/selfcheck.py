@@ -15,6 +15,12 @@ Why each limit is what it is (:class:`Limits`):
   drifts to 1.01-1.03 (Sceaux); 0.17 means the upgrade went wrong.
 - ``skew`` |s| / fu <= 0.05: sensors have no skew; estimated skews of correct results are a
   few 1e-3 of fu (0.1 px at f = 1000 in the paper's simulation).
+- ``skew_sigmas`` |s| <= 8 σ of s (σ floored at 1e-3 of the focal length), when the model
+  estimates a skew: a sensor has none, so an estimated skew is noise, within a few σ of 0
+  (at most 4.4 σ over the 27 correct general-K results of the robustness benchmark). A skew
+  13.5 σ off came with fu 11 σ off (a focal length 1.5 % wrong, reported as 0.14 % certain):
+  a systematic error the covariance does not describe, so the σ that recon would report are
+  not true. The floor keeps a very precise K from failing on a fraction of a pixel.
 - ``principal_point`` inside the image: the optical axis passes through the sensor; shift
   lenses move it by a fraction of the image, never outside.
 - ``focal_widths`` f / width in [0.2, 20]: 0.2 widths is a 136° horizontal field of view,
@@ -50,6 +56,8 @@ class Limits:
 
     aspect: tuple[float, float] = (0.75, 1.33)
     skew: float = 0.05
+    skew_sigmas: float = 8.0
+    skew_sigma_floor: float = 1e-3
     focal_widths: tuple[float, float] = (0.2, 20.0)
     min_pairs: int = 12
     min_pair_share: float = 0.3
@@ -126,7 +134,7 @@ def self_check(
     Returns
     -------
     SelfCheck
-        The checks ``aspect``, ``skew``, ``principal_point``, ``focal_widths``,
+        The checks ``aspect``, ``skew``, ``skew_sigmas``, ``principal_point``, ``focal_widths``,
         ``pair_inliers``, ``rms_ratio``, ``k_sigma``, ``in_front``.
     """
     w, h = image_size
@@ -136,6 +144,7 @@ def self_check(
     checks = [
         _range("aspect", fv / fu, limits.aspect, "fv/fu"),
         _at_most("skew", abs(s) / abs(fu), limits.skew, "|skew|/fu"),
+        _skew_sigmas(result, s, f, limits),
         _inside_image(u0, v0, w, h),
         _range("focal_widths", f / w, limits.focal_widths, "focal length / image width"),
         _pair_inliers(result, min_inliers, limits),
@@ -155,6 +164,18 @@ def _range(name: str, value: float, bounds: tuple[float, float], label: str) -> 
 def _at_most(name: str, value: float, limit: float, label: str) -> Check:
     ok = bool(value <= limit)
     return Check(name, float(value), limit, ok, f"{label} = {value:.3g}, above {limit:g}")
+
+
+def _skew_sigmas(result: StratifiedReconstruction, skew: float, focal: float, limits: Limits) -> Check:
+    """|skew| in σ of the skew (floored); passes when the model fixes the skew (σ 0) or has no
+    covariance (``k_sigma`` fails then)."""
+    std = result.diagnostics.get("metric", {}).get("intrinsics_std") or {}
+    sd = float(std.get("skew", 0.0) or 0.0)
+    if not sd > 0.0:
+        return Check("skew_sigmas", 0.0, limits.skew_sigmas, True, "")
+    z = abs(skew) / max(sd, limits.skew_sigma_floor * focal)
+    return Check("skew_sigmas", float(z), limits.skew_sigmas, bool(z <= limits.skew_sigmas),
+                 f"the skew is {z:.3g} σ from 0, which no sensor has: K is off by more than its σ say")
 
 
 def _inside_image(u0: float, v0: float, w: int, h: int) -> Check:

@@ -12,7 +12,7 @@ from recon.simulate import IMAGE_SIZE, make_scene, random_scene
 
 from .conftest import noisy
 
-CHECKS = ["aspect", "skew", "principal_point", "focal_widths", "pair_inliers", "rms_ratio", "k_sigma", "in_front"]
+CHECKS = ["aspect", "skew", "skew_sigmas", "principal_point", "focal_widths", "pair_inliers", "rms_ratio", "k_sigma", "in_front"]
 
 
 def _solve(scene, obs=None, **kw):
@@ -46,7 +46,7 @@ def _camera_scene(K, views=3, rng=5):
 
 @pytest.mark.parametrize("K, name", [
     ([[1000.0, 0, 512], [0, 500, 384], [0, 0, 1]], "aspect"),  # fv/fu = 0.5
-    ([[1000.0, 120, 512], [0, 1000, 384], [0, 0, 1]], "skew"),  # 12 % of fu
+    ([[1000.0, 120, 512], [0, 1000, 384], [0, 0, 1]], ["skew", "skew_sigmas"]),  # 12 % of fu, exact data
     ([[1000.0, 0, -300], [0, 1000, 384], [0, 0, 1]], "principal_point"),  # left of the image
     ([[100.0, 0, 512], [0, 100, 384], [0, 0, 1]], "focal_widths"),  # 0.1 image widths: 157° wide
     ([[30000.0, 0, 512], [0, 30000, 384], [0, 0, 1]], "focal_widths"),  # 29 widths: 2° wide
@@ -55,7 +55,7 @@ def test_a_camera_no_lens_has_is_flagged(K, name):
     """The data are exact and the solution is right; the camera is what no real one is."""
     res, obs = _camera_scene(K)
     np.testing.assert_allclose(res.K, K, rtol=1e-4, atol=1e-3)  # recon found it exactly
-    assert _failed(self_check(res, obs, IMAGE_SIZE)) == [name]
+    assert _failed(self_check(res, obs, IMAGE_SIZE)) == (name if isinstance(name, list) else [name])
 
 
 def test_few_agreeing_pairs_are_flagged():
@@ -113,3 +113,22 @@ def test_points_behind_the_cameras_are_flagged():
     check = self_check(bad, obs, IMAGE_SIZE)
     assert _failed(check) == ["in_front"]
     assert check.as_json()["in_front"]["value"] == pytest.approx(1 - len(behind) / len(X))
+
+
+def test_a_skew_many_sigmas_from_zero_is_flagged():
+    """A general K from noisy data: its skew lies within a few σ of 0 and passes; the same
+    result with the skew moved to 10 σ (at least 10 floors of 1e-3 f) fails skew_sigmas alone
+    (|skew|/fu stays far under 0.05)."""
+    scene = make_scene("affine", rng=5)
+    res, obs = _solve(scene, noisy(scene, 0.5, seed=2))
+    check = self_check(res, obs, IMAGE_SIZE)
+    assert check.ok, check.summary()
+    sd = res.diagnostics["metric"]["intrinsics_std"]["skew"]
+    f = float(np.sqrt(res.K[0, 0] * res.K[1, 1]))
+    assert abs(res.K[0, 1]) <= 8 * max(sd, 1e-3 * f)
+    K = res.K.copy()
+    K[0, 1] = 10 * max(sd, 1e-3 * f)
+    bad = replace(res, K=K)
+    check = self_check(bad, obs, IMAGE_SIZE)
+    assert _failed(check) == ["skew_sigmas"]
+    assert check.as_json()["skew_sigmas"]["value"] == pytest.approx(10.0)
