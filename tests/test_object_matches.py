@@ -6,7 +6,8 @@ import numpy as np
 from recon.photos.colmap_db import Features
 from recon.photos.descriptors import ratio_matches
 from recon.photos.labels import Labels
-from recon.photos.object_matches import sampson_distances, with_object_matches
+from recon.photos.object_matches import with_object_matches
+from recon.projective import sampson_distance
 
 SIZE = (1600, 1200)
 K = np.array([[1500.0, 0, 800], [0, 1500.0, 600], [0, 0, 1]])
@@ -96,7 +97,7 @@ def test_object_matches_keep_only_epipolar_ones():
     wrong = new[new[:, 0] >= 380]
     x0, x1 = features.keypoints[0][wrong[:, 0]], features.keypoints[1][wrong[:, 1]]
     F_true = _fundamental(features)
-    assert np.all(sampson_distances(F_true, x0, x1) < 6.0)  # what passed lies near its epipolar line
+    assert np.all(sampson_distance(F_true, x0, x1) < 6.0)  # what passed lies near its epipolar line
     assert len(wrong) < 16  # of 80 shuffled
 
 

@@ -22,12 +22,13 @@ from dataclasses import replace
 import cv2
 import numpy as np
 
+from ..projective import sampson_distance
 from .colmap_db import Features
 from .descriptors import ratio_matches
 from .labels import Labels
 from .pairs import inside
 
-__all__ = ["sampson_distances", "with_object_matches"]
+__all__ = ["with_object_matches"]
 
 #: Lowe's ratio inside one object's polygon (COLMAP's default over the whole image is 0.8)
 RATIO = 0.8
@@ -35,17 +36,6 @@ RATIO = 0.8
 EPIPOLAR_PX = 4.0
 #: verified matches of a view pair needed to fit its epipolar geometry
 MIN_SCENE_MATCHES = 30
-
-
-def sampson_distances(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """First-order geometric distance (px) of matches x1 ↔ x2 (L, 2) to F (3, 3), x2ᵀ F x1 = 0."""
-    h1 = np.c_[x1, np.ones(len(x1))]
-    h2 = np.c_[x2, np.ones(len(x2))]
-    Fx1 = h1 @ F.T
-    Ftx2 = h2 @ F
-    num = np.sum(h2 * Fx1, axis=1)
-    den = Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2
-    return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
 
 
 def with_object_matches(features: Features, labels: Labels, *, ratio: float = RATIO,
@@ -75,7 +65,7 @@ def with_object_matches(features: Features, labels: Labels, *, ratio: float = RA
             continue
         added = [_object_matches(features, labels, i, j, g, ratio) for g in ("A", "B")]
         new = np.vstack(added)
-        new = new[sampson_distances(F, xi[new[:, 0]], xj[new[:, 1]]) < epipolar_px]
+        new = new[sampson_distance(F, xi[new[:, 0]], xj[new[:, 1]]) < epipolar_px]
         new = new[~np.isin(new[:, 0], mt[:, 0]) & ~np.isin(new[:, 1], mt[:, 1])]
         out[(i, j)] = np.vstack([mt, new]).astype(mt.dtype)
     return replace(features, matches=out)
