@@ -12,6 +12,7 @@ from .linalg import (
     normalizing_transform_3d, null_vector, orthogonal_complement, project, projection_jacobian, ransac,
     ransac_iterations, unit_rows,
 )
+from .errors import ReconError
 from .lm import BundleProblem, schur_levenberg_marquardt
 from .projective import triangulate
 
@@ -113,6 +114,12 @@ def homography3d_ransac(
     plane-and-parallax completion of DEGENSAC, Chum, Werner & Matas 2005): the true map gathers
     the face and the pairs off it, a map of the face alone only the face.
 
+    On a thin scene (a facade, its relief the whole signal) four pairs of nearly every sample
+    lie within ``coplanar_tol`` of a plane, and skipping them leaves only samples with an
+    outlier. So the search also runs without skipping (completed the same way), and the larger
+    consensus is kept, the skipping one on a tie: the true map gathers at least the face that a
+    map of the face alone gathers.
+
     Parameters
     ----------
     X, Y : (P, 4) the pairs' reconstructed points
@@ -145,14 +152,16 @@ def homography3d_ransac(
             w, V = np.linalg.eigh(np.cov(F3.T))
             X3 = X3 @ V / np.sqrt(np.maximum(w, 1e-12 * w.max()))
 
-    def fit(sel):
-        sel = np.asarray(sel)
-        if sel.dtype == bool:
-            sel = np.flatnonzero(sel)
-        if len(sel) == 5 and _four_coplanar(X3[sel[fin[sel]]], coplanar_tol):
-            return None  # four on one plane: the DLT is exact there and arbitrary elsewhere
-        H = homography3d_dlt(X[sel], Y[sel])
-        return None if abs(np.linalg.det(H)) < 1e-12 else H  # unit-norm H: a degenerate sample
+    def fitter(skip_tol):
+        def fit(sel):
+            sel = np.asarray(sel)
+            if sel.dtype == bool:
+                sel = np.flatnonzero(sel)
+            if len(sel) == 5 and skip_tol > 0 and _four_coplanar(X3[sel[fin[sel]]], skip_tol):
+                return None  # four on one plane: the DLT is exact there and arbitrary elsewhere
+            H = homography3d_dlt(X[sel], Y[sel])
+            return None if abs(np.linalg.det(H)) < 1e-12 else H  # unit-norm H: a degenerate sample
+        return fit
 
     def errors(H):
         return pair_reprojection_errors(H, cameras, obs_x, obs_y)
@@ -160,9 +169,22 @@ def homography3d_ransac(
     accept = (lambda H: _similarity_like(H, similarity_tol)) if similarity else None
     if min_iterations is None:
         min_iterations = 300 if len(cameras) == 2 else 0
-    H, inl = ransac(len(X), 5, fit, errors, threshold, rng, confidence=confidence, max_iterations=max_iterations,
-                    min_iterations=min_iterations, local_refits=local_refits, accept=accept)
-    return _complete_off_plane(H, inl, X3, fin, fit, errors, threshold, rng, coplanar_tol, max_iterations, accept)
+    found, refusal = [], None
+    for skip_tol in (coplanar_tol, 0.0):
+        try:
+            H, inl = ransac(len(X), 5, fitter(skip_tol), errors, threshold, rng, confidence=confidence,
+                            max_iterations=max_iterations, min_iterations=min_iterations,
+                            local_refits=local_refits, accept=accept)
+        except ReconError as e:
+            if e.reason != "no_acceptable_model":
+                raise
+            refusal = refusal or e
+            continue
+        found.append(_complete_off_plane(H, inl, X3, fin, fitter(coplanar_tol), errors, threshold, rng,
+                                         coplanar_tol, max_iterations, accept))
+    if not found:
+        raise refusal
+    return max(found, key=lambda r: int(r[1].sum()))  # the first (samples skipped) on a tie
 
 
 def _four_coplanar(P: np.ndarray, tol: float) -> bool:

@@ -297,3 +297,49 @@ def test_a_dominant_face_does_not_hide_the_pairs_off_it():
         res = stratified_reconstruction(obs, pairs, rng=seed, similarity=True)
         assert res.affine.inliers.sum() == len(pairs), seed
         assert np.abs(res.K - scene.K).max() < 0.02 * scene.K[0, 0]
+
+
+def _thin_facade(rng, relief=0.01, n=40, outliers=35, noise=0.5):
+    """A mirror-symmetric facade (relief ``relief`` of its width) in front of a deeper scene,
+    seen by five cameras, in a random projective frame: n true pairs (X on the left half,
+    Y = its mirror image) then ``outliers`` pairs to points off the facade. Returns the pairs'
+    points X, Y (P, 4), cameras (5, 3, 4), their observations (5, P, 2) twice, and all the
+    frame's points (N, 4)."""
+    from recon.projective import triangulate
+
+    K = np.array([[1500.0, 0, 960], [0, 1500, 640], [0, 0, 1]])
+    left = np.c_[rng.uniform(-1.0, -0.1, n), rng.uniform(-0.7, 0.7, n), rng.normal(0, relief, n)]
+    cams = []
+    for _ in range(5):
+        c = np.array([rng.uniform(-1.5, 1.5), rng.uniform(-0.3, 0.3), -4.0])
+        z = -c / np.linalg.norm(c)
+        x = np.cross([0, 1, 0], z)
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])
+        cams.append(K @ np.c_[R, -R @ c])
+    cams = np.array(cams)
+    pts = np.vstack([left, left * [-1, 1, 1], rng.uniform([-1, -0.7, -0.05], [1, 0.7, 0.05], (outliers, 3)),
+                     rng.uniform([-1.5, -1, 0], [1.5, 1, 0.6], (200, 3))])  # the rest of the scene, behind
+    x = np.einsum("mij,nj->mni", cams, np.c_[pts, np.ones(len(pts))])
+    obs = x[..., :2] / x[..., 2:] + rng.normal(0, noise, x[..., :2].shape)
+    cams_p = cams @ np.linalg.inv(np.eye(4) + 0.3 * rng.normal(size=(4, 4)))
+    P = triangulate(cams_p, obs)
+    i = np.r_[np.arange(n), rng.choice(n, outliers)]
+    j = np.r_[np.arange(n, 2 * n), 2 * n + np.arange(outliers)]
+    return P[i], P[j], cams_p, obs[:, i], obs[:, j], P
+
+
+def test_a_thin_facade_keeps_its_relief():
+    """A mirror facade whose relief is 1 % of its width, in a deeper scene (the Sceaux case):
+    whitened by the whole scene's spread, four of the five pairs of nearly every sample lie
+    within the coplanarity tolerance, and skipping such samples leaves only samples with an
+    outlier (before the search also ran without skipping, 9 of 12 streams ended as
+    no_acceptable_model and one kept 4 outliers and 1 true pair). Every one of eight streams keeps at least 38
+    of the 40 true pairs and no outlier."""
+    from recon.homography3d import homography3d_ransac
+
+    for seed in range(8):
+        X, Y, cams, ox, oy, frame = _thin_facade(np.random.default_rng(100 + seed))
+        _, inl = homography3d_ransac(X, Y, cams, ox, oy, 3.0, np.random.default_rng(seed), frame_points=frame,
+                                     similarity=True)
+        assert inl[:40].sum() >= 38 and not inl[40:].any(), (seed, inl[:40].sum(), inl[40:].sum())
