@@ -91,6 +91,13 @@ def pair_reprojection_errors(
     return np.sqrt(np.where(seen, e2, 0.0).sum(0) / np.maximum(seen.sum(0), 1))
 
 
+#: share of random 5-pair samples with four nearly coplanar above which the scene counts as
+#: thin and the search runs again without skipping. Five of a general scene's points often hold
+#: four within the tolerance of a plane (72-86 % on the simulated boxes and random scenes);
+#: the Sceaux facade and a 1 %-relief facade reach 99-100 %.
+THIN_SKIPPED = 0.95
+
+
 def homography3d_ransac(
     X: np.ndarray, Y: np.ndarray, cameras: np.ndarray, obs_x: np.ndarray, obs_y: np.ndarray,
     threshold: float, rng: np.random.Generator, *, confidence: float = 0.999,
@@ -116,9 +123,10 @@ def homography3d_ransac(
 
     On a thin scene (a facade, its relief the whole signal) four pairs of nearly every sample
     lie within ``coplanar_tol`` of a plane, and skipping them leaves only samples with an
-    outlier. So the search also runs without skipping (completed the same way), and the larger
-    consensus is kept, the skipping one on a tie: the true map gathers at least the face that a
-    map of the face alone gathers.
+    outlier. So where more than :data:`THIN_SKIPPED` of random samples would be skipped (or no
+    sample gave an acceptable map), the search runs again without skipping (completed the same way), and
+    the larger consensus is kept, the skipping one on a tie: the true map gathers at least the
+    face that a map of the face alone gathers.
 
     Parameters
     ----------
@@ -169,8 +177,10 @@ def homography3d_ransac(
     accept = (lambda H: _similarity_like(H, similarity_tol)) if similarity else None
     if min_iterations is None:
         min_iterations = 300 if len(cameras) == 2 else 0
-    found, refusal = [], None
-    for skip_tol in (coplanar_tol, 0.0):
+
+    def search(skip_tol):
+        """The RANSAC with samples within ``skip_tol`` of four-coplanar skipped, then
+        completed off the plane; [] when no sample gave an acceptable map."""
         try:
             H, inl = ransac(len(X), 5, fitter(skip_tol), errors, threshold, rng, confidence=confidence,
                             max_iterations=max_iterations, min_iterations=min_iterations,
@@ -178,13 +188,26 @@ def homography3d_ransac(
         except ReconError as e:
             if e.reason != "no_acceptable_model":
                 raise
-            refusal = refusal or e
-            continue
-        found.append(_complete_off_plane(H, inl, X3, fin, fitter(coplanar_tol), errors, threshold, rng,
-                                         coplanar_tol, max_iterations, accept))
+            return []
+        return [_complete_off_plane(H, inl, X3, fin, fitter(coplanar_tol), errors, threshold, rng,
+                                    coplanar_tol, max_iterations, accept)]
+
+    found = search(coplanar_tol)
+    if not found or _coplanar_share(X3[fin], coplanar_tol) > THIN_SKIPPED:  # a thin scene
+        found += search(0.0)
     if not found:
-        raise refusal
+        raise ReconError("no_acceptable_model", "No sample of the data gave a model of the expected kind.")
     return max(found, key=lambda r: int(r[1].sum()))  # the first (samples skipped) on a tie
+
+
+def _coplanar_share(P: np.ndarray, tol: float, samples: int = 200) -> float:
+    """Share of random 5-point samples of P (K, 3) with four nearly coplanar
+    (:func:`_four_coplanar`): how many samples the search skips. The samples come from a fixed
+    seed, apart from the caller's random stream, which this must not move."""
+    if len(P) < 5:
+        return 0.0
+    rng = np.random.default_rng(0)
+    return float(np.mean([_four_coplanar(P[rng.choice(len(P), 5, replace=False)], tol) for _ in range(samples)]))
 
 
 def _four_coplanar(P: np.ndarray, tol: float) -> bool:
