@@ -245,6 +245,23 @@ def test_messages_are_proofread():
 
 # ---- 5. the view follows the window ----------------------------------------------------------
 
+def _settled_canvas(page, tries: int = 30):
+    """A screenshot of the canvas (H, W, 3) BGR and the view it shows, once two screenshots in a
+    row are the same with the same view: under load the page can still be drawing a zoom's last
+    frame (the photo before its polygons) when the test looks."""
+    import cv2
+
+    last = None
+    for _ in range(tries):
+        v = page.evaluate("recon.state.view")
+        png = page.locator("#canvas").screenshot()
+        if last is not None and last == (png, v):
+            break
+        last = (png, v)
+        page.wait_for_timeout(100)
+    return cv2.imdecode(np.frombuffer(last[0], np.uint8), cv2.IMREAD_COLOR), last[1]
+
+
 def _view_shows_image(page, image_path, vertices):
     """The canvas shows image pixel p at recon.imageToClient(p): the screenshot of the canvas is
     the photo warped by the page's view, shifted by under ALIGNED_PX (phase correlation), and
@@ -252,8 +269,7 @@ def _view_shows_image(page, image_path, vertices):
     import cv2
 
     box = page.locator("#canvas").bounding_box()
-    shot = cv2.imdecode(np.frombuffer(page.locator("#canvas").screenshot(), np.uint8), cv2.IMREAD_COLOR)
-    v = page.evaluate("recon.state.view")
+    shot, v = _settled_canvas(page)
     # pixel centres to pixel centres: image pixel i covers canvas o + i s .. o + (i + 1) s
     M = np.array([[v["scale"], 0, v["ox"] + 0.5 * v["scale"] - 0.5], [0, v["scale"], v["oy"] + 0.5 * v["scale"] - 0.5]])
     warped = cv2.warpAffine(cv2.imread(str(image_path)), M, (shot.shape[1], shot.shape[0]), flags=cv2.INTER_AREA,
@@ -263,7 +279,9 @@ def _view_shows_image(page, image_path, vertices):
     assert np.hypot(dx, dy) < ALIGNED_PX, (dx, dy)
     for (x, y), color in vertices.items():
         cx, cy = page.evaluate(f"recon.imageToClient({x}, {y})")
-        px = shot[int(cy - box["y"]), int(cx - box["x"])][::-1]  # BGR -> RGB
+        row, col = int(cy - box["y"]), int(cx - box["x"])
+        assert 0 <= row < shot.shape[0] and 0 <= col < shot.shape[1], ((x, y), "outside the canvas")
+        px = shot[row, col][::-1]  # BGR -> RGB
         assert np.abs(px.astype(int) - hex_rgb(color)).max() <= 2, ((x, y), px)
 
 
