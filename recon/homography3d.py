@@ -123,10 +123,10 @@ def homography3d_ransac(
 
     On a thin scene (a facade, its relief the whole signal) four pairs of nearly every sample
     lie within ``coplanar_tol`` of a plane, and skipping them leaves only samples with an
-    outlier. So where more than :data:`THIN_SKIPPED` of random samples would be skipped (or no
-    sample gave an acceptable map), the search runs again without skipping (completed the same way), and
-    the larger consensus is kept, the skipping one on a tie: the true map gathers at least the
-    face that a map of the face alone gathers.
+    outlier. So where more than :data:`THIN_SKIPPED` of random samples would be skipped (or
+    no sample gave an acceptable map), the search runs again without skipping (completed the
+    same way), and the larger consensus is kept, the skipping one on a tie: the true map
+    gathers at least the face that a map of the face alone gathers.
 
     Parameters
     ----------
@@ -178,9 +178,11 @@ def homography3d_ransac(
     if min_iterations is None:
         min_iterations = 300 if len(cameras) == 2 else 0
 
+    refusals = []
+
     def search(skip_tol):
         """The RANSAC with samples within ``skip_tol`` of four-coplanar skipped, then
-        completed off the plane; [] when no sample gave an acceptable map."""
+        completed off the plane; [] (its refusal kept) when no sample gave an acceptable map."""
         try:
             H, inl = ransac(len(X), 5, fitter(skip_tol), errors, threshold, rng, confidence=confidence,
                             max_iterations=max_iterations, min_iterations=min_iterations,
@@ -188,6 +190,7 @@ def homography3d_ransac(
         except ReconError as e:
             if e.reason != "no_acceptable_model":
                 raise
+            refusals.append(e)
             return []
         return [_complete_off_plane(H, inl, X3, fin, fitter(coplanar_tol), errors, threshold, rng,
                                     coplanar_tol, max_iterations, accept)]
@@ -196,7 +199,7 @@ def homography3d_ransac(
     if not found or _coplanar_share(X3[fin], coplanar_tol) > THIN_SKIPPED:  # a thin scene
         found += search(0.0)
     if not found:
-        raise ReconError("no_acceptable_model", "No sample of the data gave a model of the expected kind.")
+        raise refusals[0]
     return max(found, key=lambda r: int(r[1].sum()))  # the first (samples skipped) on a tie
 
 
