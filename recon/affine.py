@@ -13,10 +13,11 @@ from typing import NamedTuple
 import numpy as np
 
 from .errors import ReconError
+from .homography import plane_consensus
 from .homography3d import (
     homography3d_dlt, homography3d_ransac, normalize_homography3d, pair_reprojection_errors, refine_homography3d,
 )
-from .linalg import homogeneous, normalizing_transform_3d, ransac_iterations, unit_rows
+from .linalg import normalizing_transform_3d, ransac_iterations, unit_rows
 from .plane_at_infinity import plane_at_infinity_from_homography3d
 from .types import AffineReconstruction, QuasiAffineReconstruction
 
@@ -142,7 +143,7 @@ def _fit_homography(rec: QuasiAffineReconstruction, obs_n: np.ndarray, correspon
     cams = rec.cameras
     i, j = correspondences[:, 0], correspondences[:, 1]
     X, Y = rec.points[i], rec.points[j]
-    _refuse_coplanar_group(obs_n, i, j, ~inf[i] & ~inf[j], thr)  # all on one plane: no sample can do
+    _refuse_coplanar_group(cams, rec.points, obs_n, i, j, ~inf[i] & ~inf[j], thr)  # all on one plane: no sample can do
     if len(correspondences) > 5:
         H, inl = homography3d_ransac(X, Y, cams, obs_n[:, i], obs_n[:, j], thr, rng, frame_points=rec.points,
                                      similarity=similarity)
@@ -156,7 +157,7 @@ def _fit_homography(rec: QuasiAffineReconstruction, obs_n: np.ndarray, correspon
         )
     fin_pairs = inl & ~inf[i] & ~inf[j]
     _check_not_coplanar(X[fin_pairs], Y[fin_pairs])
-    _refuse_coplanar_group(obs_n, i, j, fin_pairs, thr)  # the inliers alone
+    _refuse_coplanar_group(cams, rec.points, obs_n, i, j, fin_pairs, thr)  # the inliers alone
     if inl.sum() > 5:
         # The plane at infinity needs a good Ĥ, not the last digit: refine on at most
         # max_refine_pairs inliers (the metric bundle adjustment later uses every pair).
@@ -199,11 +200,17 @@ def _affine_points(X_a: np.ndarray, inf: np.ndarray) -> np.ndarray:
     return X_a
 
 
-def _refuse_coplanar_group(obs_n: np.ndarray, i: np.ndarray, j: np.ndarray, use: np.ndarray, threshold: float) -> None:
+def _refuse_coplanar_group(cams: np.ndarray, points: np.ndarray, obs_n: np.ndarray, i: np.ndarray, j: np.ndarray,
+                           use: np.ndarray, threshold: float) -> None:
     """Raise ``coplanar_group`` when the pairs ``use`` (P,) bool of (i, j) have either group's
-    points on one plane in the images (:func:`_coplanar_in_images` of obs_n (M, N, 2))."""
+    points on one plane: in the images (:func:`_coplanar_in_images` of obs_n (M, N, 2)), and
+    in space too (:func:`_coplanar_in_space`, cameras (M, 3, 4), points (N, 4)). The image test
+    asks one pair of views to show the relief; the space test lets all the views together show
+    it, which is what a group seen by different views on each face needs: one face of a box in
+    views 1 and 2, its top in views 2 to 6, and no pair of views sees both well."""
     for name, cols in (("first (A)", i[use]), ("second (B)", j[use])):
-        if _coplanar_in_images(obs_n[:, cols], threshold):
+        if _coplanar_in_images(obs_n[:, cols], threshold) and _coplanar_in_space(
+                cams, points[cols], obs_n[:, cols], threshold):
             raise ReconError(
                 "coplanar_group",
                 f"The {int(use.sum())} pairs' points of the {name} group lie on one plane (one homography "
@@ -213,9 +220,78 @@ def _refuse_coplanar_group(obs_n: np.ndarray, i: np.ndarray, j: np.ndarray, use:
             )
 
 
+def _coplanar_in_space(cams: np.ndarray, X: np.ndarray, obs: np.ndarray, threshold: float, *,
+                       min_off_plane: int = 6, max_samples: int = 500) -> bool:
+    """True when one plane holds all but fewer than ``min_off_plane`` of the points X (P, 4)
+    seen by cameras (M, 3, 4) at obs (M, P, 2) (NaN unseen): a point is on a plane when,
+    triangulated on it, it reprojects within ``threshold`` (RMS over its views) or within twice
+    its own free reprojection error. That is a statement about the images (how much worse the
+    observations fit once the points are made coplanar), so it does not depend on the frame of
+    the reconstruction. Planes are drawn through three points (a fixed seed, as the image
+    test), each best refitted to its consensus; a large group is tested on a subset first, as
+    :func:`_coplanar_in_images` does."""
+    P = len(X)
+    if P < min_off_plane + 3:
+        return True
+    if P > COPLANARITY_SUBSET:
+        sub = np.sort(np.random.default_rng(COPLANARITY_SEED).choice(P, COPLANARITY_SUBSET, replace=False))
+        if not _coplanar_in_space(cams, X[sub], obs[:, sub], threshold, min_off_plane=min_off_plane,
+                                  max_samples=max_samples):
+            return False
+    free = _rms_reprojection(cams, X, obs)
+    allowed = np.maximum(threshold, 2.0 * np.nan_to_num(free, nan=np.inf))
+    rng = np.random.default_rng(COPLANARITY_SEED)
+    scale = np.linalg.norm(X, axis=1, keepdims=True)
+    Xn = X / np.where(scale > 0, scale, 1.0)
+    best = 0
+    needed = max_samples
+    for k in range(max_samples):
+        if k >= needed:
+            break
+        plane = np.linalg.svd(Xn[rng.choice(P, 3, replace=False)])[2][-1]
+        for _ in range(2):  # refit on the consensus while it grows
+            on = _rms_on_plane(cams, plane, obs) <= allowed
+            if on.sum() <= best or on.sum() < 3:
+                break
+            best = int(on.sum())
+            if P - best < min_off_plane:
+                return True
+            plane = np.linalg.svd(Xn[on])[2][-1]
+        needed = min(needed, ransac_iterations(best / P, 3, 0.999))
+    return False
+
+
+def _rms_on_plane(cams: np.ndarray, plane: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """(P,) RMS reprojection error over its views of each point of obs (M, P, 2) triangulated
+    on ``plane`` (4,) (linear: the plane's homographies to each image, cameras (M, 3, 4))."""
+    basis = np.linalg.svd(plane[None])[2][1:].T  # (4, 3): points of the plane are basis @ u
+    Hm = cams @ basis  # (M, 3, 3)
+    seen = np.isfinite(obs[..., 0])
+    o = np.where(seen[..., None], obs, 0.0)
+    rows = np.concatenate([o[..., :1, None] * Hm[:, None, 2:3, :] - Hm[:, None, 0:1, :],
+                           o[..., 1:2, None] * Hm[:, None, 2:3, :] - Hm[:, None, 1:2, :]], axis=2)  # (M, P, 2, 3)
+    rows = rows * seen[..., None, None]
+    A = np.transpose(rows, (1, 0, 2, 3)).reshape(obs.shape[1], -1, 3)
+    u = np.linalg.svd(A)[2][:, -1]  # (P, 3)
+    return _rms_reprojection(cams, u @ basis.T, obs)
+
+
+def _rms_reprojection(cams: np.ndarray, X: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """(P,) RMS over the views that see it of each point's (P, 4) reprojection error against
+    obs (M, P, 2) (NaN unseen); inf for a point projected to infinity."""
+    y = np.einsum("mij,pj->mpi", cams, X)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e = np.sum((y[..., :2] / y[..., 2:3] - obs) ** 2, axis=-1)
+    seen = np.isfinite(obs[..., 0])
+    e = np.where(seen, np.nan_to_num(e, nan=np.inf), 0.0)
+    return np.sqrt(e.sum(0) / np.maximum(seen.sum(0), 1))
+
+
 #: the image-coplanarity test draws from a stream of its own: a fixed seed makes it a function of
 #: the points alone, and it leaves the solve's stream (the strata's RANSACs) as it is
 COPLANARITY_SEED = 0
+#: points a coplanarity test looks at first (all of them only when these lie on one plane)
+COPLANARITY_SUBSET = 300
 
 
 def _coplanar_in_images(obs: np.ndarray, threshold: float, *, min_points: int = 8,
@@ -223,136 +299,32 @@ def _coplanar_in_images(obs: np.ndarray, threshold: float, *, min_points: int = 
     """True when, in every pair of views sharing ``min_points`` of the points (M, P, 2), one
     homography maps all but fewer than ``min_off_plane`` of them (within ``threshold``): the
     points lie on one plane, whatever the frame of their reconstruction. One view pair that
-    shows enough points off the plane is evidence enough against it."""
+    shows enough points off the plane is evidence enough against it.
+
+    A view pair sharing thousands of points is first tested on ``COPLANARITY_SUBSET`` of them:
+    a subset with ``min_off_plane`` points off every plane shows the relief as well (a plane
+    holding all but a few of the points holds all but a few of any subset), on a fraction of
+    the points; only when it does not are all of them tested."""
     seen = np.isfinite(obs[..., 0])
     tested = False
     for a in range(len(obs)):
         for b in range(a + 1, len(obs)):
-            both = seen[a] & seen[b]
-            if both.sum() < min_points:
+            both = np.flatnonzero(seen[a] & seen[b])
+            if len(both) < min_points:
                 continue
-            on_plane = _plane_consensus(obs[a, both], obs[b, both], threshold,
+            if len(both) > COPLANARITY_SUBSET:
+                sub = np.sort(np.random.default_rng(COPLANARITY_SEED).choice(both, COPLANARITY_SUBSET, replace=False))
+                on_sub = plane_consensus(obs[a, sub], obs[b, sub], threshold, np.random.default_rng(COPLANARITY_SEED),
+                                          decisive=len(sub) - min_off_plane + 1)
+                if on_sub is not None and len(sub) - on_sub >= min_off_plane:
+                    return False
+            on_plane = plane_consensus(obs[a, both], obs[b, both], threshold,
                                         np.random.default_rng(COPLANARITY_SEED),
-                                        decisive=int(both.sum()) - min_off_plane + 1)
-            if on_plane is None or both.sum() - on_plane >= min_off_plane:
+                                        decisive=len(both) - min_off_plane + 1)
+            if on_plane is None or len(both) - on_plane >= min_off_plane:
                 return False
             tested = True
     return tested
-
-
-def _plane_consensus(x1: np.ndarray, x2: np.ndarray, threshold: float, rng: np.random.Generator, *,
-                     confidence: float = 0.999, max_samples: int = 2000, batch: int = 64,
-                     decisive: int | None = None, min_samples: int = 100) -> int | None:
-    """The most matches (x1, x2 (n, 2)) one homography maps within ``threshold`` (x2 against
-    H x1), or None when no sample can come from a plane.
-
-    LO-RANSAC (as :func:`recon.linalg.ransac`) over 4-point samples, each fitted by the
-    normalised DLT, with the adaptive sample count of the best consensus so far: every new
-    best is refitted on the matches within twice the threshold while that gathers more. A
-    minimal sample of noisy matches fits far from itself badly, so a plane's full consensus
-    is found only this way. Samples are drawn in batches and counted in order, one by one.
-
-    With ``decisive`` the caller only asks whether a consensus of that many exists: the search
-    then stops once one is found, and after the samples that would find one with the given
-    confidence (at least ``min_samples``, a margin for noisy minimal samples), however small
-    the best so far. On a scene of thousands of matches off any one plane this is a hundred
-    samples instead of ``max_samples``, each scored on every match.
-    """
-    n = len(x1)
-    best, drawn, needed = 0, 0, max_samples
-    if decisive is not None:
-        needed = min(max_samples, max(min_samples, ransac_iterations(min(decisive / n, 1.0), 4, confidence)))
-    for _ in range(100 * max_samples // batch):  # bounded even if nearly every sample is degenerate
-        if drawn >= needed:
-            break
-        S = rng.integers(0, n, (batch, 4))
-        S = S[_plane_samples(x1[S], x2[S])][: needed - drawn]
-        if not len(S):
-            continue
-        H = _homographies_dlt(x1[S], x2[S])
-        for k, count in enumerate(np.sum(_transfer_errors_sq(H, x1, x2) <= threshold**2, axis=1)):
-            drawn += 1
-            if count > max(best, 3):
-                best = _refitted_consensus(H[k], x1, x2, threshold, int(count))
-                needed = min(needed, ransac_iterations(best / n, 4, confidence))
-                if decisive is not None and best >= decisive:
-                    needed = drawn
-            if drawn >= needed:
-                break
-    return best if best > 0 else None
-
-
-def _refitted_consensus(H: np.ndarray, x1: np.ndarray, x2: np.ndarray, threshold: float, count: int,
-                        refits: int = 4) -> int:
-    """The consensus (within ``threshold``) of H (3, 3) after up to ``refits`` refits on the
-    matches x1, x2 (n, 2) it maps within twice the threshold, each kept while it gathers more."""
-    for _ in range(refits):
-        wide = _transfer_errors_sq(H[None], x1, x2)[0] <= (2.0 * threshold) ** 2
-        if wide.sum() <= 4:
-            break
-        refit = _homographies_dlt(x1[wide][None], x2[wide][None])
-        c = int(np.sum(_transfer_errors_sq(refit, x1, x2)[0] <= threshold**2))
-        if c <= count:
-            break
-        H, count = refit[0], c
-    return count
-
-
-def _plane_samples(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """(B,) bool: 4-point samples x1, x2 (B, 4, 2) that can come from a plane seen by two
-    cameras: four distinct points, no three on a line, and the four triangles' orientations
-    all kept or all reversed between the images."""
-    o1, thin1 = _triangle_orientations(x1)
-    o2, thin2 = _triangle_orientations(x2)
-    reversed_ = np.sum(o1 * o2 < 0, axis=1)
-    return ~thin1 & ~thin2 & ((reversed_ == 0) | (reversed_ == 4))
-
-
-def _triangle_orientations(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Signed areas (B, 4) of the four triangles of samples x (B, 4, 2), and (B,) whether one
-    of them is degenerate (two points equal, or three on a line)."""
-    areas, thin = [], np.zeros(len(x), bool)
-    for i, j, k in ((0, 1, 2), (1, 2, 3), (0, 2, 3), (0, 1, 3)):
-        u, v = x[:, j] - x[:, i], x[:, k] - x[:, i]
-        area = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
-        thin |= np.abs(area) <= 1e-7 * (np.abs(u).sum(1) + np.abs(v).sum(1)) ** 2
-        areas.append(area)
-    return np.stack(areas, axis=1), thin
-
-
-def _homographies_dlt(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Homographies (B, 3, 3) with x2 ≃ H x1 from B sets of k >= 4 matches x1, x2 (B, k, 2): the
-    DLT on each set normalised to centroid 0 and mean distance √2 (H&Z Alg. 4.2)."""
-
-    def normalising(x):
-        c = x.mean(axis=1)
-        s = np.sqrt(2.0) / np.maximum(np.linalg.norm(x - c[:, None], axis=-1).mean(axis=1), 1e-300)
-        T = np.zeros((len(x), 3, 3))
-        T[:, 0, 0] = T[:, 1, 1] = s
-        T[:, :2, 2] = -s[:, None] * c
-        T[:, 2, 2] = 1.0
-        return T
-
-    T1, T2 = normalising(x1), normalising(x2)
-    a = homogeneous(x1) @ np.swapaxes(T1, 1, 2)
-    b = homogeneous(x2) @ np.swapaxes(T2, 1, 2)
-    A = np.zeros((x1.shape[0], 2 * x1.shape[1], 9))
-    A[:, 0::2, 3:6] = -b[:, :, 2:3] * a
-    A[:, 0::2, 6:9] = b[:, :, 1:2] * a
-    A[:, 1::2, 0:3] = b[:, :, 2:3] * a
-    A[:, 1::2, 6:9] = -b[:, :, 0:1] * a
-    # Only V is wanted: the full U of a refit on thousands of matches would be (2k, 2k).
-    Hn = np.linalg.svd(A, full_matrices=A.shape[1] < 9)[2][:, -1].reshape(-1, 3, 3)
-    return np.linalg.inv(T2) @ Hn @ T1
-
-
-def _transfer_errors_sq(H: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Squared distances (B, n) of x2 (n, 2) from H x1 for homographies H (B, 3, 3); inf where
-    H sends a point to infinity."""
-    y = homogeneous(x1) @ np.swapaxes(H, 1, 2)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        e = y[..., :2] / y[..., 2:3] - x2
-    return np.where(np.isfinite(e).all(axis=-1), np.sum(e**2, axis=-1), np.inf)
 
 
 def _check_not_coplanar(X: np.ndarray, Y: np.ndarray) -> None:

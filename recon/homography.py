@@ -20,7 +20,7 @@ from scipy.special import chdtrc, fdtrc
 from scipy.optimize import least_squares
 
 from .errors import ReconError
-from .linalg import apply_homography, homogeneous, normalizing_transform_2d, null_vector
+from .linalg import apply_homography, homogeneous, normalizing_transform_2d, null_vector, ransac_iterations
 from .plane_family import (
     FamilyFit,
     common_normalization,
@@ -596,3 +596,118 @@ def plane_spans(observations: np.ndarray, planes, num_views: int, *, min_points:
         Hs = [Ti @ Hp @ np.linalg.inv(T0) for Hp in refine_two_view_homographies([thin(p) for p in pairs])]
         out.append((T0, Ti, rank4_subspace(Hs)))
     return out
+
+
+def plane_consensus(x1: np.ndarray, x2: np.ndarray, threshold: float, rng: np.random.Generator, *,
+                     confidence: float = 0.999, max_samples: int = 2000, batch: int = 64,
+                     decisive: int | None = None, min_samples: int = 100) -> int | None:
+    """The most matches (x1, x2 (n, 2)) one homography maps within ``threshold`` (x2 against
+    H x1), or None when no sample can come from a plane.
+
+    LO-RANSAC (as :func:`recon.linalg.ransac`) over 4-point samples, each fitted by the
+    normalised DLT, with the adaptive sample count of the best consensus so far: every new
+    best is refitted on the matches within twice the threshold while that gathers more. A
+    minimal sample of noisy matches fits far from itself badly, so a plane's full consensus
+    is found only this way. Samples are drawn in batches and counted in order, one by one.
+
+    With ``decisive`` the caller only asks whether a consensus of that many exists: the search
+    then stops once one is found, and after the samples that would find one with the given
+    confidence (at least ``min_samples``, a margin for noisy minimal samples), however small
+    the best so far. On a scene of thousands of matches off any one plane this is a hundred
+    samples instead of ``max_samples``, each scored on every match.
+    """
+    n = len(x1)
+    best, drawn, needed = 0, 0, max_samples
+    if decisive is not None:
+        needed = min(max_samples, max(min_samples, ransac_iterations(min(decisive / n, 1.0), 4, confidence)))
+    for _ in range(100 * max_samples // batch):  # bounded even if nearly every sample is degenerate
+        if drawn >= needed:
+            break
+        S = rng.integers(0, n, (batch, 4))
+        S = S[_plane_samples(x1[S], x2[S])][: needed - drawn]
+        if not len(S):
+            continue
+        H = _homographies_dlt(x1[S], x2[S])
+        for k, count in enumerate(np.sum(_transfer_errors_sq(H, x1, x2) <= threshold**2, axis=1)):
+            drawn += 1
+            if count > max(best, 3):
+                best = _refitted_consensus(H[k], x1, x2, threshold, int(count))
+                needed = min(needed, ransac_iterations(best / n, 4, confidence))
+                if decisive is not None and best >= decisive:
+                    needed = drawn
+            if drawn >= needed:
+                break
+    return best if best > 0 else None
+
+
+def _refitted_consensus(H: np.ndarray, x1: np.ndarray, x2: np.ndarray, threshold: float, count: int,
+                        refits: int = 4) -> int:
+    """The consensus (within ``threshold``) of H (3, 3) after up to ``refits`` refits on the
+    matches x1, x2 (n, 2) it maps within twice the threshold, each kept while it gathers more."""
+    for _ in range(refits):
+        wide = _transfer_errors_sq(H[None], x1, x2)[0] <= (2.0 * threshold) ** 2
+        if wide.sum() <= 4:
+            break
+        refit = _homographies_dlt(x1[wide][None], x2[wide][None])
+        c = int(np.sum(_transfer_errors_sq(refit, x1, x2)[0] <= threshold**2))
+        if c <= count:
+            break
+        H, count = refit[0], c
+    return count
+
+
+def _plane_samples(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """(B,) bool: 4-point samples x1, x2 (B, 4, 2) that can come from a plane seen by two
+    cameras: four distinct points, no three on a line, and the four triangles' orientations
+    all kept or all reversed between the images."""
+    o1, thin1 = _triangle_orientations(x1)
+    o2, thin2 = _triangle_orientations(x2)
+    reversed_ = np.sum(o1 * o2 < 0, axis=1)
+    return ~thin1 & ~thin2 & ((reversed_ == 0) | (reversed_ == 4))
+
+
+def _triangle_orientations(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed areas (B, 4) of the four triangles of samples x (B, 4, 2), and (B,) whether one
+    of them is degenerate (two points equal, or three on a line)."""
+    areas, thin = [], np.zeros(len(x), bool)
+    for i, j, k in ((0, 1, 2), (1, 2, 3), (0, 2, 3), (0, 1, 3)):
+        u, v = x[:, j] - x[:, i], x[:, k] - x[:, i]
+        area = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+        thin |= np.abs(area) <= 1e-7 * (np.abs(u).sum(1) + np.abs(v).sum(1)) ** 2
+        areas.append(area)
+    return np.stack(areas, axis=1), thin
+
+
+def _homographies_dlt(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Homographies (B, 3, 3) with x2 ≃ H x1 from B sets of k >= 4 matches x1, x2 (B, k, 2): the
+    DLT on each set normalised to centroid 0 and mean distance √2 (H&Z Alg. 4.2)."""
+
+    def normalising(x):
+        c = x.mean(axis=1)
+        s = np.sqrt(2.0) / np.maximum(np.linalg.norm(x - c[:, None], axis=-1).mean(axis=1), 1e-300)
+        T = np.zeros((len(x), 3, 3))
+        T[:, 0, 0] = T[:, 1, 1] = s
+        T[:, :2, 2] = -s[:, None] * c
+        T[:, 2, 2] = 1.0
+        return T
+
+    T1, T2 = normalising(x1), normalising(x2)
+    a = homogeneous(x1) @ np.swapaxes(T1, 1, 2)
+    b = homogeneous(x2) @ np.swapaxes(T2, 1, 2)
+    A = np.zeros((x1.shape[0], 2 * x1.shape[1], 9))
+    A[:, 0::2, 3:6] = -b[:, :, 2:3] * a
+    A[:, 0::2, 6:9] = b[:, :, 1:2] * a
+    A[:, 1::2, 0:3] = b[:, :, 2:3] * a
+    A[:, 1::2, 6:9] = -b[:, :, 0:1] * a
+    # Only V is wanted: the full U of a refit on thousands of matches would be (2k, 2k).
+    Hn = np.linalg.svd(A, full_matrices=A.shape[1] < 9)[2][:, -1].reshape(-1, 3, 3)
+    return np.linalg.inv(T2) @ Hn @ T1
+
+
+def _transfer_errors_sq(H: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Squared distances (B, n) of x2 (n, 2) from H x1 for homographies H (B, 3, 3); inf where
+    H sends a point to infinity."""
+    y = homogeneous(x1) @ np.swapaxes(H, 1, 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e = y[..., :2] / y[..., 2:3] - x2
+    return np.where(np.isfinite(e).all(axis=-1), np.sum(e**2, axis=-1), np.inf)

@@ -65,8 +65,8 @@ sys.path.insert(0, REPO)
 from recon.photos.random_scenes import KINDS, SCHEDULE  # noqa: E402
 
 #: the first seed of the holdout range (a multiple of len(SCHEDULE): holdout scene i is of the
-#: same kind as scene i)
-HOLDOUT_START = 1_000_000
+#: same kind as scene i). 1 000 000 was run once (README) and its failures then looked at: spent.
+HOLDOUT_START = 2_000_000
 #: bounds of a correct K: focal error (relative) and principal point error (px), issue 17
 FOCAL_BOUND = 0.01
 PRINCIPAL_POINT_BOUND_PX = 12.0

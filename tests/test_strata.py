@@ -343,3 +343,48 @@ def test_a_thin_facade_keeps_its_relief():
         _, inl = homography3d_ransac(X, Y, cams, ox, oy, 3.0, np.random.default_rng(seed), frame_points=frame,
                                      similarity=True)
         assert inl[:40].sum() >= 38 and not inl[40:].any(), (seed, inl[:40].sum(), inl[40:].sum())
+
+
+def _two_faces_seen_apart(rng, flat=False, n=40, noise=0.5):
+    """Points on two faces of a box (z = 0 and x = 0, 0.4 m across), the first seen by views
+    0 and 1 only, the second by views 2 and 3 only (a face of a box in some photos, its side in
+    others), in a random projective frame. ``flat`` puts both sets on z = 0. Returns cameras
+    (4, 3, 4), the points (2n, 4) and their observations (4, 2n, 2) px, NaN where unseen."""
+    K = np.array([[1500.0, 0, 800], [0, 1500, 600], [0, 0, 1]])
+    a = np.c_[rng.uniform(0, 0.4, n), rng.uniform(0, 0.4, n), np.zeros(n)]
+    b = np.c_[np.zeros(n), rng.uniform(0, 0.4, n), rng.uniform(0, 0.4, n)]
+    if flat:
+        b = b[:, [2, 1, 0]]
+    cams = []
+    for k in range(4):
+        angle = np.radians(-60 + 40 * k)
+        c = np.array([1.5 * np.cos(angle), -0.4 + 0.1 * k, 1.5 * np.sin(angle) + 1.8])
+        z = (np.array([0.2, 0.2, 0.2]) - c) / np.linalg.norm(np.array([0.2, 0.2, 0.2]) - c)
+        x = np.cross([0, 1, 0], z)
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])
+        cams.append(K @ np.c_[R, -R @ c])
+    cams = np.array(cams)
+    pts = np.c_[np.vstack([a, b]), np.ones(2 * n)]
+    x = np.einsum("mij,nj->mni", cams, pts)
+    obs = x[..., :2] / x[..., 2:] + rng.normal(0, noise, x[..., :2].shape)
+    obs[2:, :n] = np.nan
+    obs[:2, n:] = np.nan
+    T = np.eye(4) + 0.3 * rng.normal(size=(4, 4))
+    return cams @ np.linalg.inv(T), pts @ T.T, obs
+
+
+def test_relief_that_no_pair_of_views_shows_is_not_coplanar():
+    """Two faces of a group, each seen by its own two views: every pair of views sees one face
+    only, so the image test alone read the group as one plane (seed 32 of the robustness
+    benchmark: 107 correct pairs on two faces refused as coplanar_group). Triangulated on the
+    best plane, the other face's points miss their observations by tens of pixels: the group is
+    not coplanar in space, in any projective frame. Points truly on one plane (0.5 px noise) are."""
+    from recon.affine import _coplanar_in_images, _coplanar_in_space
+
+    for seed in range(4):
+        cams, X, obs = _two_faces_seen_apart(np.random.default_rng(seed))
+        assert _coplanar_in_images(obs, 3.0), seed  # the case in point: no view pair sees both faces
+        assert not _coplanar_in_space(cams, X, obs, 3.0), seed
+        cams, X, obs = _two_faces_seen_apart(np.random.default_rng(seed), flat=True)
+        assert _coplanar_in_space(cams, X, obs, 3.0), seed

@@ -205,15 +205,23 @@ def _add_votes(ta: np.ndarray, tb: np.ndarray, votes: dict, usable: np.ndarray |
 
 
 def _vote_face_matches(xa, da, ta, xb, db, tb, votes: dict, groups: list, *, ratio: float, threshold: float,
-                       min_matches: int, max_faces: int, usable: np.ndarray | None = None) -> None:
+                       min_matches: int, max_faces: int, usable: np.ndarray | None = None,
+                       mirrored: bool = False) -> None:
     """Descriptors da (K, D) at pixels xa (K, 2) of tracks ta (K,) matched against B's (ratio
     test ``ratio``); the matches on one of up to ``max_faces`` homographies (``threshold`` px,
     ``min_matches`` each) vote for their pairs of tracks (:func:`_add_votes`), and each face's
-    tracks on either side join ``groups``."""
+    tracks on either side join ``groups``.
+
+    ``mirrored``: B is a mirror image of A, so a face's homography from A's pixels to B's
+    reverses orientation. OpenCV's USAC rejects every minimal sample whose orientation flips
+    (its homography degeneracy test), so it would find no face at all: the homography is fitted
+    to B's pixels reflected (x -> -x), which is a homography that keeps orientation and has the
+    same transfer errors (a reflection is an isometry)."""
     qa, qb = ratio_matches(da, db, ratio)
     if len(qa) < min_matches:
         return
-    for face in _face_matches(xa[qa], xb[qb], threshold, min_matches, max_faces):
+    yb = xb[qb] * np.array([-1.0, 1.0]) if mirrored else xb[qb]
+    for face in _face_matches(xa[qa], yb, threshold, min_matches, max_faces):
         ua, ub = ta[qa[face]], tb[qb[face]]
         for side in (ua, ub):
             t = np.unique(side[side >= 0])
@@ -466,7 +474,7 @@ def mirror_pairs(images: list, names: list, tracks: Tracks, labels: Labels, *, r
             if gb != "B":
                 continue
             _vote_face_matches(xa, da, ta, xb, db, tb, votes, groups, ratio=ratio, threshold=face_threshold,
-                               min_matches=min_face_matches, max_faces=max_faces)
+                               min_matches=min_face_matches, max_faces=max_faces, mirrored=True)
     diag = {"cross_image_votes": int(sum(votes.values())), "symmetry_votes": 0, "symmetry": {}}
     if symmetric:
         sym, diag["symmetry"] = symmetry_votes(regions, labels, names, rng=rng)
