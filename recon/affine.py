@@ -17,7 +17,7 @@ from .homography import plane_consensus
 from .homography3d import (
     homography3d_dlt, homography3d_ransac, normalize_homography3d, pair_reprojection_errors, refine_homography3d,
 )
-from .linalg import normalizing_transform_3d, ransac_iterations, unit_rows
+from .linalg import normalizing_transform_3d, null_vector, orthogonal_complement, project, ransac_iterations, unit_rows
 from .plane_at_infinity import plane_at_infinity_from_homography3d
 from .types import AffineReconstruction, QuasiAffineReconstruction
 
@@ -248,7 +248,7 @@ def _coplanar_in_space(cams: np.ndarray, X: np.ndarray, obs: np.ndarray, thresho
     for k in range(max_samples):
         if k >= needed:
             break
-        plane = np.linalg.svd(Xn[rng.choice(P, 3, replace=False)])[2][-1]
+        plane = null_vector(Xn[rng.choice(P, 3, replace=False)])
         for _ in range(2):  # refit on the consensus while it grows
             on = _rms_on_plane(cams, plane, obs) <= allowed
             if on.sum() <= best or on.sum() < 3:
@@ -256,7 +256,7 @@ def _coplanar_in_space(cams: np.ndarray, X: np.ndarray, obs: np.ndarray, thresho
             best = int(on.sum())
             if P - best < min_off_plane:
                 return True
-            plane = np.linalg.svd(Xn[on])[2][-1]
+            plane = null_vector(Xn[on])
         needed = min(needed, ransac_iterations(best / P, 3, 0.999))
     return False
 
@@ -264,7 +264,7 @@ def _coplanar_in_space(cams: np.ndarray, X: np.ndarray, obs: np.ndarray, thresho
 def _rms_on_plane(cams: np.ndarray, plane: np.ndarray, obs: np.ndarray) -> np.ndarray:
     """(P,) RMS reprojection error over its views of each point of obs (M, P, 2) triangulated
     on ``plane`` (4,) (linear: the plane's homographies to each image, cameras (M, 3, 4))."""
-    basis = np.linalg.svd(plane[None])[2][1:].T  # (4, 3): points of the plane are basis @ u
+    basis = orthogonal_complement(plane[None])[0]  # (4, 3): points of the plane are basis @ u
     Hm = cams @ basis  # (M, 3, 3)
     seen = np.isfinite(obs[..., 0])
     o = np.where(seen[..., None], obs, 0.0)
@@ -279,9 +279,7 @@ def _rms_on_plane(cams: np.ndarray, plane: np.ndarray, obs: np.ndarray) -> np.nd
 def _rms_reprojection(cams: np.ndarray, X: np.ndarray, obs: np.ndarray) -> np.ndarray:
     """(P,) RMS over the views that see it of each point's (P, 4) reprojection error against
     obs (M, P, 2) (NaN unseen); inf for a point projected to infinity."""
-    y = np.einsum("mij,pj->mpi", cams, X)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        e = np.sum((y[..., :2] / y[..., 2:3] - obs) ** 2, axis=-1)
+    e = np.sum((project(cams, X) - obs) ** 2, axis=-1)
     seen = np.isfinite(obs[..., 0])
     e = np.where(seen, np.nan_to_num(e, nan=np.inf), 0.0)
     return np.sqrt(e.sum(0) / np.maximum(seen.sum(0), 1))
