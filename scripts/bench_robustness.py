@@ -62,11 +62,12 @@ from benchlib import emit_table
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
-from recon.photos.random_scenes import KINDS, SCHEDULE  # noqa: E402
+from recon.photos.random_scenes import KINDS, MATCHABLE_AREA, MATCHABLE_INCIDENCE_DEG, SCHEDULE  # noqa: E402
 
 #: the first seed of the holdout range (a multiple of len(SCHEDULE): holdout scene i is of the
-#: same kind as scene i). 1 000 000 was run once (README) and its failures then looked at: spent.
-HOLDOUT_START = 2_000_000
+#: same kind as scene i). 1 000 000 was run once (README) and its failures then looked at: spent;
+#: 2 000 000 was run once (6e77916) and one of its refusals is of the kind fixed since: spent.
+HOLDOUT_START = 3_000_000
 #: bounds of a correct K: focal error (relative) and principal point error (px), issue 17
 FOCAL_BOUND = 0.01
 PRINCIPAL_POINT_BOUND_PX = 12.0
@@ -74,18 +75,12 @@ OUTCOMES = ("correct", "refused", "WRONG", "traceback", "timeout")
 REFUSAL = re.compile(r"^recon: error: (.*) \[([a-z0-9_]+)\]\s*$")
 
 
-#: a face of A (and its copy on B) can give pairs when it is seen in at least two views at an
-#: incidence of at most MATCHABLE_INCIDENCE_DEG (affine-invariant matching simulates tilts to
-#: about 80°; the renders' prints blur past 70°) and covers at least MATCHABLE_AREA of the image
-MATCHABLE_INCIDENCE_DEG = 70.0
-MATCHABLE_AREA = 0.005
-
-
 def matchable_faces(truth: dict) -> list[int] | None:
     """The faces k (0-5: the box's coordinate planes x=0, y=0, z=0, x=1, y=1, z=1 in the frame
     of its corners) whose print can be matched between A and B: each of the two copies seen in
-    two views or more (see MATCHABLE_INCIDENCE_DEG, MATCHABLE_AREA). Pairs on fewer than two
-    faces lie on one plane, which does not determine the 3-D map (ZWH05 needs points in general
+    two views or more (recon.photos.random_scenes.MATCHABLE_INCIDENCE_DEG: the sampler draws
+    solvable scenes so; scenes rendered before it did may not be). Pairs on fewer than two faces
+    lie on one plane, which does not determine the 3-D map (ZWH05 needs points in general
     position). None for scenes without boxes (vanishing)."""
     if "A_corners" not in truth or "B_corners" not in truth:
         return None
@@ -187,11 +182,23 @@ def k_errors(K: np.ndarray, K_true: np.ndarray) -> tuple[float, float]:
     return float(focal), float(np.linalg.norm(K[:2, 2] - K_true[:2, 2]))
 
 
+def sigma_scores(K: np.ndarray, K_true: np.ndarray, K_std: dict | None) -> dict | None:
+    """K's errors in units of recon's own σ (report.json ``K_std``): {fu, fv, u0, v0: (K - K_true) / σ},
+    or None without a finite positive σ for each."""
+    if not K_std:
+        return None
+    where = {"fu": (0, 0), "fv": (1, 1), "u0": (0, 2), "v0": (1, 2)}
+    sig = {k: K_std.get(k) for k in where}
+    if not all(isinstance(v, (int, float)) and np.isfinite(v) and v > 0 for v in sig.values()):
+        return None
+    return {k: round(float((K[i, j] - K_true[i, j]) / sig[k]), 2) for k, (i, j) in where.items()}
+
+
 def classify(summary: dict, run: dict, report: dict | None, K_true: np.ndarray) -> dict:
     """The outcome of one run (see the module's docstring) and what it is based on."""
     lines = [ln for ln in run["stderr"].splitlines() if ln.strip()]
     out = {"outcome": None, "reason": None, "message": None, "focal_error": None, "principal_point_error_px": None,
-           "K": None, "stderr_last_line": lines[-1] if lines else ""}
+           "K": None, "z": None, "stderr_last_line": lines[-1] if lines else ""}
     refusal = next((m for m in map(REFUSAL.match, reversed(lines)) if m), None)
     solve = summary["expect"] == "solve"
     if run["timed_out"]:
@@ -205,6 +212,7 @@ def classify(summary: dict, run: dict, report: dict | None, K_true: np.ndarray) 
         K = np.array(report["K"], float)
         out["K"] = K.tolist()
         out["focal_error"], out["principal_point_error_px"] = k_errors(K, K_true)
+        out["z"] = sigma_scores(K, K_true, report.get("K_std"))
         good = out["focal_error"] <= FOCAL_BOUND and out["principal_point_error_px"] <= PRINCIPAL_POINT_BOUND_PX
         out["outcome"] = "correct" if solve and good else "WRONG"
     else:  # exit 1 (an internal error said in one line), a signal, exit 0 without report.json
@@ -279,6 +287,12 @@ def table(records: list[dict]) -> list[str]:
                     f"{len(two)} ({100 * good / max(len(two), 1):.0f} %). In the other {len(solvable) - len(two)} "
                     f"every pair lies on one face in practice (correct {one['correct']}, refused "
                     f"{one['refused']}, WRONG {one['WRONG']}).")
+    z = np.abs([list(r["z"].values()) for r in solvable if r["outcome"] == "correct" and r.get("z")])
+    if len(z):
+        # |z| of a Gaussian: median 0.674, 95 % below 1.96: a σ that is right gives about those
+        rows.append(f"recon's σ of K on the {len(z)} correct results: |error| / σ over fu, fv, u0, v0 has median "
+                    f"{np.median(z):.2f} (0.67 if σ were exact), {100 * np.mean(z <= 1.96):.0f} % within 1.96 σ "
+                    f"(95 %), {100 * np.mean(z <= 3):.0f} % within 3 σ, largest {z.max():.1f}.")
     rows.append(f"recon's CPU time over all scenes: {sum(r['cpu_seconds'] for r in records) / 60:.0f} min (all "
                 "threads; on N idle cores the set takes about that over N).")
     return rows
@@ -370,9 +384,15 @@ def tabulate(paths: list[str], out: str, size) -> int:
                 by_seed[r["seed"]] = r
     records = [by_seed[k] for k in sorted(by_seed)]
     for r in records:
+        with open(os.path.join(r["scene"], "ground_truth.json")) as f:
+            truth = json.load(f)
         if "matchable_faces" not in r:
-            with open(os.path.join(r["scene"], "ground_truth.json")) as f:
-                r["matchable_faces"] = matchable_faces(json.load(f))
+            r["matchable_faces"] = matchable_faces(truth)
+        scenes, size_dir = os.path.split(os.path.dirname(r["scene"]))  # OUT/scenes/WxH/seed-N
+        report = os.path.join(os.path.dirname(scenes), "runs", size_dir, os.path.basename(r["scene"]), "report.json")
+        if r.get("z") is None and r.get("K") and os.path.exists(report):  # records from before the σ scores
+            with open(report) as f:
+                r["z"] = sigma_scores(np.array(r["K"], float), np.array(truth["K"], float), json.load(f).get("K_std"))
     os.makedirs(out, exist_ok=True)
     write_records(records, out, "-combined")
     title = f"Robustness benchmark, {len(records)} scenes (seeds {records[0]['seed']}-{records[-1]['seed']}), " \

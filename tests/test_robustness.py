@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from recon.photos.labels import load_labels
-from recon.photos.random_scenes import KINDS, SCHEDULE, face_visibility, hull_px, scene_spec
-from recon.photos.render import distort_points, project
+from recon.photos.random_scenes import KINDS, OPPOSITE, SCHEDULE, face_visibility, hull_px, scene_spec
+from recon.photos.render import FACES, distort_points, project
 from recon.photos.render_random import render_scene
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -81,6 +81,17 @@ def test_scene_is_its_seed_and_holds_its_premise(seed):
             assert pitch >= 0.25 * dims.mean()
     shared = spec.parameters["shared_faces"]
     assert (shared == [1]) if kind == "one_plane" else len(shared) >= 2
+    for f in shared:  # each shared face: in two views or more of each copy, ≤ 70° from its normal
+        for box in (A, B):
+            face = box.corners[list(FACES[f])]
+            n = np.cross(face[1] - face[0], face[3] - face[0]) * (-1.0 if box.mirrored else 1.0)
+            seen = 0
+            for R, t in spec.poses:
+                d = -R.T @ t - face.mean(0)
+                seen += n @ d >= np.cos(np.radians(70.0)) * np.linalg.norm(n) * np.linalg.norm(d)
+            assert seen >= 2, (f, seen)
+    if kind != "one_plane":  # and two of them adjacent: the pairs span 3-D
+        assert any(OPPOSITE[f] != g for f in shared for g in shared if f != g)
 
 
 def test_rendered_scene_is_what_a_user_gives_recon(tmp_path):

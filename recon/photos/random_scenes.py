@@ -14,9 +14,10 @@ table, and the expected outcome (:data:`KINDS`):
 :func:`scene_spec` draws the scene of a seed and kind; :mod:`recon.photos.render_random`
 renders it. Every choice comes from ``numpy.random.default_rng(seed)``: scene i of the
 benchmark is the same on every machine. A layout that breaks a kind's premise (an object out
-of frame, the two outlines overlapping, fewer than two faces shared by A and B in two views
-each) is drawn again from the same stream, so what a seed gives is decided by the sampling
-alone.
+of frame, the two outlines overlapping, fewer than two adjacent faces that A and B both show
+in two views each, seen at most 70° from their normal and large enough to match:
+:data:`MATCHABLE_INCIDENCE_DEG`) is drawn again from the same stream, so what a seed gives is
+decided by the sampling alone.
 """
 
 from __future__ import annotations
@@ -219,10 +220,36 @@ def face_visibility(box: Box, R, t, min_cos: float = 0.25) -> np.ndarray:
     return out
 
 
-def _shared_faces(a: Box, b: Box, poses_a, poses_b) -> set:
-    """Faces f whose print shows on A in two views or more and on B in two views or more."""
-    va = sum(face_visibility(a, R, t) for R, t in poses_a)
-    vb = sum(face_visibility(b, R, t) for R, t in poses_b)
+#: a face can give pairs in a view when it is seen at an incidence of at most
+#: MATCHABLE_INCIDENCE_DEG (affine-invariant matching simulates tilts to about 80°; the renders'
+#: prints blur past 70°) and its image covers at least MATCHABLE_AREA of the image with its
+#: centre inside it. A solvable scene needs two adjacent faces that A and B both show so in two
+#: views or more: pairs on one face lie on one plane, which does not determine the 3-D map.
+MATCHABLE_INCIDENCE_DEG = 70.0
+MATCHABLE_AREA = 0.005
+
+
+def matchable_faces_in_view(box: Box, R, t, K, k1, size) -> np.ndarray:
+    """(6,) bool, FACES order: the faces of ``box`` that can give pairs in the view (R, t) with
+    camera K (3, 3), distortion k1, image ``size`` (width, height) (see MATCHABLE_INCIDENCE_DEG)."""
+    W, H = size
+    facing = face_visibility(box, R, t, min_cos=float(np.cos(np.radians(MATCHABLE_INCIDENCE_DEG))))
+    out = np.zeros(6, bool)
+    for f, face in enumerate(FACES):
+        if not facing[f]:
+            continue
+        q, z = _pixels(K, R, t, k1, box.corners[list(face)])
+        area = 0.5 * abs(q[:, 0] @ np.roll(q[:, 1], 1) - q[:, 1] @ np.roll(q[:, 0], 1))
+        c = q.mean(0)
+        out[f] = bool((z > 0).all() and area >= MATCHABLE_AREA * W * H and 0 <= c[0] < W and 0 <= c[1] < H)
+    return out
+
+
+def _shared_faces(a: Box, b: Box, poses_a, poses_b, K, k1, size) -> set:
+    """Faces f whose print A shows in two views or more and B in two views or more, each such
+    that it can give pairs (:func:`matchable_faces_in_view`)."""
+    va = sum(matchable_faces_in_view(a, R, t, K, k1, size) for R, t in poses_a)
+    vb = sum(matchable_faces_in_view(b, R, t, K, k1, size) for R, t in poses_b)
     return {f for f in range(6) if va[f] >= 2 and vb[f] >= 2 and a.prints[f] and b.prints[f]}
 
 
@@ -429,7 +456,7 @@ def _pair_scene(rng, seed: int, kind: str, size) -> SceneSpec:
                        (0.45, 0.95))
         if poses is None:
             continue
-        shared = _shared_faces(a, b, poses, poses)
+        shared = _shared_faces(a, b, poses, poses, K, k1, size)
         if kind == "one_plane":
             ok = TOP in shared
         else:  # the pairs of the true map span 3-D; issue_top_pairs: and the top faces show
@@ -464,7 +491,7 @@ def _mirror_scene(rng, seed: int, kind: str, size) -> SceneSpec:
         towards = np.array([0.0, -1.0, 0.0]) - 0.7 * normal  # in front, on the box's side
         poses = _views(rng, K, k1, size, [[a.corners, b.corners]], n, float(np.arctan2(towards[1], towards[0])),
                        rng.uniform(0.4, 0.9), (0.45, 0.9), fits=lambda C: normal @ C < d - 0.05)
-        if poses is not None and _two_adjacent(shared := _shared_faces(a, b, poses, poses)):
+        if poses is not None and _two_adjacent(shared := _shared_faces(a, b, poses, poses, K, k1, size)):
             break
     else:
         raise RuntimeError(f"seed {seed}: no mirror layout found")
@@ -505,7 +532,7 @@ def _moving_scene(rng, seed: int, kind: str, size) -> SceneSpec:
         a, b = Box(A, prints), Box(B, prints)
         poses = _views(rng, K, k1, size, [[A], [B]], n, -np.pi / 2 + rng.uniform(-0.4, 0.4), rng.uniform(0.3, 0.6),
                        (0.45, 0.9))
-        if poses is not None and _two_adjacent(shared := _shared_faces(a, b, poses, poses)):
+        if poses is not None and _two_adjacent(shared := _shared_faces(a, b, poses, poses, K, k1, size)):
             break
     else:
         raise RuntimeError(f"seed {seed}: no {kind} layout found")
