@@ -3,8 +3,8 @@
 Ĥ_P = μ H⁻¹ A H: its transpose has the plane at infinity π^qa as an eigenvector of a positive
 real eigenvalue (Proposition 1); which eigenvector is settled by Propositions 2 and 3, by the
 modulus constraint on the induced infinite homographies, by the fit of one absolute conic, or by
-points known to be at infinity; an eigenvalue whose eigenspace is more than a line is refused, or
-(pure reflection or translation, 4+ views) searched.
+points known to be at infinity; an eigenvalue whose eigenspace is more than a line (pure
+reflection or translation, planar motion) is refused, or with four views or more searched.
 """
 
 from __future__ import annotations
@@ -54,6 +54,11 @@ class PlaneTolerances:
     pair_tol : float
         Two eigenvalues closer than pair_tol · max|λ| are treated as one split double
         eigenvalue (Euclidean motion; DESIGN.md Lemma).
+    double_tol : float
+        The eigenspace test below applies only when another eigenvalue lies within double_tol ·
+        max|λ| of the chosen one (else λ is simple and its eigenspace a line). A planar motion's
+        double root splits by about 0.0045 per px of noise on the paper's scene (0.0005-0.0012
+        on rendered photos); a similarity with s 1.1 keeps its s and 1 about 0.1 apart.
     planar_tol : float
         At the chosen λ, a third (second) singular value of Ĥᵀ - λI below planar_tol times the
         largest means a 2-D (3-D) eigenspace: planar motion (pure translation or mirror). 0.01
@@ -66,12 +71,13 @@ class PlaneTolerances:
         differ more than this; they are then told apart by how well one image of the absolute
         conic fits all views.
     min_search_views : int
-        Views from which a 3-D eigenspace is searched instead of refused.
+        Views from which an eigenspace of more than a line is searched instead of refused.
     """
 
     imag_tol: float = 1e-3
     near_real_tol: float = 0.25
     pair_tol: float = 0.25
+    double_tol: float = 0.05
     planar_tol: float = 1e-2
     same_plane_cos: float = 0.999
     distinct_plane_cos: float = 0.99
@@ -134,9 +140,11 @@ def plane_at_infinity_from_homography3d(
         All points of the quasi-affine frame. With them and ``min_search_views`` views or more,
         a chosen eigenvalue with a 3-D eigenspace (a pure reflection, as in a plane mirror, or a
         pure translation; for a reflection, one whose third direction noise has lifted so that
-        it reads as 2-D) is not refused: the plane at infinity is searched inside that
-        eigenspace (a 2-parameter family) for the plane that leaves every point on one side
-        and best satisfies the modulus constraint of every view (rule
+        it reads as 2-D) or a 2-D one (a planar motion, or a general affine map whose linear part
+        has a real eigenvalue close to the plane at infinity's) is not refused: the plane at
+        infinity is searched inside that eigenspace (a 2- or 1-parameter family of planes, the
+        modulus constraint of M - 1 views over-determining it) for the plane that leaves every
+        point on one side and best satisfies the modulus constraint of every view (rule
         ``eigenspace_modulus_search``). Refused as ambiguous when a second, distinct plane
         does almost as well.
     tolerances : PlaneTolerances
@@ -307,13 +315,9 @@ def _check_eigenspace(eig: _Eigen, chosen: dict, cameras: np.ndarray, ambiguous:
                       points_at_infinity, pair_points, frame_points, intrinsics: str,
                       tol: PlaneTolerances) -> dict | None:
     """Refuse, never guess, when the chosen eigenvalue's eigenspace is more than a line; with
-    enough views search a 3-D one instead (the search's result, its ``chosen`` candidate among
+    enough views search it instead (the search's result, its ``chosen`` candidate among
     them, or None); raise ``ambiguous`` otherwise."""
     lam = eig.lam
-    # Only a multiple eigenvalue can have such an eigenspace: a simple one (no other eigenvalue
-    # within pair_tol of it) has a 1-D eigenspace whatever the singular values of Ĥᵀ - λI say,
-    # and for a general affine A (not normal) those can be small without any second eigenvector.
-    multiple = int(np.sum(np.abs(lam - chosen["eigenvalue"]) <= tol.pair_tol * np.abs(lam).max())) >= 2
     sv = _eigenspace_singular_values(eig.H, chosen, eig.Ht, pair_points)
     # A reflection's eigenvalues are (-1, 1, 1, 1) up to scale: with noise its 3-D eigenspace
     # can read as 2-D (one of its three small singular values lifts first): not a planar motion.
@@ -321,10 +325,20 @@ def _check_eigenspace(eig: _Eigen, chosen: dict, cameras: np.ndarray, ambiguous:
     reflection = bool(np.any(real & (lam.real * chosen["eigenvalue"] < 0)))
     span = sv[2] / sv[0] if reflection else sv[1] / sv[0]
     planar_tol = tol.planar_tol
-    if (multiple and points_at_infinity is None and span < planar_tol and frame_points is not None
+    # Only a multiple eigenvalue can have such an eigenspace: a simple one has a 1-D eigenspace
+    # whatever the singular values of Ĥᵀ - λI say, and for a general affine A (not normal) those
+    # can be small without any second eigenvector. A 2-D eigenspace (planar motion) needs another
+    # eigenvalue within double_tol; a 3-D one or a reflection's, within pair_tol as before.
+    near = int(np.sum(np.abs(lam - chosen["eigenvalue"]) <= (
+        tol.pair_tol if reflection or sv[1] / sv[0] < planar_tol else tol.double_tol) * np.abs(lam).max()))
+    multiple = near >= 2
+    # the eigenspace's dimension when it is more than a line: 3 (reflection, translation), 2
+    # (planar motion, or a real eigenvalue of the linear part close to the plane's)
+    dim = 3 if span < planar_tol else 2 if sv[2] / sv[0] < planar_tol else 1
+    if (multiple and points_at_infinity is None and dim > 1 and frame_points is not None
             and len(cameras) >= tol.min_search_views):
         searched = _search_eigenspace(eig.Ht, eig.T, chosen["eigenvalue"], cameras, frame_points, intrinsics,
-                                      tol.same_plane_cos)
+                                      tol.same_plane_cos, dim=dim)
         searched["chosen"] = {
             "eigenvalue": chosen["eigenvalue"], "kind": "eigenspace", "plane": searched["plane"],
             "modulus": searched["modulus"], "sigma_ratio": float(sv[1] / sv[0]), "members": [],
@@ -347,20 +361,21 @@ def _check_eigenspace(eig: _Eigen, chosen: dict, cameras: np.ndarray, ambiguous:
             "planar_motion",
             "The 3-D homography between the groups has a double eigenvalue with a two-dimensional "
             "eigenspace: the object moved in a plane (translation orthogonal to the rotation axis), so "
-            "the plane at infinity is not determined (ZWH05 Prop. 2). Photograph a motion with a "
-            "component along the rotation axis.",
+            "the plane at infinity is not determined by the homography (ZWH05 Prop. 2). With "
+            f"{tol.min_search_views} or more views recon searches that pencil of planes with the modulus "
+            "constraint; add views, or photograph a motion with a component along the rotation axis.",
         )
     return None
 
 
-def _search_eigenspace(Ht, T, value, cameras, frame_points, intrinsics, same_plane_cos,
+def _search_eigenspace(Ht, T, value, cameras, frame_points, intrinsics, same_plane_cos, dim: int = 3,
                        grid: int = 800, outlier_fraction: float = 0.01) -> dict:
-    """The plane at infinity inside the 3-D eigenspace of Ĥᵀ at ``value`` (normalised frame Ht,
-    conditioning T): the points on one side (but ``outlier_fraction`` of them, wrong tracks
-    triangulated behind a camera), least modulus residuals over all views."""
+    """The plane at infinity inside the ``dim``-D (2 or 3) eigenspace of Ĥᵀ at ``value``
+    (normalised frame Ht, conditioning T): the points on one side (but ``outlier_fraction`` of
+    them, wrong tracks triangulated behind a camera), least modulus residuals over all views."""
     from scipy.optimize import minimize
 
-    E = np.linalg.svd(Ht - value * np.eye(4))[2][-3:].T  # (4, 3) basis of the eigenspace
+    E = np.linalg.svd(Ht - value * np.eye(4))[2][-dim:].T  # (4, dim) basis of the eigenspace
     X = frame_points[np.abs(frame_points[:, 3]) > 1e-12]
 
     def plane_of(c):
@@ -378,10 +393,13 @@ def _search_eigenspace(Ht, T, value, cameras, frame_points, intrinsics, same_pla
             return 1.0 + outside
         return float(np.mean(modulus_residuals(cameras, p) ** 2))
 
-    k = np.arange(grid) + 0.5  # a Fibonacci half-sphere: c and -c are one plane
-    z = k / grid
-    phi = np.pi * (1 + 5**0.5) * k
-    C = np.stack([np.sqrt(1 - z**2) * np.cos(phi), np.sqrt(1 - z**2) * np.sin(phi), z], axis=1)
+    k = np.arange(grid) + 0.5  # a half-circle or a Fibonacci half-sphere: c and -c are one plane
+    if dim == 2:
+        C = np.stack([np.cos(np.pi * k / grid), np.sin(np.pi * k / grid)], axis=1)
+    else:
+        z = k / grid
+        phi = np.pi * (1 + 5**0.5) * k
+        C = np.stack([np.sqrt(1 - z**2) * np.cos(phi), np.sqrt(1 - z**2) * np.sin(phi), z], axis=1)
     costs = np.array([cost(c) for c in C])
     found = []
     for idx in np.argsort(costs)[:12]:
@@ -395,9 +413,9 @@ def _search_eigenspace(Ht, T, value, cameras, frame_points, intrinsics, same_pla
     if not found:
         raise ReconError(
             "plane_at_infinity_undetermined",
-            "The 3-D homography fixes a whole family of planes (a pure reflection or translation), and "
-            "no plane of that family leaves every reconstructed point on one side: the data are "
-            "inconsistent (outliers) or too few.",
+            "The 3-D homography fixes a whole family of planes (a pure reflection or translation, or a "
+            "planar motion), and no plane of that family leaves every reconstructed point on one side: "
+            "the data are inconsistent (outliers) or too few.",
         )
     found.sort(key=lambda f: f["cost"])
     best = found[0]
@@ -407,8 +425,8 @@ def _search_eigenspace(Ht, T, value, cameras, frame_points, intrinsics, same_pla
         if min(sa, sb) * 2.0 > max(sa, sb):
             raise ReconError(
                 "plane_at_infinity_ambiguous",
-                "The 3-D homography fixes a whole family of planes (a pure reflection or translation) and "
-                f"two planes in it satisfy the modulus constraint about as well ({a['cost']:.3g}, "
+                "The 3-D homography fixes a whole family of planes (a pure reflection or translation, or a "
+                f"planar motion) and two planes in it satisfy the modulus constraint about as well ({a['cost']:.3g}, "
                 f"{b['cost']:.3g}): add views, or photograph objects related by a rotation as well.",
             )
         best = a if sa <= sb else b

@@ -18,6 +18,13 @@ def _run(scene, obs=None, **kw):
     )
 
 
+def _assert_within_sigmas(res, K, k: float) -> None:
+    """fu, fv, u0 and v0 of the result within ``k`` of its own 1 σ of the true K (3, 3)."""
+    std = res.diagnostics["metric"]["intrinsics_std"]
+    for name, (i, j) in {"fu": (0, 0), "fv": (1, 1), "u0": (0, 2), "v0": (1, 2)}.items():
+        assert abs(res.K[i, j] - K[i, j]) <= k * std[name], (name, res.K[i, j], K[i, j], std[name])
+
+
 class TestScenarios:
     def test_exact_data_recovers_K(self, paper_scene):
         res = _run(paper_scene)
@@ -434,6 +441,38 @@ def test_a_simple_eigenvalue_is_never_taken_for_planar_motion():
     res = _run(scene)
     assert res.diagnostics["affine"]["rule"] == "unique_positive_real"
     np.testing.assert_allclose(res.K, scene.K, atol=EXACT_K_TOL * 1e3)
+
+
+@pytest.mark.parametrize("kind", ["planar", "affine"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_two_dimensional_eigenspace_is_searched_from_five_views(kind, seed):
+    """A double eigenvalue at the plane at infinity's with a 2-D eigenspace (a planar motion,
+    or an affine map with a real eigenvalue 1 and no translation along its fixed planes' normal)
+    leaves a pencil of planes: with three views that is refused (test_planar_motion), with five
+    the modulus constraint of four view pairs picks the plane at infinity in it. Exact data give
+    K to the exact-data tolerance; 0.5 px noise gives K within 4 of its own σ per entry (a
+    correct σ is exceeded so with probability 6e-5)."""
+    from tests.scenes import two_d_eigenspace_scene
+
+    scene = two_d_eigenspace_scene(kind, 5, rng=seed)
+    res = _run(scene)
+    assert res.diagnostics["affine"]["rule"] == "eigenspace_modulus_search"
+    np.testing.assert_allclose(res.K, scene.K, atol=EXACT_K_TOL * 1e3)
+    _assert_within_sigmas(_run(scene, noisy(scene, 0.5)), scene.K, 4.0)
+
+
+@pytest.mark.parametrize("seed", [1, 6, 9])
+def test_a_similarity_close_to_rigid_is_not_a_planar_motion(seed):
+    """Three views of a copy 1.12 times the size, turned about a random axis: the plane at
+    infinity's eigenvalue and the similarity's are 0.11 apart, far more than noise splits a
+    planar motion's double root (0.0045 per px), so the eigenvalue is simple. These seeds were
+    refused as planar_motion when any eigenvalue within 0.25 counted as a double root. Exact
+    data give K to the exact-data tolerance, 1 px noise K within 4 of its own σ per entry."""
+    from tests.scenes import scaled_rotation_scene
+
+    scene = scaled_rotation_scene(1.12, rng=seed)
+    np.testing.assert_allclose(_run(scene).K, scene.K, atol=EXACT_K_TOL * 1e3)
+    _assert_within_sigmas(_run(scene, noisy(scene, 1.0)), scene.K, 4.0)
 
 
 def test_points_seen_in_one_view_are_dropped_not_refused():
