@@ -382,6 +382,39 @@ def test_restarts_only_for_refusals_a_ransac_draw_can_cause():
     assert e.value.reason == "bad_index" and seeds == [0]
 
 
+def test_a_result_short_only_of_agreeing_pairs_is_rescued_by_what_it_predicts():
+    """Every stream refused as implausible: a result that failed pair_inliers alone goes to the
+    rescue (the pairs it predicts, solved and self-checked again); one that failed another check
+    too never does, and a rescue that refuses leaves the first refusal standing."""
+    from recon.photos.solve import Implausible, solve_with_restarts
+
+    def implausible(*failed):
+        def solve(corr, seed):
+            raise Implausible(f"seed {seed}", f"result {seed}", failed)
+        return solve
+
+    handed = []
+
+    def rescue(res):
+        handed.append(res)
+        return "rescued"
+
+    got = solve_with_restarts(implausible("pair_inliers"), None, rescue=rescue)
+    assert got == ("rescued", ["implausible_calibration"] * 3 + ["solved_from_predicted_pairs"])
+    assert handed == ["result 0"]
+    handed.clear()
+    with pytest.raises(Implausible) as e:
+        solve_with_restarts(implausible("pair_inliers", "rms_ratio"), None, rescue=rescue)
+    assert handed == [] and e.value.message == "seed 0"
+
+    def refusing(res):
+        raise ReconError("implausible_calibration", "predicted pairs implausible too")
+
+    with pytest.raises(Implausible) as e:
+        solve_with_restarts(implausible("pair_inliers"), None, rescue=refusing)
+    assert e.value.message == "seed 0"
+
+
 def test_intrinsics_hint_only_for_a_general_k_unlike_a_camera():
     from recon.photos.solve import intrinsics_hint
 

@@ -81,9 +81,24 @@ def solve_scene(sc: ScenarioInputs, labels, size: tuple, *, intrinsics: str | No
     model = intrinsics or ("general" if len(sc.names) >= 3 else "square_pixels")
     solve = _solver(inp, sc.faces, labels.scenario, size, model, principal_point)
     extra = dict(sc.diagnostics)
-    res, extra["attempts"] = solve_with_restarts(solve, inp.pairs, accept_implausible=accept_implausible)
-    corr = inp.pairs
-    if labels.scenario in GUIDED_SCENARIOS:
+    guided = labels.scenario in GUIDED_SCENARIOS
+    rescued = {}
+
+    def rescue(first):
+        """The result the pairs that ``first`` predicts give, when it passes the self-check."""
+        second, corr, diag = guided_round(first, solve, inp.observations, inp.pairs, inp.num_manual, sc.names,
+                                          labels, force=True)
+        if not diag["used"]:
+            raise ReconError("implausible_calibration", "the predicted pairs gave no plausible result")
+        rescued.update(corr=corr, diag={**diag, "rescued_implausible": True})
+        return second
+
+    res, extra["attempts"] = solve_with_restarts(solve, inp.pairs, accept_implausible=accept_implausible,
+                                                 rescue=rescue if guided else None)
+    corr = rescued.get("corr", inp.pairs)
+    if rescued:
+        extra["guided_pairs"] = rescued["diag"]
+    elif guided:
         res, corr, extra["guided_pairs"] = guided_round(res, solve, inp.observations, corr, inp.num_manual,
                                                         sc.names, labels)
     check = _self_check(res, inp.observations, size, labels.scenario)
@@ -156,11 +171,12 @@ def manual_pairs(labels, view: dict, observations: np.ndarray):
 
 class Implausible(ReconError):
     """``implausible_calibration``: a result that fails the self-check, kept in ``result`` for
-    a caller that accepts it anyway."""
+    a caller that accepts it anyway; ``failed`` the names of the checks it failed."""
 
-    def __init__(self, message: str, result):
+    def __init__(self, message: str, result, failed: tuple = ()):
         super().__init__("implausible_calibration", message)
         self.result = result
+        self.failed = tuple(failed)
 
 
 def _self_check(res, observations: np.ndarray, size: tuple, scenario: str):
@@ -186,7 +202,8 @@ def _solver(inp: EngineInputs, faces: list, scenario: str, size: tuple, model: s
                 f"The result fails the self-check ({check.summary()}): no real camera gives it, so the pairs "
                 "or the plane at infinity are probably wrong. Check that A and B outline matching objects "
                 "and that manual pairs join the same points, add views or pairs on more faces, or pass "
-                "--accept-implausible to write it anyway (with the warnings in the report).", res)
+                "--accept-implausible to write it anyway (with the warnings in the report).", res,
+                tuple(c.name for c in check.failed))
         return res
 
     def _engine(pairs, seed, reuse):
@@ -204,14 +221,18 @@ def _solver(inp: EngineInputs, faces: list, scenario: str, size: tuple, model: s
     return solve
 
 
-def solve_with_restarts(solve, corr: np.ndarray, *, accept_implausible: bool = False):
+def solve_with_restarts(solve, corr: np.ndarray, *, accept_implausible: bool = False, rescue=None):
     """``solve(corr, seed)`` for seeds 0, 1, ... until one is not refused for one of
     ``RETRY_REASONS`` (RANSAC restarts: on a thin scene one random stream in three can settle on
     a wrong 3-D homography that the engine's checks then refuse). Raises the first refusal when
-    every attempt is refused, except that with ``accept_implausible`` the last result refused as
-    implausible (:class:`Implausible`) is returned then. Returns (result, [reason refused or
-    "solved" per attempt])."""
-    tried, first, implausible = [], None, None
+    every attempt is refused, except that
+    - with ``rescue``, a result refused as implausible for too few agreeing pairs alone (the
+      check ``pair_inliers``) is handed to ``rescue(result)``, which returns a result that
+      passes the whole self-check or raises a ReconError (see :func:`predicted_pairs_rescue`);
+    - with ``accept_implausible`` the last result refused as implausible
+      (:class:`Implausible`) is returned then.
+    Returns (result, [reason refused or "solved" per attempt])."""
+    tried, first, implausible, few_pairs = [], None, None, None
     for seed in range(ATTEMPTS):
         try:
             res = solve(corr, seed)
@@ -222,25 +243,42 @@ def solve_with_restarts(solve, corr: np.ndarray, *, accept_implausible: bool = F
             tried.append(e.reason)
             if isinstance(e, Implausible):
                 implausible = e.result
+                if e.failed == ("pair_inliers",) and few_pairs is None:
+                    few_pairs = e.result
             if seed + 1 < ATTEMPTS:
                 say(f"reconstruct: refused ({e.reason}) with random stream {seed}, trying another ...")
             continue
         return res, [*tried, "solved"]
+    if rescue is not None and few_pairs is not None:
+        try:
+            return rescue(few_pairs), [*tried, "solved_from_predicted_pairs"]
+        except ReconError as e:
+            tried.append(f"rescue: {e.reason}")
     if accept_implausible and implausible is not None:
         return implausible, [*tried, "accepted_implausible"]
     raise first
 
 
-def guided_round(res, solve, obs: np.ndarray, corr: np.ndarray, num_manual: int, names: list, labels):
+def guided_round(res, solve, obs: np.ndarray, corr: np.ndarray, num_manual: int, names: list, labels, *,
+                 force: bool = False):
     """A second solve with the pairs the first one predicts (:func:`recon.photos.pairs.guided_pairs`).
 
-    Runs when the first round kept fewer than ``GUIDED_BELOW`` pairs; the second result is kept
-    when it succeeds and keeps more pairs. Manual pairs (the last ``num_manual`` rows of ``corr``
-    (P, 2)) stay in. Returns (result, its correspondences (P', 2), diagnostics).
+    Runs when the first round kept fewer than ``GUIDED_BELOW`` pairs (or ``force``); the second
+    result is kept when it succeeds (``solve`` self-checks it) and keeps more pairs. Manual pairs
+    (the last ``num_manual`` rows of ``corr`` (P, 2)) stay in. Returns (result, its
+    correspondences (P', 2), diagnostics).
+
+    With ``force`` it also rescues a first result refused only for too few agreeing pairs (under
+    30 % of them: :mod:`recon.selfcheck`), as a repeated print gives: pairs that look alike join
+    a face of A to each face of B that carries its print, and one 3-D map can agree with only
+    one of those. The first result is then kept only through the second, which must predict
+    more pairs than the first had agreeing (each within 3 px of its prediction in two views or
+    more, one-to-one) and pass the whole self-check on them: a coincidental 3-D map predicts
+    few.
     """
     first = int(res.affine.inliers.sum())
     diag = {"first_round_pairs": int(len(corr)), "first_round_inliers": first, "used": False}
-    if first >= GUIDED_BELOW:
+    if first >= GUIDED_BELOW and not force:
         return res, corr, diag
     guided = _predicted_pairs(res, obs, names, labels)
     diag["pairs"] = int(len(guided))
