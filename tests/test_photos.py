@@ -415,6 +415,49 @@ def test_a_result_short_only_of_agreeing_pairs_is_rescued_by_what_it_predicts():
     assert e.value.message == "seed 0"
 
 
+def test_a_general_k_unlike_a_camera_is_solved_again_with_square_pixels_unless_chosen():
+    """The default general K with a skew of 0.6 % of fu (the views do not fix it) is solved again
+    with square pixels and that result kept; not when the user chose general, nor when the
+    general K looks like a camera's; a refused second solve, or one that reprojects worse, keeps
+    the first with its hint."""
+    from types import SimpleNamespace
+
+    from recon.photos.solve import with_square_pixels_fallback
+
+    skewed = np.array([[1800.0, 10.8, 800], [0, 1802.5, 600], [0, 0, 1]])
+    camera = np.array([[1800.0, 0.0, 800], [0, 1800.0, 600], [0, 0, 1]])
+    calls = []
+
+    def solving(K_general, refuse_square=False, square_rms=0.31):
+        def solve_model(model):
+            calls.append(model)
+            if model == "square_pixels" and refuse_square:
+                raise ReconError("metric_upgrade_failed", "no")
+            rms = 0.3 if model == "general" else square_rms
+            return SimpleNamespace(K=K_general if model == "general" else camera,
+                                   diagnostics={"metric": {"rms_px": rms}}), model, {}
+        return solve_model
+
+    res, corr, extra, model, hint = with_square_pixels_fallback(solving(skewed), "general", chosen=False)
+    assert calls == ["general", "square_pixels"] and model == "square_pixels" and hint is None
+    assert corr == "square_pixels" and extra["intrinsics_fallback"]["used"]
+    assert extra["intrinsics_fallback"]["general_K"] == skewed.tolist()
+    calls.clear()
+    res, _, extra, model, hint = with_square_pixels_fallback(solving(skewed), "general", chosen=True)
+    assert calls == ["general"] and model == "general" and "square_pixels" in hint and not extra
+    calls.clear()
+    res, _, extra, model, hint = with_square_pixels_fallback(solving(camera), "general", chosen=False)
+    assert calls == ["general"] and model == "general" and hint is None
+    calls.clear()
+    res, _, extra, model, hint = with_square_pixels_fallback(solving(skewed, True), "general", chosen=False)
+    assert calls == ["general", "square_pixels"] and model == "general" and res.K is skewed
+    assert extra["intrinsics_fallback"] == {"from": "general", "general_K": skewed.tolist(), "general_rms_px": 0.3,
+                                            "hint": hint, "used": False, "refused": "metric_upgrade_failed"}
+    # non-square pixels: square ones reproject at 0.6 px where the general K does at 0.3 px
+    res, _, extra, model, hint = with_square_pixels_fallback(solving(skewed, square_rms=0.6), "general", chosen=False)
+    assert model == "general" and res.K is skewed and hint and not extra["intrinsics_fallback"]["used"]
+
+
 def test_intrinsics_hint_only_for_a_general_k_unlike_a_camera():
     from recon.photos.solve import intrinsics_hint
 

@@ -25,6 +25,9 @@ RETRY_REASONS = ("metric_upgrade_failed", "planar_motion", "plane_at_infinity_am
                  "plane_at_infinity_undetermined", "conic_not_positive_definite", "no_acceptable_model",
                  "coplanar_group", "too_few_correspondences", "implausible_calibration")
 GUIDED_SCENARIOS = ("similar", "affine", "mirror")  # pairs from descriptors; a second round can add more
+#: the square-pixel solve replaces a general K unlike a camera's when it reprojects within this
+#: factor and slack of the general one's RMS (one parameter less changes an RMS by noise alone)
+SQUARE_FIT_FACTOR, SQUARE_FIT_SLACK_PX = 1.25, 0.05
 GUIDED_BELOW = 300  # inlier pairs of the first round under which the second round runs
 #: fewest A/B pairs the engine is given (its 3-D homography needs five)
 MIN_PAIRS = 5
@@ -75,10 +78,79 @@ def solve_scene(sc: ScenarioInputs, labels, size: tuple, *, intrinsics: str | No
     Every result is held against :func:`recon.selfcheck.self_check` before it is kept: one that
     fails it counts as a refusal (``implausible_calibration``, another random stream is tried),
     unless ``accept_implausible``, which keeps the last such result when no stream gives a
-    plausible one. ``diagnostics["self_check"]`` holds the kept result's checks."""
+    plausible one. ``diagnostics["self_check"]`` holds the kept result's checks.
+
+    When the user gave no model and the default general K looks unlike a camera's
+    (:func:`intrinsics_hint`: the views do not fix its aspect and skew, as with rotations about
+    one axis), the scene is solved again with square pixels, the model of digital cameras, and
+    that result is kept if it is not refused (``diagnostics["intrinsics_fallback"]``): the
+    general K's free aspect and skew also move its focal length (a benchmark scene: 1.5 % off,
+    11 of its own σ)."""
     inp = engine_inputs(sc, labels)
     say(f"reconstruct: {sc.observations.shape[1]} tracks, {len(inp.pairs)} A/B pairs, stratified ...")
     model = intrinsics or ("general" if len(sc.names) >= 3 else "square_pixels")
+    res, corr, extra, model, hint = with_square_pixels_fallback(
+        lambda m: _solve_model(inp, sc, labels, size, m, principal_point, accept_implausible), model,
+        chosen=intrinsics is not None)
+    check = _self_check(res, inp.observations, size, labels.scenario)
+    extra["self_check"] = check.as_json()
+    if not check.ok:  # kept only with accept_implausible: say so loudly
+        extra["warnings"] = [f"the result fails the self-check: {check.summary()}; written because of "
+                             "--accept-implausible"]
+        say(f"reconstruct: WARNING: {extra['warnings'][0]}")
+    extra["manual_pairs"] = manual_pair_residuals(res, inp.observations, corr, inp.num_manual, sc.names)
+    for m in extra["manual_pairs"]:
+        if not m["inlier"]:
+            worst = max(m["errors_px"], key=m["errors_px"].get) if m["errors_px"] else None
+            where = f": its B point in {worst} is {m['errors_px'][worst]:.1f} px from where A maps it" if worst else ""
+            say(f"reconstruct: manual pair {m['pair']} is an outlier of the final model{where}; check its clicks")
+    if hint:
+        say(f"reconstruct: {hint}")
+        extra["intrinsics_hint"] = hint
+    diagnostics = dict(res.diagnostics, faces={  # the planar faces the span check used
+        "num_faces": len(sc.faces), "face_sizes": [int(len(f)) for f in sc.faces]},
+        pure_translation=pure_translation(res, inp.observations, sc.faces, sc.names), **extra)
+    return Solution(res, sc.names, size, labels.scenario, model, inp.observations, corr, sc.keypoint,
+                    observations_used(res, inp.observations), diagnostics)
+
+
+def with_square_pixels_fallback(solve_model, model: str, *, chosen: bool):
+    """``solve_model(model)`` -> (result, correspondences, diagnostics); then, unless the user
+    ``chosen`` the model, once more with square pixels when the general K looks unlike a camera's
+    (:func:`intrinsics_hint`), keeping that second result unless it is refused or reprojects
+    worse (:data:`SQUARE_FIT_FACTOR`). Returns (result,
+    correspondences, diagnostics with ``intrinsics_fallback`` when tried, the model kept, the
+    hint to show or None)."""
+    res, corr, extra = solve_model(model)
+    hint = intrinsics_hint(res.K, model)
+    if not hint or chosen:
+        return res, corr, extra, model, hint
+    say(f"reconstruct: {hint.split(': these views')[0]}: solving again with square pixels "
+        "(pass --intrinsics general to keep the general K) ...")
+    rms = float(res.diagnostics["metric"]["rms_px"])
+    fallback = {"from": model, "general_K": res.K.tolist(), "general_rms_px": rms, "hint": hint}
+    try:
+        square = solve_model("square_pixels")
+    except ReconError as e:
+        extra["intrinsics_fallback"] = {**fallback, "used": False, "refused": e.reason}
+        return res, corr, extra, model, hint
+    # pixels that are not square (an anamorphic lens, a video mode) reproject worse with square
+    # ones: keep the general K then (the two fits differ by noise alone when they are square)
+    square_rms = float(square[0].diagnostics["metric"]["rms_px"])
+    fits = square_rms <= SQUARE_FIT_FACTOR * rms + SQUARE_FIT_SLACK_PX
+    if not fits:
+        extra["intrinsics_fallback"] = {**fallback, "used": False, "square_rms_px": square_rms}
+        return res, corr, extra, model, hint
+    res, corr, extra = square
+    extra["intrinsics_fallback"] = {**fallback, "used": True, "square_rms_px": square_rms}
+    return res, corr, extra, "square_pixels", None
+
+
+def _solve_model(inp: EngineInputs, sc: ScenarioInputs, labels, size: tuple, model: str, principal_point,
+                 accept_implausible: bool):
+    """One intrinsics model's solve of :func:`solve_scene`: the random streams, the rescue of a
+    result short only of agreeing pairs, and the guided second round. Returns (result, its
+    correspondences (P, 2), diagnostics to add)."""
     solve = _solver(inp, sc.faces, labels.scenario, size, model, principal_point)
     extra = dict(sc.diagnostics)
     guided = labels.scenario in GUIDED_SCENARIOS
@@ -101,27 +173,7 @@ def solve_scene(sc: ScenarioInputs, labels, size: tuple, *, intrinsics: str | No
     elif guided:
         res, corr, extra["guided_pairs"] = guided_round(res, solve, inp.observations, corr, inp.num_manual,
                                                         sc.names, labels)
-    check = _self_check(res, inp.observations, size, labels.scenario)
-    extra["self_check"] = check.as_json()
-    if not check.ok:  # kept only with accept_implausible: say so loudly
-        extra["warnings"] = [f"the result fails the self-check: {check.summary()}; written because of "
-                             "--accept-implausible"]
-        say(f"reconstruct: WARNING: {extra['warnings'][0]}")
-    extra["manual_pairs"] = manual_pair_residuals(res, inp.observations, corr, inp.num_manual, sc.names)
-    for m in extra["manual_pairs"]:
-        if not m["inlier"]:
-            worst = max(m["errors_px"], key=m["errors_px"].get) if m["errors_px"] else None
-            where = f": its B point in {worst} is {m['errors_px'][worst]:.1f} px from where A maps it" if worst else ""
-            say(f"reconstruct: manual pair {m['pair']} is an outlier of the final model{where}; check its clicks")
-    hint = intrinsics_hint(res.K, model)
-    if hint:
-        say(f"reconstruct: {hint}")
-        extra["intrinsics_hint"] = hint
-    diagnostics = dict(res.diagnostics, faces={  # the planar faces the span check used
-        "num_faces": len(sc.faces), "face_sizes": [int(len(f)) for f in sc.faces]},
-        pure_translation=pure_translation(res, inp.observations, sc.faces, sc.names), **extra)
-    return Solution(res, sc.names, size, labels.scenario, model, inp.observations, corr, sc.keypoint,
-                    observations_used(res, inp.observations), diagnostics)
+    return res, corr, extra
 
 
 def engine_inputs(sc: ScenarioInputs, labels) -> EngineInputs:
