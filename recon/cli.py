@@ -331,7 +331,8 @@ def _scene_arguments(r) -> None:
     r.add_argument("--camera-model", default="SIMPLE_RADIAL",
                    help="COLMAP camera model for feature extraction and the reference (default SIMPLE_RADIAL)")
     r.add_argument("--intrinsics", choices=("general", "zero_skew", "square_pixels"),
-                   help="recon's intrinsics model (default: general from 3 views, square_pixels from 2)")
+                   help="recon's intrinsics model (default: general from 3 views, square_pixels from 2; a "
+                        "default general K unlike a camera's is solved again with square pixels)")
     r.add_argument("--principal-point", metavar="centre|U,V",
                    help="hold the principal point known instead of estimating it: 'centre' (the image centre, "
                    "what COLMAP's default self-calibration assumes) or pixels 'U,V' (default: estimated)")
