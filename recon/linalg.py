@@ -59,8 +59,12 @@ def apply_homography(H: np.ndarray, x: np.ndarray) -> np.ndarray:
 def null_vector(A: np.ndarray) -> np.ndarray:
     """Unit right singular vector of A (R, C) for its smallest singular value -> (C,).
 
-    For R < C this is a null vector; the full V is only formed when A is wide.
+    For R < C this is a null vector; the full V is only formed when A is wide. A tall A is
+    reduced to its triangular factor (C, C) first: it has the same right singular vectors, and
+    its QR costs a fraction of the SVD of A, which forms the R x C left factor.
     """
+    if A.shape[0] > A.shape[1]:
+        A = np.linalg.qr(A, mode="r")
     return np.linalg.svd(A, full_matrices=A.shape[0] < A.shape[1])[2][-1]
 
 

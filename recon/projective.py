@@ -120,7 +120,13 @@ def triangulate(cameras: np.ndarray, observations: np.ndarray) -> np.ndarray:
     rows_v = obs[..., 1:2] * cameras[:, None, 2, :] - cameras[:, None, 1, :]
     rows = np.concatenate([rows_u, rows_v], axis=0) * np.concatenate([seen, seen])[..., None]
     A = np.transpose(rows, (1, 0, 2))  # (N, 2M, 4)
-    return np.linalg.svd(A, full_matrices=False)[2][:, -1, :]
+    # A's last right singular vector is the eigenvector of the smallest eigenvalue of Aᵀ A: one
+    # 4 x 4 symmetric eigenproblem per point costs a third of an SVD of (2M, 4). Squaring A
+    # squares its condition, but the vector's error is eps (σ1 / σ3)², and σ3 (the second
+    # smallest) is of the order of σ1 for a point that two distinct views see.
+    X = np.linalg.eigh(np.swapaxes(A, 1, 2) @ A)[1][..., 0].copy()
+    X[~seen.any(axis=0)] = (0.0, 0.0, 0.0, 1.0)  # seen nowhere: the SVD's choice (A = 0), not eigh's
+    return X
 
 
 def weighted_triangulation(cameras: np.ndarray, observations: np.ndarray, covariance: np.ndarray,
