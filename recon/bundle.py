@@ -306,8 +306,8 @@ class _MetricObservations:
 @dataclass(frozen=True)
 class _MetricLayout:
     """The metric parameters: per slot, local columns [intrinsics (nk, all of the model's), k1
-    (nr), pose (6), A (na)]; globally, the nf free intrinsics, k1, the poses of views 1..M-1,
-    then A."""
+    (nr), pose (6), A (na, only in group 1's slots: a point seen directly does not depend on
+    A)]; globally, the nf free intrinsics, k1, the poses of views 1..M-1, then A."""
 
     intrinsics: str
     refine_radial: bool
@@ -335,19 +335,19 @@ class _MetricLayout:
         """The intrinsics that are parameters; the local columns keep all nk."""
         return len(self.free)
 
-    @property
-    def q(self) -> int:
-        return self.nk + self.nr + 6 + self.na
+    def q(self, group: int) -> int:
+        """Local columns of a slot of group 0 (the views) or 1 (the views through A)."""
+        return self.nk + self.nr + 6 + (self.na if group == 1 else 0)
 
     @property
     def p(self) -> int:
         return self.nf + self.nr + 6 * (self.num_views - 1) + self.na
 
     def slot_index(self, num_groups: int) -> list:
-        """(M, q) slot index per group: a fixed intrinsic's column, camera 0's pose and (group
-        0) A map to no parameter."""
+        """(M, q(g)) slot index per group g: a fixed intrinsic's column and camera 0's pose map
+        to no parameter."""
         M, nk, nr, nf = self.num_views, self.nk, self.nr, self.nf
-        slot_index = [np.full((M, self.q), -1) for _ in range(num_groups)]
+        slot_index = [np.full((M, self.q(g)), -1) for g in range(num_groups)]
         for g, si in enumerate(slot_index):
             for m in range(M):
                 si[m, self.free] = np.arange(nf)
@@ -420,34 +420,37 @@ class _MetricResiduals:
         return r, A, B, ok
 
     def _jacobians(self, g, Kd, R, t, Aff, X, pr: _Projection, Bp):
-        """A (M, n, 2, q) and B (M, n, 2, 3) of group g at its projection ``pr``."""
+        """A (M, n, 2, q(g)) and B (M, n, 2, 3) of group g at its projection ``pr``."""
         L = self.layout
-        M, n_g = pr.y.shape[:2]
         ok = pr.ok
         Jn = projection_jacobian(np.where(ok[..., None], pr.y, 1.0))  # dn/dy (M, n, 2, 3)
         ns = np.where(ok[..., None], pr.nrm, 0.0)
         rs = np.sum(ns**2, axis=-1)
         k1m = pr.k1s[..., 0]
-        Jd = (1.0 + k1m * rs)[..., None, None] * np.eye(2) + 2.0 * k1m[..., None, None] * ns[..., :, None] * ns[..., None, :]
-        Jy = Kd @ Jd @ Jn  # dpix/dy (M, n, 2, 3)
-        A = np.zeros((M, n_g, 2, L.q))
-        _intrinsics_columns(A, np.where(ok[..., None], pr.dist, 0.0), L.intrinsics)
+        if k1m.any():
+            Jd = (1.0 + k1m * rs)[..., None, None] * np.eye(2) + 2.0 * k1m[..., None, None] * ns[..., :, None] * ns[..., None, :]
+            Jy = Kd @ Jd @ Jn  # dpix/dy (M, n, 2, 3)
+        else:  # no distortion: Jd is the identity
+            Jy = Kd @ Jn
+        # The column blocks are made apart and joined once: writing them one by one into A
+        # passes over all of it (tens of MB) once per block.
+        cols = [_intrinsics_columns(np.where(ok[..., None], pr.dist, 0.0), L.intrinsics)]
         if L.refine_radial:
-            A[..., L.nk] = np.where(self.data.pinhole[g], 0.0, ns * rs[..., None]) @ Kd.T
-        o = L.nk + L.nr
-        A[..., o : o + 3] = Jy @ (-skew(pr.Y3))
-        A[..., o + 3 : o + 6] = Jy * pr.Xg[None, :, 3][..., None, None]
+            cols.append((np.where(self.data.pinhole[g], 0.0, ns * rs[..., None]) @ Kd.T)[..., None])
+        # rotation: Jy (-[Y3]x), whose rows are Y3 x (each row of Jy); translation: Jy w.
         # Camera 0's pose columns map to no parameter (slot_index -1): their values are unused.
+        cols += [np.cross(pr.Y3[..., None, :], Jy), Jy * pr.Xg[None, :, 3][..., None, None]]
         if g == 1:
-            A[..., o + 6 :] = Jy @ self._affine_derivatives(R, Aff, X[:n_g])
+            cols.append(self._affine_columns(Jy, R, Aff, X[: pr.y.shape[1]]))
         RtT = np.concatenate([R, t[:, :, None]], axis=2)  # (M, 3, 4)
         if g == 1:
             RtT = RtT @ Aff
-        B = Jy @ (RtT[:, None] @ Bp[None, :n_g])  # (M, n, 2, 3)
-        return A, B
+        B = Jy @ (RtT[:, None] @ Bp[None, : pr.y.shape[1]])  # (M, n, 2, 3)
+        return np.concatenate(cols, axis=-1), B
 
-    def _affine_derivatives(self, R, Aff, Xp):
-        """d(R Y3 + ...)/d(A's parameters) (M, n, 3, na) for the points Y = A Xp, Xp (n, 4)."""
+    def _affine_columns(self, Jy, R, Aff, Xp):
+        """d pixel / d(A's parameters) (M, n, 2, na) for the points Y = A Xp, Xp (n, 4), from
+        Jy = d pixel / d y (M, n, 2, 3)."""
         M, n_g, na = len(R), len(Xp), self.layout.na
         if self.layout.similarity:  # Y3 = L X3 + t w with L = s Q: a rotation, a translation, log s
             LX = Xp[:, :3] @ Aff[:3, :3].T
@@ -456,8 +459,9 @@ class _MetricResiduals:
             dY[:, :, 3:6] = Xp[:, 3][:, None, None] * np.eye(3)
             if na == 7:
                 dY[:, :, 6] = LX
-            return np.einsum("sij,njk->snik", R, dY)
-        return np.einsum("sir,nc->snirc", R, Xp).reshape(M, n_g, 3, 12)
+            return Jy @ np.einsum("sij,njk->snik", R, dY)
+        # y = R (A X)[:3] + ...: d y / d A[r, c] = R[:, r] X_c, so the column (r, c) is (Jy R)[:, r] X_c
+        return ((Jy @ R[:, None])[..., :, None] * Xp[None, :, None, None, :]).reshape(M, n_g, 2, 12)
 
     def update(self, theta, X, dtheta, dX):
         L = self.layout
@@ -486,22 +490,18 @@ class _MetricResiduals:
         return (k, k1, R, t, Aff), Xn
 
 
-def _intrinsics_columns(A: np.ndarray, ds: np.ndarray, intrinsics: str) -> None:
-    """Write d pixel / d intrinsics into A[..., :nk] (M, n, 2, q) from the distorted normalised
-    points ds (M, n, 2) (0 where not seen)."""
+def _intrinsics_columns(ds: np.ndarray, intrinsics: str) -> np.ndarray:
+    """d pixel / d intrinsics (M, n, 2, nk) from the distorted normalised points ds (M, n, 2) (0
+    where not seen): u = fu d1 + s d2 + u0, v = fv d2 + v0 (square pixels: f for both)."""
     d1, d2 = ds[..., 0], ds[..., 1]
-    one = np.ones_like(d1)
-    if intrinsics == "general":
-        cols = [(d1, 0), (d2, 1), (one, 0), (one, 1), (d2, 0)]
-    elif intrinsics == "zero_skew":
-        cols = [(d1, 0), (d2, 1), (one, 0), (one, 1)]
-    else:
-        cols = [None, (one, 0), (one, 1)]
-        A[..., 0, 0] = d1
-        A[..., 1, 0] = d2
-    for c, entry in enumerate(cols):
-        if entry is not None:
-            A[..., entry[1], c] = entry[0]
+    zero, one = np.zeros_like(d1), np.ones_like(d1)
+    if intrinsics == "general":  # fu, fv, u0, v0, s
+        rows = [(d1, zero, one, zero, d2), (zero, d2, zero, one, zero)]
+    elif intrinsics == "zero_skew":  # fu, fv, u0, v0
+        rows = [(d1, zero, one, zero), (zero, d2, zero, one)]
+    else:  # f, u0, v0
+        rows = [(d1, one, zero), (d2, zero, one)]
+    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
 
 
 def _metric_start(model: MetricModel, layout: _MetricLayout, block_cols: np.ndarray, block_inf: np.ndarray,

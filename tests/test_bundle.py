@@ -4,7 +4,8 @@ Each bundle adjustment exposes its cost as a function of one parameter vector
 (:meth:`recon.lm.BundleProblem.residuals_of_step`: the same residuals, the same local
 parametrisation, from the same start), which scipy's trust-region reflective solver minimises
 with the same sparsity pattern. Both must reach the same minimum: the same final cost and, for
-the metric adjustment, the same K.
+the metric adjustment, the same K. The metric model's analytic Jacobians, which the solver
+alone uses, are checked against central differences of those residuals for every model.
 """
 
 import numpy as np
@@ -107,3 +108,40 @@ def test_metric_adjustment_reaches_the_oracle_minimum(missing, scenario, options
     if options.get("refine_radial"):  # k1's row follows the intrinsics' in the covariance
         std_k1 = np.sqrt(res.covariance[4, 4])
         assert abs(out.radial - ref.radial) < K1_TOL_STD * std_k1
+
+
+def _assembled_jacobian(problem):
+    """The Jacobian (R, p + N d) of :meth:`residuals_of_step` at 0 as the solver sees it: each
+    group's global columns A scattered by its slot index, its point columns B."""
+    p, N, d = problem.num_params, len(problem.points), problem.point_dim
+    blocks = []
+    for (_, A, B, mask), si in zip(problem.groups(problem.theta, problem.points, True), problem.slot_index):
+        S, n = mask.shape
+        J = np.zeros((S, n, 2, p + N * d))
+        for s in range(S):
+            own = si[s] >= 0
+            J[s][..., si[s][own]] += A[s][..., own]
+        for k in range(n):
+            J[:, k, :, p + d * k : p + d * (k + 1)] = B[:, k]
+        blocks.append(np.where(mask[..., None, None], J, 0.0).reshape(2 * S * n, -1))
+    return np.concatenate(blocks)
+
+
+@pytest.mark.parametrize("intrinsics", ["general", "zero_skew", "square_pixels"])
+@pytest.mark.parametrize("refine_radial", [False, True])
+@pytest.mark.parametrize("affine_model", ["affine", "similarity", "rigid"])
+def test_metric_jacobians_are_the_derivatives_of_the_residuals(intrinsics, refine_radial, affine_model):
+    scene, obs = _scene(0.3, seed=3)
+    model = MetricModel(K=scene.K, radial=-0.05 if refine_radial else 0.0, rotations=scene.rotations,
+                        translations=scene.translations, affine=scene.affine, points=unit_rows(scene.points))
+    problem = metric_problem(model, obs, pairs=scene.correspondences,
+                             options=MetricOptions(intrinsics, refine_radial, affine_model)).problem
+    J = _assembled_jacobian(problem)
+    x0, h = np.zeros(J.shape[1]), 1e-6
+    numeric = np.stack([(problem.residuals_of_step(x0 + h * e) - problem.residuals_of_step(x0 - h * e)) / (2 * h)
+                        for e in np.eye(len(x0))], axis=1)
+    # central differences err by ~h² f''' plus rounding ~1e-13 px / h = 1e-7 px per unit: far
+    # below 1e-5 of any column's largest entry (a wrong column is off by its whole size)
+    scale = np.abs(numeric).max(axis=0)
+    assert np.all(scale > 0)
+    assert np.all(np.abs(J - numeric).max(axis=0) <= 1e-5 * scale)
