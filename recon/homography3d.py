@@ -292,7 +292,7 @@ def refine_homography3d(
 
     def evaluate(Hc, X, jac):
         cams = _pair_cameras(Hc, cameras)
-        x = np.einsum("sij,nj->sni", cams, X)
+        x = X @ np.swapaxes(cams, 1, 2)  # (2M, P, 3); a matrix product, not a (slower) einsum
         with np.errstate(divide="ignore", invalid="ignore"):
             r = x[..., :2] / x[..., 2:3] - obs0
         ok = mask & np.isfinite(r).all(-1)
@@ -301,12 +301,13 @@ def refine_homography3d(
             return r, None, None, ok
         Jp = projection_jacobian(np.where(ok[..., None], x, 1.0))
         UH = orthogonal_complement(Hc.reshape(1, 16))[0].reshape(4, 4, 15)
-        # d(P H X)/dH_rc = P[:, r] X_c, for the through-H slots only
-        dx = np.einsum("mir,nc,rck->mnik", cameras, X, UH)
+        # d(P H X)/dH_rc = P[:, r] X_c, for the through-H slots only: X @ (Σ_r P[:, r] UH[r])
+        PU = np.einsum("mir,rck->mcik", cameras, UH).reshape(M, 4, 3 * 15)  # (M, 4, 45), small
+        dx = (X @ PU).reshape(M, len(X), 3, 15)
         A = np.zeros(x.shape[:2] + (2, 15))
         A[M:] = Jp[M:] @ dx
         Bp = orthogonal_complement(X)
-        B = Jp @ np.einsum("src,ncd->snrd", cams, Bp)
+        B = Jp @ (cams[:, None] @ Bp[None])  # (2M, P, 2, 3)
         return r, A, B, ok
 
     def update(Hc, X, dh, dX):
