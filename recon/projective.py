@@ -115,16 +115,25 @@ def triangulate(cameras: np.ndarray, observations: np.ndarray) -> np.ndarray:
         Unit homogeneous points.
     """
     seen = np.all(np.isfinite(observations), axis=-1)
-    obs = np.where(seen[..., None], observations, 0.0)
-    rows_u = obs[..., 0:1] * cameras[:, None, 2, :] - cameras[:, None, 0, :]  # (M, N, 4)
-    rows_v = obs[..., 1:2] * cameras[:, None, 2, :] - cameras[:, None, 1, :]
-    rows = np.concatenate([rows_u, rows_v], axis=0) * np.concatenate([seen, seen])[..., None]
-    A = np.transpose(rows, (1, 0, 2))  # (N, 2M, 4)
+    u, v = (np.where(seen, observations[..., k], 0.0) for k in (0, 1))  # (M, N)
+    # Each view adds the rows u P2 - P0 and v P2 - P1 of the DLT system A X = 0; their Gram
+    # matrix Aᵀ A (N, 4, 4) is (u² + v²) P2 P2ᵀ - u (P2 P0ᵀ + P0 P2ᵀ) - v (P2 P1ᵀ + P1 P2ᵀ) +
+    # P0 P0ᵀ + P1 P1ᵀ summed over the views that see the point: one matrix product of these
+    # (N, 4M) weights with the (4M, 16) outer products, not an (N, 2M, 4) system.
+    P0, P1, P2 = cameras[:, 0], cameras[:, 1], cameras[:, 2]
+
+    def outer(a, b):
+        return a[:, :, None] * b[:, None, :]
+
+    products = np.concatenate([outer(P2, P2), -(outer(P2, P0) + outer(P0, P2)), -(outer(P2, P1) + outer(P1, P2)),
+                               outer(P0, P0) + outer(P1, P1)]).reshape(-1, 16)
+    weights = np.concatenate([u * u + v * v, u, v, seen.astype(float)]).T
+    gram = (weights @ products).reshape(-1, 4, 4)
     # A's last right singular vector is the eigenvector of the smallest eigenvalue of Aᵀ A: one
     # 4 x 4 symmetric eigenproblem per point costs a third of an SVD of (2M, 4). Squaring A
     # squares its condition, but the vector's error is eps (σ1 / σ3)², and σ3 (the second
     # smallest) is of the order of σ1 for a point that two distinct views see.
-    X = np.linalg.eigh(np.swapaxes(A, 1, 2) @ A)[1][..., 0].copy()
+    X = np.linalg.eigh(gram)[1][..., 0].copy()
     X[~seen.any(axis=0)] = (0.0, 0.0, 0.0, 1.0)  # seen nowhere: the SVD's choice (A = 0), not eigh's
     return X
 

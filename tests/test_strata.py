@@ -5,12 +5,12 @@ import pytest
 
 from recon.affine import affine_from_quasi_affine
 from recon.homography3d import homography3d_dlt
-from recon.linalg import reprojection_rms
+from recon.linalg import reprojection_rms, unit_rows
 from recon.metric import iac_from_infinite_homographies, intrinsics_from_iac
 from recon.plane_at_infinity import plane_induced_homographies
 from recon.projective import fundamental_from_points, projective_reconstruction
 from recon.quasi_affine import projective_depths, quasi_affine_from_projective
-from recon.simulate import make_scene, parallel_angles
+from recon.simulate import make_scene, parallel_angles, random_scene
 
 from .conftest import EXACT_ANGLE_TOL, EXACT_RMS_TOL, noisy
 
@@ -35,6 +35,30 @@ class TestProjective:
         e = np.einsum("ni,ij,nj->n", x[1], F, x[0]) / (np.linalg.norm(x[0], axis=1) * np.linalg.norm(x[1], axis=1))
         assert np.abs(e).max() < 1e-12 and abs(np.linalg.norm(F) - 1) < 1e-12
         assert np.linalg.matrix_rank(F, tol=1e-9) == 2
+
+    def test_triangulation_is_the_dlt_systems_least_singular_vector(self):
+        """triangulate solves each point's DLT system through its Gram matrix: in pixels (cameras
+        of norm ~1500, the worst conditioned frame it sees) it agrees with the SVD of the
+        system, view by view, and recovers noise-free points; squaring the system costs
+        eps (σ1/σ3)², 1e-14 measured here, so 1e-11 leaves a margin of 1000. A point seen
+        nowhere is (0, 0, 0, 1)."""
+        from recon.projective import triangulate
+
+        scene = random_scene(300, 6, rng=4, missing=0.3)
+        cams = scene.cameras()
+        obs = noisy(scene, 0.5, seed=4)
+        obs[:, -1] = np.nan
+        seen = np.isfinite(obs[..., 0])
+        X = triangulate(cams, obs)
+        for n in np.flatnonzero(seen.sum(axis=0) >= 2):
+            o, c = obs[seen[:, n], n], cams[seen[:, n]]
+            ref = np.linalg.svd(np.concatenate([o[:, :1] * c[:, 2] - c[:, 0], o[:, 1:] * c[:, 2] - c[:, 1]]))[2][-1]
+            assert np.abs(X[n] - np.sign(X[n] @ ref) * ref).max() < 1e-11
+        two = np.isfinite(scene.observations[..., 0]).sum(axis=0) >= 2
+        exact = triangulate(cams, scene.observations)[two]
+        truth = unit_rows(scene.points[two])
+        assert np.abs(exact - np.sign(np.sum(exact * truth, axis=1))[:, None] * truth).max() < 1e-11
+        np.testing.assert_array_equal(X[-1], [0.0, 0.0, 0.0, 1.0])
 
     def test_weighted_triangulation_of_a_vanishing_point_uses_its_covariance(self):
         """A point at infinity seen with 150 px of noise along the line to the image centre and
