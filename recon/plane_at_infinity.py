@@ -331,8 +331,8 @@ def _check_eigenspace(eig: _Eigen, chosen: dict, cameras: np.ndarray, ambiguous:
             "modulus_residuals": modulus_residuals(cameras, searched["plane"]),
         }
         return searched
-    if ambiguous is not None:
-        raise ambiguous
+    # An eigenspace of two or three dimensions comes first: it is why two candidates tie (any
+    # plane of it is fixed by Ĥ, and rounding picks which ones the eigenvectors give).
     if multiple and points_at_infinity is None and sv[1] / sv[0] < planar_tol:
         raise ReconError(
             "plane_at_infinity_undetermined",
@@ -350,6 +350,8 @@ def _check_eigenspace(eig: _Eigen, chosen: dict, cameras: np.ndarray, ambiguous:
             "the plane at infinity is not determined (ZWH05 Prop. 2). Photograph a motion with a "
             "component along the rotation axis.",
         )
+    if ambiguous is not None:
+        raise ambiguous
     return None
 
 

@@ -273,13 +273,17 @@ class TestRefusals:
         assert e.value.reason == "bad_index"
 
     def test_planar_motion(self):
+        """Refused as planar motion with noise and without, on several scenes: on exact data the
+        two eigenvectors of the double eigenvalue are any two planes of its pencil, which rounding
+        picks, and two of them can tie under the modulus constraint; the 2-D eigenspace is the
+        reason they do, and the one given."""
         from tests.scenes import planar_motion_scene
 
-        for noise in (0.0, 1.0):
-            scene = planar_motion_scene(rng=2)
+        for seed, noise in [(2, 1.0)] + [(seed, 0.0) for seed in range(8)]:
+            scene = planar_motion_scene(rng=seed)
             with pytest.raises(ReconError) as e:
                 _run(scene, noisy(scene, noise) if noise else None)
-            assert e.value.reason in ("planar_motion",)
+            assert e.value.reason == "planar_motion", (seed, noise)
 
     def test_pure_translation(self):
         from tests.scenes import translated_scene
