@@ -428,7 +428,8 @@ class _MetricResiduals:
         rs = np.sum(ns**2, axis=-1)
         k1m = pr.k1s[..., 0]
         if k1m.any():
-            Jd = (1.0 + k1m * rs)[..., None, None] * np.eye(2) + 2.0 * k1m[..., None, None] * ns[..., :, None] * ns[..., None, :]
+            Jd = ((1.0 + k1m * rs)[..., None, None] * np.eye(2)
+                  + 2.0 * k1m[..., None, None] * ns[..., :, None] * ns[..., None, :])
             Jy = Kd @ Jd @ Jn  # dpix/dy (M, n, 2, 3)
         else:  # no distortion: Jd is the identity
             Jy = Kd @ Jn

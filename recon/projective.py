@@ -133,7 +133,7 @@ def triangulate(cameras: np.ndarray, observations: np.ndarray) -> np.ndarray:
     # 4 x 4 symmetric eigenproblem per point costs a third of an SVD of (2M, 4). Squaring A
     # squares its condition, but the vector's error is eps (σ1 / σ3)², and σ3 (the second
     # smallest) is of the order of σ1 for a point that two distinct views see.
-    X = np.linalg.eigh(gram)[1][..., 0].copy()
+    X = np.linalg.eigh(gram)[1][..., 0].copy()  # a strided view into the (N, 4, 4) eigenvectors otherwise
     X[~seen.any(axis=0)] = (0.0, 0.0, 0.0, 1.0)  # seen nowhere: the SVD's choice (A = 0), not eigh's
     return X
 
