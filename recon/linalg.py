@@ -129,7 +129,7 @@ def camera_centers(cameras: np.ndarray) -> np.ndarray:
 
 def project(cameras: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Project homogeneous points (N, 4) with cameras (M, 3, 4) -> pixels (M, N, 2)."""
-    x = points @ np.swapaxes(cameras, -1, -2)  # (M, N, 3): one matrix product per camera
+    x = np.einsum("mij,nj->mni", cameras, points)
     with np.errstate(divide="ignore", invalid="ignore"):
         return x[..., :2] / x[..., 2:3]
 
