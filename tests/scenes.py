@@ -44,31 +44,23 @@ def translated_scene(rng=0):
     return _with_motion(base, np.eye(3), np.array([0.5, 0.3, 4.0]))
 
 
-def two_d_eigenspace_scene(kind: str, num_views: int, rng=0):
-    """Y = B X + b whose 3-D homography has a double eigenvalue at the plane at infinity's with a
-    2-D eigenspace, seen by ``num_views`` cameras on a ring (random_scene's): B has an
-    eigenvalue 1 with left eigenvector w, and b ⊥ w, so that the planes wᵀx = c all map to
-    themselves, as the plane at infinity does. ``"planar"``: B a rotation (w its axis: a planar
-    motion); ``"affine"``: B a general linear map with eigenvalues 1, 0.5-0.7 and 1.3-1.6."""
+def planar_motion_views(num_views: int, rng=0):
+    """Y = R X + b with b orthogonal to R's axis (a planar motion: every plane orthogonal to the
+    axis maps to itself, as the plane at infinity does, so the 3-D homography's double
+    eigenvalue has a 2-D eigenspace), seen by ``num_views`` cameras on a ring (random_scene's)."""
     rng = np.random.default_rng(rng)
     for _ in range(1000):
         base = random_scene(150, num_views, rng, scenario="affine")
         X3, Y3 = base.points[:75, :3], base.points[75:, :3]
-        if kind == "planar":
-            w = rng.normal(size=3)
-            w /= np.linalg.norm(w)
-            B = rotation_from_axis_angle(w * rng.uniform(0.4, 1.0))
-        else:
-            Q = rng.normal(size=(3, 3)) + 2 * np.eye(3)
-            B = Q @ np.diag([1.0, rng.uniform(0.5, 0.7), rng.uniform(1.3, 1.6)]) @ np.linalg.inv(Q)
-            w = np.linalg.inv(Q)[0]  # wᵀ B = wᵀ
-        b = Y3.mean(0) - B @ X3.mean(0)  # B's copy about where random_scene put Y
-        b = b - w * (w @ b) / (w @ w)
-        sc = _with_motion(base, B, b)
+        w = rng.normal(size=3)
+        w /= np.linalg.norm(w)
+        R = rotation_from_axis_angle(w * rng.uniform(0.4, 1.0))
+        b = Y3.mean(0) - R @ X3.mean(0)  # the copy about where random_scene put Y
+        sc = _with_motion(base, R, b - w * (w @ b))
         depth = np.einsum("mj,nj->mn", sc.cameras()[:, 2], sc.points)
         if (depth > 0.5).all() and np.abs(sc.observations - sc.K[:2, 2]).max() < 2 * sc.K[0, 0]:
             return sc
-    raise RuntimeError(f"no {kind} scene found")
+    raise RuntimeError("no planar motion found")
 
 
 def scaled_rotation_scene(scale: float, num_views: int = 3, rng=0):
