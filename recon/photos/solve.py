@@ -83,7 +83,8 @@ def solve_scene(sc: ScenarioInputs, labels, size: tuple, *, intrinsics: str | No
     When the user gave no model and the default general K looks unlike a camera's
     (:func:`intrinsics_hint`: the views do not fix its aspect and skew, as with rotations about
     one axis), the scene is solved again with square pixels, the model of digital cameras, and
-    that result is kept if it is not refused (``diagnostics["intrinsics_fallback"]``): the
+    that result is kept if it is not refused and reprojects as well
+    (:func:`with_square_pixels_fallback`, ``diagnostics["intrinsics_fallback"]``): the
     general K's free aspect and skew also move its focal length (a benchmark scene: 1.5 % off,
     11 of its own σ)."""
     inp = engine_inputs(sc, labels)
@@ -115,8 +116,8 @@ def solve_scene(sc: ScenarioInputs, labels, size: tuple, *, intrinsics: str | No
 
 
 def with_square_pixels_fallback(solve_model, model: str, *, chosen: bool):
-    """``solve_model(model)`` -> (result, correspondences, diagnostics); then, unless the user
-    ``chosen`` the model, once more with square pixels when the general K looks unlike a camera's
+    """``solve_model(model)`` -> (result, correspondences, diagnostics); then, unless ``chosen``
+    (the user gave the model), once more with square pixels when the general K looks unlike a camera's
     (:func:`intrinsics_hint`), keeping that second result unless it is refused or reprojects
     worse (:data:`SQUARE_FIT_FACTOR`). Returns (result,
     correspondences, diagnostics with ``intrinsics_fallback`` when tried, the model kept, the
