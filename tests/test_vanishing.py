@@ -171,7 +171,10 @@ def building(tmp_path_factory):
 
 
 def test_vanishing_against_ground_truth(building):
-    rep = run(str(building / "images"), str(building / "labels.json"), str(building / "out"), colmap=False)
+    # the general K, asked for: its skew is tested against its σ (by default this facade's
+    # general K can draw the square-pixel hint and be solved again with square pixels)
+    rep = run(str(building / "images"), str(building / "labels.json"), str(building / "out"), colmap=False,
+              intrinsics="general")
     assert rep["scenario"] == "vanishing"
     assert rep["diagnostics"]["affine"]["rule"] == "contains_points_at_infinity"
     g = rep["ground_truth"]["recon"]
