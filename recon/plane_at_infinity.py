@@ -347,7 +347,11 @@ def _check_eigenspace(eig: _Eigen, chosen: dict, cameras: np.ndarray, ambiguous:
         return searched
     # An eigenspace of two or three dimensions comes first: it is why two candidates tie (any
     # plane of it is fixed by Ĥ, and rounding picks which ones the eigenvectors give).
-    if multiple and points_at_infinity is None and sv[1] / sv[0] < planar_tol:
+    if not (multiple and points_at_infinity is None and dim > 1):
+        if ambiguous is not None:
+            raise ambiguous
+        return None
+    if sv[1] / sv[0] < planar_tol:
         raise ReconError(
             "plane_at_infinity_undetermined",
             "The 3-D homography between the groups fixes a whole family of planes (its eigenvalue "
@@ -356,18 +360,14 @@ def _check_eigenspace(eig: _Eigen, chosen: dict, cameras: np.ndarray, ambiguous:
             f"homography. With {tol.min_search_views} or more views recon searches that family with the "
             "modulus constraint; add views, or use objects related by a rotation as well.",
         )
-    if multiple and points_at_infinity is None and sv[2] / sv[0] < planar_tol:
-        raise ReconError(
-            "planar_motion",
-            "The 3-D homography between the groups has a double eigenvalue with a two-dimensional "
-            "eigenspace: the object moved in a plane (translation orthogonal to the rotation axis), so "
-            "the plane at infinity is not determined by the homography (ZWH05 Prop. 2). With "
-            f"{tol.min_search_views} or more views recon searches that pencil of planes with the modulus "
-            "constraint; add views, or photograph a motion with a component along the rotation axis.",
-        )
-    if ambiguous is not None:
-        raise ambiguous
-    return None
+    raise ReconError(
+        "planar_motion",
+        "The 3-D homography between the groups has a double eigenvalue with a two-dimensional "
+        "eigenspace: the object moved in a plane (translation orthogonal to the rotation axis), so "
+        "the plane at infinity is not determined by the homography (ZWH05 Prop. 2). With "
+        f"{tol.min_search_views} or more views recon searches that pencil of planes with the modulus "
+        "constraint; add views, or photograph a motion with a component along the rotation axis.",
+    )
 
 
 def _search_eigenspace(Ht, T, value, cameras, frame_points, intrinsics, same_plane_cos, dim: int = 3,

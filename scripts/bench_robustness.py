@@ -62,7 +62,8 @@ from benchlib import emit_table
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
-from recon.photos.random_scenes import KINDS, MATCHABLE_AREA, MATCHABLE_INCIDENCE_DEG, SCHEDULE  # noqa: E402
+from recon.photos.random_scenes import (  # noqa: E402
+    KINDS, MATCHABLE_AREA, MATCHABLE_INCIDENCE_DEG, SCHEDULE, Box, matchable_faces_in_view)
 
 #: the first seed of the holdout range (a multiple of len(SCHEDULE): holdout scene i is of the
 #: same kind as scene i). 1 000 000 was run once (README) and its failures then looked at: spent;
@@ -76,43 +77,23 @@ REFUSAL = re.compile(r"^recon: error: (.*) \[([a-z0-9_]+)\]\s*$")
 
 
 def matchable_faces(truth: dict) -> list[int] | None:
-    """The faces k (0-5: the box's coordinate planes x=0, y=0, z=0, x=1, y=1, z=1 in the frame
-    of its corners) whose print can be matched between A and B: each of the two copies seen in
-    two views or more (recon.photos.random_scenes.MATCHABLE_INCIDENCE_DEG: the sampler draws
+    """The faces (FACES order, recon.photos.render) whose print can be matched between A and B:
+    each of the two copies seen in two views or more as
+    recon.photos.random_scenes.matchable_faces_in_view says (the sampler's own test: it draws
     solvable scenes so; scenes rendered before it did may not be). Pairs on fewer than two faces
     lie on one plane, which does not determine the 3-D map (ZWH05 needs points in general
     position). None for scenes without boxes (vanishing)."""
     if "A_corners" not in truth or "B_corners" not in truth:
         return None
     K = np.array(truth["K"], float)
-    width, height = truth["image_size"]
-    cams = [(np.array(c["cam_from_world_R"], float), np.array(c["cam_from_world_t"], float))
-            for c in truth["cameras"]]
-
-    def views_seeing(C: np.ndarray, corners: list) -> int:
-        P = C[corners]
-        centre = P.mean(0)
-        normal = np.linalg.svd(P - centre)[2][-1]
-        normal *= np.sign(normal @ (centre - C.mean(0)))
-        count = 0
-        for R, t in cams:
-            ray = -R.T @ t - centre
-            if normal @ ray < np.cos(np.radians(MATCHABLE_INCIDENCE_DEG)) * np.linalg.norm(ray):
-                continue
-            x = K @ (R @ P.T + t[:, None])
-            q = (x[:2] / x[2]).T[[0, 1, 3, 2]]  # the face's corners in order around it
-            area = 0.5 * abs(q[:, 0] @ np.roll(q[:, 1], 1) - q[:, 1] @ np.roll(q[:, 0], 1))
-            c = q.mean(0)
-            count += area >= MATCHABLE_AREA * width * height and 0 <= c[0] < width and 0 <= c[1] < height
-        return count
-
-    A, B = np.array(truth["A_corners"], float), np.array(truth["B_corners"], float)
-    faces = []
-    for k in range(6):
-        corners = [i for i in range(8) if (i >> (k % 3)) & 1 == (k >= 3)]
-        if views_seeing(A, corners) >= 2 and views_seeing(B, corners) >= 2:
-            faces.append(k)
-    return faces
+    size, k1 = tuple(truth["image_size"]), float(truth["distortion"]["k1"])
+    mirrored = np.linalg.det(np.array(truth["B_from_A"], float)[:3, :3]) < 0
+    boxes = (Box(np.array(truth["A_corners"], float), ("p",) * 6),
+             Box(np.array(truth["B_corners"], float), ("p",) * 6, mirrored=bool(mirrored)))
+    seen = [sum(matchable_faces_in_view(box, np.array(c["cam_from_world_R"], float),
+                                        np.array(c["cam_from_world_t"], float), K, k1, size)
+                for c in truth["cameras"]) for box in boxes]
+    return [f for f in range(6) if seen[0][f] >= 2 and seen[1][f] >= 2]
 
 
 def scene_folder(out: str, size, seed: int) -> str:
