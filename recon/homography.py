@@ -25,6 +25,7 @@ from .plane_family import (
     FamilyFit,
     common_normalization,
     fit_static_family,
+    own_homography_rss,
     plane_vector_from_points,
     residual_beyond_homography,
     sampson_residuals,
@@ -405,17 +406,21 @@ def find_moving_planes(pairs, *, level: float = MOVED_LEVEL, sigma: float | None
                              "with more than the 7 degrees of freedom of the camera motion between them.")
         sub = [pairs_n[p] for p in known]
         seeds = [(tuple(known), fit_static_family(sub, *static_family_from_points(sub)))]
+    own = np.array([own_homography_rss(homography_dlt(x1, x2), x1, x2) if len(x1) >= 4 else 0.0
+                    for x1, x2 in pairs_n])
+    own[~np.isfinite(own)] = 0.0  # no finite own fit: ranked as if its homography explained it all
     best = None
     for triple, fit in seeds:
         found = judge.forward_search(triple, fit)
-        key = (int(found[0].sum()), -float(np.sum(found[2][found[0]])))  # most planes, then least strain
-        if best is None or key > best[0]:
-            best = (key, found)
-        if found[0].all():  # no other start can find a larger consensus
+        if best is None or judge.key(found, own) > judge.key(best, own):
+            best = found
+        if found.consensus.all():  # no other start can find a larger consensus
             break
-    consensus, p_value, stat, sig, nu = best[1]
-    return MovedPlanes(tuple(int(q) for q in np.flatnonzero(p_value < level)), stat,
-                       np.minimum(5, 2 * judge.sizes - 3), p_value, sig, nu, consensus, float(level))
+    fixed = np.zeros(k, bool) if static is None else np.asarray(static, bool)
+    best = judge.exchange(best, own, fixed)
+    return MovedPlanes(tuple(int(q) for q in np.flatnonzero(best.p_value < level)), best.statistic,
+                       np.minimum(5, 2 * judge.sizes - 3), best.p_value, best.sigma, best.sigma_dof, best.consensus,
+                       float(level))
 
 
 def _sampled_families(pairs_n, rng, max_samples, starts):
@@ -530,7 +535,57 @@ class _Judge:
             members, fit = members[members != members[worst]], judged[worst][1]
         consensus = np.zeros(k, bool)
         consensus[members] = True
-        return consensus, verdicts[:, 0], verdicts[:, 1], verdicts[:, 2], verdicts[:, 3]
+        return _Found(consensus, verdicts[:, 0], verdicts[:, 1], verdicts[:, 2], verdicts[:, 3], fit)
+
+    def key(self, found: "_Found", own):
+        """The rank of a consensus among others: most planes, then the least squared error of
+        the whole scene, the family's on the consensus plus each other plane's under its own
+        homography (``own`` (k,)): the likelihood of the split, all splits of one consensus size
+        having the same number of parameters. The sum of the members' statistics, a consensus's
+        strain, ranks a family bent around a moved plane as often first as last."""
+        return int(found.consensus.sum()), -(found.fit.rss + float(np.sum(own[~found.consensus])))
+
+    def exchange(self, found: "_Found", own, fixed) -> "_Found":
+        """The best consensus one swap away (an outside plane in, a member out, except the
+        ``fixed`` (k,) bool ones) while a swap lowers the scene's error (:meth:`key`), each grown
+        and tested again by :meth:`forward_search`: a forward search that took a moved plane in
+        early, while the family was loose, keeps it, and drops a static plane in its place."""
+        seen = {found.consensus.tobytes()}
+        while True:
+            members = np.flatnonzero(found.consensus)
+            outside = np.flatnonzero(~found.consensus)
+            best = None
+            for q in outside:
+                a_q = plane_vector_from_points(found.fit.H0, found.fit.e, *self.pairs_n[q])
+                for row, m in enumerate(members):
+                    if fixed[m]:
+                        continue
+                    trial = np.r_[members[members != m], q]
+                    fit = self._refit(trial, found.fit, np.vstack([np.delete(found.fit.a, row, 0), a_q]))
+                    err = fit.rss + float(np.sum(own[outside[outside != q]])) + own[m]
+                    if np.isfinite(err) and (best is None or err < best[0]):
+                        perm = np.argsort(trial)
+                        best = (err, trial[perm], FamilyFit(fit.H0, fit.e, fit.a[perm], fit.rss))
+            if best is None or -best[0] <= self.key(found, own)[1]:
+                return found
+            grown = self.forward_search(best[1], best[2])
+            if grown.consensus.tobytes() in seen or self.key(grown, own) <= self.key(found, own):
+                return found
+            seen.add(grown.consensus.tobytes())
+            found = grown
+
+
+@dataclass(frozen=True)
+class _Found:
+    """A consensus of :meth:`_Judge.forward_search` (k,) bool, every plane's p-value, statistic,
+    σ and σ dof (k,) against it, and its family."""
+
+    consensus: np.ndarray
+    p_value: np.ndarray
+    statistic: np.ndarray
+    sigma: np.ndarray
+    sigma_dof: np.ndarray
+    fit: FamilyFit
 
 
 def infinite_homography_check(

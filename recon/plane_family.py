@@ -191,3 +191,27 @@ def residual_beyond_homography(H: np.ndarray, x1: np.ndarray, x2: np.ndarray) ->
     step, *_ = np.linalg.lstsq(J, r, rcond=None)
     rest = r - J @ step
     return float(rest @ rest)
+
+
+def own_homography_rss(H: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> float:
+    """Minimum squared Sampson error of the pairs x1, x2 (N, 2) (normalised) under a homography
+    of their own, refined by Levenberg–Marquardt over its nine entries from H (3, 3), e.g. their
+    DLT (the scale is a gauge direction the damping leaves alone). 0 for N <= 4, which a
+    homography through the points fits exactly. Under noise of σ it is about σ² χ²(2N − 8) (a
+    little less: on a small patch the fit bends to absorb noise); what matters to its use,
+    comparing which planes a family leaves out, is that it is the same whatever the family."""
+    if len(x1) <= 4:
+        return 0.0
+    h1 = homogeneous(x1)
+
+    def fun(h):
+        return sampson_residuals(np.broadcast_to(h.reshape(3, 3), (len(x1), 3, 3)), h1, x2).reshape(-1)
+
+    h0 = np.reshape(H, 9) / np.linalg.norm(H)
+    with np.errstate(divide="ignore", invalid="ignore"):  # a trial step may send a point to infinity
+        start = fun(h0)
+        res = least_squares(fun, h0, method="lm", xtol=1e-10, ftol=1e-10)
+    # the better of the start and the fit: LM only returns finite steps, but a start that is
+    # not finite (H sends a point to infinity) leaves nothing to compare
+    best = min((float(r @ r) for r in (start, res.fun) if np.isfinite(r).all()), default=np.inf)
+    return best
