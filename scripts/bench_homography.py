@@ -20,6 +20,7 @@ import time
 import numpy as np
 from benchlib import emit_table
 from scipy import stats
+from scipy.optimize import least_squares
 
 from recon import homography as hg
 from recon import plane_family as pf
@@ -91,13 +92,47 @@ def flagged_given_static(pairs, moved, level: float) -> int:
     return out
 
 
+def true_family(true, static) -> tuple[np.ndarray, np.ndarray]:
+    """H_∞-like H0 (3, 3) and e (3,) of the static scene's family from the true standard
+    homographies (one scale for all: the differences of two are e times a row vector)."""
+    H0 = true[static[0]]
+    e = np.linalg.svd(true[static[1]] - H0)[0][:, 0]
+    return H0, e
+
+
+def oracle_flags(true, pairs, moved, sigma: float, level: float) -> tuple:
+    """The planes :func:`find_moving_planes`' test flags when it is given the TRUE static family
+    and the true σ: each plane's a_p fitted with the family held (Sampson error), less what its
+    own homography would remove (linearised, as the detector does), against χ²(min(5, 2N − 3)).
+    The most powerful form of the test; the detector has to estimate the family from the data."""
+    T1, T2, s = pf.common_normalization(pairs)
+    H0, e = true_family(true, [p for p in range(len(pairs)) if p not in moved])
+    H0, e = T2 @ H0 @ np.linalg.inv(T1), T2 @ e
+    out = []
+    for q, (x1, x2) in enumerate(pairs):
+        a1, a2 = apply_homography(T1, x1), apply_homography(T2, x2)
+        h1 = np.c_[a1, np.ones(len(a1))]
+
+        def fun(a):
+            H = np.broadcast_to(H0 + np.outer(e, a), (len(a1), 3, 3))
+            return pf.sampson_residuals(H, h1, a2).reshape(-1)
+
+        fit = least_squares(fun, pf.plane_vector_from_points(H0, e, a1, a2), method="lm")
+        own = pf.residual_beyond_homography(H0 + np.outer(e, fit.x), a1, a2)
+        stat = max(2 * fit.cost - own, 0.0) / (s * sigma) ** 2
+        if stats.chi2.sf(stat, min(5, 2 * len(x1) - 3)) < level:
+            out.append(q)
+    return tuple(out)
+
+
 def moved_table(trials: int, seed_base: int, noises=NOISES) -> list[str]:
     rows = ["| noise px | moved planes | trials | moved set found exactly | no plane flagged | static planes flagged "
-            "| moved planes missed | bound | moved planes' epipolar distance px (median) |",
-            "|---|---|---|---|---|---|---|---|---|"]
+            "| moved planes missed | bound | moved planes' epipolar distance px (median) "
+            "| exact, told the static planes | exact, oracle (true family and σ) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
     for noise in noises:
         for moved in (0, 1, 2):
-            exact = clean = false_alarms = missed = bound = 0
+            exact = clean = false_alarms = missed = bound = told = oracle = 0
             epi = []
             for trial in range(trials):
                 rng = np.random.default_rng([seed_base, int(noise * 10), moved, trial])
@@ -107,14 +142,18 @@ def moved_table(trials: int, seed_base: int, noises=NOISES) -> list[str]:
                 clean += not res.moved
                 false_alarms += len(set(res.moved) - set(which))
                 missed += len(set(which) - set(res.moved))
+                oracle += oracle_flags(true, pairs, which, noise, res.level) == which
                 if moved:
                     bound += flagged_given_static(pairs, which, res.level)
                     epi += epipolar_px(true, pairs, which)
+                    static = np.isin(np.arange(len(pairs)), which, invert=True)
+                    told += hg.find_moving_planes(pairs, static=static).moved == which
             n_moved = moved * trials
             flagged_none = f"{clean / trials:.0%}" if moved == 0 else "–"
-            tail = f"{bound / n_moved:.0%} | {np.median(epi):.0f} |" if moved else "– | – |"
+            tail = (f"{bound / n_moved:.0%} | {np.median(epi):.0f} | {told / trials:.0%} |" if moved
+                    else "– | – | – |")
             rows.append(f"| {noise} | {moved} | {trials} | {exact / trials:.0%} | {flagged_none} | {false_alarms} "
-                        f"| {missed} of {n_moved} | {tail}")
+                        f"| {missed} of {n_moved} | {tail} {oracle / trials:.0%} |")
             print(rows[-1], flush=True)
     return rows
 
