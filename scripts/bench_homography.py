@@ -9,9 +9,16 @@ or 2 planes moved between the views (turned 10–30° about a point of the patch
 5–20 % of its depth); :func:`recon.homography.find_moving_planes` at its default level. Rates
 over seeded trials; ``--seed-base`` picks the seeds (the README's table is from seeds the
 detector was not tuned on). "bound" is the share of moved planes the same test flags when it is
-told which planes are static: what the data allow, the consensus search aside.
+told which planes are static; "exact, told the static planes" the exact-set rate of the detector
+given them (the consensus search aside); "exact, oracle" that of the same test given the TRUE
+static family and σ, which no detector has: the gap between the two is what estimating the
+family from the patches costs.
+
+``--motion-scale 2`` draws the moved planes' turn and shift twice as large (20–60°, 10–40 %), a
+separate table: what motion the target needs.
 
     python scripts/bench_homography.py [--tables joint moved] [--trials 50] [--seed-base 1000]
+        [--motion-scale 2]
 """
 
 import argparse
@@ -53,11 +60,13 @@ def joint_table(scenes: int) -> list[str]:
     return rows
 
 
-def moved_scene(rng, noise: float, moved: int):
-    """One scene of the ``moved`` table: (true homographies, pairs, moved indices)."""
+def moved_scene(rng, noise: float, moved: int, motion: float = 1.0):
+    """One scene of the ``moved`` table: (true homographies, pairs, moved indices). ``motion``
+    scales the moved planes' turn (10–30°) and shift (5–20 % of the depth): 1 is the issue's
+    scene, larger values are a separate, easier table (``--motion-scale``)."""
     k = int(rng.integers(6, 13))
     return moved_patch_scene(rng, K=K, k=k, points=rng.integers(5, 13, k), radius=rng.uniform(15, 30), noise=noise,
-                             moved=moved, turn_deg=(10, 30), shift=(0.05, 0.2))
+                             moved=moved, turn_deg=(10 * motion, 30 * motion), shift=(0.05 * motion, 0.2 * motion))
 
 
 def epipolar_px(true, pairs, moved) -> list[float]:
@@ -125,7 +134,7 @@ def oracle_flags(true, pairs, moved, sigma: float, level: float) -> tuple:
     return tuple(out)
 
 
-def moved_table(trials: int, seed_base: int, noises=NOISES) -> list[str]:
+def moved_table(trials: int, seed_base: int, noises=NOISES, motion: float = 1.0) -> list[str]:
     rows = ["| noise px | moved planes | trials | moved set found exactly | no plane flagged | static planes flagged "
             "| moved planes missed | bound | moved planes' epipolar distance px (median) "
             "| exact, told the static planes | exact, oracle (true family and σ) |",
@@ -136,7 +145,7 @@ def moved_table(trials: int, seed_base: int, noises=NOISES) -> list[str]:
             epi = []
             for trial in range(trials):
                 rng = np.random.default_rng([seed_base, int(noise * 10), moved, trial])
-                true, pairs, which = moved_scene(rng, noise, moved)
+                true, pairs, which = moved_scene(rng, noise, moved, motion)
                 res = hg.find_moving_planes(pairs, rng=trial)
                 exact += res.moved == which
                 clean += not res.moved
@@ -165,12 +174,16 @@ def main():
     ap.add_argument("--trials", type=int, default=50, help="trials per cell of the moved table")
     ap.add_argument("--seed-base", type=int, default=1000, help="seeds of the moved table (tuned on 0)")
     ap.add_argument("--noise", type=float, nargs="+", default=list(NOISES), help="noise levels of the moved table")
+    ap.add_argument("--motion-scale", type=float, default=1.0,
+                    help="scale of the moved planes' turn and shift (1: the issue's scenes; the table of another "
+                         "scale is written to moved_planes_motion<scale>.md)")
     ap.add_argument("--out", default="out/bench")
     a = ap.parse_args()
     if "joint" in a.tables:
         emit_table(joint_table(a.scenes), a.out, "homography.md")
     if "moved" in a.tables:
-        emit_table(moved_table(a.trials, a.seed_base, a.noise), a.out, "moved_planes.md")
+        name = "moved_planes.md" if a.motion_scale == 1 else f"moved_planes_motion{a.motion_scale:g}.md"
+        emit_table(moved_table(a.trials, a.seed_base, a.noise, a.motion_scale), a.out, name)
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ from scipy import stats
 
 from recon import ReconError
 from recon import homography as hg
+from recon import plane_family as pf
 from recon.linalg import apply_homography
 from recon.simulate import moved_patch_scene, planar_patch_scene, random_motion, random_planes, random_rotation
 
@@ -270,6 +271,25 @@ class TestMovingPlanes:
             with pytest.raises(ReconError) as e:
                 hg.find_moving_planes(pairs, **kw)
             assert e.value.reason == "bad_argument"
+
+
+def test_own_homography_rss_is_a_minimum_and_chi2():
+    """A plane's own-homography residual, which ranks the splits of find_moving_planes: no
+    more than the error of the true homography (it is a minimum), and σ² χ²(2N − 8) on
+    average: 200 planes of 12 points at 1 px, so the mean of own / (2N − 8) σ² is 1 with a
+    standard error of √(2/16)/√200 = 0.025; 4 of those allowed."""
+    rng = np.random.default_rng(19)
+    ratios = []
+    for _ in range(25):
+        true, pairs = planar_patch_scene(rng, K=K, radius=25, noise=1.0)
+        for H, (x1, x2) in zip(true, pairs):
+            own = pf.own_homography_rss(hg.homography_dlt(x1, x2), x1, x2)
+            at_true = pf.sampson_residuals(np.broadcast_to(H, (len(x1), 3, 3)), np.c_[x1, np.ones(len(x1))], x2)
+            assert own <= float(np.sum(at_true ** 2)) * (1 + 1e-9)
+            ratios.append(own / (2 * len(x1) - 8))
+    assert len(ratios) == 200 and abs(np.mean(ratios) - 1.0) < 4 * np.sqrt(2 / 16) / np.sqrt(200), np.mean(ratios)
+    x = pairs[0][0][:4]
+    assert pf.own_homography_rss(np.eye(3), x, x + 1.0) == 0.0  # a homography through 4 points fits them exactly
 
 
 def test_pure_translation_standard_homographies_recover_sigma():
