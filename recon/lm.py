@@ -39,8 +39,9 @@ class LMResult:
     """Outcome of :func:`schur_levenberg_marquardt`.
 
     ``initial_cost`` and ``cost`` are sums of (robustified) squared residuals;
-    ``iterations`` counts accepted and rejected steps; ``covariance`` (p, p), when asked for,
-    is that of the global parameters at the solution (see :func:`schur_levenberg_marquardt`).
+    ``iterations`` counts accepted and rejected steps; ``covariance`` and
+    ``robust_covariance`` (p, p), when asked for, are those of the global parameters at the
+    solution, the model's and the point-robust one (see :func:`schur_levenberg_marquardt`).
     """
 
     theta: object
@@ -50,6 +51,7 @@ class LMResult:
     iterations: int
     converged: bool
     covariance: np.ndarray | None = None
+    robust_covariance: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -168,7 +170,10 @@ def schur_levenberg_marquardt(
         complement of the point blocks in the Gauss-Newton matrix at the solution (IRLS
         weights included) and σ̂² the cost over its degrees of freedom. The pseudo-inverse
         leaves the gauge freedoms out; parameters they do not touch (the intrinsics) are
-        unaffected by them.
+        unaffected by them. ``robust_covariance`` is the sandwich S⁺ (Σ_n s_n s_nᵀ) S⁺ with s_n
+        point n's share of the reduced gradient (a point's observations are one cluster): it
+        holds when a point's errors are correlated across its views or their size varies from
+        point to point, and agrees with the first when they are independent and alike.
     progress : callable, optional
         ``progress(iteration, cost)`` after every accepted step (a long adjustment's sign of
         life).
@@ -222,10 +227,10 @@ def schur_levenberg_marquardt(
             break
         groups = problem.groups(theta, points, True)
         w, cost = _robust_weights(groups, huber)
-    cov = None
+    cov = robust = None
     if covariance:
-        cov, cost = _covariance(problem, layout, theta, points, huber)
-    return LMResult(theta, points, initial_cost, cost, it, converged, cov)
+        cov, robust, cost = _covariance(problem, layout, theta, points, huber)
+    return LMResult(theta, points, initial_cost, cost, it, converged, cov, robust)
 
 
 def _nielsen_damping(lam: float, gain: float) -> float:
@@ -380,24 +385,46 @@ def _solve_reduced(S: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
         return None
 
 
-def _covariance(problem: BundleProblem, layout: _Layout, theta, points, huber) -> tuple[np.ndarray, float]:
-    """Covariance (p, p) of the global parameters at (theta, points), and the cost there (see
-    :func:`schur_levenberg_marquardt`)."""
+def _covariance(problem: BundleProblem, layout: _Layout, theta, points, huber) -> tuple[np.ndarray, np.ndarray, float]:
+    """Covariances (p, p) of the global parameters at (theta, points): the model's σ̂² S⁺ and
+    the point-robust sandwich S⁺ M S⁺ (see :func:`schur_levenberg_marquardt`); and the cost
+    there."""
     groups = problem.groups(theta, points, True)
     w, cost = _robust_weights(groups, huber)
-    Ug, _, V, _, W = layout.normal_equations(groups, w)
+    Ug, _, V, gb, W = layout.normal_equations(groups, w)
     p = layout.p
     # a point seen once has a singular block: it carries no information (V is symmetric
     # positive semi-definite, so its eigen-decomposition gives the pseudo-inverse, faster)
     Vinv = np.linalg.pinv(V, hermitian=True)
     N, d = V.shape[0], V.shape[-1]
-    reduced = Ug - (Vinv @ W).reshape(N * d, p).T @ W.reshape(N * d, p)
+    VinvW = Vinv @ W  # (N, d, p)
+    reduced = Ug - VinvW.reshape(N * d, p).T @ W.reshape(N * d, p)
     dof = max(2 * sum(int(g[3].sum()) for g in groups) - p - d * N, 1)
     # Jacobi scaling first: pixels, radians and unit-sphere steps differ by orders of magnitude,
     # and the cut-off must only drop the gauge directions.
     D = 1.0 / np.sqrt(np.maximum(np.diag(reduced), 1e-300))
-    cov = (cost / dof) * D[:, None] * np.linalg.pinv(D[:, None] * reduced * D, rcond=1e-10, hermitian=True) * D
-    return cov, cost
+    bread = D[:, None] * np.linalg.pinv(D[:, None] * reduced * D, rcond=1e-10, hermitian=True) * D
+    # Each point's share of the reduced gradient (its own block eliminated): with independent
+    # errors of one size, Σ_n s_n s_nᵀ estimates σ² S, and the sandwich equals σ̂² S⁺; when a
+    # point's errors are alike in all its views (one feature found at a slightly different place
+    # of a print in every photo) or differ in size from point to point, only the sandwich holds.
+    scores = _point_gradients(groups, w, layout) - np.einsum("ndp,nd->np", VinvW, gb)  # (N, p)
+    used = int(np.count_nonzero(np.any(scores != 0.0, axis=1)))
+    meat = (scores.T @ scores) * (used / max(used - 1, 1))
+    return (cost / dof) * bread, bread @ meat @ bread, cost
+
+
+def _point_gradients(groups: list, weights: list, layout: _Layout) -> np.ndarray:
+    """Each point block's gradient of the (IRLS-weighted) cost in the global parameters, Aᵀ w r
+    summed over that point's observations: (N, p)."""
+    p = layout.p
+    out = np.zeros((layout.num_points, p + 1))
+    for (r, A, _, _), w, idx in zip(groups, weights, layout.idxs):
+        n = r.shape[1]
+        local = np.einsum("snic,sni->snc", A, r * w[..., None])  # (S, n, q)
+        for s in range(len(idx)):  # a slot's columns are distinct, but for the dummy one (dropped)
+            out[:n, idx[s]] += local[s]
+    return out[:, :p]
 
 
 def _contiguous_runs(slot_index: np.ndarray) -> list[tuple[int, int, int, int]]:

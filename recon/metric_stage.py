@@ -113,8 +113,14 @@ def metric_stage(
         sol = _Metric(out.K, out.rotations, t, X, A, out.radial)
         diag["refined"] = True
         diag["iterations"] = res.iterations
-        diag["intrinsics_std"] = intrinsics_std(res.covariance, model.intrinsics, model.refine_radial,
-                                                model.principal_point is not None)
+        fixed_pp = model.principal_point is not None
+        diag["intrinsics_std_model"] = intrinsics_std(res.covariance, model.intrinsics, model.refine_radial, fixed_pp)
+        diag["intrinsics_std_robust"] = intrinsics_std(res.robust_covariance, model.intrinsics, model.refine_radial,
+                                                       fixed_pp)
+        # the larger of the two per parameter: the sandwich holds when the model's error
+        # assumptions do not, and the model's is the steadier estimate when they do
+        diag["intrinsics_std"] = {k: max(v, diag["intrinsics_std_robust"][k])
+                                  for k, v in diag["intrinsics_std_model"].items()}
     K, R, t, X = sol.K, sol.R, sol.t, sol.X
     fin_cols = ~inf  # a vanishing point is known to hundreds of px along its lines: not judged in px
     diag["rms_px"] = rms_px(distorted_projection(K, sol.radial, R, t, X[fin_cols],
@@ -228,9 +234,11 @@ def intrinsics_std(covariance: np.ndarray, intrinsics: str, radial: bool, fixed_
     """Standard deviations {fu, fv, u0, v0, skew[, k1]} (pixels; k1 unitless) from the metric
     adjustment's covariance (p, p), whose first rows are the intrinsics it estimates
     (:func:`recon.metric.free_intrinsics`): a parameter the model fixes has 0, and under
-    square pixels fu and fv share the std of f. This is the precision the images allow,
-    assuming independent errors of the size the residuals show; correlated keypoint errors
-    (systematic misplacement) come on top."""
+    square pixels fu and fv share the std of f. From the model's covariance this is the
+    precision the images allow if the errors are independent and of the size the residuals
+    show; from the robust one (a sandwich, a point's observations one cluster) also when a
+    point's errors are alike in its views or larger on some points, as a pair's across two
+    prints are. Errors shared by many points (a systematic misplacement) come on top."""
     names = free_intrinsics(intrinsics, fixed_principal_point) + (("k1",) if radial else ())
     std = np.sqrt(np.clip(np.diag(covariance)[: len(names)], 0.0, None))
     got = dict(zip(names, std.tolist(), strict=True))

@@ -168,8 +168,11 @@ def _at_most(name: str, value: float, limit: float, label: str) -> Check:
 
 def _skew_sigmas(result: StratifiedReconstruction, skew: float, focal: float, limits: Limits) -> Check:
     """|skew| in σ of the skew (floored); passes when the model fixes the skew (σ 0) or has no
-    covariance (``k_sigma`` fails then)."""
-    std = result.diagnostics.get("metric", {}).get("intrinsics_std") or {}
+    covariance (``k_sigma`` fails then). The σ is the model's (``intrinsics_std_model``, the
+    one the limit was set on), not the larger robust one that K reports: the check looks for
+    a skew the model's own error assumptions cannot explain."""
+    metric = result.diagnostics.get("metric", {})
+    std = metric.get("intrinsics_std_model") or metric.get("intrinsics_std") or {}
     sd = float(std.get("skew", 0.0) or 0.0)
     if not sd > 0.0:
         return Check("skew_sigmas", 0.0, limits.skew_sigmas, True, "")

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from recon import ReconError, stratified_reconstruction
+from recon.linalg import project
 from recon.simulate import make_scene, perpendicular_angles, random_scene, run_simulation
 
 from .conftest import EXACT_ANGLE_TOL, EXACT_K_TOL, noisy
@@ -95,6 +96,43 @@ class TestScenarios:
             z.append(err / np.array([std["fu"], std["fv"], std["u0"], std["v0"]]))
         rms = np.sqrt(np.mean(np.square(z), axis=0))
         assert np.all((rms > 0.5) & (rms < 1.6)), rms
+
+    def test_the_robust_std_agrees_with_the_model_on_independent_errors(self):
+        # 1 px Gaussian noise on every observation, alike everywhere: the sandwich estimates the
+        # same covariance as σ̂² S⁺. Over 8 scenes the geometric mean of their ratio per entry
+        # of K lies within [0.8, 1.25] (its own spread is about 5 % a scene).
+        ratios = []
+        for k in range(8):
+            scene = make_scene("affine", rng=k)
+            m = _run(scene, noisy(scene, 1.0, seed=100 + k)).diagnostics["metric"]
+            model, robust = m["intrinsics_std_model"], m["intrinsics_std_robust"]
+            ratios.append([robust[n] / model[n] for n in ("fu", "fv", "u0", "v0")])
+            assert all(m["intrinsics_std"][n] == max(model[n], robust[n]) for n in model)
+        mean = np.exp(np.mean(np.log(ratios), axis=0))
+        assert np.all((mean > 0.8) & (mean < 1.25)), mean
+
+    def test_intrinsics_std_holds_when_the_pairs_are_noisier_than_the_tracks(self):
+        # 40 pairs carry the calibration, and each pair's B point sits 1 cm (about 1.5 px) off
+        # A's image of it, as a feature found at a slightly different place on a second print;
+        # 400 tracks have 0.2 px of noise. The model's σ̂ is the tracks' and its σ of K is about
+        # 2x too small (RMS of error/σ 1.7-2.1 here); the reported σ must hold: the RMS of 16
+        # error/σ draws in [0.5, 1.6] (χ²₁₆ at > 99.8 %).
+        z, z_model = [], []
+        for k in range(16):
+            scene = random_scene(400, 4, rng=k)
+            rng = np.random.default_rng(100 + k)
+            pairs = scene.correspondences[rng.choice(len(scene.correspondences), 40, replace=False)]
+            pts = scene.points.copy()
+            pts[pairs[:, 1], :3] += rng.normal(0.0, 0.01, (len(pairs), 3))
+            obs = project(scene.cameras(), pts) + rng.normal(0.0, 0.2, scene.observations.shape)
+            res = stratified_reconstruction(obs, pairs, at_infinity=scene.at_infinity, rng=0)
+            err = res.K[[0, 1, 0, 1], [0, 1, 2, 2]] - scene.K[[0, 1, 0, 1], [0, 1, 2, 2]]
+            for key, out in (("intrinsics_std", z), ("intrinsics_std_model", z_model)):
+                std = res.diagnostics["metric"][key]
+                out.append(err / np.array([std["fu"], std["fv"], std["u0"], std["v0"]]))
+        rms = np.sqrt(np.mean(np.square(z), axis=0))
+        assert np.all((rms > 0.5) & (rms < 1.6)), rms
+        assert np.sqrt(np.mean(np.square(z_model))) > 1.6  # the case the sandwich is for
 
     def test_reuse_keeps_the_projective_strata_and_starts_from_the_metric_result(self):
         scene = make_scene("affine", rng=11)

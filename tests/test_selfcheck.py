@@ -123,7 +123,7 @@ def test_a_skew_many_sigmas_from_zero_is_flagged():
     res, obs = _solve(scene, noisy(scene, 0.5, seed=2))
     check = self_check(res, obs, IMAGE_SIZE)
     assert check.ok, check.summary()
-    sd = res.diagnostics["metric"]["intrinsics_std"]["skew"]
+    sd = res.diagnostics["metric"]["intrinsics_std_model"]["skew"]  # the σ the check measures in
     f = float(np.sqrt(res.K[0, 0] * res.K[1, 1]))
     assert abs(res.K[0, 1]) <= 8 * max(sd, 1e-3 * f)
     K = res.K.copy()
