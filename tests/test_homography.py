@@ -8,6 +8,7 @@ from recon import ReconError
 from recon import homography as hg
 from recon import plane_family as pf
 from recon.linalg import apply_homography
+from recon.plane_search import Found, Judge
 from recon.simulate import moved_patch_scene, planar_patch_scene, random_motion, random_planes, random_rotation
 
 #: σ recovery from exact pure-translation homographies
@@ -290,6 +291,32 @@ def test_own_homography_rss_is_a_minimum_and_chi2():
     assert len(ratios) == 200 and abs(np.mean(ratios) - 1.0) < 4 * np.sqrt(2 / 16) / np.sqrt(200), np.mean(ratios)
     x = pairs[0][0][:4]
     assert pf.own_homography_rss(np.eye(3), x, x + 1.0) == 0.0  # a homography through 4 points fits them exactly
+
+
+def test_exchange_repairs_a_consensus_that_took_a_moved_plane():
+    """A consensus that took the moved plane in and left a static one out (what a forward
+    search from a loose family can do) is repaired by the swaps of Judge.exchange: 8 planes of
+    10 points at 1 px, one moved. The dropped static plane is back in every scene (the true
+    split explains the scene far better); the moved plane is out unless it passes the test
+    even against the true static planes, which at this size it does in about 1 scene of 10
+    (2 of 20 here): ask for 16 of 20, which a rate of 0.9 meets with probability 0.96."""
+    rng = np.random.default_rng(20)
+    back = out = 0
+    for _ in range(TRIALS):
+        _, pairs, moved = moved_patch_scene(rng, K=K, k=8, points=10, radius=25, noise=1.0, moved=1,
+                                            turn_deg=(10, 30), shift=(0.05, 0.2))
+        T1, T2, s = pf.common_normalization(pairs)
+        pn = [(apply_homography(T1, a), apply_homography(T2, b)) for a, b in pairs]
+        own = np.array([pf.own_homography_rss(hg.homography_dlt(*p), *p) for p in pn])
+        judge = Judge(pn, np.array([len(p[0]) for p in pn]), s, None, hg.MOVED_LEVEL)
+        dropped = min(p for p in range(8) if p not in moved)
+        wrong = np.arange(8) != dropped  # the moved plane in, a static one out
+        sub = [pn[p] for p in np.flatnonzero(wrong)]
+        fit = pf.fit_static_family(sub, *pf.static_family_from_points(sub))
+        got = judge.exchange(Found(wrong, *np.zeros((4, 8)), fit), own, np.zeros(8, bool))
+        back += bool(got.consensus[dropped])
+        out += not got.consensus[list(moved)].any()
+    assert back == TRIALS and out >= MIN_EXACT, (back, out)
 
 
 def test_pure_translation_standard_homographies_recover_sigma():
