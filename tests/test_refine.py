@@ -210,3 +210,45 @@ def test_affine_invariant_matching_pairs_a_face_seen_at_a_grazing_angle():
     xb_m = np.array([kb[q].pt for q in qb])
     plain_true = np.linalg.norm(cv2.perspectiveTransform(xa_m.reshape(-1, 1, 2), H).reshape(-1, 2) - xb_m, axis=1) < 3
     assert plain_true.sum() < 5
+
+
+def test_affine_invariant_matching_of_a_mirror_image_searches_b_flipped():
+    """B is the mirror image of A's print at a grazing angle: the affine-invariant search of a
+    mirror scene (B's texture flipped before ASIFT, the face homography orientation-reversing)
+    pairs many of its points, nearly all true; the same search without the flip pairs none
+    of them truly."""
+    from recon.photos.labels import parse_labels
+    from recon.photos.pairs import affine_invariant_pairs
+
+    rng = np.random.default_rng(4)
+    tex = cv2.cvtColor(cv2.GaussianBlur(rng.uniform(0, 255, (300, 300, 3)).astype(np.uint8), (0, 0), 2.0),
+                       cv2.COLOR_BGR2GRAY)
+    tex = cv2.equalizeHist(tex)
+    img = np.full((420, 900), 128, np.uint8)
+    img[60:360, 40:340] = tex
+    # B's print is A's reflected (u -> 299 - u), then seen foreshortened
+    corners = np.float32([[0, 0], [300, 0], [300, 300], [0, 300]])
+    quad = np.float32([[600, 100], [690, 60], [690, 300], [600, 360]])
+    H = cv2.getPerspectiveTransform(corners, quad)
+    warped = cv2.warpPerspective(np.ascontiguousarray(tex[:, ::-1]), H, (900, 420), flags=cv2.INTER_AREA)
+    mask = cv2.warpPerspective(np.full((300, 300), 255, np.uint8), H, (900, 420)) > 0
+    img[mask] = warped[mask]
+    xa = np.stack(np.meshgrid(np.arange(50.0, 330, 2), np.arange(70.0, 350, 2)), -1).reshape(-1, 2)
+    ta = xa - [40, 60]
+    xb = cv2.perspectiveTransform(np.c_[299 - ta[:, 0], ta[:, 1]].reshape(-1, 1, 2), H).reshape(-1, 2)
+    obs = np.concatenate([xa, xb])[None]
+    n = len(xa)
+    labels = parse_labels({"version": 1, "scenario": "mirror", "images": [{"name": "v.jpg", "polygons": {
+        "A": [[38, 58], [342, 58], [342, 362], [38, 362]], "B": quad.tolist()}}]})
+    image = [cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)]
+
+    def true_pairs(found):
+        i, j = found.pairs.T
+        err = np.linalg.norm(obs[0, j] - obs[0, np.clip(i, 0, n - 1) + n], axis=1)
+        return (i < n) & (j >= n) & (err < 3.0)  # tracks 2 px apart: a keypoint joins a neighbour
+
+    found = affine_invariant_pairs(image, ["v.jpg"], obs, labels, mirrored=True)
+    true = true_pairs(found)
+    assert len(found.pairs) >= 30 and true.mean() > 0.9, (len(found.pairs), true.mean())
+    plain = affine_invariant_pairs(image, ["v.jpg"], obs, labels)
+    assert true_pairs(plain).sum() < 5

@@ -389,7 +389,8 @@ def _track_of(observations: np.ndarray, xy: np.ndarray, track_px: float) -> np.n
 
 
 def affine_invariant_regions(images: list, names: list, observations: np.ndarray, labels: Labels, *,
-                             max_tilt: int = 3, min_keypoints: int = 8, track_px: float = 2.0) -> dict:
+                             max_tilt: int = 3, min_keypoints: int = 8, track_px: float = 2.0,
+                             mirrored: bool = False) -> dict:
     """SIFT under simulated changes of viewpoint (OpenCV's ``AffineFeature``: ASIFT, Morel & Yu
     2009) inside each polygon, on the polygon's bounding box only (the simulated views warp
     what they are given). A face of B turned 45-90° from A's is foreshortened beyond what
@@ -398,7 +399,10 @@ def affine_invariant_regions(images: list, names: list, observations: np.ndarray
 
     Returns {(view, "A"|"B"): (xy (K, 2) pixels, descriptors (K, 128) float32, track (K,) int:
     the track within ``track_px`` of the keypoint, -1 none)}, only keypoints on tracks (only
-    they can pair tracks). ``images`` BGR in ``names`` order; ``observations`` (M, N, 2)."""
+    they can pair tracks). ``images`` BGR in ``names`` order; ``observations`` (M, N, 2).
+    ``mirrored``: B's crop is flipped left to right before the search (its keypoints mapped
+    back), so that B's descriptors describe its un-mirrored texture (as
+    :func:`mirrored_regions`)."""
     detector = cv2.AffineFeature.create(cv2.SIFT_create(), maxTilt=max_tilt)
     regions = {}
     for m, (img, name) in enumerate(zip(images, names, strict=True)):
@@ -408,13 +412,19 @@ def affine_invariant_regions(images: list, names: list, observations: np.ndarray
             P = np.asarray(poly, float)
             lo = np.clip(np.floor(P.min(axis=0)).astype(int) - 8, 0, None)
             hi = np.minimum(np.ceil(P.max(axis=0)).astype(int) + 9, gray.shape[::-1])
-            crop = np.ascontiguousarray(gray[lo[1]:hi[1], lo[0]:hi[0]])
+            crop = gray[lo[1]:hi[1], lo[0]:hi[0]]
             mask = np.zeros_like(crop)
             cv2.fillPoly(mask, [np.round(P - lo).astype(np.int32)], 255)
-            kps, desc = detector.detectAndCompute(crop, mask)
+            flip = mirrored and g == "B"
+            if flip:
+                crop, mask = crop[:, ::-1], mask[:, ::-1]
+            kps, desc = detector.detectAndCompute(np.ascontiguousarray(crop), np.ascontiguousarray(mask))
             if desc is None or len(kps) < min_keypoints:
                 continue
-            xy = np.array([k.pt for k in kps], float) + lo
+            xy = np.array([k.pt for k in kps], float)
+            if flip:
+                xy[:, 0] = crop.shape[1] - 1 - xy[:, 0]
+            xy += lo
             t_of = _track_of(observations[m], xy, track_px)
             on = t_of >= 0
             if on.sum() >= min_keypoints:
@@ -424,13 +434,16 @@ def affine_invariant_regions(images: list, names: list, observations: np.ndarray
 
 def affine_invariant_pairs(images: list, names: list, observations: np.ndarray, labels: Labels, *,
                            ratio: float = 0.85, face_threshold: float = 4.0, min_face_matches: int = 8,
-                           max_faces: int = 4) -> AffinePairs:
+                           max_faces: int = 4, mirrored: bool = False) -> AffinePairs:
     """A ↔ B track pairs from affine-invariant descriptors (:func:`affine_invariant_regions`),
     matched for every view of A against every view of B and kept on face homographies as
     :func:`correspondences_from_polygons` keeps its matches. For objects turned far from each
     other, where the plain search finds pairs on one face or none; it costs about ten SIFT
-    extractions per polygon, so the pipeline runs it only when the plain pairs are refused."""
-    regions = affine_invariant_regions(images, names, observations, labels, min_keypoints=min_face_matches)
+    extractions per polygon, so the pipeline runs it only when the plain pairs are refused.
+    ``mirrored``: B is a mirror image of A (B's texture is searched flipped, and the face
+    homographies reverse orientation, as in :func:`mirror_pairs`)."""
+    regions = affine_invariant_regions(images, names, observations, labels, min_keypoints=min_face_matches,
+                                       mirrored=mirrored)
     votes: dict[tuple[int, int], int] = {}
     groups: list[np.ndarray] = []
     for (_, ga), (xa, da, ta) in regions.items():
@@ -439,7 +452,7 @@ def affine_invariant_pairs(images: list, names: list, observations: np.ndarray, 
         for (_, gb), (xb, db, tb) in regions.items():
             if gb == "B":
                 _vote_face_matches(xa, da, ta, xb, db, tb, votes, groups, ratio=ratio, threshold=face_threshold,
-                                   min_matches=min_face_matches, max_faces=max_faces)
+                                   min_matches=min_face_matches, max_faces=max_faces, mirrored=mirrored)
     return AffinePairs(_one_to_one(votes), distinct_groups(groups))
 
 

@@ -63,7 +63,7 @@ STAGES = ("photos", "features", "match", "reconstruct", "colmap", "compare", "ex
 UNREFINED_SCENARIOS = ("vanishing",)
 #: scenes whose pairs are searched again with affine-invariant features when the plain search's
 #: are refused for one of ``WIDEN_REASONS`` (objects turned far from each other)
-WIDENED_SCENARIOS = ("similar", "affine")
+WIDENED_SCENARIOS = ("similar", "affine", "mirror")
 WIDEN_REASONS = ("pairs_not_verified", "coplanar_group", "too_few_correspondences", "no_acceptable_model",
                  "no_features_in_polygon")
 #: SIFT features per photo (COLMAP's extraction)

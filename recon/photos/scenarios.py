@@ -313,13 +313,15 @@ def _greys(ws: Workspace, photos: list) -> list:
 
 
 def widened_inputs(ws: Workspace, sc: ScenarioInputs, labels, photos: list) -> ScenarioInputs | None:
-    """``sc`` (similar / affine, views = photos) with the pairs of an affine-invariant search
-    added (:func:`recon.photos.pairs.affine_invariant_pairs`; the user's exclusions applied,
-    each track in one pair at most, the pairs ``sc`` had first) and the appearance test run on
-    them all; None when the search adds no pair."""
+    """``sc`` (similar / affine / mirror, views = photos) with the pairs of an affine-invariant
+    search added (:func:`recon.photos.pairs.affine_invariant_pairs`, B's texture flipped in a
+    mirror scene; the user's exclusions applied, each track in one pair at most, the pairs
+    ``sc`` had first) and the appearance test run on them all; None when the search adds no
+    pair."""
     from .pairs import AffinePairs, affine_invariant_pairs, drop_excluded
 
-    found = affine_invariant_pairs(LazyImages(ws.photo_dir, photos), sc.names, sc.observations, labels)
+    found = affine_invariant_pairs(LazyImages(ws.photo_dir, photos), sc.names, sc.observations, labels,
+                                   mirrored=labels.scenario == "mirror")
     found = drop_excluded(found, sc.observations, sc.names, labels.excluded)
     taken_a, taken_b = set(sc.pairs[:, 0].tolist()), set(sc.pairs[:, 1].tolist())
     new = np.array([(i, j) for i, j in found.pairs if i not in taken_a and j not in taken_b], int).reshape(-1, 2)
