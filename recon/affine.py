@@ -143,7 +143,8 @@ def _fit_homography(rec: QuasiAffineReconstruction, obs_n: np.ndarray, correspon
     cams = rec.cameras
     i, j = correspondences[:, 0], correspondences[:, 1]
     X, Y = rec.points[i], rec.points[j]
-    _refuse_coplanar_group(cams, rec.points, obs_n, i, j, ~inf[i] & ~inf[j], thr)  # all on one plane: no sample can do
+    finite = ~inf[i] & ~inf[j]
+    _refuse_coplanar_group(cams, rec.points, obs_n, i, j, finite, thr)  # all on one plane: no sample can do
     if len(correspondences) > 5:
         H, inl = homography3d_ransac(X, Y, cams, obs_n[:, i], obs_n[:, j], thr, rng, frame_points=rec.points,
                                      similarity=similarity)
@@ -157,7 +158,8 @@ def _fit_homography(rec: QuasiAffineReconstruction, obs_n: np.ndarray, correspon
         )
     fin_pairs = inl & ~inf[i] & ~inf[j]
     _check_not_coplanar(X[fin_pairs], Y[fin_pairs])
-    _refuse_coplanar_group(cams, rec.points, obs_n, i, j, fin_pairs, thr)  # the inliers alone
+    if not np.array_equal(fin_pairs, finite):  # the test is a function of the pairs: asked already
+        _refuse_coplanar_group(cams, rec.points, obs_n, i, j, fin_pairs, thr)  # the inliers alone
     if inl.sum() > 5:
         # The plane at infinity needs a good Ĥ, not the last digit: refine on at most
         # max_refine_pairs inliers (the metric bundle adjustment later uses every pair).

@@ -210,20 +210,27 @@ def _coplanar_share(P: np.ndarray, tol: float, samples: int = 200) -> float:
     if len(P) < 5:
         return 0.0
     rng = np.random.default_rng(0)
-    return float(np.mean([_four_coplanar(P[rng.choice(len(P), 5, replace=False)], tol) for _ in range(samples)]))
+    S = np.stack([rng.choice(len(P), 5, replace=False) for _ in range(samples)])
+    return float(np.mean(_four_coplanar(P[S], tol)))
 
 
-def _four_coplanar(P: np.ndarray, tol: float) -> bool:
-    """Whether some four of the points P (K, 3) (K <= 5) lie nearly on one plane (third
-    singular value of the centred four under ``tol`` of the first)."""
-    if len(P) < 4:
-        return False
-    for drop in range(len(P)) if len(P) > 4 else [None]:
-        Q = P if drop is None else np.delete(P, drop, axis=0)
-        sv = np.linalg.svd(Q - Q.mean(0), compute_uv=False)
-        if sv[2] < tol * sv[0]:
-            return True
-    return False
+#: the four of five points left when each one is dropped in turn, in their order
+_FOURS_OF_FIVE = np.array([[k for k in range(5) if k != drop] for drop in range(5)])
+
+
+def _four_coplanar(P: np.ndarray, tol: float) -> np.ndarray:
+    """Whether some four of the points of each sample P (..., K, 3) (K <= 5) lie nearly on one
+    plane (third singular value of the centred four under ``tol`` of the first) -> (...) bool.
+
+    All fours of all samples go to one batched SVD: a Python loop over them costs more in
+    calls than the 4×3 decompositions themselves.
+    """
+    P = np.asarray(P)
+    if P.shape[-2] < 4:
+        return np.zeros(P.shape[:-2], bool)
+    Q = P[..., _FOURS_OF_FIVE, :] if P.shape[-2] == 5 else P[..., None, :, :]  # (..., F, 4, 3)
+    sv = np.linalg.svd(Q - Q.mean(axis=-2, keepdims=True), compute_uv=False)
+    return np.any(sv[..., 2] < tol * sv[..., 0], axis=-1)
 
 
 def _complete_off_plane(H, inl, X3, fin, fit, errors, threshold, rng, coplanar_tol, iterations, accept):

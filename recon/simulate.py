@@ -136,6 +136,11 @@ def _placement(cams: np.ndarray, Yc: np.ndarray, centre_offset: np.ndarray, rng:
     ok = np.ones(tries, bool)
     if moving_axis is not None:
         ok = np.abs(b @ moving_axis) >= 0.3 * np.linalg.norm(b, axis=1)
+    # Most candidates put a point outside; the points extreme along an axis show it at a
+    # fraction of the cost of all of them, and only the candidates that keep those inside are
+    # tested on every point (the same decisions, taken on fewer points).
+    probe = np.unique(np.concatenate([Yc.argmin(axis=0), Yc.argmax(axis=0)]))
+    ok[ok] = _inside(cams, Yc[probe][None] + c[ok, None, :])
     ok[ok] = _inside(cams, Yc[None] + c[ok, None, :])
     if not ok.any():
         return None
