@@ -6,6 +6,8 @@ gold-standard refinement over Ĥ and one point per pair (a :class:`recon.lm.Bund
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from .linalg import (
@@ -209,9 +211,18 @@ def _coplanar_share(P: np.ndarray, tol: float, samples: int = 200) -> float:
     seed, apart from the caller's random stream, which this must not move."""
     if len(P) < 5:
         return 0.0
+    return float(np.mean(_four_coplanar(P[_probe_samples(len(P), samples)], tol)))
+
+
+@functools.lru_cache(maxsize=16)
+def _probe_samples(n: int, samples: int) -> np.ndarray:
+    """Index samples (samples, 5) of 5 distinct points of n, from the fixed seed of
+    :func:`_coplanar_share`: a function of n alone, kept because drawing them one at a time
+    costs as much as the test (the simulation asks for the same n hundreds of times)."""
     rng = np.random.default_rng(0)
-    S = np.stack([rng.choice(len(P), 5, replace=False) for _ in range(samples)])
-    return float(np.mean(_four_coplanar(P[S], tol)))
+    S = np.stack([rng.choice(n, 5, replace=False) for _ in range(samples)])
+    S.setflags(write=False)
+    return S
 
 
 #: the four of five points left when each one is dropped in turn, in their order
