@@ -24,7 +24,7 @@ import numpy as np
 
 from ..projective import sampson_distance
 from .colmap_db import Features
-from .descriptors import ratio_matches
+from .descriptors import mutual_ratio_matches
 from .labels import Labels
 from .pairs import inside
 
@@ -82,8 +82,5 @@ def _object_matches(features: Features, labels: Labels, i: int, j: int, group: s
     kj = np.flatnonzero(inside(pj, features.keypoints[j]))
     di = features.descriptors[i][ki].astype(np.float32)
     dj = features.descriptors[j][kj].astype(np.float32)
-    qa, qb = ratio_matches(di, dj, ratio)
-    ra, rb = ratio_matches(dj, di, ratio)
-    back = dict(zip(ra.tolist(), rb.tolist()))
-    mutual = np.array([back.get(b) == a for a, b in zip(qa.tolist(), qb.tolist())], bool)
-    return np.c_[ki[qa[mutual]], kj[qb[mutual]]].astype(int).reshape(-1, 2)
+    qa, qb = mutual_ratio_matches(di, dj, ratio)
+    return np.c_[ki[qa], kj[qb]].astype(int).reshape(-1, 2)
