@@ -92,7 +92,7 @@ def _integer_ratio_matches(da: np.ndarray, db: np.ndarray, ratio: float, *, both
         rows_t.append(first[keep])
         if both:
             d[np.arange(len(a)), first] = nearest  # _two_nearest left inf there
-            col = _merged(col, start, *_two_nearest(d.T))
+            col = _merged(col, start, *_two_nearest_columns(d))
     out = (np.concatenate(rows_q).astype(int), np.concatenate(rows_t).astype(int))
     if not both:
         return out
@@ -109,6 +109,17 @@ def _two_nearest(d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     nearest = d[rows, first]
     d[rows, first] = np.inf
     return first, nearest, d.min(axis=1)
+
+
+def _two_nearest_columns(d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_two_nearest` of the columns of d (R, C), R < 2²⁴: by reductions down the columns
+    (an argmin down them walks the memory across, several times slower); the first row of the
+    least entry is the least row index where the entry equals it (exact in float32)."""
+    nearest = d.min(axis=0)
+    index = np.arange(len(d), dtype=np.float32)[:, None]
+    first = np.where(d == nearest, index, np.float32(np.inf)).min(axis=0).astype(int)
+    d[first, np.arange(d.shape[1])] = np.inf
+    return first, nearest, d.min(axis=0)
 
 
 def _merged(col, start: int, first, nearest, second):
