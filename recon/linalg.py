@@ -186,6 +186,7 @@ def ransac(
     min_iterations: int = 0,
     local_refits: int = 0,
     accept=None,
+    batch=None,
 ):
     """RANSAC with adaptive stopping and a final refit-on-inliers loop.
 
@@ -216,6 +217,11 @@ def ransac(
         ``accept(model) -> bool``: a model (after its local refits) that fails it never becomes
         the best one, e.g. one outside a known family. Judged after the refits, because a
         minimal sample's exact fit can fail it where its refit passes.
+    batch : callable, optional
+        ``batch(samples (B, sample_size) int) -> (models, residuals (B, num))``: the fits of
+        many minimal samples at once (None where degenerate; then any row of residuals), the
+        very numbers ``fit`` and ``errors`` give one at a time. The samples are then fitted
+        and scored ahead in batches (:class:`_Samples`), with the same stream and result.
 
     Returns
     -------
@@ -240,12 +246,13 @@ def ransac(
         """The best consensus (num,) of the samples and its model (None if none was
         acceptable), sampling until the adaptive count says the best is found."""
         best, best_count, best_model, needed, it = np.ones(num, bool), -1, None, max_iterations, 0
+        samples = _Samples(rng, num, sample_size, fit, errors, batch)
         while it < min(max(needed, min_iterations), max_iterations):
+            model, residuals = samples.next(min(max(needed, min_iterations), max_iterations) - it)
             it += 1
-            model = fit(rng.choice(num, sample_size, replace=False))
             if model is None:
                 continue
-            inl = errors(model) < threshold
+            inl = residuals < threshold
             c = int(inl.sum())
             if c > best_count:
                 model, inl, c = local_optimisation(model, inl, c)
@@ -255,6 +262,7 @@ def ransac(
                 if c == num:
                     break
                 needed = ransac_iterations(c / num, sample_size, confidence)
+        samples.finish()
         return best, best_model
 
     def acceptable(model):
@@ -276,6 +284,44 @@ def ransac(
             break
         best, model = inl, refit
     return model, best
+
+
+class _Samples:
+    """The minimal samples of :func:`ransac` with their models and residuals, drawn from
+    ``rng`` one at a time as ``rng.choice(num, size, replace=False)``.
+
+    With ``batch`` they are drawn, fitted and scored ``ahead`` at a time (never more than the
+    iterations left), a batched SVD instead of one small decomposition per numpy call;
+    :meth:`finish` then rewinds the stream to just after the last sample used, so the stream
+    is left as drawing them one by one leaves it.
+    """
+
+    def __init__(self, rng, num: int, size: int, fit, errors, batch, ahead: int = 32):
+        self.rng, self.num, self.size, self.fit, self.errors, self.batch = rng, num, size, fit, errors, batch
+        self.ahead, self.models, self.residuals, self.used, self.state = ahead, [], None, 0, None
+
+    def _draw(self) -> np.ndarray:
+        return self.rng.choice(self.num, self.size, replace=False)
+
+    def next(self, left: int):
+        """(model or None, residuals (num,) or None) of the next sample; ``left`` >= 1 samples
+        at most are still wanted."""
+        if self.batch is None:
+            model = self.fit(self._draw())
+            return model, None if model is None else self.errors(model)
+        if self.used == len(self.models):
+            self.state = self.rng.bit_generator.state
+            self.models, self.residuals = self.batch(np.stack([self._draw() for _ in range(min(self.ahead, left))]))
+            self.used = 0
+        self.used += 1
+        return self.models[self.used - 1], self.residuals[self.used - 1]
+
+    def finish(self) -> None:
+        """Rewind the stream to just after the last sample :meth:`next` returned."""
+        if self.batch is not None and self.used < len(self.models):
+            self.rng.bit_generator.state = self.state
+            for _ in range(self.used):
+                self._draw()
 
 
 def undistort_radial(observations: np.ndarray, radial: float, center: np.ndarray, scale: float,

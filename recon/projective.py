@@ -174,6 +174,21 @@ def resection(points: np.ndarray, image_points: np.ndarray) -> np.ndarray:
     return null_vector(A).reshape(3, 4)
 
 
+def _minimal_resections(points: np.ndarray, image_points: np.ndarray) -> np.ndarray:
+    """:func:`resection` of B samples of 6 points at once: points (B, 6, 4), image points
+    (B, 6, 2) -> cameras (B, 3, 4). The DLT matrix of 6 points is square, so its null vector is
+    the last right singular vector, as :func:`recon.linalg.null_vector` takes it (the same
+    LAPACK call per matrix: the same numbers)."""
+    B, n, _ = points.shape
+    A = np.zeros((B, 2 * n, 12))
+    u, v = image_points[..., 0:1], image_points[..., 1:2]
+    A[:, 0::2, 0:4] = points
+    A[:, 0::2, 8:12] = -u * points
+    A[:, 1::2, 4:8] = points
+    A[:, 1::2, 8:12] = -v * points
+    return np.linalg.svd(A, full_matrices=False)[2][:, -1].reshape(B, 3, 4)
+
+
 def projective_reconstruction(
     observations: np.ndarray,
     *,
@@ -434,9 +449,14 @@ def _robust_resection(X: np.ndarray, x: np.ndarray, threshold: float, rng: np.ra
     if np.mean(errors(P) < threshold) >= 0.8:
         return P
     score = np.arange(len(X)) if len(X) <= max_score_points else rng.choice(len(X), max_score_points, replace=False)
+
+    def batch(samples):  # (B, 6) -> cameras (B, 3, 4), errors (B, len(score)): as resection and errors
+        Ps = _minimal_resections(X[score[samples]], x[score[samples]])
+        return Ps, np.linalg.norm(project(Ps, X[score]) - x[score], axis=-1)
+
     P, _ = ransac(
         len(score), 6, lambda k: resection(X[score[k]], x[score[k]]), lambda P: errors(P, score),
-        threshold, rng, max_iterations=300,
+        threshold, rng, max_iterations=300, batch=batch,
     )
     inl = errors(P) < threshold
     return resection(X[inl], x[inl]) if inl.sum() >= 6 else P
