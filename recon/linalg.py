@@ -247,8 +247,8 @@ def ransac(
         acceptable), sampling until the adaptive count says the best is found."""
         best, best_count, best_model, needed, it = np.ones(num, bool), -1, None, max_iterations, 0
         samples = _Samples(rng, num, sample_size, fit, errors, batch)
-        while it < min(max(needed, min_iterations), max_iterations):
-            model, residuals = samples.next(min(max(needed, min_iterations), max_iterations) - it)
+        while (left := min(max(needed, min_iterations), max_iterations) - it) > 0:
+            model, residuals = samples.next(left)
             it += 1
             if model is None:
                 continue

@@ -9,7 +9,7 @@ import numpy as np
 #: query rows whose distances are held at once (a block of (rows, L) float32: ~40 MB at L = 5000)
 BLOCK_ROWS = 2048
 #: largest entry of an integer descriptor for which float32 holds every squared distance exactly
-#: (D · 255² < 2²⁴ at D = 128: COLMAP's uint8 SIFT)
+#: (2 D · 255² < 2²⁴ at D = 128: COLMAP's uint8 SIFT)
 _EXACT_MAX = 255
 
 
