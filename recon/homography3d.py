@@ -6,6 +6,8 @@ gold-standard refinement over Ĥ and one point per pair (a :class:`recon.lm.Bund
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from .linalg import (
@@ -209,21 +211,37 @@ def _coplanar_share(P: np.ndarray, tol: float, samples: int = 200) -> float:
     seed, apart from the caller's random stream, which this must not move."""
     if len(P) < 5:
         return 0.0
+    return float(np.mean(_four_coplanar(P[_probe_samples(len(P), samples)], tol)))
+
+
+@functools.lru_cache(maxsize=16)
+def _probe_samples(n: int, samples: int) -> np.ndarray:
+    """Index samples (samples, 5) of 5 distinct points of n, from the fixed seed of
+    :func:`_coplanar_share`: a function of n alone, kept because drawing them one at a time
+    costs as much as the test (the simulation asks for the same n hundreds of times)."""
     rng = np.random.default_rng(0)
-    return float(np.mean([_four_coplanar(P[rng.choice(len(P), 5, replace=False)], tol) for _ in range(samples)]))
+    S = np.stack([rng.choice(n, 5, replace=False) for _ in range(samples)])
+    S.setflags(write=False)
+    return S
 
 
-def _four_coplanar(P: np.ndarray, tol: float) -> bool:
-    """Whether some four of the points P (K, 3) (K <= 5) lie nearly on one plane (third
-    singular value of the centred four under ``tol`` of the first)."""
-    if len(P) < 4:
-        return False
-    for drop in range(len(P)) if len(P) > 4 else [None]:
-        Q = P if drop is None else np.delete(P, drop, axis=0)
-        sv = np.linalg.svd(Q - Q.mean(0), compute_uv=False)
-        if sv[2] < tol * sv[0]:
-            return True
-    return False
+#: the four of five points left when each one is dropped in turn, in their order
+_FOURS_OF_FIVE = np.array([[k for k in range(5) if k != drop] for drop in range(5)])
+
+
+def _four_coplanar(P: np.ndarray, tol: float) -> np.ndarray:
+    """Whether some four of the points of each sample P (..., K, 3) (K <= 5) lie nearly on one
+    plane (third singular value of the centred four under ``tol`` of the first) -> (...) bool.
+
+    All fours of all samples go to one batched SVD: a Python loop over them costs more in
+    calls than the 4×3 decompositions themselves.
+    """
+    P = np.asarray(P)
+    if P.shape[-2] < 4:
+        return np.zeros(P.shape[:-2], bool)
+    Q = P[..., _FOURS_OF_FIVE, :] if P.shape[-2] == 5 else P[..., None, :, :]  # (..., F, 4, 3)
+    sv = np.linalg.svd(Q - Q.mean(axis=-2, keepdims=True), compute_uv=False)
+    return np.any(sv[..., 2] < tol * sv[..., 0], axis=-1)
 
 
 def _complete_off_plane(H, inl, X3, fin, fit, errors, threshold, rng, coplanar_tol, iterations, accept):
