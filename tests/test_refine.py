@@ -168,16 +168,15 @@ def test_untrusted_pairs_are_dropped_and_without_manual_pairs_refused():
     assert len(manual.pairs) == 0 and not manual.diagnostics["pair_appearance"]["trusted"]
 
 
-def test_affine_invariant_matching_pairs_a_face_seen_at_a_grazing_angle():
-    """B is A's print seen at a grazing angle (foreshortened about 4× across, in perspective)
-    beside A in one photo: plain SIFT matches find none of its points, the simulated views of
-    ASIFT find many, nearly all true. They are the fallback when the plain search's pairs are
-    refused."""
-    from recon.photos.descriptors import ratio_matches
+def _grazing_print(seed: int, mirrored: bool):
+    """One grey photo (420, 900): a random print as A, and beside it as B the same print
+    (reflected u -> 299 - u when ``mirrored``) seen at a grazing angle (foreshortened about 4×
+    across, in perspective). Returns the image, the print-to-B homography H (3, 3), B's quad
+    (4, 2), the tracks' observations (1, 2n, 2) (every other pixel of A, then where B shows
+    the same print point), n, and the labels."""
     from recon.photos.labels import parse_labels
-    from recon.photos.pairs import affine_invariant_pairs
 
-    rng = np.random.default_rng(3)
+    rng = np.random.default_rng(seed)
     tex = cv2.cvtColor(cv2.GaussianBlur(rng.uniform(0, 255, (300, 300, 3)).astype(np.uint8), (0, 0), 2.0),
                        cv2.COLOR_BGR2GRAY)
     tex = cv2.equalizeHist(tex)
@@ -186,21 +185,38 @@ def test_affine_invariant_matching_pairs_a_face_seen_at_a_grazing_angle():
     corners = np.float32([[0, 0], [300, 0], [300, 300], [0, 300]])
     quad = np.float32([[600, 100], [690, 60], [690, 300], [600, 360]])
     H = cv2.getPerspectiveTransform(corners, quad)
-    warped = cv2.warpPerspective(tex, H, (900, 420), flags=cv2.INTER_AREA)
+    printed = np.ascontiguousarray(tex[:, ::-1]) if mirrored else tex
+    warped = cv2.warpPerspective(printed, H, (900, 420), flags=cv2.INTER_AREA)
     mask = cv2.warpPerspective(np.full((300, 300), 255, np.uint8), H, (900, 420)) > 0
     img[mask] = warped[mask]
-    # tracks: every other pixel of A, and where B shows the same print point
     xa = np.stack(np.meshgrid(np.arange(50.0, 330, 2), np.arange(70.0, 350, 2)), -1).reshape(-1, 2)
-    xb = cv2.perspectiveTransform((xa - [40, 60]).reshape(-1, 1, 2), H).reshape(-1, 2)
-    obs = np.concatenate([xa, xb])[None]
-    n = len(xa)
-    labels = parse_labels({"version": 1, "scenario": "similar", "images": [{"name": "v.jpg", "polygons": {
-        "A": [[38, 58], [342, 58], [342, 362], [38, 362]], "B": quad.tolist()}}]})
-    found = affine_invariant_pairs([cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)], ["v.jpg"], obs, labels)
+    ta = xa - [40, 60]
+    if mirrored:
+        ta = np.c_[299 - ta[:, 0], ta[:, 1]]
+    xb = cv2.perspectiveTransform(ta.reshape(-1, 1, 2), H).reshape(-1, 2)
+    labels = parse_labels({"version": 1, "scenario": "mirror" if mirrored else "similar", "images": [
+        {"name": "v.jpg", "polygons": {"A": [[38, 58], [342, 58], [342, 362], [38, 362]], "B": quad.tolist()}}]})
+    return img, H, quad, np.concatenate([xa, xb])[None], len(xa), labels
+
+
+def _true_pairs(found, obs: np.ndarray, n: int) -> np.ndarray:
+    """(P,) bool: pairs joining an A track to the B track where its print point shows (within
+    3 px: the tracks are 2 px apart, so a keypoint may join a neighbour)."""
     i, j = found.pairs.T
-    a_side, b_side = i < n, j >= n
-    err = np.linalg.norm(obs[0, j] - obs[0, i + n], axis=1)  # B's track against A's point's true image
-    true = a_side & b_side & (err < 3.0)  # the tracks are 2 px apart: a keypoint joins a neighbour
+    err = np.linalg.norm(obs[0, j] - obs[0, np.clip(i, 0, n - 1) + n], axis=1)
+    return (i < n) & (j >= n) & (err < 3.0)
+
+
+def test_affine_invariant_matching_pairs_a_face_seen_at_a_grazing_angle():
+    """B is A's print seen at a grazing angle beside A in one photo: plain SIFT matches find
+    none of its points, the simulated views of ASIFT find many, nearly all true. They are the
+    fallback when the plain search's pairs are refused."""
+    from recon.photos.descriptors import ratio_matches
+    from recon.photos.pairs import affine_invariant_pairs
+
+    img, H, quad, obs, n, labels = _grazing_print(3, mirrored=False)
+    found = affine_invariant_pairs([cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)], ["v.jpg"], obs, labels)
+    true = _true_pairs(found, obs, n)
     assert len(found.pairs) >= 30 and true.mean() > 0.9, (len(found.pairs), true.mean())
     sift = cv2.SIFT_create()  # the plain search's descriptors, in the same polygons
     ka, da = sift.detectAndCompute(img, cv2.fillPoly(np.zeros_like(img), [np.int32(labels.polygons["v.jpg"]["A"])], 255))
@@ -217,38 +233,11 @@ def test_affine_invariant_matching_of_a_mirror_image_searches_b_flipped():
     mirror scene (B's texture flipped before ASIFT, the face homography orientation-reversing)
     pairs many of its points, nearly all true; the same search without the flip pairs none
     of them truly."""
-    from recon.photos.labels import parse_labels
     from recon.photos.pairs import affine_invariant_pairs
 
-    rng = np.random.default_rng(4)
-    tex = cv2.cvtColor(cv2.GaussianBlur(rng.uniform(0, 255, (300, 300, 3)).astype(np.uint8), (0, 0), 2.0),
-                       cv2.COLOR_BGR2GRAY)
-    tex = cv2.equalizeHist(tex)
-    img = np.full((420, 900), 128, np.uint8)
-    img[60:360, 40:340] = tex
-    # B's print is A's reflected (u -> 299 - u), then seen foreshortened
-    corners = np.float32([[0, 0], [300, 0], [300, 300], [0, 300]])
-    quad = np.float32([[600, 100], [690, 60], [690, 300], [600, 360]])
-    H = cv2.getPerspectiveTransform(corners, quad)
-    warped = cv2.warpPerspective(np.ascontiguousarray(tex[:, ::-1]), H, (900, 420), flags=cv2.INTER_AREA)
-    mask = cv2.warpPerspective(np.full((300, 300), 255, np.uint8), H, (900, 420)) > 0
-    img[mask] = warped[mask]
-    xa = np.stack(np.meshgrid(np.arange(50.0, 330, 2), np.arange(70.0, 350, 2)), -1).reshape(-1, 2)
-    ta = xa - [40, 60]
-    xb = cv2.perspectiveTransform(np.c_[299 - ta[:, 0], ta[:, 1]].reshape(-1, 1, 2), H).reshape(-1, 2)
-    obs = np.concatenate([xa, xb])[None]
-    n = len(xa)
-    labels = parse_labels({"version": 1, "scenario": "mirror", "images": [{"name": "v.jpg", "polygons": {
-        "A": [[38, 58], [342, 58], [342, 362], [38, 362]], "B": quad.tolist()}}]})
+    img, _, _, obs, n, labels = _grazing_print(4, mirrored=True)
     image = [cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)]
-
-    def true_pairs(found):
-        i, j = found.pairs.T
-        err = np.linalg.norm(obs[0, j] - obs[0, np.clip(i, 0, n - 1) + n], axis=1)
-        return (i < n) & (j >= n) & (err < 3.0)  # tracks 2 px apart: a keypoint joins a neighbour
-
     found = affine_invariant_pairs(image, ["v.jpg"], obs, labels, mirrored=True)
-    true = true_pairs(found)
+    true = _true_pairs(found, obs, n)
     assert len(found.pairs) >= 30 and true.mean() > 0.9, (len(found.pairs), true.mean())
-    plain = affine_invariant_pairs(image, ["v.jpg"], obs, labels)
-    assert true_pairs(plain).sum() < 5
+    assert _true_pairs(affine_invariant_pairs(image, ["v.jpg"], obs, labels), obs, n).sum() < 5
