@@ -172,7 +172,7 @@ def _skew_sigmas(result: StratifiedReconstruction, skew: float, focal: float, li
     one the limit was set on), not the larger robust one that K reports: the check looks for
     a skew the model's own error assumptions cannot explain."""
     metric = result.diagnostics.get("metric", {})
-    std = metric.get("intrinsics_std_model") or metric.get("intrinsics_std") or {}
+    std = metric.get("intrinsics_std_model") or {}
     sd = float(std.get("skew", 0.0) or 0.0)
     if not sd > 0.0:
         return Check("skew_sigmas", 0.0, limits.skew_sigmas, True, "")
