@@ -148,6 +148,7 @@ def _fit_homography(rec: QuasiAffineReconstruction, obs_n: np.ndarray, correspon
     if len(correspondences) > 5:
         H, inl = homography3d_ransac(X, Y, cams, obs_n[:, i], obs_n[:, j], thr, rng, frame_points=rec.points,
                                      similarity=similarity)
+        H, inl = _past_planar_consensus(H, inl, rec.points, cams, obs_n, i, j, finite, thr, rng, similarity)
     else:
         H, inl = homography3d_dlt(X, Y), np.ones(len(correspondences), bool)
     if inl.sum() < 5:
@@ -170,6 +171,52 @@ def _fit_homography(rec: QuasiAffineReconstruction, obs_n: np.ndarray, correspon
     if fin_pairs.sum() == 0:
         raise ReconError("too_few_correspondences", "No pair of finite points to fix the homography's sign.")
     return _Fit(normalize_homography3d(H, X[fin_pairs], Y[fin_pairs]), inl, X, Y, fin_pairs)
+
+
+#: planar consensuses set aside, at most, in search of one with relief (:func:`_past_planar_consensus`)
+MAX_PLANAR_CONSENSUSES = 3
+
+
+def _past_planar_consensus(H: np.ndarray, inl: np.ndarray, points: np.ndarray, cams: np.ndarray, obs_n: np.ndarray,
+                           i: np.ndarray, j: np.ndarray, finite: np.ndarray, thr: float, rng: np.random.Generator,
+                           similarity: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The RANSAC's Ĥ (4, 4) and inliers (K,) bool, or, when those inliers lie on one plane, the
+    consensus of the other pairs if it has relief.
+
+    A consensus on one plane fixes no 3-D map: it is what the pairs of one face give, right or
+    wrong. A print repeated on several faces makes wrong pairs of a face of A with the look-alike
+    face of B, and those can outnumber the right pairs of every face: the largest consensus is
+    then that wrong face, and :func:`homography3d_ransac`'s completion (three pairs on its plane,
+    two off it) cannot leave it. Were its pairs right, the completion would have found the true
+    map (it holds them and the right pairs off the plane); so the pairs off the plane are
+    searched again on their own, up to ``MAX_PLANAR_CONSENSUSES`` planes set aside, and the first
+    consensus with relief is the one kept (all pairs scored against its Ĥ). None: the planar
+    consensus stays, and the caller refuses it (``coplanar_group``) as before."""
+    def planar(use):
+        fin = use & finite
+        return fin.sum() < 5 or any(
+            _coplanar_in_images(obs_n[:, cols], thr) and _coplanar_in_space(cams, points[cols], obs_n[:, cols], thr)
+            for cols in (i[fin], j[fin]))
+
+    if not planar(inl):
+        return H, inl
+    aside = inl.copy()
+    for _ in range(MAX_PLANAR_CONSENSUSES):
+        rest = np.flatnonzero(~aside)
+        if len(rest) < 6:
+            break
+        try:
+            H2, _ = homography3d_ransac(points[i[rest]], points[j[rest]], cams, obs_n[:, i[rest]], obs_n[:, j[rest]],
+                                        thr, rng, frame_points=points, similarity=similarity)
+        except ReconError:
+            break
+        got = pair_reprojection_errors(H2, cams, obs_n[:, i], obs_n[:, j]) < thr
+        if got.sum() < 5:
+            break
+        if not planar(got):
+            return H2, got
+        aside |= got
+    return H, inl
 
 
 def _plane_at_infinity(rec: QuasiAffineReconstruction, fit: _Fit, inf: np.ndarray, intrinsics: str) -> tuple[np.ndarray, dict]:

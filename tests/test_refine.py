@@ -168,6 +168,30 @@ def test_untrusted_pairs_are_dropped_and_without_manual_pairs_refused():
     assert len(manual.pairs) == 0 and not manual.diagnostics["pair_appearance"]["trusted"]
 
 
+def test_a_widened_search_does_not_untrust_the_first_matching():
+    """12 of the first matching's 15 pairs look alike; the affine-invariant search adds 34, none
+    alike (12 of 49 in all, under the 25 % share): the first matching's verdict stands, its 12
+    alike pairs are kept and the 34 dropped. The same 49 pairs without the widening's mark are
+    not trusted."""
+    from recon import ReconError
+    from recon.photos.scenarios import ScenarioInputs, verified_pairs
+
+    a = np.array([1] * 12 + [0] * 3 + [0] * 34, np.int8)
+    P = len(a)
+
+    def inputs(diagnostics):
+        return ScenarioInputs(["a.jpg"], {"a.jpg": 0}, np.zeros((1, 2 * P, 2)), np.c_[np.arange(P), P + np.arange(P)],
+                              [], np.zeros((1, 2 * P), int), np.zeros(2 * P, bool), diagnostics, appearance=a)
+
+    wide = verified_pairs(inputs({"affine_invariant_pairs": 34}), num_manual=0)
+    d = wide.diagnostics["pair_appearance"]
+    assert d["trusted"] and d["alike_share"] < 0.25 and d["first_matching_alike_share"] == 0.8
+    np.testing.assert_array_equal(wide.pairs[:, 0], np.arange(12))
+    with pytest.raises(ReconError) as e:
+        verified_pairs(inputs({}), num_manual=0)
+    assert e.value.reason == "pairs_not_verified"
+
+
 def _grazing_print(seed: int, mirrored: bool):
     """One grey photo (420, 900): a random print as A, and beside it as B the same print
     (reflected u -> 299 - u when ``mirrored``) seen at a grazing angle (foreshortened about 4×
@@ -241,3 +265,38 @@ def test_affine_invariant_matching_of_a_mirror_image_searches_b_flipped():
     true = _true_pairs(found, obs, n)
     assert len(found.pairs) >= 30 and true.mean() > 0.9, (len(found.pairs), true.mean())
     assert _true_pairs(affine_invariant_pairs(image, ["v.jpg"], obs, labels), obs, n).sum() < 5
+
+
+def test_a_pair_is_compared_through_the_map_of_its_own_faces(rng):
+    """A print whose left part (32 pairs) B shows through one affine map and whose right part
+    (8 pairs, beside it) through another, turned 60° (two faces of an object, one oblique). Most
+    of the right part's nearest pairs are of the left part, and through their map its patches
+    do not agree: at most 2 of its 8 pairs look alike. Told the faces (the columns of each
+    part, on A and on B), every right-part pair compared is taken through its own face's map
+    and looks alike; the left part is alike either way."""
+    from recon.photos.refine import verify_pairs
+
+    tex = _texture(rng, (400, 300))
+    M1 = np.array([[1.25, 0.15, 330.0], [0.05, 0.9, 20.0]])
+    c, s = 0.9 * np.cos(np.radians(60)), 0.9 * np.sin(np.radians(60))
+    M2 = np.array([[c, -s, 0.0], [s, c, 0.0]])
+    M2[:, 2] = [1100.0, 200.0] - M2[:, :2] @ [225.0, 210.0]  # the right part's centre to (1100, 200)
+    canvas = np.zeros((400, 1500), np.float32)
+    canvas[:, :300] = tex
+    canvas[:, 340:720] = _warp(tex, M1, (400, 1500))[:, 340:720]
+    canvas[:, 800:] = _warp(tex, M2, (400, 1500))[:, 800:]
+    left = np.stack(np.meshgrid(np.linspace(30, 140, 4), np.linspace(40, 360, 8)), -1).reshape(-1, 2)
+    right = np.stack(np.meshgrid([175.0, 245.0], [90.0, 170.0, 250.0, 330.0]), -1).reshape(-1, 2)
+    xa = np.vstack([left, right])
+    xb = np.vstack([_apply(M1, left), _apply(M2, right)]) + rng.uniform(-1.5, 1.5, (len(xa), 2))
+    P, L = len(xa), len(left)
+    obs = np.vstack([xa, xb])[None]
+    frames = np.broadcast_to(2.0 * np.eye(2), (1, 2 * P, 2, 2)).copy()
+    pairs = np.c_[np.arange(P), P + np.arange(P)]
+    faces = [np.arange(L), np.arange(L, P), P + np.arange(L), P + np.arange(L, P)]
+    photo = np.zeros((1, 2 * P), int)
+    plain = verify_pairs([canvas], photo, obs, frames, pairs)
+    told = verify_pairs([canvas], photo, obs, frames, pairs, faces=faces)
+    assert plain.alike[L:].sum() <= 2 and told.tried[L:].sum() >= 6
+    assert told.alike[L:][told.tried[L:]].all()
+    assert plain.alike[:L][plain.tried[:L]].all() and told.alike[:L][told.tried[:L]].all()

@@ -412,3 +412,50 @@ def test_relief_that_no_pair_of_views_shows_is_not_coplanar():
         assert not _coplanar_in_space(cams, X, obs, 3.0), seed
         cams, X, obs = _two_faces_seen_apart(np.random.default_rng(seed), flat=True)
         assert _coplanar_in_space(cams, X, obs, 3.0), seed
+
+
+def _look_alike_face_scene(rng):
+    """The paper's similar scene (three faces of a cube, z = 3, x = -2, y = -2) with the pairs
+    a print repeated on two faces gives: 24 right pairs on two faces (z = 3 and y = -2), and 30
+    wrong ones: all 25 points of the face x = -2 paired with the look-alike points of B's face
+    y = -2 (A S X, S swapping x and y), and 5 of the face z = 3 that a map agreeing with A S on
+    the plane x = -2 explains (A S T X, T a shear fixing that plane: a map no other right pair
+    fits). Five of the 25 lie where A S and A agree (x = y = -2) and are right after all.
+    Returns the scene, its observations (0.5 px noise) with the wrong pairs' B points appended,
+    the pairs (54, 2) and which are right (54,) bool (Y = A X)."""
+    from dataclasses import replace
+
+    from recon.linalg import project
+    from recon.simulate import make_scene
+
+    scene = make_scene("similar", rng=rng)
+    n = scene.faces_x.size
+    g = np.random.default_rng(rng)
+    top, side, front = scene.faces_x
+    right = np.r_[g.choice(top, 12, replace=False), g.choice(front, 12, replace=False)]
+    wrong = np.r_[side, g.choice(np.setdiff1d(top, right), 5, replace=False)]
+    S = np.eye(4)[[1, 0, 2, 3]]
+    T = np.eye(4)
+    T[1, 0], T[1, 3] = 0.5, 1.0  # y + 0.5 (x + 2): the identity on x = -2
+    Yw = np.vstack([scene.points[side] @ (scene.affine @ S).T, scene.points[wrong[25:]] @ (scene.affine @ S @ T).T])
+    pts = np.vstack([scene.points, Yw])
+    obs = project(scene.cameras(), pts) + g.normal(0, 0.5, (3, len(pts), 2))
+    pairs = np.r_[np.c_[right, n + right], np.c_[wrong, 2 * n + np.arange(len(wrong))]]
+    true = np.linalg.norm(pts[pairs[:, 1]] - pts[pairs[:, 0]] @ scene.affine.T, axis=1) < 1e-9
+    return replace(scene, points=pts), obs, pairs, true
+
+
+def test_a_wrong_face_consensus_on_one_plane_is_set_aside():
+    """A print repeated on two faces: the wrong pairs of one face with its look-alike (25, and 5
+    off its plane that the same wrong map explains) outnumber the right pairs of two faces (24).
+    The largest consensus is the wrong face, all but 5 of its points on one plane: it fixes no
+    3-D map, and before it was set aside the run ended as coplanar_group. Each of eight random
+    streams now keeps every right pair and no wrong one, and K within 2 % of its focal length."""
+    from recon import stratified_reconstruction
+
+    for seed in range(8):
+        scene, obs, pairs, true = _look_alike_face_scene(seed)
+        res = stratified_reconstruction(obs, pairs, rng=seed, similarity=True)
+        inl = res.affine.inliers
+        assert inl[true].all() and not inl[~true].any(), (seed, inl[true].sum(), inl[~true].sum())
+        assert np.abs(res.K - scene.K).max() < 0.02 * scene.K[0, 0], seed

@@ -11,12 +11,18 @@ few hundredths of a pixel:
    other observation is moved to where its patch matches the reference's, the warp started
    from the two keypoints' frames (scale and orientation). An observation whose patch does not
    match (correlation under ``min_correlation``, or a move over ``max_shift_px``) is not of the
-   same point, and is dropped; one whose patch leaves the image is kept as it is.
+   same point, and is dropped; one whose patch leaves the image is kept as it is. (An
+   alignment that does not agree is tried once more with both patches smoothed, which a patch
+   foreshortened in one view needs: ``RETRY_SMOOTHING``.)
 2. **Pairs.** For a pair (i on A, j on B), B's observation in one view is moved to where its
    patch matches A's (in the same view when one sees both, else in the two views most pairs
    share), the warp started from the local affine map between the neighbouring pairs (it holds
    the stretch, the reflection of a mirror, the face's slant, the change of view); then B's
    other observations are aligned to that one. A pair that does not align is left as it was.
+   Where the planar faces of the objects are known, the neighbours are the pairs whose two
+   points lie on the faces of this pair's two points: near a shared edge, or where a print
+   repeated on another face pairs that face wrongly, the nearest pairs in the image can be of
+   another face, and their map is not this pair's.
 
 The first alignment of a pair is also the test of its appearance (:func:`verify_pairs` runs it
 alone, for ``--no-refine``): the patches of two matching points of A and B agree after the
@@ -68,7 +74,8 @@ class Refinement:
 
 
 def align_patches(references: list, x_reference: np.ndarray, targets: list, x_target: np.ndarray,
-                  target_from_reference: np.ndarray, half_size: np.ndarray, workers: int | None = None):
+                  target_from_reference: np.ndarray, half_size: np.ndarray, workers: int | None = None,
+                  smoothing: int = 1):
     """Where in its target image each patch of a reference image is (ECC, affine warp).
 
     Parameters
@@ -83,6 +90,9 @@ def align_patches(references: list, x_reference: np.ndarray, targets: list, x_ta
         Each patch is (2 half_size + 1)² reference pixels.
     workers : int, optional
         Threads (default: one per core).
+    smoothing : int
+        ECC's Gaussian pre-filter (its ``gaussFiltSize``, odd pixels; 1: none), the same on both
+        patches.
 
     Returns
     -------
@@ -117,7 +127,8 @@ def align_patches(references: list, x_reference: np.ndarray, targets: list, x_ta
         template = references[k][y0:y0 + 2 * a + 1, x0:x0 + 2 * a + 1]
         window = targets[k][ty0:ty0 + 2 * e + 1, tx0:tx0 + 2 * e + 1]
         try:
-            return cv2.findTransformECC(template, window, warps[k].copy(), cv2.MOTION_AFFINE, _CRITERIA, None, 1)
+            return cv2.findTransformECC(template, window, warps[k].copy(), cv2.MOTION_AFFINE, _CRITERIA, None,
+                                        smoothing)
         except cv2.error:  # not converged, or a flat patch
             return 0.0, None
 
@@ -148,7 +159,7 @@ def _threaded(task, count: int, workers: int | None) -> list:
 
 def refine_observations(
     images: list, photo: np.ndarray, observations: np.ndarray, frames: np.ndarray, pairs: np.ndarray | None = None,
-    *, min_correlation: float = 0.9, max_shift_px: float = 3.0, pair_min_correlation: float = 0.9,
+    *, faces: list | None = None, min_correlation: float = 0.9, max_shift_px: float = 3.0, pair_min_correlation: float = 0.9,
     pair_max_shift_px: float = 4.0, min_neighbours: int = 6, neighbours: int = 12,
     workers: int | None = None,
 ) -> Refinement:
@@ -168,6 +179,9 @@ def refine_observations(
         COLMAP's a11..a22), NaN where ``photo`` is -1.
     pairs : (P, 2) int, optional
         Columns (i on A, j on B).
+    faces : list of int arrays, optional
+        Columns on one plane each (either object's); the pairs' neighbours are taken on their
+        faces where enough are (see the module's text).
     workers : int, optional
         Threads (default: one per core); the result does not depend on it.
 
@@ -189,7 +203,7 @@ def refine_observations(
     is_kp &= ~rejected
     pairs = np.zeros((0, 2), int) if pairs is None else np.asarray(pairs, int).reshape(-1, 2)
     first = _first_pair_alignment(images, photo, obs, scale, is_kp, pairs, pair_min_correlation, pair_max_shift_px,
-                                  min_neighbours, neighbours, workers)
+                                  min_neighbours, neighbours, workers, faces)
     pairs_refined = _align_pairs(images, photo, obs, frames, scale, is_kp, refined, shift, pairs, first,
                                  np.asarray(observations, float), min_correlation, max_shift_px, pair_max_shift_px,
                                  workers)
@@ -213,8 +227,9 @@ class PairAlignment:
 
 
 def verify_pairs(images: list, photo: np.ndarray, observations: np.ndarray, frames: np.ndarray,
-                 pairs: np.ndarray, *, min_correlation: float = 0.9, max_shift_px: float = 4.0,
-                 min_neighbours: int = 6, neighbours: int = 12, workers: int | None = None) -> PairAlignment:
+                 pairs: np.ndarray, *, faces: list | None = None, min_correlation: float = 0.9,
+                 max_shift_px: float = 4.0, min_neighbours: int = 6, neighbours: int = 12,
+                 workers: int | None = None) -> PairAlignment:
     """The appearance test of the pairs (P, 2) alone, moving nothing: for each, A's patch against
     B's through the local affine map of the neighbouring pairs (see the module's text).
     Arguments as :func:`refine_observations`'s."""
@@ -224,7 +239,7 @@ def verify_pairs(images: list, photo: np.ndarray, observations: np.ndarray, fram
     scale = np.full(obs.shape[:2], np.inf)
     scale[is_kp] = np.sqrt(np.abs(np.linalg.det(frames[is_kp])))
     return _first_pair_alignment(images, photo, obs, scale, is_kp, np.asarray(pairs, int).reshape(-1, 2),
-                                 min_correlation, max_shift_px, min_neighbours, neighbours, workers)
+                                 min_correlation, max_shift_px, min_neighbours, neighbours, workers, faces)
 
 
 def _align_tracks(images, photo, obs, frames, scale, is_kp, refined, shift, min_correlation, max_shift_px,
@@ -236,8 +251,9 @@ def _align_tracks(images, photo, obs, frames, scale, is_kp, refined, shift, min_
     v, n = np.nonzero(is_kp & (is_kp.sum(axis=0) >= 2)[None, :])
     v, n = v[v != ref_view[n]], n[v != ref_view[n]]
     r = ref_view[n]
-    x, rho = align_patches([images[k] for k in photo[r, n]], obs[r, n], [images[k] for k in photo[v, n]], obs[v, n],
-                           frames[v, n] @ np.linalg.inv(frames[r, n]), _half_size(scale[r, n]), workers)
+    x, rho = _align_or_smoothed([images[k] for k in photo[r, n]], obs[r, n], [images[k] for k in photo[v, n]],
+                                obs[v, n], frames[v, n] @ np.linalg.inv(frames[r, n]), _half_size(scale[r, n]),
+                                workers, min_correlation, max_shift_px)
     moved = np.linalg.norm(x - obs[v, n], axis=1)
     tried = ~np.isnan(rho)  # a patch off the image: kept as it is
     ok = tried & (rho >= min_correlation) & (moved <= max_shift_px)
@@ -248,15 +264,29 @@ def _align_tracks(images, photo, obs, frames, scale, is_kp, refined, shift, min_
     return rejected
 
 
-def _pair_starts(obs, scale, is_kp, pairs, min_neighbours, neighbours):
+def _face_mates(pairs: np.ndarray, faces: list | None, N: int) -> np.ndarray:
+    """(P, P) bool: pair q's A point shares a face with pair p's A point, and its B point one
+    with p's B point (faces: column arrays of N columns on one plane each)."""
+    if not faces or not len(pairs):
+        return np.zeros((len(pairs), len(pairs)), bool)
+    member = np.zeros((N, len(faces)), np.float32)
+    for f, cols in enumerate(faces):
+        member[np.asarray(cols, int), f] = 1.0
+    ma, mb = member[pairs[:, 0]], member[pairs[:, 1]]
+    return ((ma @ ma.T) > 0) & ((mb @ mb.T) > 0)
+
+
+def _pair_starts(obs, scale, is_kp, pairs, min_neighbours, neighbours, faces=None):
     """For each pair (i, j) that can be aligned: the view of its A point, the view of its B point
     and the starting warp (2, 2) from A's patch to B's, the local affine map of the neighbouring
-    pairs seen in those two views (OpenCV, least median of squares). A and B in one view: the
-    one where B's keypoint is finest; else the two views that see the most pairs. Returns
-    (pair indices (K,), A views (K,), B views (K,), warps (K, 2, 2))."""
+    pairs seen in those two views (OpenCV, least median of squares): of the pairs on i's and
+    j's faces (:func:`_face_mates`) when ``min_neighbours`` of them are seen there, else of all
+    pairs. A and B in one view: the one where B's keypoint is finest; else the two views that
+    see the most pairs. Returns (pair indices (K,), A views (K,), B views (K,), warps (K, 2, 2))."""
     import cv2
 
     N = obs.shape[1]
+    mates = _face_mates(pairs, faces, N)
     uses = np.bincount(pairs[:, 1], minlength=N) if len(pairs) else np.zeros(N, int)
     seen_a, seen_b = is_kp[:, pairs[:, 0]], is_kp[:, pairs[:, 1]]  # (M, P): where each pair's A, B are seen
     count = seen_a.astype(float) @ seen_b.T.astype(float)  # (M, M): pairs with A in view a and B in view b
@@ -274,6 +304,8 @@ def _pair_starts(obs, scale, is_kp, pairs, min_neighbours, neighbours):
             a, b = np.unravel_index(np.argmax(count[np.ix_(va, vb)]), (len(va), len(vb)))
             a, b = va[a], vb[b]
         seen = seen_a[a] & seen_b[b]
+        if (seen & mates[p]).sum() > min_neighbours:  # (p is its own mate)
+            seen = seen & mates[p]
         xa, xb = obs[a, pairs[seen, 0]], obs[b, pairs[seen, 1]]
         near = np.argsort(np.linalg.norm(xa - obs[a, i], axis=1))[1:neighbours + 1]  # [0] is the pair
         if len(near) < min_neighbours:
@@ -284,14 +316,45 @@ def _pair_starts(obs, scale, is_kp, pairs, min_neighbours, neighbours):
     return np.array(todo, int), np.array(view_a, int), np.array(view, int), np.array(start).reshape(-1, 2, 2)
 
 
+#: ECC's pre-filter on two patches that do not agree unsmoothed (:func:`align_patches`,
+#: :func:`_align_or_smoothed`): B is a copy of A stretched, shrunk or slanted, and a face seen
+#: obliquely in one view and squarely in another is foreshortened, so one of the two patches
+#: resolves finer detail than the other shows, and that detail alone keeps correct pairs under
+#: the correlation bound (a benchmark affine scene: 9 of 23 correct pairs at 0.9 unsmoothed, 19
+#: with a 3-pixel filter, and 0 of 4 wrong ones either way). Smoothed, the alignment is less
+#: precise (0.20 px against 0.15 on a test's stretched copy), so what agrees unsmoothed keeps
+#: that alignment.
+RETRY_SMOOTHING = 3
+
+
+def _align_or_smoothed(refs: list, x_ref: np.ndarray, targets: list, x_target: np.ndarray, start: np.ndarray,
+                       half: np.ndarray, workers, min_correlation: float, max_shift_px: float):
+    """:func:`align_patches`, then again with both patches smoothed (``RETRY_SMOOTHING``) for the
+    alignments that did not agree (correlation under ``min_correlation`` or a move from
+    ``x_target`` (K, 2) over ``max_shift_px``); the same returns."""
+    x, rho = align_patches(refs, x_ref, targets, x_target, start, half, workers)
+
+    def agree(x, r):
+        return (r >= min_correlation) & (np.linalg.norm(x - x_target, axis=1) <= max_shift_px)
+
+    again = np.flatnonzero(~agree(x, rho) & ~np.isnan(rho))
+    if len(again):
+        xs, rs = align_patches([refs[k] for k in again], x_ref[again], [targets[k] for k in again], x_target[again],
+                               start[again], half[again], workers, smoothing=RETRY_SMOOTHING)
+        x[again], rho[again] = xs, rs
+    return x, rho
+
+
 def _first_pair_alignment(images, photo, obs, scale, is_kp, pairs, min_correlation, max_shift_px, min_neighbours,
-                          neighbours, workers) -> PairAlignment:
+                          neighbours, workers, faces=None) -> PairAlignment:
     """Each pair's B point onto its A point in one view pair, through the local affine map of
-    the neighbouring pairs (:func:`_pair_starts`)."""
-    todo, view_a, view, start = _pair_starts(obs, scale, is_kp, pairs, min_neighbours, neighbours)
+    the neighbouring pairs (:func:`_pair_starts`); those that do not agree are tried again with
+    both patches smoothed (``RETRY_SMOOTHING``)."""
+    todo, view_a, view, start = _pair_starts(obs, scale, is_kp, pairs, min_neighbours, neighbours, faces)
     i, j = pairs[todo, 0], pairs[todo, 1]
-    xb, rho = align_patches([images[k] for k in photo[view_a, i]], obs[view_a, i], [images[k] for k in photo[view, j]],
-                            obs[view, j], start, _half_size(scale[view_a, i]), workers)
+    xb, rho = _align_or_smoothed([images[k] for k in photo[view_a, i]], obs[view_a, i],
+                                 [images[k] for k in photo[view, j]], obs[view, j], start,
+                                 _half_size(scale[view_a, i]), workers, min_correlation, max_shift_px)
     good = (rho >= min_correlation) & (np.linalg.norm(xb - obs[view, j], axis=1) <= max_shift_px)
     tried, alike = np.zeros(len(pairs), bool), np.zeros(len(pairs), bool)
     tried[todo[~np.isnan(rho)]] = True  # NaN: a patch off its image, nothing compared

@@ -281,7 +281,7 @@ def refined_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> ScenarioI
     photo, frames = _keypoint_frames(ws, sc, photos)
     grey = _greys(ws, photos)
     say(f"reconstruct: refining {int((photo >= 0).sum())} observations by patch alignment ...")
-    ref = refine_observations(grey, photo, sc.observations, frames, sc.pairs)
+    ref = refine_observations(grey, photo, sc.observations, frames, sc.pairs, faces=sc.faces)
     sc = replace(sc, appearance=_appearance(ref.pairs_tried, ref.pairs_alike))
     keep = np.isfinite(ref.observations[..., 0]).sum(axis=0) >= 2
     keep |= np.asarray(sc.at_infinity, bool)  # (seen in one view, they are still directions)
@@ -299,7 +299,7 @@ def compared_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> Scenario
     from .refine import verify_pairs
 
     photo, frames = _keypoint_frames(ws, sc, photos)
-    first = verify_pairs(_greys(ws, photos), photo, sc.observations, frames, sc.pairs)
+    first = verify_pairs(_greys(ws, photos), photo, sc.observations, frames, sc.pairs, faces=sc.faces)
     return replace(sc, appearance=_appearance(first.tried, first.alike))
 
 
@@ -354,16 +354,25 @@ def verified_pairs(sc: ScenarioInputs, num_manual: int) -> ScenarioInputs:
     compared, when most of those compared agree). When too few agree (under
     ``MIN_ALIKE_SHARE`` of those compared, or fewer than ``MIN_ALIKE``), every automatic pair
     is dropped, and with fewer than five ``num_manual`` pairs left the scene is refused
-    (``pairs_not_verified``). Counts in ``diagnostics["pair_appearance"]``."""
+    (``pairs_not_verified``). Counts in ``diagnostics["pair_appearance"]``.
+
+    The share is a test of the labels (do A and B outline copies of one object?), and the pairs
+    of the first matching answer it: the affine-invariant search that widens them
+    (``diagnostics["affine_invariant_pairs"]``, the last pairs) draws many candidates that do
+    not look alike, and should not make the first matching's pairs untrusted (an affine
+    benchmark scene: 12 of 15 alike, then 12 of 49 with the widening's). So the share is also
+    taken over the first pairs alone, and either passing is enough."""
     if sc.appearance is None or not len(sc.pairs):
         return sc
     a = sc.appearance
     compared, alike = int((a >= 0).sum()), int((a == 1).sum())
     share = alike / compared if compared else 0.0
-    trusted = alike >= MIN_ALIKE and share >= MIN_ALIKE_SHARE
+    first = a[:len(a) - int(sc.diagnostics.get("affine_invariant_pairs", 0))]
+    first_share = float((first == 1).sum() / max(int((first >= 0).sum()), 1))
+    trusted = alike >= MIN_ALIKE and max(share, first_share) >= MIN_ALIKE_SHARE
     keep = (a == 1) | ((a == -1) & trusted) if trusted else np.zeros(len(a), bool)
     diag = {"num_pairs": int(len(a)), "num_compared": compared, "num_alike": alike, "alike_share": round(share, 4),
-            "min_alike_share": MIN_ALIKE_SHARE, "trusted": bool(trusted), "num_kept": int(keep.sum())}
+            "first_matching_alike_share": round(first_share, 4), "min_alike_share": MIN_ALIKE_SHARE, "trusted": bool(trusted), "num_kept": int(keep.sum())}
     say(f"reconstruct: {alike} of {compared} automatic pairs look alike after alignment"
         + ("" if trusted else ": not trusted, all automatic pairs dropped"))
     if not trusted and num_manual < 5:
