@@ -192,9 +192,9 @@ def _past_planar_consensus(H: np.ndarray, inl: np.ndarray, points: np.ndarray, c
     searched again on their own, up to ``MAX_PLANAR_CONSENSUSES`` planes set aside, and the first
     consensus with relief is the one kept (all pairs scored against its Ĥ). None: the planar
     consensus stays, and the caller refuses it (``coplanar_group``) as before."""
-    def planar(use):
+    def planar(use):  # (fewer than 5 finite pairs, as with vanishing points, are left to the caller)
         fin = use & finite
-        return fin.sum() < 5 or any(
+        return fin.sum() >= 5 and any(
             _coplanar_in_images(obs_n[:, cols], thr) and _coplanar_in_space(cams, points[cols], obs_n[:, cols], thr)
             for cols in (i[fin], j[fin]))
 

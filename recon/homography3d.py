@@ -147,7 +147,8 @@ def homography3d_ransac(
         A is a similarity, reflection or rigid motion: its eigenvalues, which Ĥ shares up to
         scale in any frame (Ĥ = μ H⁻¹ A H), have moduli (1, s, s, s). An Ĥ (after its local
         refits) with no three eigenvalue moduli within a factor ``similarity_tol`` of each
-        other is never kept.
+        other is never kept. In every case an Ĥ whose eigenvalue moduli span more than
+        1 / ``MIN_EIGENVALUE_RATIO`` (a flattening map) is never kept.
 
     Returns
     -------
@@ -179,7 +180,11 @@ def homography3d_ransac(
     def errors(H):
         return pair_reprojection_errors(H, cameras, obs_x, obs_y)
 
-    accept = (lambda H: _similarity_like(H, similarity_tol)) if similarity else None
+    if similarity:
+        def accept(H):
+            return _similarity_like(H, similarity_tol) and _invertible_map(H)
+    else:
+        accept = _invertible_map
     if min_iterations is None:
         min_iterations = 300 if len(cameras) == 2 else 0
 
@@ -280,6 +285,19 @@ def _complete_off_plane(H, inl, X3, Y3, fin, fit, errors, threshold, rng, coplan
             share_off = np.clip(got[off].mean(), 1e-3, 1.0)  # two of the off-plane pairs must be right
             needed = ransac_iterations(share_off, 2, 0.999)
     return best
+
+
+#: an Ĥ whose eigenvalue moduli (A's, up to scale, in any frame) span more than this ratio maps A
+#: onto a flattened copy, which no second object is: it is what wrong pairs joining two faces of
+#: A to one face of B fit (a benchmark scene: 1e-5 to 3e-4, every pair within the threshold).
+#: The paper's affine A (entries uniform in [-1, 1], |det| >= 0.05) keeps above 2e-3.
+MIN_EIGENVALUE_RATIO = 1e-3
+
+
+def _invertible_map(H: np.ndarray) -> bool:
+    """The smallest eigenvalue modulus of H (4, 4) over the largest at least MIN_EIGENVALUE_RATIO."""
+    mods = np.abs(np.linalg.eigvals(H))
+    return bool(mods.min() >= MIN_EIGENVALUE_RATIO * mods.max())
 
 
 def _similarity_like(H: np.ndarray, tol: float) -> bool:

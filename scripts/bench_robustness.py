@@ -15,7 +15,9 @@ Outcomes:
 - correct: a solvable scene solved with K within the bounds (focal error <= 1 %, principal
   point error <= 12 px), or a must-refuse scene refused (exit 2 with a ReconError);
 - refused: a solvable scene refused with a ReconError (safe, but not a result);
-- WRONG: a result written whose K misses the bounds, or any result on a must-refuse scene;
+- WRONG: a result written whose K misses the bounds, or any result on a must-refuse scene
+  (but the repeated print's, where a result within the bounds is correct: see
+  recon.photos.random_scenes);
 - traceback: anything else (an uncaught exception, another exit status, a missing report);
 - timeout: still running after --timeout seconds (killed).
 The focal error is the largest of |fu - f|, |fv - f| and |skew| over the true f: a K whose
@@ -195,7 +197,7 @@ def classify(summary: dict, run: dict, report: dict | None, K_true: np.ndarray) 
         out["focal_error"], out["principal_point_error_px"] = k_errors(K, K_true)
         out["z"] = sigma_scores(K, K_true, report.get("K_std"))
         good = out["focal_error"] <= FOCAL_BOUND and out["principal_point_error_px"] <= PRINCIPAL_POINT_BOUND_PX
-        out["outcome"] = "correct" if solve and good else "WRONG"
+        out["outcome"] = "correct" if (solve or summary.get("result_may_be_right")) and good else "WRONG"
     else:  # exit 1 (an internal error said in one line), a signal, exit 0 without report.json
         out["outcome"] = "traceback"
     reasons = summary["expected_reasons"]

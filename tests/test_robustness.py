@@ -161,6 +161,22 @@ def test_classify(expect, run, K, outcome):
         assert got["reason_expected"] is True
 
 
+def test_a_repeated_print_result_is_judged_by_its_K():
+    """On the repeated print a result within the bounds is right (the pairing a symmetry of the
+    boxes makes is an affine map too), one outside them WRONG, and a refusal right; on the other
+    must-refuse kinds any result is WRONG."""
+    from recon.photos.random_scenes import KINDS
+
+    b = bench()
+    assert [k for k, v in KINDS.items() if v.result_may_be_right] == ["repeated_print"]
+    summary = {"expect": "refuse", "expected_reasons": [], "result_may_be_right": True}
+    off = K_TRUE + [[0, 0, 9], [0, 0, 9], [0, 0, 0]]
+    for K, outcome in ((K_TRUE, "correct"), (off, "WRONG")):
+        assert b.classify(summary, _run(), {"K": K.tolist()}, K_TRUE)["outcome"] == outcome
+    refused = _run("recon: error: One plane. [coplanar_group]\n", 2)
+    assert b.classify(summary, refused, None, K_TRUE)["outcome"] == "correct"
+
+
 @pytest.mark.slow
 def test_quick_subset_has_no_wrong_result_and_no_traceback(request, tmp_path):
     """scripts/bench_robustness.py --quick (scenes 0-15, every kind) through `recon run`: no

@@ -9,7 +9,12 @@ table, and the expected outcome (:data:`KINDS`):
 - ``solve``: the photos determine K; recon must get it right, or refuse (safe, but it counts
   against it);
 - ``refuse``: they do not (planar motion, all pairs on one plane, a general K from two views,
-  pairs a repeated print makes ambiguous); any result is a wrong result.
+  pairs a repeated print makes ambiguous); any result is a wrong result, but for the repeated
+  print: a pairing it makes that one 3-D affine map explains (a symmetry of the boxes taking
+  faces to look-alike faces) is an affine map between the two groups of points as much as the
+  true one is, and gives the true K (the method needs Y = A X for some affine A, not for the
+  A the scene was built with); so there a refusal is right, and so is a result within the
+  bounds. ``Kind.result_may_be_right`` marks it.
 
 :func:`scene_spec` draws the scene of a seed and kind; :mod:`recon.photos.render_random`
 renders it. Every choice comes from ``numpy.random.default_rng(seed)``: scene i of the
@@ -43,13 +48,15 @@ EDGES = {0: [(0, 1), (2, 3), (4, 5), (6, 7)], 1: [(0, 2), (1, 3), (4, 6), (5, 7)
 class Kind:
     """A kind of scene: the labels' ``scenario``, the outcome recon must give (``solve`` or
     ``refuse``), the refusal reasons that name the degeneracy (empty: any refusal is right,
-    no reason code names it yet), the extra ``recon run`` arguments, and what it is."""
+    no reason code names it yet), the extra ``recon run`` arguments, what it is, and whether
+    on a ``refuse`` scene a result within the bounds is right as well (see the module's text)."""
 
     scenario: str
     expect: str
     reasons: tuple = ()
     recon_args: tuple = ()
     about: str = ""
+    result_may_be_right: bool = False
 
 
 #: the kinds of scene. Issue 17's own scene is solvable (two boxes, 3-D, seen from 3-4 views):
@@ -71,7 +78,8 @@ KINDS = {
     "one_plane": Kind("affine", "refuse", ("coplanar_group",), about="only the face of B that is A's top is printed"),
     "two_views_general": Kind("affine", "refuse", ("too_few_views_for_intrinsics",), ("--intrinsics", "general"),
                               about="two views with --intrinsics general"),
-    "repeated_print": Kind("similar", "refuse", about="one print on every face of both boxes: any face pairs with any"),
+    "repeated_print": Kind("similar", "refuse", about="one print on every face of both boxes: any face pairs with any",
+                           result_may_be_right=True),
 }
 
 #: the kinds of benchmark scenes 0, 1, 2, ... in turn: scene i is of kind SCHEDULE[i % 16]
@@ -135,6 +143,7 @@ class SceneSpec:
         k = KINDS[self.kind]
         return {"seed": self.seed, "kind": self.kind, "scenario": k.scenario, "expect": k.expect,
                 "expected_reasons": list(k.reasons), "recon_args": list(k.recon_args), "about": k.about,
+                "result_may_be_right": k.result_may_be_right,
                 "size": list(self.size), "digest": self.digest(), "parameters": self.parameters}
 
     def digest(self) -> str:
