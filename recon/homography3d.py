@@ -154,25 +154,22 @@ def homography3d_ransac(
     -------
     H (4, 4) fitted by DLT on the inliers, inliers (P,) bool
     """
-    fin = (np.abs(X[:, 3]) > 1e-9 * np.linalg.norm(X, axis=1)) & (np.abs(Y[:, 3]) > 1e-9 * np.linalg.norm(Y, axis=1))
+    fin = np.abs(X[:, 3]) > 1e-9 * np.linalg.norm(X, axis=1)
     X3 = np.where(fin[:, None], X[:, :3] / np.where(fin, X[:, 3], 1.0)[:, None], 0.0)
-    Y3 = np.where(fin[:, None], Y[:, :3] / np.where(fin, Y[:, 3], 1.0)[:, None], 0.0)
     if frame_points is not None:
         F = frame_points[np.abs(frame_points[:, 3]) > 1e-9 * np.linalg.norm(frame_points, axis=1)]
         if len(F) >= 4:
             F3 = F[:, :3] / F[:, 3:]
             w, V = np.linalg.eigh(np.cov(F3.T))
             X3 = X3 @ V / np.sqrt(np.maximum(w, 1e-12 * w.max()))
-            Y3 = Y3 @ V / np.sqrt(np.maximum(w, 1e-12 * w.max()))
 
     def fitter(skip_tol):
         def fit(sel):
             sel = np.asarray(sel)
             if sel.dtype == bool:
                 sel = np.flatnonzero(sel)
-            if len(sel) == 5 and skip_tol > 0 and (_four_coplanar(X3[sel[fin[sel]]], skip_tol)
-                                                    or _four_coplanar(Y3[sel[fin[sel]]], skip_tol)):
-                return None  # four on one plane (of either group): the DLT is exact there and arbitrary elsewhere
+            if len(sel) == 5 and skip_tol > 0 and _four_coplanar(X3[sel[fin[sel]]], skip_tol):
+                return None  # four on one plane: the DLT is exact there and arbitrary elsewhere
             H = homography3d_dlt(X[sel], Y[sel])
             return None if abs(np.linalg.det(H)) < 1e-12 else H  # unit-norm H: a degenerate sample
         return fit
@@ -202,25 +199,24 @@ def homography3d_ransac(
                 raise
             refusals.append(e)
             return []
-        return [_complete_off_plane(H, inl, X3, Y3, fin, fitter(coplanar_tol), errors, threshold, rng,
+        return [_complete_off_plane(H, inl, X3, fin, fitter(coplanar_tol), errors, threshold, rng,
                                     coplanar_tol, max_iterations, accept)]
 
     found = search(coplanar_tol)
-    if not found or _coplanar_share(X3[fin], Y3[fin], coplanar_tol) > THIN_SKIPPED:  # a thin scene
+    if not found or _coplanar_share(X3[fin], coplanar_tol) > THIN_SKIPPED:  # a thin scene
         found += search(0.0)
     if not found:
         raise refusals[0]
     return max(found, key=lambda r: int(r[1].sum()))  # the first (samples skipped) on a tie
 
 
-def _coplanar_share(P: np.ndarray, Q: np.ndarray, tol: float, samples: int = 200) -> float:
-    """Share of random 5-pair samples of the pairs' points P, Q (K, 3) with four nearly coplanar
-    in either (:func:`_four_coplanar`): how many samples the search skips. The samples come
-    from a fixed seed, apart from the caller's random stream, which this must not move."""
+def _coplanar_share(P: np.ndarray, tol: float, samples: int = 200) -> float:
+    """Share of random 5-point samples of P (K, 3) with four nearly coplanar
+    (:func:`_four_coplanar`): how many samples the search skips. The samples come from a fixed
+    seed, apart from the caller's random stream, which this must not move."""
     if len(P) < 5:
         return 0.0
-    S = _probe_samples(len(P), samples)
-    return float(np.mean(_four_coplanar(P[S], tol) | _four_coplanar(Q[S], tol)))
+    return float(np.mean(_four_coplanar(P[_probe_samples(len(P), samples)], tol)))
 
 
 @functools.lru_cache(maxsize=16)
@@ -253,19 +249,17 @@ def _four_coplanar(P: np.ndarray, tol: float) -> np.ndarray:
     return np.any(sv[..., 2] < tol * sv[..., 0], axis=-1)
 
 
-def _complete_off_plane(H, inl, X3, Y3, fin, fit, errors, threshold, rng, coplanar_tol, iterations, accept):
-    """The RANSAC result (H, inliers (P,) bool), or, when its inliers lie on one plane (in either
-    group, X3 or Y3 (P, 3)) and other pairs are off it, the best map from samples of three pairs
-    on the plane and two off it, if that gathers more (see :func:`homography3d_ransac`)."""
+def _complete_off_plane(H, inl, X3, fin, fit, errors, threshold, rng, coplanar_tol, iterations, accept):
+    """The RANSAC result (H, inliers (P,) bool), or, when its inliers lie on one plane and other
+    pairs are off it, the best map from samples of three pairs on the plane and two off it, if
+    that gathers more (see :func:`homography3d_ransac`)."""
     on = np.flatnonzero(inl & fin)
     if len(on) < 3:
         return H, inl
+    P = X3[on]
+    sv = np.linalg.svd(P - P.mean(0), compute_uv=False)
     off = np.flatnonzero(~inl & fin)
-    flat = False
-    for P in (X3[on], Y3[on]):
-        sv = np.linalg.svd(P - P.mean(0), compute_uv=False)
-        flat |= bool(sv[2] < coplanar_tol * sv[0])
-    if not flat or len(off) < 2:
+    if sv[2] >= coplanar_tol * sv[0] or len(off) < 2:
         return H, inl
     best, best_count = (H, inl), int(inl.sum())
     needed, it = iterations, 0

@@ -11,9 +11,7 @@ few hundredths of a pixel:
    other observation is moved to where its patch matches the reference's, the warp started
    from the two keypoints' frames (scale and orientation). An observation whose patch does not
    match (correlation under ``min_correlation``, or a move over ``max_shift_px``) is not of the
-   same point, and is dropped; one whose patch leaves the image is kept as it is. (An
-   alignment that does not agree is tried once more with both patches smoothed, which a patch
-   foreshortened in one view needs: ``RETRY_SMOOTHING``.)
+   same point, and is dropped; one whose patch leaves the image is kept as it is.
 2. **Pairs.** For a pair (i on A, j on B), B's observation in one view is moved to where its
    patch matches A's (in the same view when one sees both, else in the two views most pairs
    share), the warp started from the local affine map between the neighbouring pairs (it holds
@@ -246,14 +244,18 @@ def _align_tracks(images, photo, obs, frames, scale, is_kp, refined, shift, min_
                   workers) -> np.ndarray:
     """Step 1: every track's observations onto its reference (the finest keypoint scale), as one
     list of alignments (column n, reference view r, view v). Updates ``obs`` (M, N, 2) (NaN
-    where rejected), ``refined`` and ``shift`` (M, N) in place; returns the rejected (M, N)."""
+    where rejected), ``refined`` and ``shift`` (M, N) in place; returns the rejected (M, N).
+
+    Not retried smoothed as the pairs are: the observations that only a smoothed alignment
+    keeps are the less precise ones, and on the rendered moving sample keeping them (moved or
+    not) cost more than they brought (principal point 1.3 px without them, 1.8 and 2.5 px
+    with)."""
     ref_view = np.argmin(scale, axis=0)  # scale is inf where not a keypoint
     v, n = np.nonzero(is_kp & (is_kp.sum(axis=0) >= 2)[None, :])
     v, n = v[v != ref_view[n]], n[v != ref_view[n]]
     r = ref_view[n]
-    x, rho = _align_or_smoothed([images[k] for k in photo[r, n]], obs[r, n], [images[k] for k in photo[v, n]],
-                                obs[v, n], frames[v, n] @ np.linalg.inv(frames[r, n]), _half_size(scale[r, n]),
-                                workers, min_correlation, max_shift_px)
+    x, rho = align_patches([images[k] for k in photo[r, n]], obs[r, n], [images[k] for k in photo[v, n]], obs[v, n],
+                           frames[v, n] @ np.linalg.inv(frames[r, n]), _half_size(scale[r, n]), workers)
     moved = np.linalg.norm(x - obs[v, n], axis=1)
     tried = ~np.isnan(rho)  # a patch off the image: kept as it is
     ok = tried & (rho >= min_correlation) & (moved <= max_shift_px)
@@ -316,14 +318,13 @@ def _pair_starts(obs, scale, is_kp, pairs, min_neighbours, neighbours, faces=Non
     return np.array(todo, int), np.array(view_a, int), np.array(view, int), np.array(start).reshape(-1, 2, 2)
 
 
-#: ECC's pre-filter on two patches that do not agree unsmoothed (:func:`align_patches`,
-#: :func:`_align_or_smoothed`): B is a copy of A stretched, shrunk or slanted, and a face seen
-#: obliquely in one view and squarely in another is foreshortened, so one of the two patches
-#: resolves finer detail than the other shows, and that detail alone keeps correct pairs under
-#: the correlation bound (a benchmark affine scene: 9 of 23 correct pairs at 0.9 unsmoothed, 19
-#: with a 3-pixel filter, and 0 of 4 wrong ones either way). Smoothed, the alignment is less
-#: precise (0.20 px against 0.15 on a test's stretched copy), so what agrees unsmoothed keeps
-#: that alignment.
+#: ECC's pre-filter on a pair's two patches when they do not agree unsmoothed
+#: (:func:`align_patches`, :func:`_align_or_smoothed`): B is a copy of A stretched, shrunk or
+#: slanted, so one of the two patches resolves finer detail than the other shows, and that
+#: detail alone keeps correct pairs under the correlation bound (a benchmark affine scene: 9 of
+#: 23 correct pairs at 0.9 unsmoothed, 19 with a 3-pixel filter, and 0 of 4 wrong ones either
+#: way). Smoothed, the alignment is less precise (0.20 px against 0.15 on a test's stretched
+#: copy), so what agrees unsmoothed keeps that alignment.
 RETRY_SMOOTHING = 3
 
 
