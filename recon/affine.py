@@ -194,9 +194,7 @@ def _past_planar_consensus(H: np.ndarray, inl: np.ndarray, points: np.ndarray, c
     consensus stays, and the caller refuses it (``coplanar_group``) as before."""
     def planar(use):  # (fewer than 5 finite pairs, as with vanishing points, are left to the caller)
         fin = use & finite
-        return fin.sum() >= 5 and any(
-            _coplanar_in_images(obs_n[:, cols], thr) and _coplanar_in_space(cams, points[cols], obs_n[:, cols], thr)
-            for cols in (i[fin], j[fin]))
+        return fin.sum() >= 5 and any(_on_one_plane(cams, points, obs_n, cols, thr) for cols in (i[fin], j[fin]))
 
     if not planar(inl):
         return H, inl
@@ -258,8 +256,7 @@ def _refuse_coplanar_group(cams: np.ndarray, points: np.ndarray, obs_n: np.ndarr
     it, which is what a group seen by different views on each face needs: one face of a box in
     views 1 and 2, its top in views 2 to 6, and no pair of views sees both well."""
     for name, cols in (("first (A)", i[use]), ("second (B)", j[use])):
-        if _coplanar_in_images(obs_n[:, cols], threshold) and _coplanar_in_space(
-                cams, points[cols], obs_n[:, cols], threshold):
+        if _on_one_plane(cams, points, obs_n, cols, threshold):
             raise ReconError(
                 "coplanar_group",
                 f"The {int(use.sum())} pairs' points of the {name} group lie on one plane (one homography "
@@ -267,6 +264,13 @@ def _refuse_coplanar_group(cams: np.ndarray, points: np.ndarray, obs_n: np.ndarr
                 "determine the 3-D map between the groups. Photograph an object with depth, or add pairs on "
                 "another face of it.",
             )
+
+
+def _on_one_plane(cams: np.ndarray, points: np.ndarray, obs_n: np.ndarray, cols: np.ndarray, threshold: float) -> bool:
+    """Whether the points ``cols`` of points (N, 4), seen at obs_n (M, N, 2) by cameras (M, 3, 4),
+    lie on one plane in the images and in space (:func:`_refuse_coplanar_group`'s test)."""
+    return _coplanar_in_images(obs_n[:, cols], threshold) and _coplanar_in_space(cams, points[cols], obs_n[:, cols],
+                                                                                 threshold)
 
 
 def _coplanar_in_space(cams: np.ndarray, X: np.ndarray, obs: np.ndarray, threshold: float, *,

@@ -157,8 +157,8 @@ def _threaded(task, count: int, workers: int | None) -> list:
 
 def refine_observations(
     images: list, photo: np.ndarray, observations: np.ndarray, frames: np.ndarray, pairs: np.ndarray | None = None,
-    *, faces: list | None = None, min_correlation: float = 0.9, max_shift_px: float = 3.0, pair_min_correlation: float = 0.9,
-    pair_max_shift_px: float = 4.0, min_neighbours: int = 6, neighbours: int = 12,
+    *, faces: list | None = None, min_correlation: float = 0.9, max_shift_px: float = 3.0,
+    pair_min_correlation: float = 0.9, pair_max_shift_px: float = 4.0, min_neighbours: int = 6, neighbours: int = 12,
     workers: int | None = None,
 ) -> Refinement:
     """Refine keypoint observations by patch alignment (see the module's text).

@@ -372,7 +372,8 @@ def verified_pairs(sc: ScenarioInputs, num_manual: int) -> ScenarioInputs:
     trusted = alike >= MIN_ALIKE and max(share, first_share) >= MIN_ALIKE_SHARE
     keep = (a == 1) | ((a == -1) & trusted) if trusted else np.zeros(len(a), bool)
     diag = {"num_pairs": int(len(a)), "num_compared": compared, "num_alike": alike, "alike_share": round(share, 4),
-            "first_matching_alike_share": round(first_share, 4), "min_alike_share": MIN_ALIKE_SHARE, "trusted": bool(trusted), "num_kept": int(keep.sum())}
+            "first_matching_alike_share": round(first_share, 4), "min_alike_share": MIN_ALIKE_SHARE,
+            "trusted": bool(trusted), "num_kept": int(keep.sum())}
     say(f"reconstruct: {alike} of {compared} automatic pairs look alike after alignment"
         + ("" if trusted else ": not trusted, all automatic pairs dropped"))
     if not trusted and num_manual < 5:
