@@ -148,9 +148,9 @@ def _fit_homography(rec: QuasiAffineReconstruction, obs_n: np.ndarray, correspon
     if len(correspondences) > 5:
         H, inl = homography3d_ransac(X, Y, cams, obs_n[:, i], obs_n[:, j], thr, rng, frame_points=rec.points,
                                      similarity=similarity)
-        H, inl = _past_planar_consensus(H, inl, rec.points, cams, obs_n, i, j, finite, thr, rng, similarity)
+        H, inl, relief = _past_planar_consensus(H, inl, rec.points, cams, obs_n, i, j, finite, thr, rng, similarity)
     else:
-        H, inl = homography3d_dlt(X, Y), np.ones(len(correspondences), bool)
+        H, inl, relief = homography3d_dlt(X, Y), np.ones(len(correspondences), bool), False
     if inl.sum() < 5:
         raise ReconError(
             "too_few_correspondences",
@@ -159,7 +159,7 @@ def _fit_homography(rec: QuasiAffineReconstruction, obs_n: np.ndarray, correspon
         )
     fin_pairs = inl & ~inf[i] & ~inf[j]
     _check_not_coplanar(X[fin_pairs], Y[fin_pairs])
-    if not np.array_equal(fin_pairs, finite):  # the test is a function of the pairs: asked already
+    if not relief and not np.array_equal(fin_pairs, finite):  # the test is a function of the pairs: asked already
         _refuse_coplanar_group(cams, rec.points, obs_n, i, j, fin_pairs, thr)  # the inliers alone
     if inl.sum() > 5:
         # The plane at infinity needs a good Ĥ, not the last digit: refine on at most
@@ -179,9 +179,10 @@ MAX_PLANAR_CONSENSUSES = 3
 
 def _past_planar_consensus(H: np.ndarray, inl: np.ndarray, points: np.ndarray, cams: np.ndarray, obs_n: np.ndarray,
                            i: np.ndarray, j: np.ndarray, finite: np.ndarray, thr: float, rng: np.random.Generator,
-                           similarity: bool) -> tuple[np.ndarray, np.ndarray]:
+                           similarity: bool) -> tuple[np.ndarray, np.ndarray, bool]:
     """The RANSAC's Ĥ (4, 4) and inliers (K,) bool, or, when those inliers lie on one plane, the
-    consensus of the other pairs if it has relief.
+    consensus of the other pairs if it has relief; and whether the inliers returned were found
+    off one plane (the coplanar-group refusal's own test, which need not be asked again).
 
     A consensus on one plane fixes no 3-D map: it is what the pairs of one face give, right or
     wrong. A print repeated on several faces makes wrong pairs of a face of A with the look-alike
@@ -192,12 +193,14 @@ def _past_planar_consensus(H: np.ndarray, inl: np.ndarray, points: np.ndarray, c
     searched again on their own, up to ``MAX_PLANAR_CONSENSUSES`` planes set aside, and the first
     consensus with relief is the one kept (all pairs scored against its Ĥ). None: the planar
     consensus stays, and the caller refuses it (``coplanar_group``) as before."""
-    def planar(use):  # (fewer than 5 finite pairs, as with vanishing points, are left to the caller)
+    def relief(use):  # tested, and neither group on one plane
         fin = use & finite
-        return fin.sum() >= 5 and any(_on_one_plane(cams, points, obs_n, cols, thr) for cols in (i[fin], j[fin]))
+        return fin.sum() >= 5 and not any(_on_one_plane(cams, points, obs_n, cols, thr) for cols in (i[fin], j[fin]))
 
-    if not planar(inl):
-        return H, inl
+    if (inl & finite).sum() < 5:  # (as with vanishing points: left to the caller)
+        return H, inl, False
+    if relief(inl):
+        return H, inl, True
     aside = inl.copy()
     for _ in range(MAX_PLANAR_CONSENSUSES):
         rest = np.flatnonzero(~aside)
@@ -211,10 +214,10 @@ def _past_planar_consensus(H: np.ndarray, inl: np.ndarray, points: np.ndarray, c
         got = pair_reprojection_errors(H2, cams, obs_n[:, i], obs_n[:, j]) < thr
         if got.sum() < 5:
             break
-        if not planar(got):
-            return H2, got
+        if relief(got):
+            return H2, got, True
         aside |= got
-    return H, inl
+    return H, inl, False
 
 
 def _plane_at_infinity(rec: QuasiAffineReconstruction, fit: _Fit, inf: np.ndarray, intrinsics: str) -> tuple[np.ndarray, dict]:

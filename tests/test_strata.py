@@ -450,7 +450,9 @@ def test_a_wrong_face_consensus_on_one_plane_is_set_aside():
     off its plane that the same wrong map explains) outnumber the right pairs of two faces (24).
     The largest consensus is the wrong face, all but 5 of its points on one plane: it fixes no
     3-D map, and before it was set aside the run ended as coplanar_group. Each of eight random
-    streams now keeps every right pair and no wrong one, and K within 2 % of its focal length."""
+    streams now keeps every right pair and no wrong one, and K within 2 % of its focal length.
+    (One stream also needs the flattening maps refused, MIN_EIGENVALUE_RATIO: without, its
+    consensus joins the right pairs of B's face y = -2 with the wrong ones onto it.)"""
     from recon import stratified_reconstruction
 
     for seed in range(8):

@@ -266,16 +266,19 @@ def _align_tracks(images, photo, obs, frames, scale, is_kp, refined, shift, min_
     return rejected
 
 
-def _face_mates(pairs: np.ndarray, faces: list | None, N: int) -> np.ndarray:
-    """(P, P) bool: pair q's A point shares a face with pair p's A point, and its B point one
-    with p's B point (faces: column arrays of N columns on one plane each)."""
-    if not faces or not len(pairs):
-        return np.zeros((len(pairs), len(pairs)), bool)
-    member = np.zeros((N, len(faces)), np.float32)
-    for f, cols in enumerate(faces):
-        member[np.asarray(cols, int), f] = 1.0
-    ma, mb = member[pairs[:, 0]], member[pairs[:, 1]]
-    return ((ma @ ma.T) > 0) & ((mb @ mb.T) > 0)
+def _face_mates(pairs: np.ndarray, faces: list | None, N: int):
+    """``mates(p) -> (P,) bool``: pair q's A point shares a face with pair p's A point, and its
+    B point one with p's B point (faces: column arrays of N columns on one plane each). One row
+    at a time: the (P, P) table of thousands of pairs would cost more memory than the scene."""
+    member = np.zeros((N, len(faces or ())), bool)
+    for f, cols in enumerate(faces or ()):
+        member[np.asarray(cols, int), f] = True
+    ma, mb = member[pairs[:, 0]], member[pairs[:, 1]]  # (P, F)
+
+    def mates(p: int) -> np.ndarray:
+        return (ma & ma[p]).any(axis=1) & (mb & mb[p]).any(axis=1)
+
+    return mates
 
 
 def _pair_starts(obs, scale, is_kp, pairs, min_neighbours, neighbours, faces=None):
@@ -306,8 +309,9 @@ def _pair_starts(obs, scale, is_kp, pairs, min_neighbours, neighbours, faces=Non
             a, b = np.unravel_index(np.argmax(count[np.ix_(va, vb)]), (len(va), len(vb)))
             a, b = va[a], vb[b]
         seen = seen_a[a] & seen_b[b]
-        if (seen & mates[p]).sum() > min_neighbours:  # (p is its own mate)
-            seen = seen & mates[p]
+        own = seen & mates(p)
+        if own.sum() > min_neighbours:  # (p is its own mate)
+            seen = own
         xa, xb = obs[a, pairs[seen, 0]], obs[b, pairs[seen, 1]]
         near = np.argsort(np.linalg.norm(xa - obs[a, i], axis=1))[1:neighbours + 1]  # [0] is the pair
         if len(near) < min_neighbours:
