@@ -15,7 +15,7 @@ import numpy as np
 from .errors import ReconError
 from .homography import plane_consensus
 from .homography3d import (
-    homography3d_dlt, homography3d_ransac, normalize_homography3d, pair_reprojection_errors, refine_homography3d,
+    completed_off_plane, homography3d_dlt, homography3d_ransac, normalize_homography3d, pair_reprojection_errors, refine_homography3d,
 )
 from .linalg import normalizing_transform_3d, null_vector, orthogonal_complement, project, ransac_iterations, unit_rows
 from .plane_at_infinity import plane_at_infinity_from_homography3d
@@ -177,6 +177,13 @@ def _fit_homography(rec: QuasiAffineReconstruction, obs_n: np.ndarray, correspon
 MAX_PLANAR_CONSENSUSES = 3
 
 
+#: the least consensus the search past a planar one takes: fewer is what the exact map of a
+#: 5-pair sample gathers by chance among wrong pairs, which its relief (five points off any one
+#: plane) does not tell from a true map (a synthetic face of 25 right pairs among 30 wrong ones:
+#: with 5, none of 12 random streams was refused as coplanar_group; with 10, five were)
+MIN_SET_ASIDE_CONSENSUS = 10
+
+
 def _past_planar_consensus(H: np.ndarray, inl: np.ndarray, points: np.ndarray, cams: np.ndarray, obs_n: np.ndarray,
                            i: np.ndarray, j: np.ndarray, finite: np.ndarray, thr: float, rng: np.random.Generator,
                            similarity: bool) -> tuple[np.ndarray, np.ndarray, bool]:
@@ -192,7 +199,14 @@ def _past_planar_consensus(H: np.ndarray, inl: np.ndarray, points: np.ndarray, c
     map (it holds them and the right pairs off the plane); so the pairs off the plane are
     searched again on their own, up to ``MAX_PLANAR_CONSENSUSES`` planes set aside, and the first
     consensus with relief is the one kept (all pairs scored against its Ĥ). None: the planar
-    consensus stays, and the caller refuses it (``coplanar_group``) as before."""
+    consensus stays, and the caller refuses it (``coplanar_group``) as before.
+
+    Each planar consensus is first completed off its plane
+    (:func:`recon.homography3d.completed_off_plane`): a right face with a few right pairs off it
+    that the RANSAC's completion did not draw together (a benchmark mirror scene: 115 right pairs
+    on the top faces, 5 on the right faces among 216 pairs off the top) is then kept, not set
+    aside. The RANSAC completes only consensuses whose points' spread is flat; this test of the
+    images also calls one with fewer than six points off its plane planar."""
     def relief(use):  # tested, and neither group on one plane
         fin = use & finite
         return fin.sum() >= 5 and not any(_on_one_plane(cams, points, obs_n, cols, thr) for cols in (i[fin], j[fin]))
@@ -201,6 +215,15 @@ def _past_planar_consensus(H: np.ndarray, inl: np.ndarray, points: np.ndarray, c
         return H, inl, False
     if relief(inl):
         return H, inl, True
+
+    def completed(H, on):  # the plane's map with two pairs off it (the RANSAC's own completion
+        # runs only where its test of the points' spread finds them on one plane)
+        return completed_off_plane(H, on, points[i], points[j], cams, obs_n[:, i], obs_n[:, j], thr, rng,
+                                   similarity=similarity)
+
+    H2, got = completed(H, inl)
+    if relief(got):
+        return H2, got, True
     aside = inl.copy()
     for _ in range(MAX_PLANAR_CONSENSUSES):
         rest = np.flatnonzero(~aside)
@@ -212,10 +235,13 @@ def _past_planar_consensus(H: np.ndarray, inl: np.ndarray, points: np.ndarray, c
         except ReconError:
             break
         got = pair_reprojection_errors(H2, cams, obs_n[:, i], obs_n[:, j]) < thr
-        if got.sum() < 5:
+        if got.sum() < MIN_SET_ASIDE_CONSENSUS:
             break
         if relief(got):
             return H2, got, True
+        H3, full = completed(H2, got)
+        if relief(full):
+            return H3, full, True
         aside |= got
     return H, inl, False
 

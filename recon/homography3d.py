@@ -268,17 +268,127 @@ def _complete_off_plane(H, inl, X3, fin, fit, errors, threshold, rng, coplanar_t
         model = fit(np.r_[rng.choice(on, 3, replace=False), rng.choice(off, 2, replace=False)])
         if model is None:
             continue
-        got = errors(model) < threshold
-        for _ in range(2):  # refit on the consensus, as LO-RANSAC does
-            refit = fit(got) if got.sum() > 5 else None
-            if refit is None or (errors(refit) < threshold).sum() <= got.sum():
-                break
-            model, got = refit, errors(refit) < threshold
+        model, got = _refitted(model, fit, errors, threshold)
         if int(got.sum()) > best_count and (accept is None or accept(model)):
             best, best_count = (model, got), int(got.sum())
             share_off = np.clip(got[off].mean(), 1e-3, 1.0)  # two of the off-plane pairs must be right
             needed = ransac_iterations(share_off, 2, 0.999)
     return best
+
+
+def _refitted(model: np.ndarray, fit, errors, threshold: float, rounds: int = 2) -> tuple:
+    """``model`` and its consensus (P,) bool, refitted on the consensus while it grows (LO-RANSAC)."""
+    got = errors(model) < threshold
+    for _ in range(rounds):
+        refit = fit(got) if got.sum() > 5 else None
+        if refit is None or (errors(refit) < threshold).sum() <= got.sum():
+            break
+        model, got = refit, errors(refit) < threshold
+    return model, got
+
+
+def _best_scored(models: list, best: tuple, fit, errors, threshold: float, accept) -> tuple:
+    """Of ``best`` (H, inliers) and the ``models``, each refitted on its consensus
+    (:func:`_refitted`), the (H, inliers) with the largest acceptable consensus."""
+    best_count = int(best[1].sum())
+    for model in models:
+        model, got = _refitted(model, fit, errors, threshold)
+        if int(got.sum()) > best_count and (accept is None or accept(model)):
+            best, best_count = (model, got), int(got.sum())
+    return best
+
+
+def completed_off_plane(H: np.ndarray, on: np.ndarray, X: np.ndarray, Y: np.ndarray, cameras: np.ndarray,
+                        obs_x: np.ndarray, obs_y: np.ndarray, threshold: float, rng: np.random.Generator, *,
+                        similarity: bool = False, similarity_tol: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    """A consensus ``on`` (P,) bool on one plane, completed off it: of the maps that agree with H
+    (4, 4) on that plane and take two other pairs exactly (:func:`_off_plane_pairs`), each
+    refitted on its consensus, the one gathering most pairs, if more than ``on``; else H and
+    ``on``. Arguments as :func:`homography3d_ransac`'s; returns H (4, 4) and its inliers (P,)
+    bool. For a caller whose own test finds the consensus on one plane where the RANSAC's
+    (its points' spread) does not: a face and a few pairs off it by chance."""
+    fin = np.abs(X[:, 3]) > 1e-9 * np.linalg.norm(X, axis=1)
+
+    def errors(Hc):
+        return pair_reprojection_errors(Hc, cameras, obs_x, obs_y)
+
+    def fit(sel):
+        Hc = homography3d_dlt(X[sel], Y[sel])
+        return None if abs(np.linalg.det(Hc)) < 1e-12 else Hc
+
+    def accept(Hc):
+        return _invertible_map(Hc) and (not similarity or _similarity_like(Hc, similarity_tol))
+
+    on = np.asarray(on, bool)
+    models = _off_plane_pairs(H, np.flatnonzero(on & fin), np.flatnonzero(~on & fin), X, Y, rng)
+    return _best_scored(models, (H, on), fit, errors, threshold, accept)
+
+
+#: :func:`_off_plane_pairs`: the two-pair candidates solved (all of them up to this many, a seeded
+#: sample beyond), and the most consistent of them scored as maps
+MAX_OFF_PLANE_CANDIDATES = 60000
+OFF_PLANE_SCORED = 60
+
+
+def _dominant_plane(P: np.ndarray, rounds: int = 3) -> np.ndarray:
+    """The plane (4,) through most of the unit homogeneous points P (K, 4): the least-squares
+    plane refitted on the points within three times the median residual, so that the few pairs
+    off a face that a consensus holds do not tilt the face's plane."""
+    keep = np.ones(len(P), bool)
+    for _ in range(rounds):
+        plane = np.linalg.svd(P[keep])[2][-1]
+        r = np.abs(P @ plane)
+        new = r <= 3.0 * np.median(r) + 1e-15
+        if new.sum() < 4 or np.array_equal(new, keep):
+            break
+        keep = new
+    return np.linalg.svd(P[keep])[2][-1]
+
+
+def _off_plane_pairs(H: np.ndarray, on: np.ndarray, off: np.ndarray, X: np.ndarray, Y: np.ndarray,
+                     rng: np.random.Generator) -> list:
+    """Maps (4, 4) that agree with H on the plane of the pairs ``on`` and take two pairs of
+    ``off`` exactly, for the two-pair candidates most consistent algebraically.
+
+    Every map agreeing with H on the plane π is H + v πᵀ (v (4,): four unknowns), and a pair
+    (X, Y) off it asks λ Y = H X + (πᵀ X) v, three equations. Two pairs over-determine v; the
+    least-squares residual of the eight equations in (v, λ_1, λ_2) is small only when both pairs
+    are right (or wrong alike). All the pairs of ``off`` are solved at once (a dominant face's
+    completion: 5 right pairs among 216 off it, which samples of three on the plane and two off
+    it draw together once in 2300), and the :data:`OFF_PLANE_SCORED` best are returned for the
+    caller to score by their reprojection errors."""
+    if len(on) < 4 or len(off) < 2:
+        return []
+    Xh = X / np.linalg.norm(X, axis=1, keepdims=True)
+    Yh = Y / np.linalg.norm(Y, axis=1, keepdims=True)
+    plane = _dominant_plane(Xh[on])
+    H0 = H / np.linalg.norm(H)
+    s, a, y = Xh[off] @ plane, Xh[off] @ H0.T, Yh[off]
+    Q = len(off)
+    if Q * (Q - 1) // 2 <= MAX_OFF_PLANE_CANDIDATES:
+        q, r = np.triu_indices(Q, 1)
+    else:
+        q, r = rng.integers(0, Q, (2, MAX_OFF_PLANE_CANDIDATES))
+    # two pairs of one point (a track paired twice) fit v = -H X / πᵀX with λ = 0: a map
+    # sending X to zero, which explains both whatever their other points
+    distinct = (np.abs(Xh[off[q]] - Xh[off[r]]).max(axis=1) > 1e-12) & (np.abs(Yh[off[q]] - Yh[off[r]]).max(axis=1) > 1e-12)
+    q, r = q[distinct], r[distinct]
+    B = len(q)
+    A = np.zeros((B, 8, 6))
+    eye = np.eye(4)
+    A[:, :4, :4] = s[q, None, None] * eye
+    A[:, 4:, :4] = s[r, None, None] * eye
+    A[:, :4, 4] = -y[q]
+    A[:, 4:, 5] = -y[r]
+    b = -np.concatenate([a[q], a[r]], axis=1)
+    AtA = np.einsum("bki,bkj->bij", A, A)
+    AtA += 1e-12 * np.trace(AtA, axis1=1, axis2=2)[:, None, None] * np.eye(6)
+    x = np.linalg.solve(AtA, np.einsum("bki,bk->bi", A, b)[..., None])[..., 0]
+    # relative to the smaller λ: a map nearly sending a point to zero fits anything there
+    resid = np.linalg.norm(np.einsum("bij,bj->bi", A, x) - b, axis=1) / np.maximum(
+        np.minimum(np.abs(x[:, 4]), np.abs(x[:, 5])), 1e-300)
+    best = np.argsort(resid)[:OFF_PLANE_SCORED]
+    return [H0 + np.outer(x[k, :4], plane) for k in best]
 
 
 #: an Ĥ whose eigenvalue moduli (A's, up to scale, in any frame) span more than this ratio maps A

@@ -264,9 +264,20 @@ def projective_reconstruction(
     s = T[0, 0]
     obs_n = np.where(seen[..., None], observations, np.nan) * s + T[:2, 2]
     thr = (outlier_threshold if outlier_threshold is not None else 3.0) * s
-    cams = _camera0_gauge(_registered_cameras(obs_n, seen, thr, rng))
-    X = triangulate(cams, obs_n)  # all views, now that all are known (a point seen nowhere: any unit vector)
-    rms_init = reprojection_rms(cams, X[finite], obs_n[:, finite]) / s
+    cams, suspect = _registered_cameras(obs_n, seen, thr, rng, finite)
+    cams = _camera0_gauge(cams)
+    if reject_outliers:
+        # the tracks' observations that the registration, or the views' agreement on a point,
+        # set aside: left out of the first round of the adjustment, whose fit then judges them
+        # as it judges every observation
+        X, agree = consistent_triangulation(cams, np.where(suspect[..., None], np.nan, obs_n), thr)
+        suspect = seen & ~agree & finite[None]
+    else:
+        suspect = np.zeros_like(seen)
+    X_all = triangulate(cams, obs_n)  # all views, now that all are known (a point seen nowhere: any unit vector)
+    X = np.where(finite[:, None], X, X_all) if reject_outliers else X_all
+    start = np.where(suspect[..., None], np.nan, obs_n)
+    rms_init = reprojection_rms(cams, X[finite], start[:, finite]) / s
     iterations = 0
     radial = 0.0
     outlier_mask = np.zeros((M, N), bool)
@@ -277,9 +288,9 @@ def projective_reconstruction(
             scale=radial_scale * s, undistorted=undistorted, reject_outliers=reject_outliers,
             max_points=max_ba_points, pixel=s, progress=progress,
         )
-        cands = np.flatnonzero(finite & ~single & (seen.sum(axis=0) >= 2))
+        cands = np.flatnonzero(finite & ~single & ((seen & ~suspect).sum(axis=0) >= 2))
         cams, X, obs_n, seen, outlier_mask, radial, iterations = _bundle_adjusted(
-            cams, X, obs_n, seen, finite, cands, rng, settings)
+            cams, X, obs_n, seen, finite, cands, rng, settings, suspect)
     if covariance is not None and not finite.all():
         X = _weighted_points_at_infinity(cams, X, obs_n, seen, finite, np.asarray(covariance, float), s)
     rms = reprojection_rms(cams, X[finite], obs_n[:, finite]) / s  # the keypoints' (not the vanishing points')
@@ -299,10 +310,16 @@ def projective_reconstruction(
     )
 
 
-def _registered_cameras(obs_n: np.ndarray, seen: np.ndarray, thr: float, rng: np.random.Generator) -> np.ndarray:
+def _registered_cameras(obs_n: np.ndarray, seen: np.ndarray, thr: float, rng: np.random.Generator,
+                        finite: np.ndarray) -> tuple:
     """Cameras (M, 3, 4) of every view: the pair of views sharing most points from their
     fundamental matrix (RANSAC), then each further view, the one seeing most reconstructed
-    points first, resected against the points triangulated so far."""
+    points first, resected against the points triangulated so far. Also the observations
+    (M, N) bool of the ``finite`` columns (N,) that disagree with the geometry as it grew: the
+    fundamental matrix's outliers (both views), and each resection's (the new view's). Those
+    are left out of the points triangulated for the next resections: a look-alike feature
+    matched in one pair of views (two copies of one print) joins two points into one track,
+    and a point triangulated through it misplaces every view resected on it."""
     M, N = seen.shape
     shared = seen.astype(int) @ seen.T.astype(int)
     np.fill_diagonal(shared, -1)
@@ -320,6 +337,9 @@ def _registered_cameras(obs_n: np.ndarray, seen: np.ndarray, thr: float, rng: np
     cams[a], cams[b] = pair
     registered = np.zeros(M, bool)
     registered[[a, b]] = True
+    suspect = np.zeros((M, N), bool)
+    off = np.flatnonzero(common)[~inl]
+    suspect[np.ix_([a, b], off[finite[off]])] = True
     X = np.full((N, 4), np.nan)
     two = np.flatnonzero(common)[inl]
     X[two] = triangulate(cams[[a, b]], obs_n[[a, b]][:, two])
@@ -335,15 +355,74 @@ def _registered_cameras(obs_n: np.ndarray, seen: np.ndarray, thr: float, rng: np
             )
         sel = np.flatnonzero(seen[m] & known)
         cams[m] = _robust_resection(X[sel], obs_n[m, sel], thr, rng)
+        far = np.linalg.norm(project(cams[m][None], X[sel])[0] - obs_n[m, sel], axis=1) >= thr
+        suspect[m, sel[far & finite[sel]]] = True
         registered[m] = True
         # the points view m sees gain a view: triangulated again with all registered views, they
         # place the next view better than their first two-view estimates, whose depth error
         # along a short baseline shows as pixels of error in a new view
-        redo = seen[m] & ((seen & registered[:, None]).sum(axis=0) >= 2)
+        usable = seen & ~suspect
+        redo = seen[m] & ((usable & registered[:, None]).sum(axis=0) >= 2)
         if redo.any():
             views = np.flatnonzero(registered)
-            X[redo] = triangulate(cams[views], obs_n[views][:, redo])
-    return cams
+            X[redo] = triangulate(cams[views], np.where(usable[views][..., None], obs_n[views], np.nan)[:, redo])
+    return cams, suspect
+
+
+def consistent_triangulation(cameras: np.ndarray, observations: np.ndarray, threshold: float) -> tuple:
+    """Points triangulated from the views that agree on them: a track whose linear triangulation
+    leaves an observation ``threshold`` or more from its reprojection is triangulated from the
+    pair of its views that most of its other views agree with (RANSAC over the track's view
+    pairs, as COLMAP's triangulator does), then from all the views that agree.
+
+    Parameters
+    ----------
+    cameras : (M, 3, 4)
+    observations : (M, N, 2)
+        NaN where not seen.
+    threshold : float
+        In the observations' units.
+
+    Returns
+    -------
+    points : (N, 4)
+        As :func:`triangulate`'s.
+    agree : (M, N) bool
+        The observations within ``threshold`` of their point (none of a track that no two of
+        its views agree on).
+    """
+    seen = np.all(np.isfinite(observations), axis=-1)
+    M, N = seen.shape
+    X = triangulate(cameras, observations)
+    err = np.linalg.norm(project(cameras, X) - observations, axis=-1)
+    agree = seen & (err < threshold)
+    tracks = np.flatnonzero((seen.sum(axis=0) >= 2) & np.any(seen & ~agree, axis=0))
+    if not len(tracks):
+        return X, agree
+    best = np.full(len(tracks), -1)
+    best_err = np.full(len(tracks), np.inf)
+    best_ok = np.zeros((M, len(tracks)), bool)
+    sub = observations[:, tracks]
+    for a in range(M):
+        for b in range(a + 1, M):
+            both = np.flatnonzero(seen[a, tracks] & seen[b, tracks])
+            if not len(both):
+                continue
+            Xab = triangulate(cameras[[a, b]], sub[[a, b]][:, both])
+            e = np.linalg.norm(project(cameras, Xab) - sub[:, both], axis=-1)
+            ok = seen[:, tracks[both]] & (e < threshold)
+            count, total = ok.sum(axis=0), np.where(ok, e, 0.0).sum(axis=0)
+            better = (count > best[both]) | ((count == best[both]) & (total < best_err[both]))
+            pick = both[better]
+            best[pick], best_err[pick] = count[better], total[better]
+            best_ok[:, pick] = ok[:, better]
+    fit = best >= 2
+    X_fit = triangulate(cameras, np.where(best_ok[:, fit, None], sub[:, fit], np.nan))
+    ok = best_ok[:, fit] & (np.linalg.norm(project(cameras, X_fit) - sub[:, fit], axis=-1) < threshold)
+    X[tracks[fit]] = X_fit
+    agree[:, tracks] = False
+    agree[:, tracks[fit]] = ok
+    return X, agree
 
 
 def _camera0_gauge(cams: np.ndarray) -> np.ndarray:
@@ -378,22 +457,25 @@ class _Refinement:
         return undistort_radial(obs_n, radial, self.center, self.scale, self.undistorted)
 
 
-def _bundle_adjusted(cams, X, obs_n, seen, finite, cands, rng, settings: _Refinement) -> tuple:
+def _bundle_adjusted(cams, X, obs_n, seen, finite, cands, rng, settings: _Refinement, suspect=None) -> tuple:
     """The cameras from a bundle adjustment of a seeded subset of the candidate points
     ``cands``, then every point triangulated with them: the metric bundle adjustment at the end
     is the estimate over all points. Points at infinity (vanishing points, intersections of
     lines far outside the image, tens of px off along their lines) are triangulated with the
     cameras, not adjusted with them, nor judged by the keypoints' noise. With
     ``reject_outliers`` a short first round finds the observations far off its fit, which the
-    second leaves out. Returns cameras (M, 3, 4), points (N, 4), the observations (M, N, 2)
+    second leaves out; the first round leaves out the ``suspect`` (M, N) observations too, and
+    then judges them with the rest. Returns cameras (M, 3, 4), points (N, 4), the observations (M, N, 2)
     undistorted with outliers NaN, what is still seen (M, N), the outliers (M, N), λ and the
     iterations of the last round."""
     sub = cands if len(cands) <= settings.max_points else np.sort(rng.choice(cands, settings.max_points, replace=False))
     outlier_mask = np.zeros(seen.shape, bool)
     undistorted = settings.undistorted
+    suspect = np.zeros(seen.shape, bool) if suspect is None or not settings.reject_outliers else suspect
     for round_ in range(2 if settings.reject_outliers else 1):
+        used = np.where(suspect[..., None], np.nan, obs_n) if round_ == 0 else obs_n
         cams, X_sub, res, radial = projective_bundle_adjustment(
-            cams, X[sub], obs_n[:, sub], huber=settings.huber, radial_center=settings.center,
+            cams, X[sub], used[:, sub], huber=settings.huber, radial_center=settings.center,
             radial_scale=settings.scale, undistorted=None if undistorted is None else np.asarray(undistorted, bool)[sub],
             max_iterations=20 if round_ == 0 and settings.reject_outliers else 100,  # round 0 finds outliers
             progress=settings.progress,
@@ -401,9 +483,11 @@ def _bundle_adjusted(cams, X, obs_n, seen, finite, cands, rng, settings: _Refine
         X[sub] = X_sub
         if round_ == 0 and settings.reject_outliers:
             u = settings.undistort(obs_n, radial)
-            X = _retriangulate(cams, u, X, sub)
+            X = _retriangulate(cams, settings.undistort(used, radial), X, sub)
+            alone = (np.isfinite(used[..., 0]).sum(axis=0) < 2) & (seen.sum(axis=0) >= 2)  # all its views suspect
+            X[alone] = triangulate(cams, u[:, alone])
             err = np.linalg.norm(project(cams, X) - u, axis=-1) / settings.pixel
-            sigma = 1.4826 * np.nanmedian(err) / 1.1774  # median of a 2-D Gaussian norm
+            sigma = 1.4826 * np.nanmedian(err[seen & ~suspect]) / 1.1774  # median of a 2-D Gaussian norm
             bad = seen & (err > max(3.0, 4.0 * sigma)) & finite[None]
             obs_n[bad] = np.nan
             seen = seen & ~bad

@@ -108,3 +108,48 @@ def _fundamental(features):
     m = features.matches[(0, 1)]
     F, _ = cv2.findFundamentalMat(features.keypoints[0][m[:, 0]], features.keypoints[1][m[:, 1]], cv2.FM_8POINT)
     return F
+
+
+def _box_with_a_face_two_views_see(seed=0):
+    """Two faces of a box (60 tracks each, 0.3 px), the first seen by views 0 and 1, the second
+    by views 2 and 3 only (test_strata's scene: a box's right face that the first photo does
+    not show), and labels with A's polygon the whole of every image."""
+    from .test_strata import _two_faces_seen_apart
+
+    _, _, obs = _two_faces_seen_apart(np.random.default_rng(seed), n=60, noise=0.3)
+    names = [f"v{m}.jpg" for m in range(len(obs))]
+    whole = [[-1e4, -1e4], [1e4, -1e4], [1e4, 1e4], [-1e4, 1e4]]
+    return obs, names, Labels("similar", {n: {"A": whole} for n in names})
+
+
+def test_a_face_the_first_view_does_not_show_is_found():
+    """Faces were searched between view 0 and each other view: a face that view 0 does not
+    show was never found (a benchmark mirror scene: the box's right face, 212 tracks in views
+    3 and 4, and the pairs on it then had no face mates to start their alignment from). Each
+    view is now paired with the view sharing most of its tracks too."""
+    from recon.photos.pairs import object_faces
+
+    for seed in range(3):
+        obs, names, labels = _box_with_a_face_two_views_see(seed)
+        faces = object_faces(obs, names, labels)
+        for face in (np.arange(60), np.arange(60, 120)):
+            assert max(np.isin(face, f).mean() for f in faces) > 0.9, seed
+
+
+def test_the_sequential_faces_stay_when_the_joint_homographies_lose_them(monkeypatch):
+    """When the joint rank-4 homographies keep under JOINT_FACES_MIN_SHARE of the tracks that the
+    faces found one at a time hold (their fit pulled off by a group that is no plane of the
+    scene), those faces are kept as found."""
+    import recon.homography as hg
+    from recon.photos import pairs as pr
+
+    obs, names, labels = _box_with_a_face_two_views_see()
+    objects = {"A": np.ones(obs.shape[1], bool)}
+    both = obs.copy()
+    both[:2, 60:120] = np.stack([obs[0, :60] + [300.0, 0.0], obs[1, :60] + [300.0, 0.0]])  # a second plane in 0, 1
+    seen = np.isfinite(both[..., 0])
+    found = pr._faces_of_pair(both, seen, objects, 0, 1, 2.0, 12, 4)
+    assert sorted(map(len, found)) == [60, 60]
+    monkeypatch.setattr(hg, "refine_two_view_homographies", lambda pairs: [np.diag([1.0, 1.0, 1.0])] * len(pairs))
+    kept = pr._faces_of_pair(both, seen, objects, 0, 1, 2.0, 12, 4)
+    assert sorted(map(len, kept)) == [60, 60]

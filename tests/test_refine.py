@@ -267,15 +267,11 @@ def test_affine_invariant_matching_of_a_mirror_image_searches_b_flipped():
     assert _true_pairs(affine_invariant_pairs(image, ["v.jpg"], obs, labels), obs, n).sum() < 5
 
 
-def test_a_pair_is_compared_through_the_map_of_its_own_faces(rng):
+def _print_with_a_turned_part(rng, right_rows):
     """A print whose left part (32 pairs) B shows through one affine map and whose right part
-    (8 pairs, beside it) through another, turned 60° (two faces of an object, one oblique). Most
-    of the right part's nearest pairs are of the left part, and through their map its patches
-    do not agree: at most 2 of its 8 pairs look alike. Told the faces (the columns of each
-    part, on A and on B), every right-part pair compared is taken through its own face's map
-    and looks alike; the left part is alike either way."""
-    from recon.photos.refine import verify_pairs
-
+    (2 × len(right_rows) pairs, beside it) through another, turned 60° (two faces of an object,
+    one oblique). Returns the canvas, observations (1, 2P, 2), frames (1, 2P, 2, 2), pairs
+    (P, 2), faces (the columns of each part, on A and on B) and L, the left part's pairs."""
     tex = _texture(rng, (400, 300))
     M1 = np.array([[1.25, 0.15, 330.0], [0.05, 0.9, 20.0]])
     c, s = 0.9 * np.cos(np.radians(60)), 0.9 * np.sin(np.radians(60))
@@ -286,7 +282,7 @@ def test_a_pair_is_compared_through_the_map_of_its_own_faces(rng):
     canvas[:, 340:720] = _warp(tex, M1, (400, 1500))[:, 340:720]
     canvas[:, 800:] = _warp(tex, M2, (400, 1500))[:, 800:]
     left = np.stack(np.meshgrid(np.linspace(30, 140, 4), np.linspace(40, 360, 8)), -1).reshape(-1, 2)
-    right = np.stack(np.meshgrid([175.0, 245.0], [90.0, 170.0, 250.0, 330.0]), -1).reshape(-1, 2)
+    right = np.stack(np.meshgrid([175.0, 245.0], right_rows), -1).reshape(-1, 2)
     xa = np.vstack([left, right])
     xb = np.vstack([_apply(M1, left), _apply(M2, right)]) + rng.uniform(-1.5, 1.5, (len(xa), 2))
     P, L = len(xa), len(left)
@@ -294,9 +290,33 @@ def test_a_pair_is_compared_through_the_map_of_its_own_faces(rng):
     frames = np.broadcast_to(2.0 * np.eye(2), (1, 2 * P, 2, 2)).copy()
     pairs = np.c_[np.arange(P), P + np.arange(P)]
     faces = [np.arange(L), np.arange(L, P), P + np.arange(L), P + np.arange(L, P)]
-    photo = np.zeros((1, 2 * P), int)
+    return canvas, obs, frames, pairs, faces, L
+
+
+def test_a_pair_is_compared_through_the_map_of_its_own_faces(rng):
+    """The print of :func:`_print_with_a_turned_part` with 8 pairs on its turned part. Most of
+    the right part's nearest pairs are of the left part, and through their map its patches do
+    not agree: at most 2 of its 8 pairs look alike. Told the faces, every right-part pair
+    compared is taken through its own face's map and looks alike; the left part is alike
+    either way."""
+    from recon.photos.refine import verify_pairs
+
+    canvas, obs, frames, pairs, faces, L = _print_with_a_turned_part(rng, [90.0, 170.0, 250.0, 330.0])
+    photo = np.zeros((1, obs.shape[1]), int)
     plain = verify_pairs([canvas], photo, obs, frames, pairs)
     told = verify_pairs([canvas], photo, obs, frames, pairs, faces=faces)
     assert plain.alike[L:].sum() <= 2 and told.tried[L:].sum() >= 6
     assert told.alike[L:][told.tried[L:]].all()
     assert plain.alike[:L][plain.tried[:L]].all() and told.alike[:L][told.tried[:L]].all()
+
+
+def test_three_mates_on_a_face_give_its_pairs_their_map(rng):
+    """The same print with 4 pairs on its turned part: each has 3 mates on its faces, which fix
+    an affine map (MIN_FACE_MATES). Before, with fewer than 7 mates a pair took its 12 nearest
+    pairs of any face, here the left part's, and none of the 4 looked alike; now each does."""
+    from recon.photos.refine import verify_pairs
+
+    canvas, obs, frames, pairs, faces, L = _print_with_a_turned_part(rng, [130.0, 290.0])
+    photo = np.zeros((1, obs.shape[1]), int)
+    told = verify_pairs([canvas], photo, obs, frames, pairs, faces=faces)
+    assert told.tried[L:].sum() == 4 and told.alike[L:].all()

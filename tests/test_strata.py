@@ -105,6 +105,44 @@ class TestProjective:
         proj = projective_reconstruction(obs, rng=np.random.default_rng(0))
         assert proj.rms < 1e-5
 
+    def test_consistent_triangulation_leaves_out_the_view_that_disagrees(self):
+        """Tracks (0.5 px noise) whose fourth view sees another point: that observation alone is
+        set aside, and the point is the one its other three views give."""
+        from recon.projective import consistent_triangulation, triangulate
+
+        scene = random_scene(200, 4, rng=5)
+        rng = np.random.default_rng(5)
+        obs = scene.observations + rng.normal(0, 0.5, scene.observations.shape)
+        bad = rng.choice(200, 40, replace=False)
+        obs[3, bad] = obs[3, rng.permutation(bad)] + 30.0
+        X, agree = consistent_triangulation(scene.cameras(), obs, 3.0)
+        assert not agree[3, bad].any() and agree[:3, bad].all()
+        assert agree[:, np.setdiff1d(np.arange(200), bad)].all()
+        np.testing.assert_allclose(unit_rows(X[bad]) * np.sign(X[bad, 3:]),
+                                   unit_rows(triangulate(scene.cameras()[:3], obs[:3, bad])) *
+                                   np.sign(triangulate(scene.cameras()[:3], obs[:3, bad])[:, 3:]), atol=1e-9)
+
+    def test_a_look_alike_copy_seen_in_two_views_spoils_no_other_observation(self):
+        """35 % of A's tracks are seen as B's matching points in views 2 and 3 (look-alike prints
+        matched across views: a coherent wrong group that a camera P T explains, as the
+        robustness benchmark's seed 33 has). The observations the registration's fundamental
+        matrix and resections set aside sit out the first round of the adjustment, which then
+        judges them: every such track ends with one of its two halves an outlier, at most 1 % of
+        the other tracks' observations are lost and the RMS is the noise's (0.5 px). Before,
+        the adjustment started from points triangulated through them (RMS 40-57 px) and lost
+        48-111 clean observations in each of these four scenes, one ending at 5.2 px RMS."""
+        for seed in range(4):
+            scene = random_scene(400, 4, rng=seed)
+            rng = np.random.default_rng(seed)
+            obs = scene.observations + rng.normal(0, 0.5, scene.observations.shape)
+            bad = rng.choice(200, 70, replace=False)
+            obs[2:, bad] = obs[2:, 200 + bad]
+            proj = projective_reconstruction(obs, rng=np.random.default_rng(seed), huber=2.0, reject_outliers=True)
+            out = proj.outliers
+            assert (out[2:, bad].all(axis=0) | out[:2, bad].all(axis=0)).all(), seed
+            assert out[:, np.setdiff1d(np.arange(400), bad)].sum() <= 0.01 * 4 * 330, seed
+            assert proj.rms < 0.6, seed
+
     def test_bundle_adjustment_reaches_noise_level(self, affine_scene):
         sigma = 1.0
         obs = noisy(affine_scene, sigma)
@@ -461,3 +499,79 @@ def test_a_wrong_face_consensus_on_one_plane_is_set_aside():
         inl = res.affine.inliers
         assert inl[true].all() and not inl[~true].any(), (seed, inl[true].sum(), inl[~true].sum())
         assert np.abs(res.K - scene.K).max() < 0.02 * scene.K[0, 0], seed
+
+
+
+def _a_face_map_and_pairs(seed, wrong=200, off=10):
+    """The paper's similar scene in a random projective frame with the pairs of one face (all 25
+    of z = 3), ``off`` right pairs off it (the face x = -2) and ``wrong`` pairs joining A's
+    points to random points in B's box; and a map exact on the face and wrong elsewhere (the
+    true one plus v πᵀ, π the face's plane), as a planar consensus gives. Returns (that map, the
+    pairs' points X, Y (P, 4), cameras (3, 3, 4), their observations (3, P, 2) twice, which pairs
+    are right (P,) bool)."""
+    from recon.linalg import project
+    from recon.simulate import make_scene
+
+    scene = make_scene("similar", rng=seed)
+    g = np.random.default_rng(seed)
+    n = scene.faces_x.size
+    top, side, _ = scene.faces_x
+    right = np.r_[top, g.choice(side, off, replace=False)]
+    B = scene.points[n:, :3] / scene.points[n:, 3:]
+    fake = np.c_[g.uniform(B.min(axis=0), B.max(axis=0), (wrong, 3)), np.ones(wrong)]
+    X = np.vstack([scene.points[right], scene.points[g.choice(scene.faces_x.ravel(), wrong)]])
+    Y = np.vstack([scene.points[n + right], fake])
+    cams = scene.cameras()
+    ox = project(cams, X) + g.normal(0, 0.5, (len(cams), len(X), 2))
+    oy = project(cams, Y) + g.normal(0, 0.5, (len(cams), len(Y), 2))
+    T = np.eye(4) + 0.3 * g.normal(size=(4, 4))  # frame_from_metric
+    plane = np.linalg.svd(scene.points[top])[2][-1]
+    H = scene.affine + np.outer(g.normal(size=4), plane) * np.linalg.norm(scene.affine)
+    Ti = np.linalg.inv(T)
+    return T @ H @ Ti, X @ T.T, Y @ T.T, cams @ Ti, ox, oy, np.r_[np.ones(len(right), bool), np.zeros(wrong, bool)]
+
+
+def test_a_face_is_completed_by_the_few_right_pairs_off_it():
+    """A map exact on one face (25 pairs) and 10 right pairs off it among 200 wrong ones: the
+    face's map with every two pairs off it solved at once (completed_off_plane) finds the 10,
+    in each of eight random streams, and no wrong pair. Samples of three pairs on the face and
+    two off it (the RANSAC's own completion, 1000 of them) draw two of the 10 once in about 460
+    samples, and found them in 5 of these 8 streams."""
+    from recon.homography3d import completed_off_plane, pair_reprojection_errors
+
+    for seed in range(8):
+        H, X, Y, cams, ox, oy, true = _a_face_map_and_pairs(seed)
+        on = pair_reprojection_errors(H, cams, ox, oy) < 3.0
+        assert on[:25].all() and on[25:35].sum() < 6 and not on[35:].any(), seed  # the face, a few near its edge
+        _, got = completed_off_plane(H, on, X, Y, cams, ox, oy, 3.0, np.random.default_rng(seed), similarity=True)
+        assert got[true].all() and not got[~true].any(), (seed, got[true].sum(), got[~true].sum())
+
+
+def test_one_face_among_wrong_pairs_is_refused_as_one_face():
+    """25 right pairs on one face and 30 wrong ones to random points of B's box: nothing fixes
+    the 3-D map, and no stream may give a result. Past the planar consensus of the face, the
+    exact map of a 5-pair sample gathers 5-9 pairs by chance, five of them off any one plane:
+    taken as relief (the minimum was 5), it ended in refusals that blame the metric upgrade or
+    the eigenvalues (0 of these 12 streams named the face); with MIN_SET_ASIDE_CONSENSUS (10)
+    the face's refusal stands in 5 of the 12, and the others end where the RANSAC's own first
+    consensus is such a chance map."""
+    from dataclasses import replace
+
+    from recon import ReconError, stratified_reconstruction
+    from recon.linalg import project
+
+    named = 0
+    for seed in range(12):
+        scene = make_scene("similar", rng=seed)
+        n = scene.faces_x.size
+        g = np.random.default_rng(seed)
+        top = scene.faces_x[0]
+        B = scene.points[n:, :3] / scene.points[n:, 3:]
+        fake = np.c_[g.uniform(B.min(axis=0), B.max(axis=0), (30, 3)), np.ones(30)]
+        pts = np.vstack([scene.points, fake])
+        obs = project(scene.cameras(), pts) + g.normal(0, 0.5, (3, len(pts), 2))
+        pairs = np.r_[np.c_[top, n + top], np.c_[g.choice(scene.faces_x.ravel(), 30), 2 * n + np.arange(30)]]
+        with pytest.raises(ReconError) as refusal:
+            stratified_reconstruction(obs, pairs, rng=seed, similarity=True)
+        named += refusal.value.reason == "coplanar_group"
+    assert named >= 4, named

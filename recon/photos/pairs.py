@@ -276,7 +276,7 @@ def object_faces(observations: np.ndarray, names: list, labels: Labels, *, thres
                  min_points: int = 12, max_faces: int = 4) -> list[np.ndarray]:
     """Planar faces of objects A and B: groups of tracks that one homography maps between views.
 
-    For each view pair (0, i), faces are found one after the other by MAGSAC among each
+    For each view pair (:func:`_face_view_pairs`), faces are found one after the other by MAGSAC among each
     object's tracks (``threshold`` px, at least ``min_points`` tracks, up to ``max_faces`` per
     object). All faces are planes of one static scene, so their homographies between the two
     views are then estimated jointly in the rank-4 family H_p = H_∞ + e a_pᵀ (WH02 Proposition 5,
@@ -298,9 +298,31 @@ def object_faces(observations: np.ndarray, names: list, labels: Labels, *, thres
     b = tracks_in_polygon(observations, names, labels, "B")
     objects = {"A": a & ~b, "B": b & ~a}
     groups = []
-    for i in range(1, len(names)):
-        groups += _faces_of_pair(observations, seen, objects, 0, i, threshold, min_points, max_faces)
+    for i, j in _face_view_pairs(seen & (a | b)[None]):
+        groups += _faces_of_pair(observations, seen, objects, i, j, threshold, min_points, max_faces)
     return distinct_groups(groups, max_groups=4 * max_faces)
+
+
+def _face_view_pairs(seen: np.ndarray) -> list[tuple[int, int]]:
+    """The view pairs the faces are searched in, from where the objects' tracks are seen (M, N)
+    bool: (0, i) for every view i, and each view with the view sharing most of its tracks. A
+    face that view 0 does not show is found in the views that do (a box's right face seen from
+    the third and fourth views only), at no more than two searches a view."""
+    M = len(seen)
+    shared = seen.astype(float) @ seen.T.astype(float)
+    np.fill_diagonal(shared, -1.0)
+    pairs = {(0, i) for i in range(1, M)}
+    for i in range(1, M):
+        j = int(np.argmax(shared[i]))
+        pairs.add((min(i, j), max(i, j)))
+    return sorted(pairs)
+
+
+#: the share of the sequential search's face tracks the joint homographies must keep to replace
+#: them (:func:`_faces_of_pair`): they add tracks and drop a few taken by chance; where they keep
+#: fewer, the fit failed (a rendered scene's views 3 and 4: 66 of 1390 tracks kept, the box's
+#: right face, 212 tracks, lost)
+JOINT_FACES_MIN_SHARE = 0.8
 
 
 def _faces_of_pair(observations, seen, objects, i, j, threshold, min_points, max_faces) -> list[np.ndarray]:
@@ -337,6 +359,12 @@ def _faces_of_pair(observations, seen, objects, i, j, threshold, min_points, max
         best = err.argmin(axis=0)
         ok = err[best, np.arange(len(cand))] < threshold
         out += [cand[ok & (best == n)] for n in range(len(mine)) if (ok & (best == n)).sum() >= min_points // 2]
+    if sum(map(len, out)) < JOINT_FACES_MIN_SHARE * sum(map(len, faces)):
+        # the joint model fits worse than the faces one at a time (a group of the sequential
+        # search that is no plane of the scene pulls it off): keep those
+        log.info("joint face homographies of views %d, %d keep %d of %d tracks; the sequential faces are kept",
+                 i, j, sum(map(len, out)), sum(map(len, faces)))
+        return faces
     return out
 
 

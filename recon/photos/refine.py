@@ -281,11 +281,18 @@ def _face_mates(pairs: np.ndarray, faces: list | None, N: int):
     return mates
 
 
+#: pairs on the same two faces (:func:`_face_mates`) that give a pair its starting warp instead of
+#: the nearest pairs of any face: three fix an affine map, and the nearest pairs of a face at
+#: another slant give a warp ECC does not recover from (tests/test_refine.py: 4 pairs on a part
+#: turned 60°, none alike from their 12 nearest pairs, all alike from their 3 mates)
+MIN_FACE_MATES = 3
+
+
 def _pair_starts(obs, scale, is_kp, pairs, min_neighbours, neighbours, faces=None):
     """For each pair (i, j) that can be aligned: the view of its A point, the view of its B point
     and the starting warp (2, 2) from A's patch to B's, the local affine map of the neighbouring
     pairs seen in those two views (OpenCV, least median of squares): of the pairs on i's and
-    j's faces (:func:`_face_mates`) when ``min_neighbours`` of them are seen there, else of all
+    j's faces (:func:`_face_mates`) when :data:`MIN_FACE_MATES` of them are seen there, else of all
     pairs. A and B in one view: the one where B's keypoint is finest; else the two views that
     see the most pairs. Returns (pair indices (K,), A views (K,), B views (K,), warps (K, 2, 2))."""
     import cv2
@@ -310,11 +317,12 @@ def _pair_starts(obs, scale, is_kp, pairs, min_neighbours, neighbours, faces=Non
             a, b = va[a], vb[b]
         seen = seen_a[a] & seen_b[b]
         own = seen & mates(p)
-        if own.sum() > min_neighbours:  # (p is its own mate)
-            seen = own
+        need = min_neighbours
+        if own.sum() > MIN_FACE_MATES:  # (p is its own mate)
+            seen, need = own, MIN_FACE_MATES
         xa, xb = obs[a, pairs[seen, 0]], obs[b, pairs[seen, 1]]
         near = np.argsort(np.linalg.norm(xa - obs[a, i], axis=1))[1:neighbours + 1]  # [0] is the pair
-        if len(near) < min_neighbours:
+        if len(near) < need:
             continue
         affine, _ = cv2.estimateAffine2D(xa[near].astype(np.float32), xb[near].astype(np.float32), method=cv2.LMEDS)
         if affine is not None:
