@@ -40,6 +40,19 @@ def test_vanishing_point_of_noisy_segments():
         vanishing_point(np.array(segs[:1]))
 
 
+def test_two_segments_meet_at_their_vanishing_point():
+    """Two exact segments towards one point, weighted or not: their point, exactly. With two
+    lines the (2, 3) system's thin SVD has two right vectors, and the last of them is no null
+    vector (the 5-view rendered building of scripts/bench_photos.py, a direction drawn with two
+    lines, was refused as bad_covariance)."""
+    v = np.array([2500.0, -700.0])
+    segs = np.array([np.r_[a, a + 0.3 * (v - a)] for a in ([100.0, 200.0], [600.0, 500.0])])
+    for weighted in (False, True):
+        T = segment_frame(segs)
+        d = np.linalg.solve(T, direction_of_segments(segs, T, weighted))
+        np.testing.assert_allclose(d[:2] / d[2], v, rtol=1e-9)
+
+
 def test_vanishing_point_covariance_matches_the_spread_of_noisy_segments():
     # three segments towards a point far outside an 800×600 image, end points with 0.5 px noise:
     # the predicted covariance against 3000 noisy draws (both axes of its ellipse within 10 %)

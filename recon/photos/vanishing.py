@@ -104,10 +104,14 @@ def direction_of_segments(segments: np.ndarray, frame: np.ndarray | None = None,
         raise ReconError("too_few_lines", "A vanishing point needs two or more line segments.")
     T = segment_frame(seg) if frame is None else np.asarray(frame, float)
     L, mid, u, length = _segment_lines(seg, T)
-    v = np.linalg.svd(L, full_matrices=False)[2][-1]  # (S, 3): no S × S U
+    # (S, 3): no S × S U; but with two segments the thin SVD has two right vectors, and its
+    # last is not the null vector (a building's direction drawn with two lines was then a
+    # point on neither: its covariance came out indefinite and the run was refused)
+    thin = len(L) >= 3
+    v = np.linalg.svd(L, full_matrices=not thin)[2][-1]
     for _ in range(3 if weighted else 0):
         var = np.maximum(_line_variance(v, mid, u, length), 1e-300)
-        v = np.linalg.svd(L / np.sqrt(var)[:, None], full_matrices=False)[2][-1]
+        v = np.linalg.svd(L / np.sqrt(var)[:, None], full_matrices=not thin)[2][-1]
     return v / np.linalg.norm(v)
 
 
