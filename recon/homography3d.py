@@ -177,11 +177,7 @@ def homography3d_ransac(
     def errors(H):
         return pair_reprojection_errors(H, cameras, obs_x, obs_y)
 
-    if similarity:
-        def accept(H):
-            return _similarity_like(H, similarity_tol) and _invertible_map(H)
-    else:
-        accept = _invertible_map
+    accept = _acceptable(similarity, similarity_tol)
     if min_iterations is None:
         min_iterations = 300 if len(cameras) == 2 else 0
 
@@ -316,12 +312,17 @@ def completed_off_plane(H: np.ndarray, on: np.ndarray, X: np.ndarray, Y: np.ndar
         Hc = homography3d_dlt(X[sel], Y[sel])
         return None if abs(np.linalg.det(Hc)) < 1e-12 else Hc
 
-    def accept(Hc):
-        return _invertible_map(Hc) and (not similarity or _similarity_like(Hc, similarity_tol))
-
     on = np.asarray(on, bool)
     models = _off_plane_pairs(H, np.flatnonzero(on & fin), np.flatnonzero(~on & fin), X, Y, rng)
-    return _best_scored(models, (H, on), fit, errors, threshold, accept)
+    return _best_scored(models, (H, on), fit, errors, threshold, _acceptable(similarity, similarity_tol))
+
+
+def _acceptable(similarity: bool, similarity_tol: float):
+    """``accept(H) -> bool`` of :func:`homography3d_ransac` and :func:`completed_off_plane`: an
+    invertible map (:func:`_invertible_map`), and like a similarity when ``similarity``."""
+    if similarity:
+        return lambda H: _similarity_like(H, similarity_tol) and _invertible_map(H)
+    return _invertible_map
 
 
 #: :func:`_off_plane_pairs`: the two-pair candidates solved (all of them up to this many, a seeded

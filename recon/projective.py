@@ -272,10 +272,10 @@ def projective_reconstruction(
         # as it judges every observation
         X, agree = consistent_triangulation(cams, np.where(suspect[..., None], np.nan, obs_n), thr)
         suspect = seen & ~agree & finite[None]
+        X[~finite] = triangulate(cams, obs_n[:, ~finite])  # points at infinity: from all their views
     else:
         suspect = np.zeros_like(seen)
-    X_all = triangulate(cams, obs_n)  # all views, now that all are known (a point seen nowhere: any unit vector)
-    X = np.where(finite[:, None], X, X_all) if reject_outliers else X_all
+        X = triangulate(cams, obs_n)  # all views, now that all are known (a point seen nowhere: any unit vector)
     start = np.where(suspect[..., None], np.nan, obs_n)
     rms_init = reprojection_rms(cams, X[finite], start[:, finite]) / s
     iterations = 0
