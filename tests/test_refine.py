@@ -67,6 +67,50 @@ def test_tracks_are_made_consistent_and_strays_dropped(rng):
     assert ref.diagnostics()["num_rejected"] == ref.rejected.sum()
 
 
+def test_loosely_matching_observations_stay_at_their_keypoint_as_less_certain(rng):
+    """Noise over half of view 1 (correlation about 0.8 there): those observations are of their
+    tracks' points, and are kept where their keypoints are, marked uncertain, instead of being
+    dropped with the tracks they end (what the 0.9 test alone does: the last assertion); the
+    scene's inputs give the uncertain ones a covariance."""
+    from recon.photos.scenarios import UNCERTAIN_VARIANCE, _with_uncertain
+
+    img0 = _texture(rng)
+    W = np.array([[1.08, 0.12, 9.4], [-0.1, 1.02, 3.7]])
+    img1 = _warp(img0, W, img0.shape)
+    noisy = np.zeros(img1.shape, bool)
+    noisy[:, 320:] = True
+    img1 = np.where(noisy, img1 + rng.normal(0, 0.75 * img0.std(), img1.shape), img1).astype(np.float32)
+    x0 = np.stack(np.meshgrid(np.linspace(80, 540, 8), np.linspace(80, 330, 5)), -1).reshape(-1, 2)
+    x1 = _apply(W, x0)
+    N = len(x0)
+    obs = np.stack([x0 + rng.normal(0, 0.3, x0.shape), x1 + rng.normal(0, 0.3, x0.shape)])
+    obs[1, 0] += [25.0, -18.0]  # a wrong match (in the clean half)
+    frames = np.empty((2, N, 2, 2))
+    frames[0] = 2.0 * np.eye(2)
+    frames[1] = 2.2 * np.eye(2)
+    photo = np.array([[0] * N, [1] * N])
+    ref = refine_observations([img0, img1], photo, obs, frames)
+    in_noise = (x1[:, 0] > 340) & (x1[:, 0] < 600)
+    in_noise[0] = False
+    assert in_noise.sum() >= 10
+    # the wrong match is never moved onto a point: dropped, or (correlating loosely somewhere
+    # near) kept uncertain where its keypoint is, for the engine's outlier tests
+    assert not ref.refined[1, 0] and (ref.rejected[1, 0] or ref.uncertain[1, 0])
+    kept = ~ref.rejected[1, in_noise]
+    assert kept.mean() >= 0.9, kept.mean()
+    loose = ref.uncertain[1, in_noise]
+    assert loose.sum() >= 0.5 * in_noise.sum(), loose.sum()  # the noise matters: not all aligned
+    np.testing.assert_array_equal(ref.observations[1, in_noise][loose], obs[1, in_noise][loose])
+    assert not ref.uncertain[0].any() and not (ref.uncertain & ref.refined).any()
+    assert ref.diagnostics()["num_uncertain"] == ref.uncertain.sum()
+    cov = _with_uncertain(None, ref.uncertain)
+    np.testing.assert_array_equal(cov[ref.uncertain], np.broadcast_to(UNCERTAIN_VARIANCE * np.eye(2),
+                                                                      (int(ref.uncertain.sum()), 2, 2)))
+    assert np.isnan(cov[~ref.uncertain]).all()
+    strict = refine_observations([img0, img1], photo, obs, frames, keep_correlation=0.9)
+    assert strict.rejected[1, in_noise].sum() >= 0.5 * in_noise.sum()  # what the loose test keeps
+
+
 def test_pairs_are_aligned_through_the_stretch_between_the_objects(rng):
     # one photo holds A (left half) and B, a stretched, sheared copy of A (right half); a second
     # photo is the first moved by a sub-pixel shift

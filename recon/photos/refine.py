@@ -9,9 +9,12 @@ few hundredths of a pixel:
 
 1. **Tracks.** Each track's observation of the finest keypoint scale is its reference; every
    other observation is moved to where its patch matches the reference's, the warp started
-   from the two keypoints' frames (scale and orientation). An observation whose patch does not
-   match (correlation under ``min_correlation``, or a move over ``max_shift_px``) is not of the
-   same point, and is dropped; one whose patch leaves the image is kept as it is.
+   from the two keypoints' frames (scale and orientation). An observation whose patch matches
+   only loosely (correlation between ``keep_correlation`` and ``min_correlation``, within
+   ``max_shift_px``) stays at its keypoint and is marked uncertain (the caller gives it a
+   larger covariance); one whose patch does not match (a lower correlation, or a move over
+   ``max_shift_px``) is not of the same point, and is dropped; one whose patch leaves the image
+   is kept as it is.
 2. **Pairs.** For a pair (i on A, j on B), B's observation in one view is moved to where its
    patch matches A's (in the same view when one sees both, else in the two views most pairs
    share), the warp started from the local affine map between the neighbouring pairs (it holds
@@ -47,7 +50,8 @@ _CRITERIA = (3, 50, 1e-4)  # cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS
 class Refinement:
     """observations (M, N, 2) refined pixels (NaN where dropped or unseen); refined (M, N) bool
     observations moved by an alignment; rejected (M, N) bool observations dropped (their patch
-    did not match their track's reference); pairs_refined (P,) bool pairs whose B track was
+    did not match their track's reference); uncertain (M, N) bool observations kept at their
+    keypoint whose patch matched the reference's only loosely; pairs_refined (P,) bool pairs whose B track was
     aligned to A; shift_px (M, N) how far each refined observation moved (pixels); seconds;
     pairs_tried (P,) bool pairs whose patches could be compared and pairs_alike (P,) bool those
     whose patches agreed (:func:`verify_pairs`)."""
@@ -60,12 +64,14 @@ class Refinement:
     seconds: float
     pairs_tried: np.ndarray | None = None
     pairs_alike: np.ndarray | None = None
+    uncertain: np.ndarray | None = None
 
     def diagnostics(self) -> dict:
         """The counts for report.json."""
         moved = self.shift_px[self.refined]
         return {
             "num_refined": int(self.refined.sum()), "num_rejected": int(self.rejected.sum()),
+            "num_uncertain": 0 if self.uncertain is None else int(self.uncertain.sum()),
             "num_pairs": int(len(self.pairs_refined)), "num_pairs_refined": int(self.pairs_refined.sum()),
             "median_shift_px": float(np.median(moved)) if len(moved) else 0.0, "seconds": round(self.seconds, 2),
         }
@@ -157,8 +163,8 @@ def _threaded(task, count: int, workers: int | None) -> list:
 
 def refine_observations(
     images: list, photo: np.ndarray, observations: np.ndarray, frames: np.ndarray, pairs: np.ndarray | None = None,
-    *, faces: list | None = None, min_correlation: float = 0.9, max_shift_px: float = 3.0,
-    pair_min_correlation: float = 0.9, pair_max_shift_px: float = 4.0, min_neighbours: int = 6, neighbours: int = 12,
+    *, faces: list | None = None, min_correlation: float = 0.9, keep_correlation: float = 0.7,
+    max_shift_px: float = 3.0, pair_min_correlation: float = 0.9, pair_max_shift_px: float = 4.0, min_neighbours: int = 6, neighbours: int = 12,
     workers: int | None = None,
 ) -> Refinement:
     """Refine keypoint observations by patch alignment (see the module's text).
@@ -196,8 +202,8 @@ def refine_observations(
     scale[is_kp] = np.sqrt(np.abs(np.linalg.det(frames[is_kp])))
     refined = np.zeros((M, N), bool)
     shift = np.zeros((M, N))
-    rejected = _align_tracks(images, photo, obs, frames, scale, is_kp, refined, shift, min_correlation,
-                             max_shift_px, workers)
+    rejected, uncertain = _align_tracks(images, photo, obs, frames, scale, is_kp, refined, shift, min_correlation,
+                                        keep_correlation, max_shift_px, workers)
     is_kp &= ~rejected
     pairs = np.zeros((0, 2), int) if pairs is None else np.asarray(pairs, int).reshape(-1, 2)
     first = _first_pair_alignment(images, photo, obs, scale, is_kp, pairs, pair_min_correlation, pair_max_shift_px,
@@ -206,7 +212,7 @@ def refine_observations(
                                  np.asarray(observations, float), min_correlation, max_shift_px, pair_max_shift_px,
                                  workers)
     return Refinement(obs, refined, rejected, pairs_refined, shift, time.perf_counter() - t0,
-                      pairs_tried=first.tried, pairs_alike=first.alike)
+                      pairs_tried=first.tried, pairs_alike=first.alike, uncertain=uncertain & ~refined)
 
 
 @dataclass(frozen=True)
@@ -240,11 +246,21 @@ def verify_pairs(images: list, photo: np.ndarray, observations: np.ndarray, fram
                                  min_correlation, max_shift_px, min_neighbours, neighbours, workers, faces)
 
 
-def _align_tracks(images, photo, obs, frames, scale, is_kp, refined, shift, min_correlation, max_shift_px,
-                  workers) -> np.ndarray:
+def _align_tracks(images, photo, obs, frames, scale, is_kp, refined, shift, min_correlation, keep_correlation,
+                  max_shift_px, workers) -> tuple[np.ndarray, np.ndarray]:
     """Step 1: every track's observations onto its reference (the finest keypoint scale), as one
     list of alignments (column n, reference view r, view v). Updates ``obs`` (M, N, 2) (NaN
-    where rejected), ``refined`` and ``shift`` (M, N) in place; returns the rejected (M, N).
+    where rejected), ``refined`` and ``shift`` (M, N) in place; returns the rejected and the
+    uncertain (M, N) bool.
+
+    A loose match (correlation in [``keep_correlation``, ``min_correlation``)) is the same point
+    seen through noise, blur or a foreshortening the keypoints' frames do not start from, not
+    another point: on a randomised benchmark scene (a small box turned far from the first) 1 015
+    of the 1 045 observations the 0.9 test dropped were of their track's point by the ground
+    truth (median correlation 0.85), and with them 94 of the 112 tracks of the second box's top
+    face, the face its pairs needed; below 0.7, 15 of 30 wrong ones are still dropped. Their
+    aligned place is no better than the keypoint (median errors 0.37 and 0.82 px against 0.45 and
+    0.23 px on two scenes), so they stay at their keypoint, marked uncertain.
 
     Not retried smoothed as the pairs are: the observations that only a smoothed alignment
     keeps are the less precise ones, and on the rendered moving sample keeping them (moved or
@@ -259,11 +275,14 @@ def _align_tracks(images, photo, obs, frames, scale, is_kp, refined, shift, min_
     moved = np.linalg.norm(x - obs[v, n], axis=1)
     tried = ~np.isnan(rho)  # a patch off the image: kept as it is
     ok = tried & (rho >= min_correlation) & (moved <= max_shift_px)
+    loose = tried & ~ok & (rho >= keep_correlation) & (moved <= max_shift_px)
     obs[v[ok], n[ok]], refined[v[ok], n[ok]], shift[v[ok], n[ok]] = x[ok], True, moved[ok]
     rejected = np.zeros(obs.shape[:2], bool)
-    rejected[v[tried & ~ok], n[tried & ~ok]] = True
+    uncertain = np.zeros(obs.shape[:2], bool)
+    rejected[v[tried & ~ok & ~loose], n[tried & ~ok & ~loose]] = True
+    uncertain[v[loose], n[loose]] = True
     obs[rejected] = np.nan
-    return rejected
+    return rejected, uncertain
 
 
 def _face_mates(pairs: np.ndarray, faces: list | None, N: int):

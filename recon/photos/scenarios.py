@@ -282,15 +282,35 @@ def refined_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> ScenarioI
     grey = _greys(ws, photos)
     say(f"reconstruct: refining {int((photo >= 0).sum())} observations by patch alignment ...")
     ref = refine_observations(grey, photo, sc.observations, frames, sc.pairs, faces=sc.faces)
-    sc = replace(sc, appearance=_appearance(ref.pairs_tried, ref.pairs_alike))
+    sc = replace(sc, appearance=_appearance(ref.pairs_tried, ref.pairs_alike),
+                 covariance=_with_uncertain(sc.covariance, ref.uncertain))
     keep = np.isfinite(ref.observations[..., 0]).sum(axis=0) >= 2
     keep |= np.asarray(sc.at_infinity, bool)  # (seen in one view, they are still directions)
     diagnostics = dict(sc.diagnostics, refinement=dict(ref.diagnostics(), num_tracks_dropped=int((~keep).sum())))
     d = diagnostics["refinement"]
     say(f"reconstruct: {d['num_refined']} observations aligned (median move {d['median_shift_px']:.2f} px), "
-        f"{d['num_rejected']} dropped as not matching their track, {d['num_pairs_refined']} of {d['num_pairs']} "
+        f"{d['num_rejected']} dropped as not matching their track ({d['num_uncertain']} kept as less certain), {d['num_pairs_refined']} of {d['num_pairs']} "
         f"pairs aligned, in {d['seconds']:.1f} s")
     return _keep_columns(replace(sc, observations=ref.observations, diagnostics=diagnostics), keep)
+
+
+#: the covariance (pixels², per coordinate) of an observation whose patch matched its track's only
+#: loosely (:func:`recon.photos.refine.refine_observations`), kept where its keypoint is: on two
+#: benchmark scenes such observations lie 0.45 and 0.23 px from their point (median; 2.1 and
+#: 3.3 px at the 90th percentile), aligned ones 0.22 and 0.30 px (1.0 and 1.3 px); σ = 0.7 px,
+#: against a keypoint's 0.2-0.3 px (the projective RMS the metric adjustment weighs it by)
+UNCERTAIN_VARIANCE = 0.5
+
+
+def _with_uncertain(covariance: np.ndarray | None, uncertain: np.ndarray | None) -> np.ndarray | None:
+    """``covariance`` (M, N, 2, 2) or None, with :data:`UNCERTAIN_VARIANCE` times the identity
+    where ``uncertain`` (M, N) bool and none was given."""
+    if uncertain is None or not uncertain.any():
+        return covariance
+    out = np.full(uncertain.shape + (2, 2), np.nan) if covariance is None else np.array(covariance, float)
+    fill = uncertain & ~np.isfinite(out[..., 0, 0])
+    out[fill] = UNCERTAIN_VARIANCE * np.eye(2)
+    return out
 
 
 def compared_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> ScenarioInputs:
