@@ -164,8 +164,8 @@ def _threaded(task, count: int, workers: int | None) -> list:
 def refine_observations(
     images: list, photo: np.ndarray, observations: np.ndarray, frames: np.ndarray, pairs: np.ndarray | None = None,
     *, faces: list | None = None, min_correlation: float = 0.9, keep_correlation: float = 0.7,
-    max_shift_px: float = 3.0, pair_min_correlation: float = 0.9, pair_max_shift_px: float = 4.0, min_neighbours: int = 6, neighbours: int = 12,
-    workers: int | None = None,
+    max_shift_px: float = 3.0, pair_min_correlation: float = 0.9, pair_max_shift_px: float = 4.0,
+    min_neighbours: int = 6, neighbours: int = 12, workers: int | None = None,
 ) -> Refinement:
     """Refine keypoint observations by patch alignment (see the module's text).
 
@@ -186,6 +186,10 @@ def refine_observations(
     faces : list of int arrays, optional
         Columns on one plane each (either object's); the pairs' neighbours are taken on their
         faces where enough are (see the module's text).
+    min_correlation, keep_correlation : float
+        A track's observation is moved when its patch correlates with the reference's to
+        ``min_correlation``, kept at its keypoint as uncertain down to ``keep_correlation``, and
+        dropped below (or when it would move over ``max_shift_px``).
     workers : int, optional
         Threads (default: one per core); the result does not depend on it.
 
