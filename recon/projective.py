@@ -210,7 +210,9 @@ def projective_reconstruction(
     The points are normalised once, by one similarity shared by all views (so that a
     constant K stays constant), the first two views' fundamental matrix is found by
     RANSAC, further views are resected in order of overlap, points are triangulated and
-    everything is refined by a sparse projective bundle adjustment with P_0 fixed.
+    everything is refined by a sparse projective bundle adjustment with P_0 fixed. The
+    points ``at_infinity`` take no part in any of it (the cameras are those of the other
+    points alone); they are triangulated with the cameras found.
 
     Parameters
     ----------
@@ -319,7 +321,17 @@ def _registered_cameras(obs_n: np.ndarray, seen: np.ndarray, thr: float, rng: np
     fundamental matrix's outliers (both views), and each resection's (the new view's). Those
     are left out of the points triangulated for the next resections: a look-alike feature
     matched in one pair of views (two copies of one print) joins two points into one track,
-    and a point triangulated through it misplaces every view resected on it."""
+    and a point triangulated through it misplaces every view resected on it.
+
+    The columns that are not ``finite`` (points at infinity: vanishing points) take no part:
+    the RANSACs here judge every point by one isotropic pixel threshold, and the rows of the
+    linear resection grow with a point's image coordinates, while a vanishing point far
+    outside the image lies tens of image widths out and is known to hundreds of px along its
+    lines (and, seen by two views only, has no depth at all). On the rendered 5-view facade
+    two of them pulled the linear resection of the third view off its tracks: 0.3 % of them
+    within the threshold against 92 % without them, and the RANSAC after it no better (6 %).
+    They are triangulated once the cameras are known, as in the bundle adjustment."""
+    seen = seen & np.asarray(finite, bool)[None]
     M, N = seen.shape
     shared = seen.astype(int) @ seen.T.astype(int)
     np.fill_diagonal(shared, -1)
@@ -487,7 +499,8 @@ def _bundle_adjusted(cams, X, obs_n, seen, finite, cands, rng, settings: _Refine
             alone = (np.isfinite(used[..., 0]).sum(axis=0) < 2) & (seen.sum(axis=0) >= 2)  # all its views suspect
             X[alone] = triangulate(cams, u[:, alone])
             err = np.linalg.norm(project(cams, X) - u, axis=-1) / settings.pixel
-            sigma = 1.4826 * np.nanmedian(err[seen & ~suspect]) / 1.1774  # median of a 2-D Gaussian norm
+            # the keypoints' noise, from the keypoints alone (median of a 2-D Gaussian norm)
+            sigma = 1.4826 * np.nanmedian(err[seen & ~suspect & finite[None]]) / 1.1774
             bad = seen & (err > max(3.0, 4.0 * sigma)) & finite[None]
             obs_n[bad] = np.nan
             seen = seen & ~bad

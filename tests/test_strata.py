@@ -143,6 +143,70 @@ class TestProjective:
             assert out[:, np.setdiff1d(np.arange(400), bad)].sum() <= 0.01 * 4 * 330, seed
             assert proj.rms < 0.6, seed
 
+    def test_far_vanishing_points_take_no_part_in_the_registration(self):
+        """A facade walked past (5 views 0.3 rad apart, 1.45 m away, as the rendered facade
+        sample): ~360 tracks with 0.5 px noise on two walls, the roof and the table, and four
+        points at infinity (the three edge directions and one almost parallel to the image
+        planes, 10^3-10^5 px out) observed 30 % of their distance from the centre off along
+        their lines and 1 px across, with those covariances, as far vanishing points of
+        detected lines are. The registration and the adjustment are those of the tracks alone:
+        the same outliers, both RMS to 1e-9 px and the tracks' reprojections to 1e-6 px (the
+        points at infinity are triangulated afterwards). Before, they entered the fundamental
+        matrix's RANSAC, the resections and the noise estimate of the outlier test (here the
+        registration's RMS moved by up to 0.002 px); on the rendered 5-view facade the linear
+        resection of the third view through two vanishing points 10^4 px out (whose rows
+        outweigh a keypoint's tens of times) left 0.3 % of its tracks within the threshold
+        (6 % after its RANSAC) against 92 % without them, half of the observations were then
+        dropped as outliers and the scene was refused (too_few_correspondences)."""
+        from recon.linalg import project
+        from recon.photos.render import look_at
+
+        K = np.array([[1500.0, 0.0, 817.0], [0.0, 1500.0, 589.0], [0.0, 0.0, 1.0]])
+        size = np.array([1600.0, 1200.0])
+        target = np.array([0.0, 0.0, 0.12])
+        poses = []
+        for v in range(5):
+            az, el = -np.pi / 2 + 0.75 + (v - 2) * 0.3, 0.55 + 0.08 * ((v % 2) * 2 - 1)
+            C = target + 1.45 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+            poses.append(look_at(C, target, roll=0.05 * (v - 1)))
+        lo, extent = np.array([-0.27, -0.20, 0.0]), np.array([0.55, 0.40, 0.32])
+        for seed in range(4):
+            rng = np.random.default_rng(seed)
+            face = rng.integers(0, 4, 400)  # the two walls facing the cameras, the roof, the table
+            X = lo + rng.uniform(0, 1, (400, 3)) * extent
+            X[face == 0, 1], X[face == 1, 0], X[face == 2, 2] = lo[1], lo[0] + extent[0], lo[2] + extent[2]
+            t = face == 3
+            X[t] = np.c_[rng.uniform(-0.8, 0.8, t.sum()), rng.uniform(-0.9, -0.2, t.sum()), np.zeros(t.sum())]
+            dirs = np.r_[np.eye(3), (poses[2][0].T @ [1.0, 0.0, 0.02])[None]]
+            tracks, vp, cov = np.full((5, 400, 2), np.nan), np.zeros((5, 4, 2)), np.zeros((5, 4, 2, 2))
+            for m, (R, tr) in enumerate(poses):
+                x = project((K @ np.c_[R, tr])[None], np.c_[X, np.ones(400)])[0]
+                ok = np.all((x > 0) & (x < size), axis=1)
+                tracks[m, ok] = x[ok] + rng.normal(0, 0.5, (ok.sum(), 2))
+                v = (K @ R @ dirs.T).T
+                r = v[:, :2] / v[:, 2:] - K[:2, 2]
+                along = r / np.linalg.norm(r, axis=1, keepdims=True)
+                across = np.c_[-along[:, 1], along[:, 0]]
+                s = 0.3 * np.linalg.norm(r, axis=1, keepdims=True)
+                vp[m] = K[:2, 2] + r + s * rng.normal(size=(4, 1)) * along + rng.normal(size=(4, 1)) * across
+                cov[m] = s[:, :, None] ** 2 * np.einsum("di,dj->dij", along, along) + np.einsum(
+                    "di,dj->dij", across, across)
+            tracks = tracks[:, np.isfinite(tracks[..., 0]).sum(axis=0) >= 2]
+            N = tracks.shape[1]
+            inf = np.r_[np.zeros(N, bool), np.ones(4, bool)]
+            kw = dict(huber=2.0, reject_outliers=True, radial_center=(size - 1) / 2,
+                      radial_scale=0.5 * float(np.hypot(*size)))
+            alone = projective_reconstruction(tracks, rng=np.random.default_rng(seed), **kw)
+            both = projective_reconstruction(
+                np.concatenate([tracks, vp], axis=1), rng=np.random.default_rng(seed), at_infinity=inf,
+                covariance=np.concatenate([np.full((5, N, 2, 2), np.nan), cov], axis=1), undistorted=inf, **kw)
+            assert abs(both.rms_initial - alone.rms_initial) < 1e-9, seed
+            assert abs(both.rms - alone.rms) < 1e-9 and alone.rms < 0.7, seed
+            np.testing.assert_array_equal(both.outliers[:, :N], alone.outliers, err_msg=str(seed))
+            shown = np.abs(project(both.cameras, both.points[:N]) - project(alone.cameras, alone.points)) / \
+                both.normalized_from_pixel[0, 0]
+            assert np.nanmax(shown) < 1e-6, seed
+
     def test_bundle_adjustment_reaches_noise_level(self, affine_scene):
         sigma = 1.0
         obs = noisy(affine_scene, sigma)
