@@ -381,19 +381,30 @@ def _align_or_smoothed(refs: list, x_ref: np.ndarray, targets: list, x_target: n
     return x, rho
 
 
+#: a pair whose patches correlate from this up to the alike bound, where its map puts it, is
+#: neither alike nor unlike: counted as not compared (:func:`_first_pair_alignment`). A right pair on
+#: a face seen far more obliquely in B than in A correlates so (on an affine benchmark scene, 7 of
+#: 19 right pairs of the second face; 2 reached 0.9), as do look-alike wrong pairs (30 of 144); the
+#: different prints of a wrong face pairing correlate less.
+PAIR_INCONCLUSIVE_CORRELATION = 0.7
+
+
 def _first_pair_alignment(images, photo, obs, scale, is_kp, pairs, min_correlation, max_shift_px, min_neighbours,
                           neighbours, workers, faces=None) -> PairAlignment:
     """Each pair's B point onto its A point in one view pair, through the local affine map of
     the neighbouring pairs (:func:`_pair_starts`); those that do not agree are tried again with
-    both patches smoothed (``RETRY_SMOOTHING``)."""
+    both patches smoothed (``RETRY_SMOOTHING``). A pair that then correlates only loosely
+    (:data:`PAIR_INCONCLUSIVE_CORRELATION`) counts as not compared."""
     todo, view_a, view, start = _pair_starts(obs, scale, is_kp, pairs, min_neighbours, neighbours, faces)
     i, j = pairs[todo, 0], pairs[todo, 1]
     xb, rho = _align_or_smoothed([images[k] for k in photo[view_a, i]], obs[view_a, i],
                                  [images[k] for k in photo[view, j]], obs[view, j], start,
                                  _half_size(scale[view_a, i]), workers, min_correlation, max_shift_px)
-    good = (rho >= min_correlation) & (np.linalg.norm(xb - obs[view, j], axis=1) <= max_shift_px)
+    near = np.linalg.norm(xb - obs[view, j], axis=1) <= max_shift_px
+    good = (rho >= min_correlation) & near
+    loose = (rho >= PAIR_INCONCLUSIVE_CORRELATION) & (rho < min_correlation) & near
     tried, alike = np.zeros(len(pairs), bool), np.zeros(len(pairs), bool)
-    tried[todo[~np.isnan(rho)]] = True  # NaN: a patch off its image, nothing compared
+    tried[todo[~np.isnan(rho) & ~loose]] = True  # NaN: a patch off its image; loose: inconclusive
     alike[todo[good]] = True
     return PairAlignment(tried, alike, todo[good], view[good], xb[good])
 
