@@ -192,6 +192,38 @@ def test_the_appearance_test_tells_a_copy_from_another_print(rng):
             assert not first.alike.any()
 
 
+def test_a_loosely_correlating_pair_is_not_called_unlike(rng, monkeypatch):
+    """B a copy of A's print seen through heavy noise (correlation about 0.8, as a face seen far
+    more obliquely in B than in A): its pairs are counted as not compared, not as unlike, so the
+    caller keeps them when the scene's pairs are trusted; another print's pairs stay unlike (the
+    test above)."""
+    from recon.photos.refine import PAIR_INCONCLUSIVE_CORRELATION, verify_pairs
+
+    tex = _texture(rng, (400, 300))
+    B_from_A = np.array([[1.25, 0.15, 330.0], [0.05, 0.9, 20.0]])
+    xa = np.stack(np.meshgrid(np.linspace(40, 250, 6), np.linspace(60, 300, 5)), -1).reshape(-1, 2)
+    xb = _apply(B_from_A, xa)
+    P = len(xa)
+    obs = np.vstack([xa, xb + rng.uniform(-1.5, 1.5, xb.shape)])[None]
+    frames = np.broadcast_to(2.0 * np.eye(2), (1, 2 * P, 2, 2)).copy()
+    pairs = np.c_[np.arange(P), P + np.arange(P)]
+    canvas = np.zeros((400, 700), np.float32)
+    canvas[:, :300] = tex
+    b = _warp(tex, B_from_A, (400, 700))
+    grain = _texture(rng, b.shape)  # noise at the print's own scale: smoothing does not remove it
+    canvas[:, 340:] = (b + (grain - grain.mean()) * (0.75 * tex.std() / grain.std()))[:, 340:]
+    first = verify_pairs([canvas], np.zeros((1, 2 * P), int), obs, frames, pairs)
+    assert 0.5 < PAIR_INCONCLUSIVE_CORRELATION < 0.9
+    monkeypatch.setattr("recon.photos.refine.PAIR_INCONCLUSIVE_CORRELATION", 0.9)  # no loose class
+    strict = verify_pairs([canvas], np.zeros((1, 2 * P), int), obs, frames, pairs)
+    # the same alignments: the pairs now left uncompared were called unlike, nothing else changed
+    loose = strict.tried & ~first.tried
+    assert loose.sum() >= P // 4, loose.sum()  # the noise matters
+    assert not strict.alike[loose].any()
+    np.testing.assert_array_equal(strict.alike, first.alike)
+    assert np.all(strict.tried[first.tried])
+
+
 def test_untrusted_pairs_are_dropped_and_without_manual_pairs_refused():
     from recon import ReconError
     from recon.photos.scenarios import ScenarioInputs, verified_pairs
