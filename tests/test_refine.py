@@ -192,6 +192,16 @@ def test_the_appearance_test_tells_a_copy_from_another_print(rng):
             assert not first.alike.any()
 
 
+def _inputs_with_appearance(appearance):
+    """ScenarioInputs of P pairs (i, P + i) in one view with the given appearance codes (P,)."""
+    from recon.photos.scenarios import ScenarioInputs
+
+    P = len(appearance)
+    return ScenarioInputs(["a.jpg"], {"a.jpg": 0}, np.zeros((1, 2 * P, 2)), np.c_[np.arange(P), P + np.arange(P)],
+                          [], np.zeros((1, 2 * P), int), np.zeros(2 * P, bool), {},
+                          appearance=np.array(appearance, np.int8))
+
+
 def test_a_loosely_correlating_pair_is_not_called_unlike(rng, monkeypatch):
     """B a copy of A's print seen through heavy noise (correlation about 0.8, as a face seen far
     more obliquely in B than in A): its pairs are counted as not compared, not as unlike, so the
@@ -214,26 +224,32 @@ def test_a_loosely_correlating_pair_is_not_called_unlike(rng, monkeypatch):
     canvas[:, 340:] = (b + (grain - grain.mean()) * (0.75 * tex.std() / grain.std()))[:, 340:]
     first = verify_pairs([canvas], np.zeros((1, 2 * P), int), obs, frames, pairs)
     assert 0.5 < PAIR_INCONCLUSIVE_CORRELATION < 0.9
+    loose = first.loose
+    assert loose.sum() >= P // 4, loose.sum()  # the noise matters
+    assert np.all(first.tried[loose]) and not first.alike[loose].any()
     monkeypatch.setattr("recon.photos.refine.PAIR_INCONCLUSIVE_CORRELATION", 0.9)  # no loose class
     strict = verify_pairs([canvas], np.zeros((1, 2 * P), int), obs, frames, pairs)
-    # the same alignments: the pairs now left uncompared were called unlike, nothing else changed
-    loose = strict.tried & ~first.tried
-    assert loose.sum() >= P // 4, loose.sum()  # the noise matters
-    assert not strict.alike[loose].any()
+    assert not strict.loose.any()  # the same alignments, the loose ones unlike
     np.testing.assert_array_equal(strict.alike, first.alike)
-    assert np.all(strict.tried[first.tried])
+    np.testing.assert_array_equal(strict.tried, first.tried)
+    # the scene's inputs: kept as not compared when the pairs are trusted, or counted unlike
+    from recon.photos.scenarios import _appearance, verified_pairs
+
+    a = _appearance(first.tried, first.alike, first.loose)
+    assert np.all(a[loose] == 2)
+    sc = _inputs_with_appearance(np.r_[a, np.ones(10, np.int8)])  # and 10 alike pairs: trusted
+    kept = verified_pairs(sc, num_manual=0)
+    dropped = verified_pairs(sc, num_manual=0, keep_loose=False)
+    assert len(kept.pairs) == len(dropped.pairs) + loose.sum()
+    assert kept.diagnostics["pair_appearance"]["num_compared"] == dropped.diagnostics["pair_appearance"][
+        "num_compared"] - loose.sum()
 
 
 def test_untrusted_pairs_are_dropped_and_without_manual_pairs_refused():
     from recon import ReconError
-    from recon.photos.scenarios import ScenarioInputs, verified_pairs
+    from recon.photos.scenarios import verified_pairs
 
-    def inputs(appearance):
-        P = len(appearance)
-        return ScenarioInputs(["a.jpg"], {"a.jpg": 0}, np.zeros((1, 2 * P, 2)), np.c_[np.arange(P), P + np.arange(P)],
-                              [], np.zeros((1, 2 * P), int), np.zeros(2 * P, bool), {},
-                              appearance=np.array(appearance, np.int8))
-
+    inputs = _inputs_with_appearance
     good = verified_pairs(inputs([1] * 8 + [0] * 4 + [-1] * 3), num_manual=0)  # 8 of 12 compared agree
     assert len(good.pairs) == 11 and good.diagnostics["pair_appearance"]["trusted"]  # the 4 that differ go
     bad = inputs([1] * 2 + [0] * 20 + [-1] * 5)  # 2 of 22: nothing to trust

@@ -49,8 +49,8 @@ from .inputs import check_inputs, checked_labels
 from .interrupts import start_child_server
 from .labels import read_labels_document, restricted
 from .photoset import left_out_warnings, read_manifest
-from .scenarios import (check_scenario, compared_inputs, refined_inputs, scenario_inputs, verified_pairs,
-                        widened_inputs)
+from .scenarios import (LOOSE_PAIR_SCENARIOS, check_scenario, compared_inputs, refined_inputs, scenario_inputs,
+                        verified_pairs, widened_inputs)
 from .solve import save_solution, solve_scene
 from .workspace import (Workspace, commit, digest, drop_stamp, file_digest, is_current, locked, principal_point_pixels,
                         read_stamp, record_time, replace_atomic, say, stage, stamp_key, timings)
@@ -186,7 +186,7 @@ def _solve(ws: Workspace, sc, labels, photos: list, size: tuple, principal_point
     if any, is the one raised."""
     def attempt(inputs):
         if labels.scenario not in UNREFINED_SCENARIOS:
-            inputs = verified_pairs(inputs, len(labels.pairs))
+            inputs = verified_pairs(inputs, len(labels.pairs), keep_loose=labels.scenario in LOOSE_PAIR_SCENARIOS)
         return solve_scene(inputs, labels, size, intrinsics=ws.intrinsics, principal_point=principal_point,
                            accept_implausible=ws.accept_implausible)
 

@@ -51,10 +51,11 @@ class Refinement:
     """observations (M, N, 2) refined pixels (NaN where dropped or unseen); refined (M, N) bool
     observations moved by an alignment; rejected (M, N) bool observations dropped (their patch
     did not match their track's reference); uncertain (M, N) bool observations kept at their
-    keypoint whose patch matched the reference's only loosely; pairs_refined (P,) bool pairs whose B track was
-    aligned to A; shift_px (M, N) how far each refined observation moved (pixels); seconds;
-    pairs_tried (P,) bool pairs whose patches could be compared and pairs_alike (P,) bool those
-    whose patches agreed (:func:`verify_pairs`)."""
+    keypoint whose patch matched the reference's only loosely; pairs_refined (P,) bool pairs
+    whose B track was aligned to A; shift_px (M, N) how far each refined observation moved
+    (pixels); seconds; pairs_tried (P,) bool pairs whose patches could be compared,
+    pairs_alike (P,) bool those whose patches agreed and pairs_loose (P,) bool those that
+    agreed only loosely (:func:`verify_pairs`)."""
 
     observations: np.ndarray
     refined: np.ndarray
@@ -65,6 +66,7 @@ class Refinement:
     pairs_tried: np.ndarray | None = None
     pairs_alike: np.ndarray | None = None
     uncertain: np.ndarray | None = None
+    pairs_loose: np.ndarray | None = None
 
     def diagnostics(self) -> dict:
         """The counts for report.json."""
@@ -216,7 +218,8 @@ def refine_observations(
                                  np.asarray(observations, float), min_correlation, max_shift_px, pair_max_shift_px,
                                  workers)
     return Refinement(obs, refined, rejected, pairs_refined, shift, time.perf_counter() - t0,
-                      pairs_tried=first.tried, pairs_alike=first.alike, uncertain=uncertain & ~refined)
+                      pairs_tried=first.tried, pairs_alike=first.alike, uncertain=uncertain & ~refined,
+                      pairs_loose=first.loose)
 
 
 @dataclass(frozen=True)
@@ -225,13 +228,15 @@ class PairAlignment:
     compared (enough neighbouring pairs for the starting warp, both patches inside their
     images); ``alike`` (P,) bool they agreed (correlation and move within the bounds); for the
     K alike pairs, ``index`` (K,) which, ``view`` (K,) the view of B's aligned point and ``xb``
-    (K, 2) where it is."""
+    (K, 2) where it is; ``loose`` (P,) bool the pairs compared and not alike whose correlation
+    reached :data:`PAIR_INCONCLUSIVE_CORRELATION` where their map puts them."""
 
     tried: np.ndarray
     alike: np.ndarray
     index: np.ndarray
     view: np.ndarray
     xb: np.ndarray
+    loose: np.ndarray | None = None
 
 
 def verify_pairs(images: list, photo: np.ndarray, observations: np.ndarray, frames: np.ndarray,
@@ -382,9 +387,10 @@ def _align_or_smoothed(refs: list, x_ref: np.ndarray, targets: list, x_target: n
 
 
 #: a pair whose patches correlate from this up to the alike bound, where its map puts it, is
-#: neither alike nor unlike: counted as not compared (:func:`_first_pair_alignment`). A right pair on
-#: a face seen far more obliquely in B than in A correlates so (on an affine benchmark scene, 7 of
-#: 19 right pairs of the second face; 2 reached 0.9), as do look-alike wrong pairs (30 of 144); the
+#: neither alike nor unlike: flagged ``loose`` (:func:`_first_pair_alignment`), for the caller to
+#: count as not compared (:func:`recon.photos.scenarios.verified_pairs`). A right pair on a face
+#: seen far more obliquely in B than in A correlates so (on an affine benchmark scene, 7 of 19
+#: right pairs of the second face; 2 reached 0.9), as do look-alike wrong pairs (30 of 144); the
 #: different prints of a wrong face pairing correlate less.
 PAIR_INCONCLUSIVE_CORRELATION = 0.7
 
@@ -394,7 +400,7 @@ def _first_pair_alignment(images, photo, obs, scale, is_kp, pairs, min_correlati
     """Each pair's B point onto its A point in one view pair, through the local affine map of
     the neighbouring pairs (:func:`_pair_starts`); those that do not agree are tried again with
     both patches smoothed (``RETRY_SMOOTHING``). A pair that then correlates only loosely
-    (:data:`PAIR_INCONCLUSIVE_CORRELATION`) counts as not compared."""
+    (:data:`PAIR_INCONCLUSIVE_CORRELATION`) is flagged ``loose``."""
     todo, view_a, view, start = _pair_starts(obs, scale, is_kp, pairs, min_neighbours, neighbours, faces)
     i, j = pairs[todo, 0], pairs[todo, 1]
     xb, rho = _align_or_smoothed([images[k] for k in photo[view_a, i]], obs[view_a, i],
@@ -403,10 +409,11 @@ def _first_pair_alignment(images, photo, obs, scale, is_kp, pairs, min_correlati
     near = np.linalg.norm(xb - obs[view, j], axis=1) <= max_shift_px
     good = (rho >= min_correlation) & near
     loose = (rho >= PAIR_INCONCLUSIVE_CORRELATION) & (rho < min_correlation) & near
-    tried, alike = np.zeros(len(pairs), bool), np.zeros(len(pairs), bool)
-    tried[todo[~np.isnan(rho) & ~loose]] = True  # NaN: a patch off its image; loose: inconclusive
+    tried, alike, flagged = (np.zeros(len(pairs), bool) for _ in range(3))
+    tried[todo[~np.isnan(rho)]] = True  # NaN: a patch off its image, nothing compared
     alike[todo[good]] = True
-    return PairAlignment(tried, alike, todo[good], view[good], xb[good])
+    flagged[todo[loose]] = True
+    return PairAlignment(tried, alike, todo[good], view[good], xb[good], flagged)
 
 
 def _align_pairs(images, photo, obs, frames, scale, is_kp, refined, shift, pairs, first: PairAlignment, original,

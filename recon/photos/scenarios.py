@@ -35,7 +35,7 @@ class ScenarioInputs:
     observations less certain than a keypoint (NaN for keypoints), or None; ``undistorted``
     (N,) bool columns observed free of lens distortion (vanishing points), or None;
     ``appearance`` (P,) int8 the pairs' appearance test (:func:`recon.photos.refine.verify_pairs`:
-    1 alike, 0 not alike, -1 not compared), None before it ran."""
+    1 alike, 2 loosely alike, 0 not alike, -1 not compared), None before it ran."""
 
     names: list
     view_of: dict
@@ -282,7 +282,7 @@ def refined_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> ScenarioI
     grey = _greys(ws, photos)
     say(f"reconstruct: refining {int((photo >= 0).sum())} observations by patch alignment ...")
     ref = refine_observations(grey, photo, sc.observations, frames, sc.pairs, faces=sc.faces)
-    sc = replace(sc, appearance=_appearance(ref.pairs_tried, ref.pairs_alike),
+    sc = replace(sc, appearance=_appearance(ref.pairs_tried, ref.pairs_alike, ref.pairs_loose),
                  covariance=_with_uncertain(sc.covariance, ref.uncertain))
     keep = np.isfinite(ref.observations[..., 0]).sum(axis=0) >= 2
     keep |= np.asarray(sc.at_infinity, bool)  # (seen in one view, they are still directions)
@@ -320,7 +320,7 @@ def compared_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> Scenario
 
     photo, frames = _keypoint_frames(ws, sc, photos)
     first = verify_pairs(_greys(ws, photos), photo, sc.observations, frames, sc.pairs, faces=sc.faces)
-    return replace(sc, appearance=_appearance(first.tried, first.alike))
+    return replace(sc, appearance=_appearance(first.tried, first.alike, first.loose))
 
 
 def _greys(ws: Workspace, photos: list) -> list:
@@ -353,9 +353,12 @@ def widened_inputs(ws: Workspace, sc: ScenarioInputs, labels, photos: list) -> S
     return compared_inputs(ws, wide, photos)
 
 
-def _appearance(tried: np.ndarray, alike: np.ndarray) -> np.ndarray:
-    """(P,) int8: 1 alike, 0 compared and not alike, -1 not compared."""
+def _appearance(tried: np.ndarray, alike: np.ndarray, loose: np.ndarray | None = None) -> np.ndarray:
+    """(P,) int8: 1 alike, 2 compared and alike only loosely, 0 compared and not alike, -1 not
+    compared."""
     out = np.where(tried, 0, -1).astype(np.int8)
+    if loose is not None:
+        out[loose & tried & ~alike] = 2
     out[alike] = 1
     return out
 
@@ -369,7 +372,15 @@ MIN_ALIKE_SHARE = 0.25
 MIN_ALIKE = 5
 
 
-def verified_pairs(sc: ScenarioInputs, num_manual: int) -> ScenarioInputs:
+#: the scenarios whose loosely alike pairs count as not compared (kept when the pairs are
+#: trusted); elsewhere they count as not alike. A mirror scene's pairs are proposed by its
+#: symmetry homologies and by reflected descriptors, and there the loose ones were wrong: the
+#: bundled mirror sample's 3-D map was then no reflection, and benchmark seed 28 was refused
+#: (metric_upgrade_failed), both solved with them counted unlike.
+LOOSE_PAIR_SCENARIOS = ("similar", "affine", "moving")
+
+
+def verified_pairs(sc: ScenarioInputs, num_manual: int, *, keep_loose: bool = True) -> ScenarioInputs:
     """``sc`` with only the automatic pairs whose patches agree (and those that could not be
     compared, when most of those compared agree). When too few agree (under
     ``MIN_ALIKE_SHARE`` of those compared, or fewer than ``MIN_ALIKE``), every automatic pair
@@ -381,10 +392,13 @@ def verified_pairs(sc: ScenarioInputs, num_manual: int) -> ScenarioInputs:
     (``diagnostics["affine_invariant_pairs"]``, the last pairs) draws many candidates that do
     not look alike, and should not make the first matching's pairs untrusted (an affine
     benchmark scene: 12 of 15 alike, then 12 of 49 with the widening's). So the share is also
-    taken over the first pairs alone, and either passing is enough."""
+    taken over the first pairs alone, and either passing is enough.
+
+    A pair alike only loosely (``appearance`` 2: a right pair of a face foreshortened far more in
+    B than in A correlates so) counts as not compared with ``keep_loose``, else as not alike."""
     if sc.appearance is None or not len(sc.pairs):
         return sc
-    a = sc.appearance
+    a = np.where(sc.appearance == 2, -1 if keep_loose else 0, sc.appearance).astype(np.int8)
     compared, alike = int((a >= 0).sum()), int((a == 1).sum())
     share = alike / compared if compared else 0.0
     first = a[:len(a) - int(sc.diagnostics.get("affine_invariant_pairs", 0))]
@@ -393,7 +407,8 @@ def verified_pairs(sc: ScenarioInputs, num_manual: int) -> ScenarioInputs:
     keep = (a == 1) | ((a == -1) & trusted) if trusted else np.zeros(len(a), bool)
     diag = {"num_pairs": int(len(a)), "num_compared": compared, "num_alike": alike, "alike_share": round(share, 4),
             "first_matching_alike_share": round(first_share, 4), "min_alike_share": MIN_ALIKE_SHARE,
-            "trusted": bool(trusted), "num_kept": int(keep.sum())}
+            "trusted": bool(trusted), "num_kept": int(keep.sum()),
+            "num_loose": int((sc.appearance == 2).sum()), "loose_kept": bool(keep_loose)}
     say(f"reconstruct: {alike} of {compared} automatic pairs look alike after alignment"
         + ("" if trusted else ": not trusted, all automatic pairs dropped"))
     if not trusted and num_manual < 5:
