@@ -166,6 +166,18 @@ def test_the_alignment_shows_in_the_run_and_switching_it_redoes_the_reconstructi
     assert "current, skipped" in capsys.readouterr().err
 
 
+def _copy_pairs(rng):
+    """A grid of 30 pairs between A (left) and B = B_from_A A (right) in one photo, B's points
+    up to 1.5 px off: (B_from_A (2, 3), observations (1, 60, 2), frames (1, 60, 2, 2), pairs (30, 2))."""
+    B_from_A = np.array([[1.25, 0.15, 330.0], [0.05, 0.9, 20.0]])
+    xa = np.stack(np.meshgrid(np.linspace(40, 250, 6), np.linspace(60, 300, 5)), -1).reshape(-1, 2)
+    xb = _apply(B_from_A, xa)
+    P = len(xa)
+    obs = np.vstack([xa, xb + rng.uniform(-1.5, 1.5, xb.shape)])[None]
+    frames = np.broadcast_to(2.0 * np.eye(2), (1, 2 * P, 2, 2)).copy()
+    return B_from_A, obs, frames, np.c_[np.arange(P), P + np.arange(P)]
+
+
 def test_the_appearance_test_tells_a_copy_from_another_print(rng):
     """B a stretched copy of A's print: every pair compared looks alike. B another print with the
     same layout of pairs (a face of A paired with a different face of B): none does, although
@@ -173,13 +185,8 @@ def test_the_appearance_test_tells_a_copy_from_another_print(rng):
     from recon.photos.refine import verify_pairs
 
     tex, other = _texture(rng, (400, 300)), _texture(np.random.default_rng(99), (400, 300))
-    B_from_A = np.array([[1.25, 0.15, 330.0], [0.05, 0.9, 20.0]])
-    xa = np.stack(np.meshgrid(np.linspace(40, 250, 6), np.linspace(60, 300, 5)), -1).reshape(-1, 2)
-    xb = _apply(B_from_A, xa)
-    P = len(xa)
-    obs = np.vstack([xa, xb + rng.uniform(-1.5, 1.5, xb.shape)])[None]
-    frames = np.broadcast_to(2.0 * np.eye(2), (1, 2 * P, 2, 2)).copy()
-    pairs = np.c_[np.arange(P), P + np.arange(P)]
+    B_from_A, obs, frames, pairs = _copy_pairs(rng)
+    P = len(pairs)
     for print_b, alike in ((tex, True), (other, False)):
         canvas = np.zeros((400, 700), np.float32)
         canvas[:, :300] = tex
@@ -204,19 +211,14 @@ def _inputs_with_appearance(appearance):
 
 def test_a_loosely_correlating_pair_is_not_called_unlike(rng, monkeypatch):
     """B a copy of A's print seen through heavy noise (correlation about 0.8, as a face seen far
-    more obliquely in B than in A): its pairs are counted as not compared, not as unlike, so the
-    caller keeps them when the scene's pairs are trusted; another print's pairs stay unlike (the
-    test above)."""
+    more obliquely in B than in A): its pairs are flagged loose, not unlike, and the scene's
+    inputs keep them as not compared when the pairs are trusted (or count them unlike, as a
+    mirror scene does); another print's pairs stay unlike (the test above)."""
     from recon.photos.refine import PAIR_INCONCLUSIVE_CORRELATION, verify_pairs
 
     tex = _texture(rng, (400, 300))
-    B_from_A = np.array([[1.25, 0.15, 330.0], [0.05, 0.9, 20.0]])
-    xa = np.stack(np.meshgrid(np.linspace(40, 250, 6), np.linspace(60, 300, 5)), -1).reshape(-1, 2)
-    xb = _apply(B_from_A, xa)
-    P = len(xa)
-    obs = np.vstack([xa, xb + rng.uniform(-1.5, 1.5, xb.shape)])[None]
-    frames = np.broadcast_to(2.0 * np.eye(2), (1, 2 * P, 2, 2)).copy()
-    pairs = np.c_[np.arange(P), P + np.arange(P)]
+    B_from_A, obs, frames, pairs = _copy_pairs(rng)
+    P = len(pairs)
     canvas = np.zeros((400, 700), np.float32)
     canvas[:, :300] = tex
     b = _warp(tex, B_from_A, (400, 700))
