@@ -289,8 +289,8 @@ def refined_inputs(ws: Workspace, sc: ScenarioInputs, photos: list) -> ScenarioI
     diagnostics = dict(sc.diagnostics, refinement=dict(ref.diagnostics(), num_tracks_dropped=int((~keep).sum())))
     d = diagnostics["refinement"]
     say(f"reconstruct: {d['num_refined']} observations aligned (median move {d['median_shift_px']:.2f} px), "
-        f"{d['num_rejected']} dropped as not matching their track ({d['num_uncertain']} kept as less certain), {d['num_pairs_refined']} of {d['num_pairs']} "
-        f"pairs aligned, in {d['seconds']:.1f} s")
+        f"{d['num_rejected']} dropped as not matching their track ({d['num_uncertain']} kept as less certain), "
+        f"{d['num_pairs_refined']} of {d['num_pairs']} pairs aligned, in {d['seconds']:.1f} s")
     return _keep_columns(replace(sc, observations=ref.observations, diagnostics=diagnostics), keep)
 
 
