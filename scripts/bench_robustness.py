@@ -70,8 +70,10 @@ from recon.photos.random_scenes import (  # noqa: E402
 #: the first seed of the holdout range (a multiple of len(SCHEDULE): holdout scene i is of the
 #: same kind as scene i). 1 000 000 was run once (README) and its failures then looked at: spent;
 #: 2 000 000 was run once (6e77916) and one of its refusals is of the kind fixed since: spent;
-#: 3 000 000 was run in four parts of 16 (README), 3 000 000-063 all seen: spent.
-HOLDOUT_START = 4_000_000
+#: 3 000 000 was run in four parts of 16 (README), 3 000 000-063 all seen: spent; 4 000 000-015
+#: was run twice (README: before and after one session's changes, no scene looked at), its
+#: outcomes known: spent.
+HOLDOUT_START = 4_000_016
 #: bounds of a correct K: focal error (relative) and principal point error (px), issue 17
 FOCAL_BOUND = 0.01
 PRINCIPAL_POINT_BOUND_PX = 12.0
