@@ -6,7 +6,6 @@ metric, on plain numpy arrays.
 """
 
 from .errors import ReconError
-from .stratify import stratified_reconstruction
 from .types import (
     AffineReconstruction,
     MetricReconstruction,
@@ -16,6 +15,17 @@ from .types import (
 )
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    """``recon.stratified_reconstruction`` (and the engine modules) imported on first use
+    (PEP 562): the engine pulls in scipy.optimize, 1.5-2 s of start-up that the photo
+    pipeline's COLMAP children, ``recon --help`` and ``recon label`` do not need."""
+    if name == "stratified_reconstruction":
+        from .stratify import stratified_reconstruction
+
+        return stratified_reconstruction
+    raise AttributeError(f"module 'recon' has no attribute {name!r}")
 
 __all__ = [
     "ReconError",

@@ -353,6 +353,10 @@ def _scene_arguments(r) -> None:
                    "report.json and report.html then carry the warnings")
 
 
+#: the commands that run COLMAP in child processes (:func:`recon.photos.interrupts.in_child`)
+COLMAP_COMMANDS = ("run", "features", "match", "colmap")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one command. Exit codes: 0 done, 2 refused (a :class:`ReconError`: bad input or
     degenerate geometry, with what to change), 1 an internal error (a bug: one line, the
@@ -366,6 +370,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     install_handlers(after_pycolmap=args.command != "simulate")
+    if args.command in COLMAP_COMMANDS:
+        from .photos.interrupts import start_child_server
+
+        start_child_server()  # loads pycolmap for COLMAP's children while this process imports the pipeline
     try:
         return args.func(args)
     except ReconError as e:
