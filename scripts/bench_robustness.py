@@ -73,7 +73,7 @@ from recon.photos.random_scenes import (  # noqa: E402
 #: 3 000 000 was run in four parts of 16 (README), 3 000 000-063 all seen: spent; 4 000 000-015
 #: was run twice (README: before and after one session's changes, no scene looked at), its
 #: outcomes known: spent.
-HOLDOUT_START = 4_000_016
+HOLDOUT_START = 4_000_032
 #: bounds of a correct K: focal error (relative) and principal point error (px), issue 17
 FOCAL_BOUND = 0.01
 PRINCIPAL_POINT_BOUND_PX = 12.0
