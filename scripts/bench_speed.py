@@ -13,7 +13,8 @@ process (``ru_maxrss`` from ``wait4``); with ``--repeat N`` the median of N runs
   whole command).
 - ``--photos`` (minutes): ``recon run`` on the rendered block-and-box scene at 1600×1200 with 3
   views, and with 4 views of another seed, against COLMAP's own pipeline on the same images in
-  the same run (recon's report times both; ``timings`` per stage).
+  the same run (recon's report times both; ``timings`` per stage). The two share one
+  extraction (COLMAP's defaults, recon's features stage), whose seconds count in both.
 - ``--scaling`` (minutes): the seconds of each engine stage against views (3, 10, 30, 100 at
   2000 points) and points (1k to 100k at 10 views), as tables and a PNG plot
   (``OUT/speed_scaling.png``).

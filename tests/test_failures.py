@@ -64,7 +64,7 @@ def test_colmap_failing_keeps_recons_result(report, tmp_path, capsys, monkeypatc
     def fails(*args, **kwargs):
         raise ReconError("colmap_failed", "COLMAP registered 1 of 5 images")
 
-    monkeypatch.setattr(colmap_db, "extract_and_match", fails)
+    monkeypatch.setattr(colmap_db, "default_matches", fails)
     assert main(["run", str(d)]) == 0
     assert "the reference failed" in capsys.readouterr().err
     rep = json.loads((d / "out" / "report.json").read_text())

@@ -46,6 +46,26 @@ def test_report_contract(report):
     assert rep["diagnostics"]["pure_translation"] == []  # every view turns: no standard homographies
 
 
+def test_the_reference_shares_recons_extraction(report):
+    """COLMAP's reference is made from the features stage's database (COLMAP's default
+    extraction, run once): the same keypoints and descriptors for every image, matched again
+    with COLMAP's defaults; its time counts that extraction as its own pipeline's."""
+    import pycolmap
+
+    rep, out = report
+
+    def features(path):
+        with pycolmap.Database.open(path) as db:
+            return {im.name: (np.asarray(db.read_keypoints(im.image_id)),
+                              np.asarray(db.read_descriptors(im.image_id).data)) for im in db.read_all_images()}
+
+    ours, theirs = (features(os.path.join(out, *p)) for p in ((".work", "database.db"), ("colmap", "database.db")))
+    assert sorted(ours) == sorted(theirs) and len(ours) == rep["num_images_used"]
+    for name, (kp, desc) in ours.items():
+        assert np.array_equal(kp, theirs[name][0]) and np.array_equal(desc, theirs[name][1])
+    assert rep["timings"]["colmap"] > rep["timings"]["features"]
+
+
 def test_report_gives_k_with_its_uncertainty(report):
     rep, _ = report
     std = rep["K_std"]

@@ -184,12 +184,18 @@ def _match(database: str, *, num_threads: int, verbose: bool, seed: int, multipl
                                  **options)
 
 
-def extract_and_match(image_dir: str, database: str, *, camera_model: str = "SIMPLE_RADIAL",
-                      verbose: bool = False, multiple_models: bool = True,
-                      image_size: tuple[int, int] | None = None) -> None:
-    """:func:`extract` then :func:`match`."""
-    extract(image_dir, database, camera_model=camera_model, verbose=verbose, image_size=image_size)
-    match(database, verbose=verbose, multiple_models=multiple_models)
+def default_matches(features_db: str, database: str, *, verbose: bool = False) -> None:
+    """``database``: the images, cameras and features of ``features_db`` with COLMAP's default
+    verified matching (one geometry per pair), what COLMAP's own pipeline makes of the same
+    photos. ``features_db`` holds recon's extraction, which is COLMAP's default extraction (one
+    camera, SIFT at its default feature count and octave), so the reference shares it instead
+    of extracting every photo a second time; the extraction's thread count does not change its
+    features."""
+    import shutil
+
+    shutil.copyfile(features_db, database)
+    clear_matches(database)
+    match(database, verbose=verbose, multiple_models=False)
 
 
 def clear_matches(database: str) -> None:

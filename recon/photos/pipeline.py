@@ -14,7 +14,7 @@ photos     .work/photos/ (upright, each file once),     images/
 features   .work/database.db                            photos
 match      .work/matched (verified matches in the db)   features
 reconstruct .work/reconstruction.npz                    match, labels.json
-colmap     colmap/ (COLMAP's own default pipeline;      photos
+colmap     colmap/ (COLMAP's own default pipeline;      features
            colmap/pp_refined/: principal point refined)
 compare    .work/comparison.json                        reconstruct, colmap
 dense      dense.ply (mesh.ply), .work/dense.json       reconstruct, photos (only when asked)
@@ -223,13 +223,17 @@ def _distinct_views(ws: Workspace, photos: list) -> tuple[list, dict]:
 
 @stage("colmap")
 def stage_colmap(ws: Workspace, force: bool = False) -> str:
-    """COLMAP's own default pipeline (own database) into ``colmap/``: the reference."""
-    from .colmap_db import extract_and_match
+    """COLMAP's own default pipeline into ``colmap/``: the reference. Its extraction is the
+    features stage's (COLMAP's defaults, :func:`~recon.photos.colmap_db.default_matches`), run
+    first when it has not; its matching and mapping are its own, in a database of its own."""
+    from .colmap_db import default_matches
     from .reference import PP_REFINED, colmap_reconstruction
 
-    stage_photos(ws, quiet=True)
+    if read_stamp(ws, "features") is None:
+        stage_features(ws)
     final = ws.path("colmap")
-    inputs = {"photos": _needs(ws, "photos"), "camera_model": ws.camera_model}
+    features_db = ws.work_path("database.db")
+    inputs = {"features": _needs(ws, "features"), "camera_model": ws.camera_model}
     if not force and is_current(ws, "colmap", inputs, [os.path.join(final, "images.bin")]):
         say("colmap: current, skipped")
         return final
@@ -241,13 +245,13 @@ def stage_colmap(ws: Workspace, force: bool = False) -> str:
     shutil.rmtree(tmp, ignore_errors=True)
     os.makedirs(tmp)
     db = os.path.join(tmp, "database.db")
-    extract_and_match(ws.photo_dir, db, camera_model=ws.camera_model, verbose=ws.verbose, multiple_models=False,
-                      image_size=tuple(_photos(ws)["size"]))
+    default_matches(features_db, db, verbose=ws.verbose)
     ref = colmap_reconstruction(db, ws.photo_dir, os.path.join(tmp, "sparse"), verbose=ws.verbose)
     ref.write(tmp)
     ref.write_text(tmp)  # beside the binary files: cameras.txt, images.txt, points3D.txt ...
     shutil.rmtree(os.path.join(tmp, "sparse"), ignore_errors=True)
-    seconds = time.perf_counter() - t
+    # COLMAP's own pipeline on these photos: the shared extraction's seconds and its own
+    seconds = timings(ws).get("features", 0.0) + time.perf_counter() - t
     # The second reference: the same database mapped again with the principal point refined too.
     t = time.perf_counter()
     pp_dir = os.path.join(tmp, PP_REFINED)
