@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 from dataclasses import dataclass
 
 import numpy as np
@@ -191,8 +192,6 @@ def default_matches(features_db: str, database: str, *, verbose: bool = False) -
     camera, SIFT at its default feature count and octave), so the reference shares it instead
     of extracting every photo a second time; the extraction's thread count does not change its
     features."""
-    import shutil
-
     shutil.copyfile(features_db, database)
     clear_matches(database)
     match(database, verbose=verbose, multiple_models=False)
