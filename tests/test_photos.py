@@ -46,24 +46,51 @@ def test_report_contract(report):
     assert rep["diagnostics"]["pure_translation"] == []  # every view turns: no standard homographies
 
 
+def _images_by_name(path) -> dict:
+    """{name: (image id, frame id, keypoints (K, 6), descriptors (K, 128))} of a COLMAP database."""
+    import pycolmap
+
+    with pycolmap.Database.open(str(path)) as db:
+        frames = {d.id: f.frame_id for f in db.read_all_frames() for d in f.data_ids}
+        return {im.name: (im.image_id, frames[im.image_id], np.asarray(db.read_keypoints(im.image_id)),
+                          np.asarray(db.read_descriptors(im.image_id).data)) for im in db.read_all_images()}
+
+
 def test_the_reference_shares_recons_extraction(report):
     """COLMAP's reference is made from the features stage's database (COLMAP's default
     extraction, run once): the same keypoints and descriptors for every image, matched again
     with COLMAP's defaults; its time counts that extraction as its own pipeline's."""
-    import pycolmap
-
     rep, out = report
-
-    def features(path):
-        with pycolmap.Database.open(path) as db:
-            return {im.name: (np.asarray(db.read_keypoints(im.image_id)),
-                              np.asarray(db.read_descriptors(im.image_id).data)) for im in db.read_all_images()}
-
-    ours, theirs = (features(os.path.join(out, *p)) for p in ((".work", "database.db"), ("colmap", "database.db")))
+    ours, theirs = (_images_by_name(out / p / "database.db") for p in (".work", "colmap"))
     assert sorted(ours) == sorted(theirs) and len(ours) == rep["num_images_used"]
-    for name, (kp, desc) in ours.items():
-        assert np.array_equal(kp, theirs[name][0]) and np.array_equal(desc, theirs[name][1])
+    for name, (image_id, _, kp, desc) in ours.items():
+        assert image_id == theirs[name][0]
+        assert np.array_equal(kp, theirs[name][2]) and np.array_equal(desc, theirs[name][3])
     assert rep["timings"]["colmap"] > rep["timings"]["features"]
+
+
+def test_image_ids_follow_the_names_whatever_order_the_extraction_finished(report, tmp_path):
+    """COLMAP's extraction threads number the images as they finish; recon renumbers them in
+    name order (their frames, keypoints and descriptors with them), so the matching, and the
+    result, are the same on every run. A scrambled numbering is restored."""
+    from recon.photos.colmap_db import clear_matches, ids_in_name_order, renumber_images
+
+    _, out = report
+    images = _images_by_name(out / ".work" / "database.db")
+    names = sorted(images)
+    assert [images[n][:2] for n in names] == [(k + 1, k + 1) for k in range(len(names))]
+    db = tmp_path / "database.db"
+    shutil.copyfile(out / ".work" / "database.db", db)
+    with pytest.raises(ReconError, match="holds matches"):
+        renumber_images(str(db), {k + 1: len(names) - k for k in range(len(names))})
+    clear_matches(str(db))
+    renumber_images(str(db), {k + 1: len(names) - k for k in range(len(names))})  # reversed
+    scrambled = _images_by_name(db)
+    assert [scrambled[n][:2] for n in names] == [(len(names) - k, len(names) - k) for k in range(len(names))]
+    ids_in_name_order(str(db))
+    for name, (image_id, frame_id, kp, desc) in _images_by_name(db).items():
+        assert (image_id, frame_id) == images[name][:2]
+        assert np.array_equal(kp, images[name][2]) and np.array_equal(desc, images[name][3])
 
 
 def test_report_gives_k_with_its_uncertainty(report):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import shutil
@@ -110,6 +111,61 @@ def extract(
     first_octave = -1 if image_size is None else sift_first_octave(image_size)
     in_child(_extract, image_dir, database, camera_model=camera_model, max_features=max_features,
              num_threads=num_threads, verbose=verbose, first_octave=first_octave)
+    ids_in_name_order(database)
+
+
+#: COLMAP's sensor type of a camera (frames' data and pose priors name images by it)
+_CAMERA_SENSOR = 0
+
+
+def ids_in_name_order(database: str) -> None:
+    """Number the images of a freshly extracted ``database`` 1..n in the order of their names.
+
+    COLMAP's extraction threads hand images to the database writer as they finish, so the ids
+    change from run to run, and with them which image of each pair the two-view verification
+    takes first (its RANSAC, seeded, then draws other samples): recon's K on the bundled sample
+    moved by 0.006 % between two runs. Matching a database is deterministic, so with the ids
+    fixed a run's result is too. Keypoints, descriptors, frames and pose priors follow their
+    image (:func:`renumber_images`). Refuses a database that already holds matches."""
+    import sqlite3
+
+    with contextlib.closing(sqlite3.connect(database)) as con:
+        rows = con.execute("SELECT image_id, name FROM images").fetchall()
+    order = sorted(rows, key=lambda r: r[1])
+    new = {old: k + 1 for k, (old, _) in enumerate(order)}
+    if any(old != k for old, k in new.items()):
+        renumber_images(database, new)
+
+
+def renumber_images(database: str, new_id: dict) -> None:
+    """Give each image of ``database`` the id ``new_id[old id]`` (a permutation of the ids), in
+    the images, keypoints and descriptors, the frames that hold one image each, and the pose
+    priors; one transaction. Matches are keyed by pairs of ids: a database with any is refused."""
+    import sqlite3
+
+    with contextlib.closing(sqlite3.connect(database)) as con, con:
+        if any(con.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] for t in ("matches", "two_view_geometries")):
+            raise ReconError("bad_database", f"{database} holds matches already: its images cannot be renumbered.")
+        frame_of = dict(con.execute("SELECT data_id, frame_id FROM frame_data WHERE sensor_type = ?",
+                                    (_CAMERA_SENSOR,)).fetchall())
+        sizes = dict(con.execute("SELECT frame_id, COUNT(*) FROM frame_data GROUP BY frame_id").fetchall())
+        one_each = len(frame_of) == len(sizes) == len(new_id) and all(sizes[f] == 1 for f in frame_of.values())
+        shift = 1 + max([*new_id, *new_id.values(), *frame_of.values()], default=0)
+        moves = [("images", "image_id", ""), ("keypoints", "image_id", ""), ("descriptors", "image_id", ""),
+                 ("frame_data", "data_id", f" AND sensor_type = {_CAMERA_SENSOR}"),
+                 ("pose_priors", "corr_data_id", f" AND corr_sensor_type = {_CAMERA_SENSOR}")]
+        frame_moves = {frame_of[old]: new for old, new in new_id.items()} if one_each else {}
+        if one_each:
+            moves += [("frames", "frame_id", ""), ("frame_data", "frame_id", "")]
+        for table, column, where in moves:  # out of the way first, so no two rows share an id
+            keys = frame_moves if column == "frame_id" else new_id
+            con.executemany(f"UPDATE {table} SET {column} = ? WHERE {column} = ?{where}",
+                            [(old + shift, old) for old in keys])
+            con.executemany(f"UPDATE {table} SET {column} = ? WHERE {column} = ?{where}",
+                            [(new, old + shift) for old, new in keys.items()])
+        for table, column in (("images", "image_id"), ("frames", "frame_id")):
+            con.execute("UPDATE sqlite_sequence SET seq = (SELECT MAX(" + column + f") FROM {table}) WHERE name = ?",
+                        (table,))
 
 
 def _extract(image_dir: str, database: str, *, camera_model: str, max_features: int, num_threads: int,
