@@ -6,6 +6,7 @@ import contextlib
 import logging
 import os
 import shutil
+import sqlite3
 from dataclasses import dataclass
 
 import numpy as np
@@ -127,8 +128,6 @@ def ids_in_name_order(database: str) -> None:
     moved by 0.006 % between two runs. Matching a database is deterministic, so with the ids
     fixed a run's result is too. Keypoints, descriptors, frames and pose priors follow their
     image (:func:`renumber_images`). Refuses a database that already holds matches."""
-    import sqlite3
-
     with contextlib.closing(sqlite3.connect(database)) as con:
         rows = con.execute("SELECT image_id, name FROM images").fetchall()
     order = sorted(rows, key=lambda r: r[1])
@@ -141,9 +140,10 @@ def renumber_images(database: str, new_id: dict) -> None:
     """Give each image of ``database`` the id ``new_id[old id]`` (a permutation of the ids), in
     the images, keypoints and descriptors, the frames that hold one image each, and the pose
     priors; one transaction. Matches are keyed by pairs of ids: a database with any is refused."""
-    import sqlite3
-
     with contextlib.closing(sqlite3.connect(database)) as con, con:
+        ids = sorted(i for (i,) in con.execute("SELECT image_id FROM images"))
+        if sorted(new_id) != ids or sorted(new_id.values()) != ids:
+            raise ReconError("bad_argument", f"new_id must map the image ids {ids} of {database} onto themselves.")
         if any(con.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] for t in ("matches", "two_view_geometries")):
             raise ReconError("bad_database", f"{database} holds matches already: its images cannot be renumbered.")
         frame_of = dict(con.execute("SELECT data_id, frame_id FROM frame_data WHERE sensor_type = ?",
