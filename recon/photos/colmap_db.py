@@ -164,7 +164,7 @@ def renumber_images(database: str, new_id: dict) -> None:
             con.executemany(f"UPDATE {table} SET {column} = ? WHERE {column} = ?{where}",
                             [(new, old + shift) for old, new in keys.items()])
         for table, column in (("images", "image_id"), ("frames", "frame_id")):
-            con.execute("UPDATE sqlite_sequence SET seq = (SELECT MAX(" + column + f") FROM {table}) WHERE name = ?",
+            con.execute(f"UPDATE sqlite_sequence SET seq = (SELECT MAX({column}) FROM {table}) WHERE name = ?",
                         (table,))
 
 

@@ -286,9 +286,9 @@ def _align_tracks(images, photo, obs, frames, scale, is_kp, refined, shift, min_
     ok = tried & (rho >= min_correlation) & (moved <= max_shift_px)
     loose = tried & ~ok & (rho >= keep_correlation) & (moved <= max_shift_px)
     obs[v[ok], n[ok]], refined[v[ok], n[ok]], shift[v[ok], n[ok]] = x[ok], True, moved[ok]
-    rejected = np.zeros(obs.shape[:2], bool)
-    uncertain = np.zeros(obs.shape[:2], bool)
-    rejected[v[tried & ~ok & ~loose], n[tried & ~ok & ~loose]] = True
+    dropped = tried & ~ok & ~loose
+    rejected, uncertain = np.zeros(obs.shape[:2], bool), np.zeros(obs.shape[:2], bool)
+    rejected[v[dropped], n[dropped]] = True
     uncertain[v[loose], n[loose]] = True
     obs[rejected] = np.nan
     return rejected, uncertain

@@ -358,7 +358,7 @@ def _appearance(tried: np.ndarray, alike: np.ndarray, loose: np.ndarray | None =
     compared."""
     out = np.where(tried, 0, -1).astype(np.int8)
     if loose is not None:
-        out[loose & tried & ~alike] = 2
+        out[loose] = 2  # compared (a correlation was measured) and under the alike bound
     out[alike] = 1
     return out
 
