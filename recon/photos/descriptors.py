@@ -6,8 +6,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-#: query rows whose distances are held at once (a block of (rows, L) float32: ~40 MB at L = 5000)
-BLOCK_ROWS = 2048
+#: query rows whose distances are held at once: a block of (rows, L) float32, 2.5 MB at L = 5000,
+#: stays in the cache for the reductions that follow its product (2048 rows, 40 MB, read each pass
+#: from memory: 1.6-1.9x the time on real SIFT)
+BLOCK_ROWS = 128
 #: largest entry of an integer descriptor for which float32 holds every squared distance exactly
 #: (2 D · 255² < 2²⁴ at D = 128: COLMAP's uint8 SIFT)
 _EXACT_MAX = 255

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import logging
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 import cv2
@@ -369,37 +371,62 @@ def _faces_of_pair(observations, seen, objects, i, j, threshold, min_points, max
 
 
 def mirrored_regions(images: list, names: list, observations: np.ndarray, labels: Labels, *,
-                     min_keypoints: int = 8, track_px: float = 2.0, nfeatures: int = 8000) -> dict:
+                     min_keypoints: int = 8, track_px: float = 2.0, nfeatures: int = 3000,
+                     margin: int = 48, workers: int | None = None) -> dict:
     """OpenCV SIFT inside A's polygon of each image and inside B's polygon of the image flipped
     left to right, so that B's descriptors describe its un-mirrored texture.
+
+    Each polygon is searched on its bounding box widened by ``margin`` px (the image's border
+    beyond it: descriptor windows that reach past the outline see the photo, not a padding),
+    and its ``nfeatures`` strongest keypoints (SIFT's response) are kept: what a polygon holds
+    does not depend on the rest of the photo. The polygons are searched on ``workers`` threads
+    (default one per core; OpenCV releases the GIL), each result independent of the others.
 
     Returns {(view, "A"|"B"): (xy (K, 2) original pixels, descriptors (K, 128) float32,
     track (K,) int: the track passing within ``track_px`` of the keypoint in that view, -1 none)}.
     ``images`` BGR (H, W, 3) in ``names`` order; ``observations`` (M, N, 2) the tracks.
     """
-    sift = cv2.SIFT_create(nfeatures=nfeatures)
+    jobs = [(m, g, img, np.asarray(poly, float)) for m, (img, name) in enumerate(zip(images, names, strict=True))
+            for g, poly in sorted(labels.polygons.get(name, {}).items()) if g in ("A", "B")]
+
+    def search(job):
+        m, g, img, P = job
+        xy, desc = _polygon_sift(img, P, flip=g == "B", nfeatures=nfeatures, margin=margin)
+        return m, g, xy, desc
+
     regions = {}
-    for m, (img, name) in enumerate(zip(images, names, strict=True)):
-        polys = labels.polygons.get(name, {})
-        gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-        W = gray.shape[1]
-        for g in ("A", "B"):
-            if g not in polys:
-                continue
-            P = np.asarray(polys[g], float)
-            flip = g == "B"
-            src = gray[:, ::-1].copy() if flip else gray
-            Q = np.c_[W - 1 - P[:, 0], P[:, 1]] if flip else P
-            mask = np.zeros_like(gray)
-            cv2.fillPoly(mask, [np.round(Q).astype(np.int32)], 255)
-            kps, desc = sift.detectAndCompute(src, mask)
-            if desc is None or len(kps) < min_keypoints:
-                continue
-            xy = np.array([k.pt for k in kps], float)
-            if flip:
-                xy[:, 0] = W - 1 - xy[:, 0]
-            regions[(m, g)] = (xy, desc.astype(np.float32), _track_of(observations[m], xy, track_px))
+    with ThreadPoolExecutor(workers or os.cpu_count() or 1) as pool:
+        for m, g, xy, desc in pool.map(search, jobs):
+            if len(xy) >= min_keypoints:
+                regions[(m, g)] = (xy, desc, _track_of(observations[m], xy, track_px))
     return regions
+
+
+def _polygon_sift(img: np.ndarray, polygon: np.ndarray, *, flip: bool, nfeatures: int,
+                  margin: int) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT keypoints inside ``polygon`` (V, 2) px of the BGR image ``img`` (H, W, 3), searched
+    on its bounding box widened by ``margin`` px, the ``nfeatures`` of the largest response
+    (ties: the first found), in the order SIFT found them; with ``flip``, searched in the box
+    flipped left to right (the keypoints mapped back). -> (xy (K, 2) original pixels,
+    descriptors (K, 128) float32)."""
+    H, W = img.shape[:2]
+    lo = np.clip(np.floor(polygon.min(axis=0)).astype(int) - margin, 0, None)
+    hi = np.minimum(np.ceil(polygon.max(axis=0)).astype(int) + margin + 1, (W, H))
+    crop = cv2.cvtColor(img[lo[1]:hi[1], lo[0]:hi[0]], cv2.COLOR_BGR2GRAY)
+    Q = polygon - lo
+    if flip:
+        crop = crop[:, ::-1].copy()
+        Q = np.c_[crop.shape[1] - 1 - Q[:, 0], Q[:, 1]]
+    mask = np.zeros_like(crop)
+    cv2.fillPoly(mask, [np.round(Q).astype(np.int32)], 255)
+    kps, desc = cv2.SIFT_create().detectAndCompute(crop, mask)
+    if desc is None or not len(kps):
+        return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
+    keep = np.sort(np.argsort(-np.array([k.response for k in kps]), kind="stable")[:nfeatures])
+    xy = np.array([kps[k].pt for k in keep], float)
+    if flip:
+        xy[:, 0] = crop.shape[1] - 1 - xy[:, 0]
+    return xy + lo, desc[keep].astype(np.float32)
 
 
 def _track_of(observations: np.ndarray, xy: np.ndarray, track_px: float) -> np.ndarray:
