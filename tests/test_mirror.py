@@ -61,3 +61,49 @@ def test_a_mirrored_face_is_found_by_its_reflected_homography():
     right = sum((k, 1000 + k) in votes for k in range(60))
     wrong = sum((k, 1000 + k) in votes for k in range(60, 100))
     assert right >= 57 and wrong <= 2, (right, wrong)
+
+
+def _textured(rng, shape, sigma):
+    """A grey texture (H, W) uint8: Gaussian noise blurred by ``sigma`` px, full contrast."""
+    import cv2
+    import numpy as np
+
+    t = cv2.GaussianBlur(rng.normal(size=shape), (0, 0), sigma)
+    return np.uint8(np.clip(128 + 127 * t / (3 * t.std()), 0, 255))
+
+
+def test_mirrored_regions_see_each_polygon_alone_and_b_unmirrored():
+    """What a polygon's SIFT holds does not depend on the photo outside it (a cluttered rest
+    of the photo gives the same keypoints and descriptors), and B, searched in the photo
+    flipped, describes its un-mirrored texture: with B the mirror of A about x = 600, A's and
+    B's descriptors match, each A keypoint (x, y) with B's at (1200 - x, y)."""
+    import types
+
+    import cv2
+    import numpy as np
+
+    from recon.photos.descriptors import mutual_ratio_matches
+    from recon.photos.pairs import mirrored_regions
+
+    rng = np.random.default_rng(0)
+    grey = _textured(rng, (900, 1201), 2.0)
+    grey[:, 700:1101] = grey[:, 500:99:-1]  # column c of B is column 1200 - c of A
+    polys = {"A": [[100, 200], [500, 200], [500, 700], [100, 700]],
+             "B": [[700, 200], [1100, 200], [1100, 700], [700, 700]]}
+    labels = types.SimpleNamespace(polygons={"v": polys})
+    cluttered = _textured(rng, grey.shape, 0.8)  # finer and busier than the objects
+    cluttered[150:751, 50:1151] = grey[150:751, 50:1151]  # the polygons' boxes and their margins
+
+    def regions(img):
+        bgr = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        return mirrored_regions([bgr], ["v"], np.full((1, 0, 2), np.nan), labels)
+
+    plain, busy = regions(grey), regions(cluttered)
+    for key in ((0, "A"), (0, "B")):
+        assert len(plain[key][0]) > 200
+        assert np.array_equal(plain[key][0], busy[key][0]) and np.array_equal(plain[key][1], busy[key][1])
+    (xa, da, _), (xb, db, _) = plain[(0, "A")], plain[(0, "B")]
+    assert xa[:, 0].min() >= 99 and xa[:, 0].max() <= 501 and xb[:, 0].min() >= 699 and xb[:, 0].max() <= 1101
+    qa, qb = mutual_ratio_matches(da, db, 0.8)
+    err = np.linalg.norm(xb[qb] - np.c_[1200 - xa[qa, 0], xa[qa, 1]], axis=1)
+    assert len(qa) >= 100 and np.mean(err < 1.0) >= 0.9, (len(qa), np.mean(err < 1.0))
