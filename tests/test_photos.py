@@ -93,6 +93,52 @@ def test_image_ids_follow_the_names_whatever_order_the_extraction_finished(repor
         assert np.array_equal(kp, images[name][2]) and np.array_equal(desc, images[name][3])
 
 
+def _sleep(seconds: float) -> float:
+    """A child's work for :func:`test_a_long_child_call_is_polled_for_progress`."""
+    import time
+
+    time.sleep(seconds)
+    return seconds
+
+
+def test_a_long_child_call_is_polled_for_progress(monkeypatch):
+    """While COLMAP works in its child process, recon's process reads its progress: poll() is
+    called every POLL_EVERY_S seconds until the child ends, and the child's result still
+    comes back."""
+    import time
+
+    from recon.photos import interrupts
+
+    monkeypatch.setattr(interrupts, "POLL_EVERY_S", 0.05)
+    calls = []
+    start = time.monotonic()
+    assert interrupts.in_child(_sleep, 1.0, poll=lambda: calls.append(1)) == 1.0
+    elapsed = time.monotonic() - start  # the child's 1 s and the fork server's start
+    assert 5 <= len(calls) <= elapsed / 0.05 + 1, (len(calls), elapsed)
+    assert interrupts.in_child(_sleep, 0.0) == 0.0  # no poll: waits as before
+
+
+def test_progress_counts_what_colmap_has_written(report, tmp_path):
+    """The features and match stages' progress counts rows of the database as COLMAP writes
+    them: every photo's keypoints and every verified pair when done, 0 before the database or
+    its tables exist; any other table is refused."""
+    import pycolmap
+
+    from recon.photos.colmap_db import rows_written
+
+    _, out = report
+    db = out / ".work" / "database.db"
+    with pycolmap.Database.open(str(db)) as d:
+        n_images, n_pairs = len(d.read_all_images()), len(d.read_two_view_geometries()[0])
+    assert rows_written(str(db), "keypoints") == n_images == 5
+    assert rows_written(str(db), "two_view_geometries") == n_pairs > 0
+    assert rows_written(str(tmp_path / "none.db"), "keypoints") == 0
+    (tmp_path / "empty.db").write_bytes(b"")
+    assert rows_written(str(tmp_path / "empty.db"), "keypoints") == 0
+    with pytest.raises(ReconError, match="rows_written counts"):
+        rows_written(str(db), "images; DROP TABLE images")
+
+
 def test_report_gives_k_with_its_uncertainty(report):
     rep, _ = report
     std = rep["K_std"]

@@ -7,6 +7,7 @@ import logging
 import os
 import shutil
 import sqlite3
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -101,18 +102,40 @@ def _available_memory() -> float:
 def extract(
     image_dir: str, database: str, *, camera_model: str = "SIMPLE_RADIAL", max_features: int = 8192,
     num_threads: int = -1, verbose: bool = False, image_size: tuple[int, int] | None = None,
+    progress: Callable[[int], None] | None = None,
 ) -> None:
     """SIFT features of every image into a COLMAP database, one camera shared by all images.
     ``num_threads``: COLMAP's extraction threads (-1, its default: one per core; recon passes
     :func:`extraction_threads`); ``image_size`` (width, height), when given, chooses
     :func:`sift_first_octave`. Runs in a child process (:func:`~recon.photos.interrupts.in_child`)
-    so that Ctrl-C reaches it."""
+    so that Ctrl-C reaches it; ``progress(images done)`` is called about every second while it
+    works (:func:`rows_written`: COLMAP writes the images' features a few at a time)."""
     from .interrupts import in_child
 
     first_octave = -1 if image_size is None else sift_first_octave(image_size)
+    poll = None if progress is None else lambda: progress(rows_written(database, "keypoints"))
     in_child(_extract, image_dir, database, camera_model=camera_model, max_features=max_features,
-             num_threads=num_threads, verbose=verbose, first_octave=first_octave)
+             num_threads=num_threads, verbose=verbose, first_octave=first_octave, poll=poll)
     ids_in_name_order(database)
+
+
+#: the tables :func:`rows_written` counts: an image's features, a pair's verified geometry
+_PROGRESS_TABLES = frozenset({"keypoints", "two_view_geometries"})
+
+
+def rows_written(database: str, table: str) -> int:
+    """How many rows of ``table`` (a name of COLMAP's schema) ``database`` holds, read without
+    taking a lock (SQLite's ``immutable``), so that COLMAP writing it meanwhile is never kept
+    waiting: 0 when the file or the table is not there yet, or while a write leaves it
+    unreadable. A progress display's count, not data to rely on."""
+    if table not in _PROGRESS_TABLES:
+        raise ReconError("bad_argument", f"rows_written counts one of {sorted(_PROGRESS_TABLES)}, not {table!r}.")
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{database}?mode=ro&immutable=1", uri=True)) as con:
+            return int(con.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0])
+    except sqlite3.Error:
+        return 0
+
 
 
 #: COLMAP's sensor type of a camera (frames' data and pose priors name images by it)
@@ -200,7 +223,7 @@ def check_matcher(matcher: str, vocab_tree: str | None = None) -> None:
 
 def match(database: str, *, num_threads: int = 2, verbose: bool = False, seed: int = 0,
           multiple_models: bool = True, matcher: str = "exhaustive", overlap: int = 10,
-          vocab_tree: str | None = None) -> None:
+          vocab_tree: str | None = None, progress: Callable[[int], None] | None = None) -> None:
     """Matching with verified two-view geometry in a COLMAP database.
 
     ``matcher``: ``exhaustive`` (every pair; small sets), ``sequential`` (each image with the
@@ -208,12 +231,14 @@ def match(database: str, *, num_threads: int = 2, verbose: bool = False, seed: i
     by a vocabulary tree, ``vocab_tree`` a COLMAP tree file; large unordered sets).
     ``multiple_models`` (recon's default) lets a pair keep several verified geometries;
     ``False`` is COLMAP's own default, used for the reference reconstruction.
+    ``progress(pairs done)`` is called about every second while it works (:func:`rows_written`).
     """
     from .interrupts import in_child
 
     check_matcher(matcher, vocab_tree)
+    poll = None if progress is None else lambda: progress(rows_written(database, "two_view_geometries"))
     in_child(_match, database, num_threads=num_threads, verbose=verbose, seed=seed, multiple_models=multiple_models,
-             matcher=matcher, overlap=overlap, vocab_tree=vocab_tree)
+             matcher=matcher, overlap=overlap, vocab_tree=vocab_tree, poll=poll)
 
 
 def _match(database: str, *, num_threads: int, verbose: bool, seed: int, multiple_models: bool, matcher: str,

@@ -113,14 +113,20 @@ def start_child_server() -> None:
     forkserver.ensure_running()
 
 
-def in_child(fn, /, *args, **kwargs):
+#: seconds between two calls of :func:`in_child`'s ``poll`` while the child works
+POLL_EVERY_S = 1.0
+
+
+def in_child(fn, /, *args, poll=None, **kwargs):
     """``fn(*args, **kwargs)`` in a child process; its result (picklable) is returned, and a
     :class:`ReconError` it raises is raised here. Any other exception there becomes a
     RuntimeError naming it (the child's traceback is logged at INFO).
 
     A signal while the child works (Ctrl-C, SIGTERM) raises here at once: the child is killed
     and waited for, so its temporary files can be removed, then the exception goes on. ``fn``
-    must be a module-level function (the child imports it by name).
+    must be a module-level function (the child imports it by name). ``poll()``, when given, is
+    called in this process every :data:`POLL_EVERY_S` seconds while the child works (a
+    progress display reading what the child has written so far).
     """
     from multiprocessing.connection import wait
 
@@ -131,7 +137,8 @@ def in_child(fn, /, *args, **kwargs):
         with uninterrupted():  # until the child exists (the server may still be loading pycolmap) and can be killed
             child.start()
         send.close()
-        wait([receive, child.sentinel])
+        while not wait([receive, child.sentinel], timeout=None if poll is None else POLL_EVERY_S):
+            poll()
         message = receive.recv() if receive.poll() else None
     except BaseException:  # a signal, or this process failing: the child's work has no one to go to
         if child.pid is not None:

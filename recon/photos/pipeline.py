@@ -52,8 +52,9 @@ from .photoset import left_out_warnings, read_manifest
 from .scenarios import (LOOSE_PAIR_SCENARIOS, check_scenario, compared_inputs, refined_inputs, scenario_inputs,
                         verified_pairs, widened_inputs)
 from .solve import save_solution, solve_scene
-from .workspace import (Workspace, commit, digest, drop_stamp, file_digest, is_current, locked, principal_point_pixels,
-                        read_stamp, record_time, replace_atomic, say, stage, stamp_key, timings)
+from .workspace import (Workspace, commit, counter, digest, drop_stamp, file_digest, is_current, locked,
+                        principal_point_pixels, read_stamp, record_time, replace_atomic, say, stage, stamp_key,
+                        timings)
 
 log = logging.getLogger(__name__)
 
@@ -114,8 +115,9 @@ def stage_features(ws: Workspace, force: bool = False) -> str:
     t = time.perf_counter()
     tmp = _fresh_database_tmp(db)
     size = tuple(photos["size"])
-    extract(ws.photo_dir, tmp, camera_model=ws.camera_model, verbose=ws.verbose, max_features=MAX_FEATURES,
-            num_threads=extraction_threads(len(photos["names"]), size), image_size=size)
+    with counter("features", len(photos["names"]), "photo") as progress:
+        extract(ws.photo_dir, tmp, camera_model=ws.camera_model, verbose=ws.verbose, max_features=MAX_FEATURES,
+                num_threads=extraction_threads(len(photos["names"]), size), image_size=size, progress=progress)
     commit(ws, "features", inputs, [(tmp, db)])
     record_time(ws, "features", time.perf_counter() - t)
     return db
@@ -139,7 +141,10 @@ def stage_match(ws: Workspace, force: bool = False) -> str:
     tmp = _fresh_database_tmp(db)
     shutil.copyfile(db, tmp)
     clear_matches(tmp)  # the matches of these features with these settings, nothing left of others
-    match(tmp, verbose=ws.verbose, matcher=ws.matcher, overlap=ws.overlap, vocab_tree=ws.vocab_tree)
+    n = len(_photos(ws)["names"])
+    with counter("match", n * (n - 1) // 2 if ws.matcher == "exhaustive" else None, "pair") as progress:
+        match(tmp, verbose=ws.verbose, matcher=ws.matcher, overlap=ws.overlap, vocab_tree=ws.vocab_tree,
+              progress=progress)
     with open(stamp + ".tmp", "w") as f:
         f.write(ws.matching())
     commit(ws, "match", inputs, [(tmp, db), (stamp + ".tmp", stamp)])

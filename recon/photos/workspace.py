@@ -268,6 +268,27 @@ def say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+@contextlib.contextmanager
+def counter(desc: str, total: int | None, unit: str):
+    """A progress bar on stderr (tqdm, drawn on a terminal only) for a long COLMAP call, as
+    ``update(done)`` with the count so far (it may repeat or stall; it never goes back);
+    removed when the block ends, where the stage's own line follows."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc=desc, unit=unit, disable=None, leave=False, file=sys.stderr)
+
+    def update(done: int) -> None:
+        if done > bar.n:
+            bar.update(done - bar.n)
+        else:  # the elapsed time moves on: a sign of life while COLMAP writes nothing
+            bar.refresh()
+
+    try:
+        yield update
+    finally:
+        bar.close()
+
+
 def stage(name: str):
     """Decorate a stage function ``fn(ws, ...)``: it runs holding the workspace
     (:func:`locked`), and an unexpected exception leaving it carries the stage's ``name``
