@@ -113,7 +113,7 @@ def extract(
     from .interrupts import in_child
 
     first_octave = -1 if image_size is None else sift_first_octave(image_size)
-    poll = None if progress is None else lambda: progress(rows_written(database, "keypoints"))
+    poll = _polled(progress, database, "keypoints")
     in_child(_extract, image_dir, database, camera_model=camera_model, max_features=max_features,
              num_threads=num_threads, verbose=verbose, first_octave=first_octave, poll=poll)
     ids_in_name_order(database)
@@ -121,6 +121,12 @@ def extract(
 
 #: the tables :func:`rows_written` counts: an image's features, a pair's verified geometry
 _PROGRESS_TABLES = frozenset({"keypoints", "two_view_geometries"})
+
+
+def _polled(progress: Callable[[int], None] | None, database: str, table: str):
+    """:func:`~recon.photos.interrupts.in_child`'s ``poll``: ``progress`` told the rows of
+    ``table`` written so far, or None without ``progress``."""
+    return None if progress is None else lambda: progress(rows_written(database, table))
 
 
 def rows_written(database: str, table: str) -> int:
@@ -135,7 +141,6 @@ def rows_written(database: str, table: str) -> int:
             return int(con.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0])
     except sqlite3.Error:
         return 0
-
 
 
 #: COLMAP's sensor type of a camera (frames' data and pose priors name images by it)
@@ -236,7 +241,7 @@ def match(database: str, *, num_threads: int = 2, verbose: bool = False, seed: i
     from .interrupts import in_child
 
     check_matcher(matcher, vocab_tree)
-    poll = None if progress is None else lambda: progress(rows_written(database, "two_view_geometries"))
+    poll = _polled(progress, database, "two_view_geometries")
     in_child(_match, database, num_threads=num_threads, verbose=verbose, seed=seed, multiple_models=multiple_models,
              matcher=matcher, overlap=overlap, vocab_tree=vocab_tree, poll=poll)
 

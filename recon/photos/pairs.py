@@ -379,26 +379,33 @@ def mirrored_regions(images: list, names: list, observations: np.ndarray, labels
     Each polygon is searched on its bounding box widened by ``margin`` px (the image's border
     beyond it: descriptor windows that reach past the outline see the photo, not a padding),
     and its ``nfeatures`` strongest keypoints (SIFT's response) are kept: what a polygon holds
-    does not depend on the rest of the photo. The polygons are searched on ``workers`` threads
-    (default one per core; OpenCV releases the GIL), each result independent of the others.
+    does not depend on the rest of the photo. The views are searched on ``workers`` threads
+    (default one per core; OpenCV releases the GIL), a view's two polygons by one, each result
+    independent of the others.
 
     Returns {(view, "A"|"B"): (xy (K, 2) original pixels, descriptors (K, 128) float32,
     track (K,) int: the track passing within ``track_px`` of the keypoint in that view, -1 none)}.
-    ``images`` BGR (H, W, 3) in ``names`` order; ``observations`` (M, N, 2) the tracks.
+    ``images`` BGR (H, W, 3) in ``names`` order, a sequence indexed once per view that has a
+    polygon (:class:`~recon.photos.images.LazyImages` then holds one photo per thread, not all of
+    them); ``observations`` (M, N, 2) the tracks.
     """
-    jobs = [(m, g, img, np.asarray(poly, float)) for m, (img, name) in enumerate(zip(images, names, strict=True))
-            for g, poly in sorted(labels.polygons.get(name, {}).items()) if g in ("A", "B")]
+    if len(images) != len(names):
+        raise ReconError("bad_argument", f"{len(images)} images for {len(names)} names.")
 
-    def search(job):
-        m, g, img, P = job
-        xy, desc = _polygon_sift(img, P, flip=g == "B", nfeatures=nfeatures, margin=margin)
-        return m, g, xy, desc
+    def search(m: int) -> list:
+        polys = {g: P for g, P in labels.polygons.get(names[m], {}).items() if g in ("A", "B")}
+        if not polys:
+            return []
+        img = images[m]  # decoded here: one photo per thread at a time
+        return [(g, *_polygon_sift(img, np.asarray(P, float), flip=g == "B", nfeatures=nfeatures, margin=margin))
+                for g, P in sorted(polys.items())]
 
     regions = {}
     with ThreadPoolExecutor(workers or os.cpu_count() or 1) as pool:
-        for m, g, xy, desc in pool.map(search, jobs):
-            if len(xy) >= min_keypoints:
-                regions[(m, g)] = (xy, desc, _track_of(observations[m], xy, track_px))
+        for m, found in enumerate(pool.map(search, range(len(names)))):
+            for g, xy, desc in found:
+                if len(xy) >= min_keypoints:
+                    regions[(m, g)] = (xy, desc, _track_of(observations[m], xy, track_px))
     return regions
 
 
