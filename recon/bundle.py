@@ -243,6 +243,7 @@ def metric_problem(
     problem = BundleProblem(
         evaluate=residuals.evaluate, update=residuals.update, theta=theta0, points=X0,
         slot_index=layout.slot_index(len(data.obs)), num_params=layout.p, point_dim=3, whitening=data.whitening,
+        observations=list(zip(data.slot, data.point)),
     )
     return MetricProblem(problem=problem, num_columns=N, block_cols=block_cols, merged=merged,
                          intrinsics=options.intrinsics, initial_affine=model.affine)
@@ -275,13 +276,16 @@ def _point_blocks(num_columns: int, merged: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _MetricObservations:
-    """The observations as the slot groups see them: group 0 the M views of every block,
-    group 1 (with A) the M views of the Y points through A, which only the first P blocks (the
-    merged pairs) have. Per group: pixels (M, N_g, 2) with 0 where not seen, mask (M, N_g),
-    ``pinhole`` (M, N_g, 1) what k1 leaves alone (never a Y point), and whitening L or None."""
+    """The observations as the slot groups see them, laid out by observation (a photo's point
+    is seen in a few of its views): group 0 the M views of every block, group 1 (with A) the M
+    views of the Y points through A, which only the first P blocks (the merged pairs) have. Per
+    group: ``slot`` and ``point`` (K_g,) of each observation (sorted by view), pixels (K_g, 2),
+    ``pinhole`` (K_g, 1) what k1 leaves alone (never a Y point), and whitening L (K_g, 2, 2) or
+    None."""
 
+    slot: list
+    point: list
     obs: list
-    masks: list
     pinhole: list
     whitening: list | None
     block_inf: np.ndarray
@@ -290,17 +294,17 @@ class _MetricObservations:
     @classmethod
     def of(cls, observations, block_cols, merged, inf, undistorted, observation_covariance) -> _MetricObservations:
         use_affine = len(merged) > 0
-        obs = [observations[:, block_cols]] + ([observations[:, merged[:, 1]]] if use_affine else [])
-        masks = [np.all(np.isfinite(o), axis=-1) for o in obs]
-        obs = [np.where(m[..., None], o, 0.0) for o, m in zip(obs, masks)]
-        pinhole = [np.zeros(o.shape[:2] + (1,), bool) for o in obs]
+        cols = [block_cols] + ([merged[:, 1]] if use_affine else [])
+        seen = [np.nonzero(np.all(np.isfinite(observations[:, c]), axis=-1)) for c in cols]  # sorted by view
+        obs = [observations[:, c][s, n] for c, (s, n) in zip(cols, seen)]
+        pinhole = [np.zeros((len(o), 1), bool) for o in obs]
         if undistorted is not None:
-            pinhole[0][:, :, 0] = np.asarray(undistorted, bool)[block_cols][None]
+            pinhole[0][:, 0] = np.asarray(undistorted, bool)[block_cols][seen[0][1]]
         L = None
         if observation_covariance is not None:
             Lobs = whitening_from_covariance(observation_covariance)
-            L = [np.asarray(Lg, float) for Lg in [Lobs[:, block_cols]] + ([Lobs[:, merged[:, 1]]] if use_affine else [])]
-        return cls(obs, masks, pinhole, L, inf[block_cols], len(merged))
+            L = [np.asarray(Lobs[:, c][s, n], float) for c, (s, n) in zip(cols, seen)]
+        return cls([s for s, _ in seen], [n for _, n in seen], obs, pinhole, L, inf[block_cols], len(merged))
 
 
 @dataclass(frozen=True)
@@ -361,9 +365,9 @@ class _MetricLayout:
 
 
 class _Projection(NamedTuple):
-    """One group's projection: its points Xg (n, 4), their rotated part Y3 and camera
-    coordinates y (M, n, 3), normalised and distorted image points nrm, dist (M, n, 2), the k1
-    of each observation k1s (M, n, 1) and the observations that count, ok (M, n)."""
+    """One group's projection, per observation (K of them): its points Xg (K, 4), their rotated
+    part Y3 and camera coordinates y (K, 3), normalised and distorted image points nrm, dist
+    (K, 2), the k1 of each observation k1s (K, 1) and the observations that count, ok (K,)."""
 
     Xg: np.ndarray
     Y3: np.ndarray
@@ -400,69 +404,75 @@ class _MetricResiduals:
         return [self.project_group(g, K, k1, R, t, Aff, X, Bp) for g in range(len(self.data.obs))]
 
     def project_group(self, g, K, k1, R, t, Aff, X, Bp):
-        """r, A, B, ok (M, n, ...) of group g: every block seen directly (g = 0), or the first P
-        blocks' Y = A X (g = 1); A and B None without the blocks' local bases Bp (nb, 4, 3)."""
-        Xg = X if g == 0 else X[: self.data.num_merged] @ Aff.T
-        Y3 = Xg[None, :, :3] @ np.swapaxes(R, 1, 2)  # (M, n, 3)
-        y = Y3 + t[:, None, :] * Xg[None, :, 3:4]
+        """r, A, B, ok (K_g, ...) of group g's observations: of blocks seen directly (g = 0), or
+        of the first P blocks' Y = A X (g = 1); A and B None without the blocks' local bases Bp
+        (nb, 4, 3)."""
+        view, block = self.data.slot[g], self.data.point[g]
+        Xg = (X if g == 0 else X[: self.data.num_merged] @ Aff.T)[block]  # (K, 4)
+        Rk = R[view]  # (K, 3, 3)
+        Y3 = np.einsum("kij,kj->ki", Rk, Xg[:, :3])
+        y = Y3 + t[view] * Xg[:, 3:4]
         with np.errstate(divide="ignore", invalid="ignore"):
-            nrm = y[..., :2] / y[..., 2:3]
+            nrm = y[:, :2] / y[:, 2:3]
         rho = np.sum(nrm**2, axis=-1, keepdims=True)
         k1s = np.where(self.data.pinhole[g], 0.0, k1)
         dist = nrm * (1.0 + k1s * rho)
         Kd = K[:2, :2]
         r = dist @ Kd.T + K[:2, 2] - self.data.obs[g]
-        ok = self.data.masks[g] & np.isfinite(r).all(-1)  # no depth test: it would let points hide behind cameras
-        r = np.where(ok[..., None], r, 0.0)
+        ok = np.isfinite(r).all(-1)  # no depth test: it would let points hide behind cameras
+        r = np.where(ok[:, None], r, 0.0)
         if Bp is None:
             return r, None, None, ok
-        A, B = self._jacobians(g, Kd, R, t, Aff, X, _Projection(Xg, Y3, y, nrm, dist, k1s, ok), Bp)
+        A, B = self._jacobians(g, Kd, Rk, R, t, Aff, X, _Projection(Xg, Y3, y, nrm, dist, k1s, ok), Bp)
         return r, A, B, ok
 
-    def _jacobians(self, g, Kd, R, t, Aff, X, pr: _Projection, Bp):
-        """A (M, n, 2, q(g)) and B (M, n, 2, 3) of group g at its projection ``pr``."""
+    def _jacobians(self, g, Kd, Rk, R, t, Aff, X, pr: _Projection, Bp):
+        """A (K, 2, q(g)) and B (K, 2, 3) of group g at its projection ``pr``; Rk (K, 3, 3)
+        each observation's rotation."""
         L = self.layout
+        view, block = self.data.slot[g], self.data.point[g]
         ok = pr.ok
-        Jn = projection_jacobian(np.where(ok[..., None], pr.y, 1.0))  # dn/dy (M, n, 2, 3)
-        ns = np.where(ok[..., None], pr.nrm, 0.0)
+        Jn = projection_jacobian(np.where(ok[:, None], pr.y, 1.0))  # dn/dy (K, 2, 3)
+        ns = np.where(ok[:, None], pr.nrm, 0.0)
         rs = np.sum(ns**2, axis=-1)
-        k1m = pr.k1s[..., 0]
+        k1m = pr.k1s[:, 0]
         if k1m.any():
-            Jd = ((1.0 + k1m * rs)[..., None, None] * np.eye(2)
-                  + 2.0 * k1m[..., None, None] * ns[..., :, None] * ns[..., None, :])
-            Jy = Kd @ Jd @ Jn  # dpix/dy (M, n, 2, 3)
+            Jd = ((1.0 + k1m * rs)[:, None, None] * np.eye(2)
+                  + 2.0 * k1m[:, None, None] * ns[:, :, None] * ns[:, None, :])
+            Jy = Kd @ Jd @ Jn  # dpix/dy (K, 2, 3)
         else:  # no distortion: Jd is the identity
             Jy = Kd @ Jn
         # The column blocks are made apart and joined once: writing them one by one into A
         # passes over all of it (tens of MB) once per block.
-        cols = [_intrinsics_columns(np.where(ok[..., None], pr.dist, 0.0), L.intrinsics)]
+        cols = [_intrinsics_columns(np.where(ok[:, None], pr.dist, 0.0), L.intrinsics)]
         if L.refine_radial:
-            cols.append((np.where(self.data.pinhole[g], 0.0, ns * rs[..., None]) @ Kd.T)[..., None])
+            cols.append((np.where(self.data.pinhole[g], 0.0, ns * rs[:, None]) @ Kd.T)[..., None])
         # rotation: Jy (-[Y3]x), whose rows are Y3 x (each row of Jy); translation: Jy w.
         # Camera 0's pose columns map to no parameter (slot_index -1): their values are unused.
-        cols += [np.cross(pr.Y3[..., None, :], Jy), Jy * pr.Xg[None, :, 3][..., None, None]]
+        cols += [np.cross(pr.Y3[:, None, :], Jy), Jy * pr.Xg[:, 3][:, None, None]]
         if g == 1:
-            cols.append(self._affine_columns(Jy, R, Aff, X[: pr.y.shape[1]]))
+            cols.append(self._affine_columns(Jy, Rk, Aff, X[: self.data.num_merged], block))
         RtT = np.concatenate([R, t[:, :, None]], axis=2)  # (M, 3, 4)
         if g == 1:
             RtT = RtT @ Aff
-        B = Jy @ (RtT[:, None] @ Bp[None, : pr.y.shape[1]])  # (M, n, 2, 3)
+        B = Jy @ (RtT[view] @ Bp[block])  # (K, 2, 3)
         return np.concatenate(cols, axis=-1), B
 
-    def _affine_columns(self, Jy, R, Aff, Xp):
-        """d pixel / d(A's parameters) (M, n, 2, na) for the points Y = A Xp, Xp (n, 4), from
-        Jy = d pixel / d y (M, n, 2, 3)."""
-        M, n_g, na = len(R), len(Xp), self.layout.na
+    def _affine_columns(self, Jy, Rk, Aff, Xp, block):
+        """d pixel / d(A's parameters) (K, 2, na) for the points Y = A Xp, Xp (n, 4), observed
+        as ``block`` (K,), from Jy = d pixel / d y (K, 2, 3) and their rotations Rk (K, 3, 3)."""
+        na = self.layout.na
+        Xk = Xp[block]
         if self.layout.similarity:  # Y3 = L X3 + t w with L = s Q: a rotation, a translation, log s
-            LX = Xp[:, :3] @ Aff[:3, :3].T
-            dY = np.zeros((n_g, 3, na))
+            LX = Xk[:, :3] @ Aff[:3, :3].T
+            dY = np.zeros((len(Xk), 3, na))
             dY[:, :, :3] = -skew(LX)
-            dY[:, :, 3:6] = Xp[:, 3][:, None, None] * np.eye(3)
+            dY[:, :, 3:6] = Xk[:, 3][:, None, None] * np.eye(3)
             if na == 7:
                 dY[:, :, 6] = LX
-            return Jy @ np.einsum("sij,njk->snik", R, dY)
+            return Jy @ (Rk @ dY)
         # y = R (A X)[:3] + ...: d y / d A[r, c] = R[:, r] X_c, so the column (r, c) is (Jy R)[:, r] X_c
-        return ((Jy @ R[:, None])[..., :, None] * Xp[None, :, None, None, :]).reshape(M, n_g, 2, 12)
+        return ((Jy @ Rk)[..., :, None] * Xk[:, None, None, :]).reshape(len(Xk), 2, 12)
 
     def update(self, theta, X, dtheta, dX):
         L = self.layout

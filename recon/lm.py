@@ -1,13 +1,16 @@
 """Levenberg–Marquardt for bundle adjustment, with the Schur complement on point blocks.
 
 Every observation depends on a few *global* parameters (a camera, the shared intrinsics, the
-affine map between the two objects) and on one *point block*. Observations are laid out densely
-as (S, N, 2): S *slots* (a view, or a view seen through the affine map A) by N point blocks, with
-a mask for the missing ones. The normal equations are reduced to the global parameters by the
-Schur complement (H&Z §A6.3), so the cost of an iteration is linear in the number of points and
-the solve is a dense system of at most a few hundred unknowns. The models (the projective and
-metric adjustments, the gold-standard 3-D homography) are :class:`BundleProblem` s built
-elsewhere.
+affine map between the two objects) and on one *point block*. A group of observations is laid
+out either densely as (S, N, 2): S *slots* (a view, or a view seen through the affine map A) by
+N point blocks, with a mask for the missing ones (the cheaper layout when most points are seen
+in most slots); or by observation as (K, 2), with each observation's slot and point block
+(photos, where a point is seen in a few of many views: the dense layout would spend most of its
+work on unseen entries). The normal equations are reduced to the global parameters by the
+Schur complement (H&Z §A6.3), so the cost of an iteration is linear in the number of
+observations and the solve is a dense system of at most a few hundred unknowns. The models
+(the projective and metric adjustments, the gold-standard 3-D homography) are
+:class:`BundleProblem` s built elsewhere.
 """
 
 from __future__ import annotations
@@ -59,9 +62,10 @@ class BundleProblem:
     """A bundle-adjustment cost in the form :func:`schur_levenberg_marquardt` minimises.
 
     Every observation depends on a few global parameters and on one *point block*; the
-    observations come in groups of slots (views, or views through a map), group g's arrays
-    covering the first N_g point blocks only (points seen in few slots first: a slot need not
-    carry the points it never sees).
+    observations come in groups of slots (views, or views through a map). A dense group's arrays
+    cover the first N_g point blocks only (points seen in few slots first: a slot need not carry
+    the points it never sees); a group by observation lists its K_g observations, each with its
+    slot and point block (``observations``).
 
     Attributes
     ----------
@@ -70,7 +74,7 @@ class BundleProblem:
         residuals r (S_g, N_g, 2), global Jacobians A (S_g, N_g, 2, q_g) in each slot's
         *local* column order, point Jacobians B (S_g, N_g, 2, d) and mask (S_g, N_g) bool,
         with r = 0 and A, B finite outside the mask. With ``jacobians=False`` A and B may be
-        None.
+        None. A group by observation has (K_g, ...) where a dense one has (S_g, N_g, ...).
     update : callable
         ``update(theta, points, dtheta (p,), dpoints (N, d)) -> (theta, points)``: the local
         parametrisation (a retraction: cameras and points move on their manifolds).
@@ -85,10 +89,13 @@ class BundleProblem:
         Number of global parameters p.
     point_dim : int
         Local parameters d of a point block.
-    whitening : list of (S_g, N_g, 2, 2) arrays, optional
+    whitening : list of (S_g, N_g, 2, 2) or (K_g, 2, 2) arrays, optional
         L per observation with Lᵀ L its information relative to a nominal observation (the
         identity): residuals and Jacobians are multiplied by it, so the cost and a Huber
         threshold are in nominal units.
+    observations : list, optional
+        Per group, None for a dense one, or (slot (K_g,), point (K_g,)) int arrays of a group
+        by observation, sorted by slot, a point block at most once in a slot.
     """
 
     evaluate: Callable
@@ -99,6 +106,17 @@ class BundleProblem:
     num_params: int
     point_dim: int
     whitening: list | None = None
+    observations: list | None = None
+
+    def group_observations(self, g: int, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Slot, point block and position in the group's flattened arrays (each (K,)) of group
+        g's observations where ``mask`` (its (S_g, N_g) or (K_g,) mask) is set."""
+        if self.observations is None or self.observations[g] is None:
+            s_idx, k_idx = np.nonzero(mask)
+            return s_idx, k_idx, s_idx * mask.shape[1] + k_idx
+        slot, point = self.observations[g]
+        at = np.flatnonzero(mask)
+        return slot[at], point[at], at
 
     def groups(self, theta, points, jacobians: bool) -> list:
         """``evaluate`` with each group's residuals and Jacobians whitened."""
@@ -108,7 +126,8 @@ class BundleProblem:
         return [_whiten(g, L, jacobians) for g, L in zip(groups, self.whitening)]
 
     def residuals(self, theta, points) -> np.ndarray:
-        """All (whitened) residuals as one vector (R,), R = Σ_g 2 S_g N_g; 0 where unseen."""
+        """All (whitened) residuals as one vector (R,), R = Σ_g 2 S_g N_g (dense groups) or
+        2 K_g (by observation); 0 where unseen."""
         return np.concatenate([g[0].reshape(-1) for g in self.groups(theta, points, False)])
 
     def residuals_of_step(self, x: np.ndarray) -> np.ndarray:
@@ -123,11 +142,10 @@ class BundleProblem:
         residual depends on its slot's global parameters and on its point block."""
         p, d = self.num_params, self.point_dim
         rows, cols, offset = [], [], 0
-        for (_, _, _, mask), si in zip(self.groups(self.theta, self.points, False), self.slot_index):
-            S, n = mask.shape
-            s_idx, k_idx = np.nonzero(mask)
-            first = offset + 2 * (s_idx * n + k_idx)  # each observation's u row; v is the next
-            for s in range(S):
+        for g, ((_, _, _, mask), si) in enumerate(zip(self.groups(self.theta, self.points, False), self.slot_index)):
+            s_idx, k_idx, at = self.group_observations(g, mask)
+            first = offset + 2 * at  # each observation's u row; v is the next
+            for s in range(len(si)):
                 own = si[s][si[s] >= 0]
                 r = (first[s_idx == s][:, None] + np.arange(2)).reshape(-1)
                 rows.append(np.repeat(r, len(own)))
@@ -136,7 +154,7 @@ class BundleProblem:
             for c in range(2):
                 rows.append(np.repeat(first + c, d))
                 cols.append(point_cols.reshape(-1))
-            offset += 2 * S * n
+            offset += 2 * mask.size
         rows, cols = np.concatenate(rows), np.concatenate(cols)
         return csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(offset, p + d * len(self.points)))
 
@@ -266,9 +284,9 @@ def _robust_weights(groups: list, huber: float | None) -> tuple[list, float]:
 
 def _whiten(group: tuple, L: np.ndarray, jac: bool) -> tuple:
     """(r, A, B, mask) with each observation's residual (2,) and Jacobian rows multiplied by L
-    (S, N, 2, 2)."""
+    (S, N, 2, 2), or (K, 2, 2) by observation."""
     r, A, B, mask = group
-    r = np.einsum("snij,snj->sni", L, r)
+    r = np.einsum("...ij,...j->...i", L, r)
     if jac:
         A = L @ A
         B = L @ B
@@ -292,27 +310,36 @@ class _Normal(NamedTuple):
 class _Layout:
     """Where each group's local Jacobian columns go among the p global parameters: ``idxs``
     the slot indices with p (a dummy column, dropped) for none, ``blocks`` their contiguous
-    runs grouped by block type (:func:`_column_blocks`)."""
+    runs grouped by block type (:func:`_column_blocks`); ``by_obs`` per group None (dense) or
+    its :class:`_Observations`."""
 
     p: int
     num_points: int
     idxs: list
     blocks: list
+    by_obs: list
 
     @classmethod
     def of(cls, problem: BundleProblem) -> _Layout:
-        p = problem.num_params
-        return cls(p, len(problem.points), [np.where(si < 0, p, si) for si in problem.slot_index],
-                   [_column_blocks(_contiguous_runs(si)) for si in problem.slot_index])
+        p, N = problem.num_params, len(problem.points)
+        listed = problem.observations or [None] * len(problem.slot_index)
+        return cls(p, N, [np.where(si < 0, p, si) for si in problem.slot_index],
+                   [_column_blocks(_contiguous_runs(si)) for si in problem.slot_index],
+                   [None if o is None else _Observations.of(*o, len(si), N) for o, si in zip(listed, problem.slot_index)])
 
     def normal_equations(self, groups: list, weights: list) -> _Normal:
-        """The groups' normal equations summed; group g's blocks are the first N_g points."""
+        """The groups' normal equations summed; a dense group's blocks are the first N_g
+        points."""
         p, N, d = self.p, self.num_points, groups[0][2].shape[-1]
         Ug, gag = np.zeros((p, p)), np.zeros(p)
         V, gb, Wt = np.zeros((N, d, d)), np.zeros((N, d)), np.zeros((N, p, d))
-        for (r_, A_, B_, _), w_, idx, blocks in zip(groups, weights, self.idxs, self.blocks):
-            n = B_.shape[1]
-            U1, g1, V1, gb1 = _normal_equations(r_, A_, B_, w_, idx, blocks, Wt[:n])
+        for (r_, A_, B_, _), w_, idx, blocks, obs in zip(groups, weights, self.idxs, self.blocks, self.by_obs):
+            if obs is not None:
+                U1, g1, V1, gb1 = _listed_normal_equations(r_, A_, B_, w_, idx, blocks, obs, Wt)
+                n = N
+            else:
+                n = B_.shape[1]
+                U1, g1, V1, gb1 = _normal_equations(r_, A_, B_, w_, idx, blocks, Wt[:n])
             Ug += U1
             gag += g1
             V[:n] += V1
@@ -419,11 +446,14 @@ def _point_gradients(groups: list, weights: list, layout: _Layout) -> np.ndarray
     summed over that point's observations: (N, p)."""
     p = layout.p
     out = np.zeros((layout.num_points, p + 1))
-    for (r, A, _, _), w, idx in zip(groups, weights, layout.idxs):
-        n = r.shape[1]
-        local = np.einsum("snic,sni->snc", A, r * w[..., None])  # (S, n, q)
+    for (r, A, _, _), w, idx, obs in zip(groups, weights, layout.idxs, layout.by_obs):
+        local = np.einsum("...ic,...i->...c", A, r * w[..., None])  # (S, n, q) or (K, q)
         for s in range(len(idx)):  # a slot's columns are distinct, but for the dummy one (dropped)
-            out[:n, idx[s]] += local[s]
+            if obs is None:
+                out[: r.shape[1], idx[s]] += local[s]
+            else:  # a point block at most once in a slot
+                a, b = obs.starts[s], obs.starts[s + 1]
+                out[obs.point[a:b, None], idx[s][None]] += local[a:b]
     return out[:, :p]
 
 
@@ -488,6 +518,61 @@ def _normal_equations(r, A, B, w, idx, blocks, W_out):
     for slots, local, glob, length in blocks:
         part = W[slots, :, local : local + length]
         W_out[:, glob : glob + length] += part[0] if len(part) == 1 else part.sum(axis=0)
+    p = W_out.shape[1]
+    Ug = np.zeros((p + 1, p + 1))
+    np.add.at(Ug, (idx[:, :, None], idx[:, None, :]), U)
+    gag = np.zeros(p + 1)
+    np.add.at(gag, idx, ga)
+    return Ug[:p, :p], gag[:p], V, gb
+
+
+@dataclass(frozen=True)
+class _Observations:
+    """A group laid out by observation: ``slot`` and ``point`` (K,) of each (sorted by slot),
+    ``starts`` (S + 1,) where each slot's run begins, and ``to_points`` (N, K), the sparse sum
+    of each point block's observations."""
+
+    slot: np.ndarray
+    point: np.ndarray
+    starts: np.ndarray
+    to_points: csr_matrix
+
+    @classmethod
+    def of(cls, slot: np.ndarray, point: np.ndarray, num_slots: int, num_points: int) -> _Observations:
+        slot, point = np.asarray(slot, np.intp), np.asarray(point, np.intp)
+        if np.any(np.diff(slot) < 0):
+            raise ValueError("observations must be sorted by slot")
+        K = len(slot)
+        starts = np.searchsorted(slot, np.arange(num_slots + 1))
+        to_points = csr_matrix((np.ones(K), (point, np.arange(K))), shape=(num_points, K))
+        return cls(slot, point, starts, to_points)
+
+
+def _listed_normal_equations(r, A, B, w, idx, blocks, obs: _Observations, W_out):
+    """:func:`_normal_equations` of a group by observation: r (K, 2), A (K, 2, q), B (K, 2, d),
+    IRLS weights w (K,), laid out by ``obs``. Returns Ug (p, p), gag (p,) and V (N, d, d), gb
+    (N, d) over all N point blocks; the coupling is added into ``W_out`` (N, p, d)."""
+    q, d = A.shape[-1], B.shape[-1]
+    S, N = len(idx), W_out.shape[0]
+    sw = np.sqrt(w)[:, None]
+    rw = r * sw
+    Aw = A * sw[..., None]
+    Bw = B * sw[..., None]
+    Bt = np.swapaxes(Bw, 1, 2)
+    V = (obs.to_points @ (Bt @ Bw).reshape(-1, d * d)).reshape(N, d, d)
+    gb = obs.to_points @ (Bt @ rw[..., None])[..., 0]  # (N, d)
+    W = np.swapaxes(Aw, 1, 2) @ Bw  # (K, q, d)
+    U, ga = np.zeros((S, q, q)), np.zeros((S, q))
+    for s in range(S):  # each slot's observations are one run: BLAS on (2 K_s, q)
+        a, b = obs.starts[s], obs.starts[s + 1]
+        Af = Aw[a:b].reshape(-1, q)
+        U[s] = Af.T @ Af
+        ga[s] = Af.T @ rw[a:b].reshape(-1)
+    # a slot sees a point block at most once, so a fancy-indexed add does not lose repeats
+    for slots, local, glob, length in blocks:
+        for s in range(slots.start, slots.stop):
+            a, b = obs.starts[s], obs.starts[s + 1]
+            W_out[obs.point[a:b], glob : glob + length] += W[a:b, local : local + length]
     p = W_out.shape[1]
     Ug = np.zeros((p + 1, p + 1))
     np.add.at(Ug, (idx[:, :, None], idx[:, None, :]), U)

@@ -8,6 +8,8 @@ the metric adjustment, the same K. The metric model's analytic Jacobians, which 
 alone uses, are checked against central differences of those residuals for every model.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.optimize import least_squares
@@ -21,6 +23,7 @@ from recon.bundle import (
     projective_problem,
 )
 from recon.linalg import normalizing_transform_2d, project, unit_rows
+from recon.lm import schur_levenberg_marquardt
 from recon.simulate import random_scene
 
 from .conftest import noisy
@@ -110,21 +113,91 @@ def test_metric_adjustment_reaches_the_oracle_minimum(missing, scenario, options
         assert abs(out.radial - ref.radial) < K1_TOL_STD * std_k1
 
 
+def _as_listed(mask, A, B, d):
+    """A dense group's (S, n) cells as a list: slot, point (S n,), A (S n, 2, q), B (S n, 2, d)
+    and mask (S n,)."""
+    S, n = mask.shape
+    return (np.repeat(np.arange(S), n), np.tile(np.arange(n), S), A.reshape(S * n, 2, -1), B.reshape(S * n, 2, d),
+            mask.reshape(-1))
+
+
 def _assembled_jacobian(problem):
     """The Jacobian (R, p + N d) of :meth:`residuals_of_step` at 0 as the solver sees it: each
-    group's global columns A scattered by its slot index, its point columns B."""
+    group's global columns A scattered by its slot index, its point columns B, row by row in
+    the order of the residuals (a dense group's cells, or a listed group's observations)."""
     p, N, d = problem.num_params, len(problem.points), problem.point_dim
+    listed = problem.observations or [None] * len(problem.slot_index)
     blocks = []
-    for (_, A, B, mask), si in zip(problem.groups(problem.theta, problem.points, True), problem.slot_index):
-        S, n = mask.shape
-        J = np.zeros((S, n, 2, p + N * d))
-        for s in range(S):
+    for (_, A, B, mask), si, obs in zip(problem.groups(problem.theta, problem.points, True), problem.slot_index,
+                                        listed):
+        if obs is None:
+            slot, point, A, B, mask = _as_listed(mask, A, B, d)
+        else:
+            slot, point = obs
+        J = np.zeros((len(slot), 2, p + N * d))
+        for k, (s, n) in enumerate(zip(slot, point)):
             own = si[s] >= 0
-            J[s][..., si[s][own]] += A[s][..., own]
-        for k in range(n):
-            J[:, k, :, p + d * k : p + d * (k + 1)] = B[:, k]
-        blocks.append(np.where(mask[..., None, None], J, 0.0).reshape(2 * S * n, -1))
+            J[k][:, si[s][own]] += A[k][:, own]
+            J[k][:, p + d * n : p + d * (n + 1)] = B[k]
+        blocks.append(np.where(mask[:, None, None], J, 0.0).reshape(2 * len(slot), -1))
     return np.concatenate(blocks)
+
+
+def _dense_copy(problem):
+    """The same cost with every listed group laid out densely, (M, N, ...) with a mask: the
+    solver's two layouts must give the same steps."""
+    N = len(problem.points)
+
+    def dense(g, group, obs):
+        r, A, B, ok = group
+        slot, point = obs
+        S = len(problem.slot_index[g])
+        out = [np.zeros((S, N) + x.shape[1:]) if x is not None else None for x in (r, A, B)]
+        mask = np.zeros((S, N), bool)
+        mask[slot, point] = ok
+        for o, x in zip(out, (r, A, B)):
+            if x is not None:
+                o[slot, point] = x
+        return (*out, mask)
+
+    def evaluate(theta, X, jac):
+        groups = problem.evaluate(theta, X, jac)
+        return [dense(g, grp, obs) for g, (grp, obs) in enumerate(zip(groups, problem.observations))]
+
+    whitening = None
+    if problem.whitening is not None:
+        whitening = []
+        for g, (L, (slot, point)) in enumerate(zip(problem.whitening, problem.observations)):
+            Ld = np.broadcast_to(np.eye(2), (len(problem.slot_index[g]), N, 2, 2)).copy()
+            Ld[slot, point] = L
+            whitening.append(Ld)
+    return dataclasses.replace(problem, evaluate=evaluate, observations=None, whitening=whitening)
+
+
+def test_listed_and_dense_layouts_take_the_same_steps():
+    """The metric adjustment lays its observations out by observation; the same problem laid out
+    densely must reach the same parameters, cost and covariances (to rounding: 1e-9 relative),
+    with whitening and Huber weights, and points seen in some views only."""
+    scene, obs = _scene(0.3, seed=4, scenario="similar")
+    K0 = scene.K + np.array([[8.0, 1.0, -6.0], [0.0, -5.0, 4.0], [0.0, 0.0, 0.0]])
+    model = MetricModel(K=K0, radial=0.0, rotations=scene.rotations, translations=scene.translations,
+                        affine=scene.affine, points=unit_rows(scene.points))
+    rng = np.random.default_rng(4)
+    cov = np.einsum("mnij,mnkj->mnik", *2 * [rng.normal(0.0, 0.6, obs.shape[:2] + (2, 2))]) + 0.2 * np.eye(2)
+    problem = metric_problem(model, obs, pairs=scene.correspondences, observation_covariance=cov,
+                             options=MetricOptions("zero_skew", True, "similarity")).problem
+    assert problem.observations is not None and all(o is not None for o in problem.observations)
+    listed = schur_levenberg_marquardt(problem, huber=1.0, covariance=True)
+    dense = schur_levenberg_marquardt(_dense_copy(problem), huber=1.0, covariance=True)
+    assert listed.iterations == dense.iterations
+    assert listed.cost == pytest.approx(dense.cost, rel=1e-9)
+    assert listed.cost < 0.5 * listed.initial_cost
+    np.testing.assert_allclose(listed.theta[0], dense.theta[0], rtol=1e-9)
+    # the residuals are gauge-free (the metric frame's scale is not: rounding moves it by 1e-9)
+    np.testing.assert_allclose(problem.residuals(listed.theta, listed.points),
+                               problem.residuals(dense.theta, dense.points), rtol=0, atol=1e-7)
+    for a, b in ((listed.covariance, dense.covariance), (listed.robust_covariance, dense.robust_covariance)):
+        np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-9 * np.abs(b).max())
 
 
 @pytest.mark.parametrize("intrinsics", ["general", "zero_skew", "square_pixels"])
