@@ -56,7 +56,7 @@ def test_a_mirrored_face_is_found_by_its_reflected_homography():
     da = rng.normal(size=(100, 128)).astype(np.float32)
     db = da + 0.01 * rng.normal(size=(100, 128)).astype(np.float32)
     votes, groups = {}, []
-    _vote_face_matches(xa, da, np.arange(100), xb, db, 1000 + np.arange(100), votes, groups, ratio=0.9,
+    _vote_face_matches([(xa, da, np.arange(100), xb, db, 1000 + np.arange(100))], votes, groups, ratio=0.9,
                        threshold=4.0, min_matches=8, max_faces=2, mirrored=True)
     right = sum((k, 1000 + k) in votes for k in range(60))
     wrong = sum((k, 1000 + k) in votes for k in range(60, 100))

@@ -27,6 +27,7 @@ from .colmap_db import Features
 from .descriptors import mutual_ratio_matches
 from .labels import Labels
 from .pairs import inside
+from .parallel import thread_map
 
 __all__ = ["with_object_matches"]
 
@@ -39,7 +40,8 @@ MIN_SCENE_MATCHES = 30
 
 
 def with_object_matches(features: Features, labels: Labels, *, ratio: float = RATIO,
-                        epipolar_px: float = EPIPOLAR_PX, min_scene_matches: int = MIN_SCENE_MATCHES) -> Features:
+                        epipolar_px: float = EPIPOLAR_PX, min_scene_matches: int = MIN_SCENE_MATCHES,
+                        workers: int | None = None) -> Features:
     """``features`` with matches added inside each object's polygon, view pair by view pair.
 
     For every view pair (i, j) with ``min_scene_matches`` verified matches (those of the scene:
@@ -52,23 +54,26 @@ def with_object_matches(features: Features, labels: Labels, *, ratio: float = RA
     Returns
     -------
     Features with ``matches`` {(i, j): (L', 2)}, L' ≥ L, the added matches after the verified ones.
+    The view pairs are matched on ``workers`` threads (default one per core), each independent
+    of the others.
     """
-    out = {}
-    for (i, j), mt in features.matches.items():
-        out[(i, j)] = mt
+    def pair(item):
+        (i, j), mt = item
         if len(mt) < min_scene_matches:
-            continue
+            return mt
         xi, xj = features.keypoints[i], features.keypoints[j]
         F, _ = cv2.findFundamentalMat(xi[mt[:, 0]].astype(np.float64), xj[mt[:, 1]].astype(np.float64),
                                       cv2.USAC_MAGSAC, 1.0, 0.9999, 10000)
         if F is None or F.shape != (3, 3):
-            continue
+            return mt
         added = [_object_matches(features, labels, i, j, g, ratio) for g in ("A", "B")]
         new = np.vstack(added)
         new = new[sampson_distance(F, xi[new[:, 0]], xj[new[:, 1]]) < epipolar_px]
         new = new[~np.isin(new[:, 0], mt[:, 0]) & ~np.isin(new[:, 1], mt[:, 1])]
-        out[(i, j)] = np.vstack([mt, new]).astype(mt.dtype)
-    return replace(features, matches=out)
+        return np.vstack([mt, new]).astype(mt.dtype)
+
+    items = list(features.matches.items())
+    return replace(features, matches={key: mt for (key, _), mt in zip(items, thread_map(pair, items, workers))})
 
 
 def _object_matches(features: Features, labels: Labels, i: int, j: int, group: str, ratio: float) -> np.ndarray:

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import logging
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 import cv2
@@ -14,6 +12,7 @@ from ..errors import ReconError
 from .colmap_db import Features
 from .descriptors import ratio_matches
 from .labels import Labels
+from .parallel import thread_map
 from .symmetry import symmetry_votes
 from .tracks import Tracks
 
@@ -113,17 +112,10 @@ def correspondences_from_polygons(
     # most alike from different viewpoints). Matches are kept when they fit one of a few
     # homographies: a face of A and the same face of B are planes related by a homography in
     # any two images, which lets a loose ratio test keep recall without losing precision.
-    for (i, ga), ka in region.items():
-        if ga != "A" or len(ka) < min_face_matches:
-            continue
-        da = features.descriptors[i][ka].astype(np.float32)
-        for (j, gb), kb in region.items():
-            if gb != "B" or len(kb) < min_face_matches:
-                continue
-            _vote_face_matches(features.keypoints[i][ka], da, track_of[i][ka], features.keypoints[j][kb],
-                               features.descriptors[j][kb].astype(np.float32), track_of[j][kb], votes, groups,
-                               ratio=ratio, threshold=face_threshold, min_matches=min_face_matches,
-                               max_faces=max_faces, usable=usable)
+    side = {key: (features.keypoints[key[0]][k], features.descriptors[key[0]][k].astype(np.float32),
+                  track_of[key[0]][k]) for key, k in region.items() if len(k) >= min_face_matches}
+    _vote_face_matches(_a_against_b(side), votes, groups, ratio=ratio, threshold=face_threshold,
+                       min_matches=min_face_matches, max_faces=max_faces, usable=usable)
     for i, ka, j, kb in cross_matches:
         _add_votes(track_of[i][ka], track_of[j][kb], votes, usable)
     return AffinePairs(_one_to_one(votes), distinct_groups(groups))
@@ -198,6 +190,12 @@ def _face_matches(xa: np.ndarray, xb: np.ndarray, threshold: float, min_matches:
         left = left[~inl]
 
 
+def _a_against_b(regions: dict) -> list:
+    """Jobs of :func:`_vote_face_matches`: A of every view against B of every view, (xa, da, ta,
+    xb, db, tb) from ``regions`` {(view, "A"|"B"): (xy, descriptors, tracks)}, in its order."""
+    return [(*ra, *rb) for (_, ga), ra in regions.items() if ga == "A" for (_, gb), rb in regions.items() if gb == "B"]
+
+
 def _add_votes(ta: np.ndarray, tb: np.ndarray, votes: dict, usable: np.ndarray | None = None) -> None:
     """One vote in ``votes`` {(i, j): count} per match between tracks ta[k] and tb[k] (-1: none),
     two different tracks both ``usable`` (N,) bool (default all)."""
@@ -206,30 +204,39 @@ def _add_votes(ta: np.ndarray, tb: np.ndarray, votes: dict, usable: np.ndarray |
             votes[(int(u), int(v))] = votes.get((int(u), int(v)), 0) + 1
 
 
-def _vote_face_matches(xa, da, ta, xb, db, tb, votes: dict, groups: list, *, ratio: float, threshold: float,
-                       min_matches: int, max_faces: int, usable: np.ndarray | None = None,
-                       mirrored: bool = False) -> None:
-    """Descriptors da (K, D) at pixels xa (K, 2) of tracks ta (K,) matched against B's (ratio
-    test ``ratio``); the matches on one of up to ``max_faces`` homographies (``threshold`` px,
-    ``min_matches`` each) vote for their pairs of tracks (:func:`_add_votes`), and each face's
-    tracks on either side join ``groups``.
+def _vote_face_matches(jobs: list, votes: dict, groups: list, *, ratio: float, threshold: float, min_matches: int,
+                       max_faces: int, usable: np.ndarray | None = None, mirrored: bool = False,
+                       workers: int | None = None) -> None:
+    """Each job (xa, da, ta, xb, db, tb): descriptors da (K, D) at pixels xa (K, 2) of tracks ta
+    (K,) matched against B's (ratio test ``ratio``); the matches on one of up to ``max_faces``
+    homographies (``threshold`` px, ``min_matches`` each) vote for their pairs of tracks
+    (:func:`_add_votes`), and each face's tracks on either side join ``groups``. The jobs are
+    matched and fitted on ``workers`` threads (:func:`~recon.photos.parallel.thread_map`) and
+    vote in their order, so the votes and their ties (:func:`_one_to_one`) are those of one
+    thread.
 
     ``mirrored``: B is a mirror image of A, so a face's homography from A's pixels to B's
     reverses orientation. OpenCV's USAC rejects every minimal sample whose orientation flips
     (its homography degeneracy test), so it would find no face at all: the homography is fitted
     to B's pixels reflected (x -> -x), which is a homography that keeps orientation and has the
     same transfer errors (a reflection is an isometry)."""
-    qa, qb = ratio_matches(da, db, ratio)
-    if len(qa) < min_matches:
-        return
-    yb = xb[qb] * np.array([-1.0, 1.0]) if mirrored else xb[qb]
-    for face in _face_matches(xa[qa], yb, threshold, min_matches, max_faces):
-        ua, ub = ta[qa[face]], tb[qb[face]]
-        for side in (ua, ub):
-            t = np.unique(side[side >= 0])
-            if len(t) >= min_matches:
-                groups.append(t)
-        _add_votes(ua, ub, votes, usable)
+    def faces(job) -> list:
+        xa, da, _, xb, db, _ = job
+        qa, qb = ratio_matches(da, db, ratio)
+        if len(qa) < min_matches:
+            return []
+        yb = xb[qb] * np.array([-1.0, 1.0]) if mirrored else xb[qb]
+        return [(qa[f], qb[f]) for f in _face_matches(xa[qa], yb, threshold, min_matches, max_faces)]
+
+    for job, found in zip(jobs, thread_map(faces, jobs, workers), strict=True):
+        ta, tb = job[2], job[5]
+        for ka, kb in found:
+            ua, ub = ta[ka], tb[kb]
+            for side in (ua, ub):
+                t = np.unique(side[side >= 0])
+                if len(t) >= min_matches:
+                    groups.append(t)
+            _add_votes(ua, ub, votes, usable)
 
 
 def drop_excluded(found: AffinePairs, observations: np.ndarray, names: list, excluded: list,
@@ -401,11 +408,10 @@ def mirrored_regions(images: list, names: list, observations: np.ndarray, labels
                 for g, P in sorted(polys.items())]
 
     regions = {}
-    with ThreadPoolExecutor(workers or os.cpu_count() or 1) as pool:
-        for m, found in enumerate(pool.map(search, range(len(names)))):
-            for g, xy, desc in found:
-                if len(xy) >= min_keypoints:
-                    regions[(m, g)] = (xy, desc, _track_of(observations[m], xy, track_px))
+    for m, found in enumerate(thread_map(search, range(len(names)), workers)):
+        for g, xy, desc in found:
+            if len(xy) >= min_keypoints:
+                regions[(m, g)] = (xy, desc, _track_of(observations[m], xy, track_px))
     return regions
 
 
@@ -508,13 +514,8 @@ def affine_invariant_pairs(images: list, names: list, observations: np.ndarray, 
                                        mirrored=mirrored)
     votes: dict[tuple[int, int], int] = {}
     groups: list[np.ndarray] = []
-    for (_, ga), (xa, da, ta) in regions.items():
-        if ga != "A":
-            continue
-        for (_, gb), (xb, db, tb) in regions.items():
-            if gb == "B":
-                _vote_face_matches(xa, da, ta, xb, db, tb, votes, groups, ratio=ratio, threshold=face_threshold,
-                                   min_matches=min_face_matches, max_faces=max_faces, mirrored=mirrored)
+    _vote_face_matches(_a_against_b(regions), votes, groups, ratio=ratio, threshold=face_threshold,
+                       min_matches=min_face_matches, max_faces=max_faces, mirrored=mirrored)
     return AffinePairs(_one_to_one(votes), distinct_groups(groups))
 
 
@@ -542,14 +543,8 @@ def mirror_pairs(images: list, names: list, tracks: Tracks, labels: Labels, *, r
                                track_px=track_px)
     votes: dict[tuple[int, int], int] = {}
     groups = []
-    for (_, ga), (xa, da, ta) in regions.items():
-        if ga != "A":
-            continue
-        for (_, gb), (xb, db, tb) in regions.items():
-            if gb != "B":
-                continue
-            _vote_face_matches(xa, da, ta, xb, db, tb, votes, groups, ratio=ratio, threshold=face_threshold,
-                               min_matches=min_face_matches, max_faces=max_faces, mirrored=True)
+    _vote_face_matches(_a_against_b(regions), votes, groups, ratio=ratio, threshold=face_threshold,
+                       min_matches=min_face_matches, max_faces=max_faces, mirrored=True)
     diag = {"cross_image_votes": int(sum(votes.values())), "symmetry_votes": 0, "symmetry": {}}
     if symmetric:
         sym, diag["symmetry"] = symmetry_votes(regions, labels, names, rng=rng)

@@ -35,12 +35,12 @@ Observations that are not keypoints (vanishing points, clicked pairs) are left a
 
 from __future__ import annotations
 
-import os
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
+
+from .parallel import chunked_thread_map
 
 #: ECC's stopping rule: 50 iterations or a warp update under 1e-4
 _CRITERIA = (3, 50, 1e-4)  # cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS
@@ -139,7 +139,7 @@ def align_patches(references: list, x_reference: np.ndarray, targets: list, x_ta
             return 0.0, None
 
     todo = np.flatnonzero(inside)
-    for k, (r, w) in zip(todo, _threaded(lambda i: one(todo[i]), len(todo), workers), strict=True):
+    for k, (r, w) in zip(todo, chunked_thread_map(lambda i: one(todo[i]), len(todo), workers), strict=True):
         rho[k] = r
         if w is not None:
             out[k] = w[:, :2] @ (xr[k] - corner[k]) + w[:, 2] + origin[k]
@@ -150,17 +150,6 @@ def _half_size(scale):
     """Patch half-sizes (pixels, int, like ``scale``) for keypoints of ``scale`` (σ of their
     Gaussian, pixels)."""
     return np.clip(np.round(3.0 * np.asarray(scale, float)), 7, 20).astype(int)
-
-
-def _threaded(task, count: int, workers: int | None) -> list:
-    """[task(0), ..., task(count - 1)] on ``workers`` threads (default: one per core), in a few
-    chunks each (OpenCV releases the GIL inside ECC; one future per task would cost more than
-    the task)."""
-    workers = workers or os.cpu_count() or 1
-    chunks = np.array_split(np.arange(count), 4 * workers) if count else []
-    with ThreadPoolExecutor(workers) as pool:
-        parts = pool.map(lambda ks: [task(int(k)) for k in ks], chunks)
-        return [out for part in parts for out in part]
 
 
 def refine_observations(
