@@ -120,8 +120,9 @@ def photo_runs(out_dir: str) -> list[tuple[str, dict]]:
     return rows
 
 
-def _stage_cells(r: dict) -> str:
-    return " | ".join(f"{r['timings'][s]:.2f}" for s in STAGES)
+def _stage_cells(r: dict, sep: str = " | ") -> str:
+    """The stages' seconds of an engine run: table cells of their own, or one cell (``sep`` ", ")."""
+    return sep.join(f"{r['timings'][s]:.2f}" for s in STAGES)
 
 
 def main_table(a) -> list[str]:
@@ -133,7 +134,7 @@ def main_table(a) -> list[str]:
     for label, n, key in (("20k points × 10 views", 20000, "20k"), ("100k points × 10 views", 100000, "100k")):
         r = engine_runs(n, 10, a.repeat)
         rows.append(f"| stratified_reconstruction, {label}, 0.5 px | {r['seconds']:.2f} | {TARGETS[key]} | "
-                    f"{r['peak_mb']:.0f} | {_stage_cells(r)} | {r['K_error_px']:.2f} |")
+                    f"{r['peak_mb']:.0f} | {_stage_cells(r, ', ')} | {r['K_error_px']:.2f} |")
         print(rows[-1], flush=True)
     s = simulate_runs(a.repeat, a.out)
     rows.append(f"| recon simulate (7 noise levels × 100 trials, {os.cpu_count()} cores) | {s['seconds']:.1f} | "
