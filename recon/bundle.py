@@ -29,10 +29,12 @@ def projective_problem(
 ) -> BundleProblem:
     """The cost of :func:`projective_bundle_adjustment` (same arguments) as a
     :class:`BundleProblem`: theta = (cameras (M, 3, 4) of unit norm, λ), points (N, 4) unit;
-    camera 0's 11 local parameters map to none (-1 in the slot index), so it stays fixed."""
+    camera 0's 11 local parameters map to none (-1 in the slot index), so it stays fixed. The
+    observations are laid out by observation (a photo's point is seen in a few of its views)."""
     M = cameras.shape[0]
-    mask = np.all(np.isfinite(observations), axis=-1)
-    obs = np.where(mask[..., None], observations, 0.0)
+    view, point = np.nonzero(np.all(np.isfinite(observations), axis=-1))  # sorted by view
+    obs = observations[view, point]  # (K, 2)
+    starts = np.searchsorted(view, np.arange(M + 1))
     scale = np.linalg.norm(cameras.reshape(M, 12), axis=1)
     cams0 = cameras / scale[:, None, None]
 
@@ -41,27 +43,29 @@ def projective_problem(
         d = obs - radial_center
         d_rho2 = d * (np.sum(d**2, axis=-1, keepdims=True) / radial_scale**2)  # du/dλ
         if undistorted is not None:
-            d_rho2[:, np.asarray(undistorted, bool)] = 0.0
+            d_rho2[np.asarray(undistorted, bool)[point]] = 0.0
 
     def evaluate(theta, X, jac):
         cams, lam = theta
-        x = np.einsum("mij,nj->mni", cams, X)
+        Xk = X[point]
+        x = np.einsum("kij,kj->ki", cams[view], Xk)  # (K, 3)
         target = obs + lam * d_rho2 if use_radial else obs
         with np.errstate(divide="ignore", invalid="ignore"):
-            r = x[..., :2] / x[..., 2:3] - target
-        ok = mask & np.isfinite(r).all(-1)
-        r = np.where(ok[..., None], r, 0.0)
+            r = x[:, :2] / x[:, 2:3] - target
+        ok = np.isfinite(r).all(-1)
+        r = np.where(ok[:, None], r, 0.0)
         if not jac:
             return r, None, None, ok
-        Jp = projection_jacobian(np.where(ok[..., None], x, 1.0))  # (M, N, 2, 3)
+        Jp = projection_jacobian(np.where(ok[:, None], x, 1.0))  # (K, 2, 3)
         Uc = orthogonal_complement(cams.reshape(M, 12)).reshape(M, 3, 4, 11)
-        dx_dc = np.einsum("nc,mrck->mnrk", X, Uc)  # (M, N, 3, 11)
+        dx_dc = np.empty((len(Xk), 3, 11))
+        for m in range(M):  # one product per view on its run of observations
+            dx_dc[starts[m] : starts[m + 1]] = np.tensordot(Xk[starts[m] : starts[m + 1]], Uc[m], axes=([1], [1]))
         A = Jp @ dx_dc
         if use_radial:
-            A = np.concatenate([A, -np.where(ok[..., None], d_rho2, 0.0)[..., None]], axis=-1)
+            A = np.concatenate([A, -np.where(ok[:, None], d_rho2, 0.0)[..., None]], axis=-1)
         Bp = orthogonal_complement(X)  # (N, 4, 3)
-        dx_dX = np.einsum("mrc,ncd->mnrd", cams, Bp)
-        B = Jp @ dx_dX
+        B = Jp @ (cams[view] @ Bp[point])
         return r, A, B, ok
 
     def update(theta, X, dtheta, dX):
@@ -85,7 +89,7 @@ def projective_problem(
         slot_index[:, 11] = p - 1
     return BundleProblem(
         evaluate=lambda theta, X, jac: [evaluate(theta, X, jac)], update=update, theta=(cams0, 0.0),
-        points=unit_rows(points), slot_index=[slot_index], num_params=p, point_dim=3,
+        points=unit_rows(points), slot_index=[slot_index], num_params=p, point_dim=3, observations=[(view, point)],
     )
 
 

@@ -218,3 +218,30 @@ def test_metric_jacobians_are_the_derivatives_of_the_residuals(intrinsics, refin
     scale = np.abs(numeric).max(axis=0)
     assert np.all(scale > 0)
     assert np.all(np.abs(J - numeric).max(axis=0) <= 1e-5 * scale)
+
+
+@pytest.mark.parametrize("radial", [False, True])
+def test_projective_jacobians_are_the_derivatives_of_the_residuals(radial):
+    """The projective adjustment's analytic Jacobians (its cameras on their spheres, λ, the
+    points) against central differences, with 30 % of the observations unseen and, with λ,
+    some columns free of distortion."""
+    scene, obs = _scene(0.3, seed=5)
+    T = normalizing_transform_2d(obs.reshape(-1, 2))
+    obs_n = obs * T[0, 0] + T[:2, 2]
+    kw = {}
+    if radial:
+        undistorted = np.zeros(obs.shape[1], bool)
+        undistorted[::7] = True
+        kw = dict(radial_center=np.array([0.1, -0.05]), radial_scale=1.3, undistorted=undistorted)
+    problem = projective_problem(T @ scene.cameras(), scene.points, obs_n, **kw)
+    x0, h = np.zeros(problem.num_params + 3 * len(problem.points)), 1e-6
+    x0[problem.num_params - 1] = 0.02 if radial else 0.0  # λ away from 0: its column must not vanish
+    numeric = np.stack([(problem.residuals_of_step(x0 + h * e) - problem.residuals_of_step(x0 - h * e)) / (2 * h)
+                        for e in np.eye(len(x0))], axis=1)
+    problem_at = dataclasses.replace(problem, theta=problem.update(problem.theta, problem.points,
+                                                                   x0[:problem.num_params],
+                                                                   np.zeros((len(problem.points), 3)))[0])
+    J = _assembled_jacobian(problem_at)
+    scale = np.abs(numeric).max(axis=0)
+    assert np.all(scale > 0)
+    assert np.all(np.abs(J - numeric).max(axis=0) <= 1e-5 * scale)
