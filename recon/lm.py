@@ -518,12 +518,7 @@ def _normal_equations(r, A, B, w, idx, blocks, W_out):
     for slots, local, glob, length in blocks:
         part = W[slots, :, local : local + length]
         W_out[:, glob : glob + length] += part[0] if len(part) == 1 else part.sum(axis=0)
-    p = W_out.shape[1]
-    Ug = np.zeros((p + 1, p + 1))
-    np.add.at(Ug, (idx[:, :, None], idx[:, None, :]), U)
-    gag = np.zeros(p + 1)
-    np.add.at(gag, idx, ga)
-    return Ug[:p, :p], gag[:p], V, gb
+    return (*_in_global_columns(U, ga, idx, W_out.shape[1]), V, gb)
 
 
 @dataclass(frozen=True)
@@ -573,9 +568,14 @@ def _listed_normal_equations(r, A, B, w, idx, blocks, obs: _Observations, W_out)
         for s in range(slots.start, slots.stop):
             a, b = obs.starts[s], obs.starts[s + 1]
             W_out[obs.point[a:b], glob : glob + length] += W[a:b, local : local + length]
-    p = W_out.shape[1]
+    return (*_in_global_columns(U, ga, idx, W_out.shape[1]), V, gb)
+
+
+def _in_global_columns(U: np.ndarray, ga: np.ndarray, idx: np.ndarray, p: int) -> tuple[np.ndarray, np.ndarray]:
+    """The slots' U (S, q, q) and gradients ga (S, q) summed into the p global parameters, Ug
+    (p, p) and gag (p,); ``idx`` (S, q) each local column's global one (p: none, dropped)."""
     Ug = np.zeros((p + 1, p + 1))
     np.add.at(Ug, (idx[:, :, None], idx[:, None, :]), U)
     gag = np.zeros(p + 1)
     np.add.at(gag, idx, ga)
-    return Ug[:p, :p], gag[:p], V, gb
+    return Ug[:p, :p], gag[:p]
