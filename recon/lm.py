@@ -323,9 +323,9 @@ class _Layout:
     def of(cls, problem: BundleProblem) -> _Layout:
         p, N = problem.num_params, len(problem.points)
         listed = problem.observations or [None] * len(problem.slot_index)
+        by_obs = [None if o is None else _Observations.of(*o, len(si), N) for o, si in zip(listed, problem.slot_index)]
         return cls(p, N, [np.where(si < 0, p, si) for si in problem.slot_index],
-                   [_column_blocks(_contiguous_runs(si)) for si in problem.slot_index],
-                   [None if o is None else _Observations.of(*o, len(si), N) for o, si in zip(listed, problem.slot_index)])
+                   [_column_blocks(_contiguous_runs(si)) for si in problem.slot_index], by_obs)
 
     def normal_equations(self, groups: list, weights: list) -> _Normal:
         """The groups' normal equations summed; a dense group's blocks are the first N_g

@@ -193,7 +193,9 @@ def _face_matches(xa: np.ndarray, xb: np.ndarray, threshold: float, min_matches:
 def _a_against_b(regions: dict) -> list:
     """Jobs of :func:`_vote_face_matches`: A of every view against B of every view, (xa, da, ta,
     xb, db, tb) from ``regions`` {(view, "A"|"B"): (xy, descriptors, tracks)}, in its order."""
-    return [(*ra, *rb) for (_, ga), ra in regions.items() if ga == "A" for (_, gb), rb in regions.items() if gb == "B"]
+    a_sides = [r for (_, g), r in regions.items() if g == "A"]
+    b_sides = [r for (_, g), r in regions.items() if g == "B"]
+    return [(*ra, *rb) for ra in a_sides for rb in b_sides]
 
 
 def _add_votes(ta: np.ndarray, tb: np.ndarray, votes: dict, usable: np.ndarray | None = None) -> None:
