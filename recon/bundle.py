@@ -300,14 +300,13 @@ class _MetricObservations:
         use_affine = len(merged) > 0
         cols = [block_cols] + ([merged[:, 1]] if use_affine else [])
         seen = [np.nonzero(np.all(np.isfinite(observations[:, c]), axis=-1)) for c in cols]  # sorted by view
-        obs = [observations[:, c][s, n] for c, (s, n) in zip(cols, seen)]
+        obs = [observations[s, c[n]] for c, (s, n) in zip(cols, seen)]
         pinhole = [np.zeros((len(o), 1), bool) for o in obs]
         if undistorted is not None:
-            pinhole[0][:, 0] = np.asarray(undistorted, bool)[block_cols][seen[0][1]]
+            pinhole[0][:, 0] = np.asarray(undistorted, bool)[block_cols[seen[0][1]]]
         L = None
-        if observation_covariance is not None:
-            Lobs = whitening_from_covariance(observation_covariance)
-            L = [np.asarray(Lobs[:, c][s, n], float) for c, (s, n) in zip(cols, seen)]
+        if observation_covariance is not None:  # of the seen observations only
+            L = [whitening_from_covariance(observation_covariance[s, c[n]]) for c, (s, n) in zip(cols, seen)]
         return cls([s for s, _ in seen], [n for _, n in seen], obs, pinhole, L, inf[block_cols], len(merged))
 
 

@@ -71,7 +71,9 @@ def extraction_threads(num_images: int, image_size: tuple[int, int], cores: int 
     rounds of n photos at max(n, cores) / cores each, then the rest likewise); ties go to fewer
     threads. ``cores`` and ``available_bytes`` default to this machine's."""
     if cores is None:
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        from .parallel import cores as this_machines_cores
+
+        cores = this_machines_cores()
     if available_bytes is None:
         available_bytes = _available_memory()
     per_thread = sift_bytes_per_thread(image_size)
