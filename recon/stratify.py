@@ -104,6 +104,7 @@ def stratified_reconstruction(
     reject_outliers: bool = False,
     similarity: bool = False,
     reuse: StratifiedReconstruction | None = None,
+    warm_start: bool = True,
     observation_covariance: np.ndarray | None = None,
     undistorted: np.ndarray | None = None,
     rigid: bool = False,
@@ -136,8 +137,11 @@ def stratified_reconstruction(
         An earlier result on the same observations with the same projective options: its
         projective and quasi-affine strata are taken as they are (the pairs do not enter them),
         and only the affine and metric strata run, on this call's ``correspondences``; the
-        metric adjustment starts from its metric result (``diagnostics["metric"]["started_from"]``),
-        and the WH02 check takes its ``plane_spans`` (the same ``planes``).
+        metric adjustment starts from its metric result (``diagnostics["metric"]["started_from"]``)
+        unless ``warm_start`` is False, and the WH02 check takes its ``plane_spans`` (the same
+        ``planes``). With ``warm_start=False`` and ``rng=reuse.stream_after_projective()`` the
+        result is the one a fresh call with ``reuse``'s seed gives (with this call's intrinsics,
+        pairs and affine options), without the projective stratum's work.
     similarity : bool
         A is known to be a similarity, a reflection or a rigid motion (scenarios similar,
         mirror, moving): RANSAC then drops samples whose Ĥ cannot be one (see
@@ -234,6 +238,7 @@ def stratified_reconstruction(
                 undistorted=undistorted if distortion else None, covariance=obs_cov,
                 progress=tell.adjustment("projective adjustment", proj_scale=True),
             )
+        stream = None if reuse is not None else rng.bit_generator.state  # where the affine draws start
         raw = proj.without_outliers(obs)  # the observed pixels
         obs = proj.undistort(obs)
     with _timed(timings, "quasi_affine", tell):
@@ -258,14 +263,14 @@ def stratified_reconstruction(
                 refine=refine, huber=huber, reject_outliers=reject_outliers,
                 progress=tell.adjustment("metric adjustment"),
             ),
-            proj=proj, warm=None if reuse is None else reuse.metric,
+            proj=proj, warm=reuse.metric if reuse is not None and warm_start else None,
         )
     if refine:
         _refuse_failed_upgrade(metric, proj, aff_diag)
     return StratifiedReconstruction(
         K=metric.K, cameras=metric.cameras, points=metric.points,
         diagnostics=_diagnostics(proj, qa, aff, aff_diag, metric, metric_diag, timings),
-        projective=proj, quasi_affine=qa, affine=aff, metric=metric, plane_spans=spans,
+        projective=proj, quasi_affine=qa, affine=aff, metric=metric, plane_spans=spans, projective_stream=stream,
     )
 
 

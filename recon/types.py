@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import ReconError
 from .linalg import undistort_radial
 
 
@@ -131,7 +132,9 @@ class StratifiedReconstruction:
     metric points (finite ones with last entry 1); diagnostics a JSON-ready dict (see
     :func:`recon.stratified_reconstruction`); plus each stratum's own result, and the planes'
     homography spans of the WH02 check (:func:`recon.homography.plane_spans`, None without
-    planes), which a solve that reuses this one takes as they are.
+    planes), which a solve that reuses this one takes as they are; ``projective_stream`` the
+    state of the random stream (its bit generator's) where the projective stratum left it, None
+    when this solve reused another's strata.
     """
 
     K: np.ndarray
@@ -143,6 +146,18 @@ class StratifiedReconstruction:
     affine: AffineReconstruction
     metric: MetricReconstruction
     plane_spans: list | None = None
+    projective_stream: dict | None = None
+
+    def stream_after_projective(self) -> np.random.Generator:
+        """A random stream at the state this solve's projective stratum left its own in: a solve
+        that reuses this one's strata (``reuse=self, warm_start=False``) with it draws in the
+        affine stratum what a fresh solve with this one's seed draws, so it gives that solve's
+        result (another intrinsics model, say) without computing the strata again."""
+        if self.projective_stream is None:
+            raise ReconError("bad_argument", "This solve reused another's strata: continue from that one's stream.")
+        bits = getattr(np.random, self.projective_stream["bit_generator"])()
+        bits.state = self.projective_stream
+        return np.random.Generator(bits)
 
     def metric_observations(self, observations: np.ndarray) -> np.ndarray:
         """Observations (M, N, 2) as the metric model reprojects them (with

@@ -152,6 +152,29 @@ class TestScenarios:
             stratified_reconstruction(obs[:, :-1], kept, rng=0, reuse=first)
         assert e.value.reason == "bad_shape"
 
+    def test_strata_reused_cold_give_the_fresh_solve_of_another_model(self):
+        # the square-pixel fallback of the photo pipeline: the general solve's strata and the
+        # stream where its projective stratum left it give what a fresh square solve gives
+        scene = random_scene(300, 4, rng=12, scenario="similar")
+        obs = noisy(scene, 0.5, seed=5)
+        kw = dict(huber=2.0, reject_outliers=True, max_outlier_fraction=0.05, similarity=True)
+        general = _run(scene, obs, **kw)
+        fresh = _run(scene, obs, intrinsics="square_pixels", **kw)
+        again = stratified_reconstruction(obs, scene.correspondences, at_infinity=scene.at_infinity,
+                                          intrinsics="square_pixels", rng=general.stream_after_projective(),
+                                          reuse=general, warm_start=False, **kw)
+        assert again.projective is general.projective and again.projective_stream is None
+        assert again.diagnostics["metric"]["started_from"] == "linear"
+        np.testing.assert_array_equal(again.affine.inliers, fresh.affine.inliers)
+        np.testing.assert_allclose(again.K, fresh.K, rtol=1e-12)
+        np.testing.assert_allclose(again.points, fresh.points, rtol=1e-9, atol=1e-12)
+        # the stream matters: reused strata from the call's own seed draw other samples
+        assert not np.array_equal(general.stream_after_projective().integers(1 << 62, size=4),
+                                  np.random.default_rng(0).integers(1 << 62, size=4))
+        with pytest.raises(ReconError) as e:
+            again.stream_after_projective()
+        assert e.value.reason == "bad_argument"
+
     def test_intrinsics_std_follows_the_model(self):
         scene = random_scene(200, 2, rng=4, K=np.array([[1000.0, 0, 512], [0, 1000, 384], [0, 0, 1]]),
                              scenario="similar")

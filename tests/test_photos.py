@@ -551,6 +551,26 @@ def test_a_general_k_unlike_a_camera_is_solved_again_with_square_pixels_unless_c
     assert model == "general" and res.K is skewed and hint and not extra["intrinsics_fallback"]["used"]
 
 
+def test_the_square_pixel_solve_takes_the_general_solve_s_strata_and_gives_its_own_result():
+    """The models' solvers of one scene share each random stream's strata: the square-pixel
+    solve after the general one computes no projective stratum and gives what it gives alone."""
+    from recon.photos.solve import EngineInputs, _solver
+    from recon.simulate import random_scene
+
+    scene = random_scene(300, 4, rng=21, scenario="similar", K=np.array([[1500.0, 0, 800], [0, 1500, 600], [0, 0, 1]]))
+    obs = scene.observations + np.random.default_rng(2).normal(0.0, 0.5, scene.observations.shape)
+    inp = EngineInputs(obs, scene.correspondences, 0, None, scene.at_infinity, None)
+    strata = {}
+    general = _solver(inp, [], "similar", (1600, 1200), "general", None, strata)(inp.pairs, 0)
+    assert list(strata) == [0] and strata[0] is general
+    square = _solver(inp, [], "similar", (1600, 1200), "square_pixels", None, strata)(inp.pairs, 0)
+    alone = _solver(inp, [], "similar", (1600, 1200), "square_pixels", None)(inp.pairs, 0)
+    assert square.projective is general.projective and alone.projective is not general.projective
+    np.testing.assert_allclose(square.K, alone.K, rtol=1e-12)
+    np.testing.assert_array_equal(square.affine.inliers, alone.affine.inliers)
+    assert square.K[0, 1] == 0.0 and square.K[0, 0] == square.K[1, 1]
+
+
 def test_intrinsics_hint_only_for_a_general_k_unlike_a_camera():
     from recon.photos.solve import intrinsics_hint
 

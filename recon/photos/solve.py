@@ -90,8 +90,9 @@ def solve_scene(sc: ScenarioInputs, labels, size: tuple, *, intrinsics: str | No
     inp = engine_inputs(sc, labels)
     say(f"reconstruct: {sc.observations.shape[1]} tracks, {len(inp.pairs)} A/B pairs, stratified ...")
     model = intrinsics or ("general" if len(sc.names) >= 3 else "square_pixels")
+    strata = {}  # each random stream's strata, solved once for both models
     res, corr, extra, model, hint = with_square_pixels_fallback(
-        lambda m: _solve_model(inp, sc, labels, size, m, principal_point, accept_implausible), model,
+        lambda m: _solve_model(inp, sc, labels, size, m, principal_point, accept_implausible, strata), model,
         chosen=intrinsics is not None)
     check = _self_check(res, inp.observations, size, labels.scenario)
     extra["self_check"] = check.as_json()
@@ -148,11 +149,11 @@ def with_square_pixels_fallback(solve_model, model: str, *, chosen: bool):
 
 
 def _solve_model(inp: EngineInputs, sc: ScenarioInputs, labels, size: tuple, model: str, principal_point,
-                 accept_implausible: bool):
+                 accept_implausible: bool, strata: dict):
     """One intrinsics model's solve of :func:`solve_scene`: the random streams, the rescue of a
-    result short only of agreeing pairs, and the guided second round. Returns (result, its
-    correspondences (P, 2), diagnostics to add)."""
-    solve = _solver(inp, sc.faces, labels.scenario, size, model, principal_point)
+    result short only of agreeing pairs, and the guided second round; ``strata`` as in
+    :func:`_solver`. Returns (result, its correspondences (P, 2), diagnostics to add)."""
+    solve = _solver(inp, sc.faces, labels.scenario, size, model, principal_point, strata)
     extra = dict(sc.diagnostics)
     guided = labels.scenario in GUIDED_SCENARIOS
     rescued = {}
@@ -241,11 +242,19 @@ def _self_check(res, observations: np.ndarray, size: tuple, scenario: str):
                       min_inliers=len(res.affine.inliers) if scenario == "vanishing" else None)
 
 
-def _solver(inp: EngineInputs, faces: list, scenario: str, size: tuple, model: str, principal_point):
+def _solver(inp: EngineInputs, faces: list, scenario: str, size: tuple, model: str, principal_point,
+            strata: dict | None = None):
     """``solve(pairs, seed=0, reuse=None)``: the engine on ``inp``'s observations with the
     given pairs (P, 2), random stream and strata to reuse, as this scenario needs it; a result
-    that fails the self-check raises :class:`Implausible`."""
+    that fails the self-check raises :class:`Implausible`.
+
+    ``strata`` {seed: the first result of that random stream}, filled here and shared by the
+    solvers of one scene's intrinsics models: the projective and quasi-affine strata do not
+    depend on the model, so a seed solved before continues from that result's strata and
+    stream (:meth:`recon.types.StratifiedReconstruction.stream_after_projective`), which gives
+    what solving it afresh would."""
     vanishing = scenario == "vanishing"
+    strata = {} if strata is None else strata
 
     def solve(pairs, seed=0, reuse=None):
         res = _engine(pairs, seed, reuse)
@@ -260,16 +269,23 @@ def _solver(inp: EngineInputs, faces: list, scenario: str, size: tuple, model: s
         return res
 
     def _engine(pairs, seed, reuse):
-        return stratified_reconstruction(
-            inp.observations, pairs, intrinsics=model, rng=seed, huber=2.0, refine_radial=True, distortion=True,
+        rng, warm = seed, True
+        if reuse is None and seed in strata:  # this stream's strata from the other model's solve
+            reuse, warm = strata[seed], False
+            rng = reuse.stream_after_projective()
+        res = stratified_reconstruction(
+            inp.observations, pairs, intrinsics=model, rng=rng, huber=2.0, refine_radial=True, distortion=True,
             undistorted=inp.undistorted,  # vanishing points of undistorted lines: no lens model on them
             image_size=size, max_outlier_fraction=0.05, reject_outliers=True,
             at_infinity=inp.at_infinity if vanishing else None,
             planes=faces if len(faces) >= 4 else None,  # WH02 check on H_inf (Prop. 5)
             similarity=scenario in SIMILARITY_SCENARIOS, rigid=scenario in RIGID_SCENARIOS,
-            reuse=reuse, observation_covariance=inp.covariance, principal_point=principal_point,
+            reuse=reuse, warm_start=warm, observation_covariance=inp.covariance, principal_point=principal_point,
             progress=_throttled_progress(),
         )
+        if reuse is None:
+            strata[seed] = res
+        return res
 
     return solve
 
