@@ -131,12 +131,11 @@ def fit_symmetry_homology(xa: np.ndarray, xb: np.ndarray, poly_a: np.ndarray, po
     ca_h = np.c_[ca, np.ones(len(ca))]
     best, best_H, needed, it = 0, None, iterations, 0
     while it < min(needed, iterations):
-        # a batch of the next samples, drawn from a copy of the stream: the stream itself is
-        # then advanced by exactly the samples used, so the result is that of one sample at a time
+        # a batch of the next samples; where the search stops inside it, the stream is set back
+        # and advanced by the samples used only, so the result is that of one sample at a time
         state = rng.bit_generator.state
         count = min(BATCH, min(needed, iterations) - it)
         s = np.array([rng.choice(K, 2, replace=False) for _ in range(count)])
-        rng.bit_generator.state = state
         H, ok = harmonic_homologies(xa[s], xb[s])
         ok[ok] = _plausible(H[ok], poly_a, poly_b)
         score = np.zeros(count, int)
@@ -153,8 +152,10 @@ def fit_symmetry_homology(xa: np.ndarray, xb: np.ndarray, poly_a: np.ndarray, po
                 # adaptive stop: the share of seeds that agree, as an inlier ratio of 2-seed samples
                 agree = np.mean(np.linalg.norm(transfer(best_H, xa) - xb, axis=1) < threshold)
                 needed = ransac_iterations(max(agree, 1.0 / K), 2, confidence)
-        for _ in range(used):
-            rng.choice(K, 2, replace=False)
+        if used < count:
+            rng.bit_generator.state = state
+            for _ in range(used):
+                rng.choice(K, 2, replace=False)
     if best_H is None:
         raise ReconError("no_symmetry", "No mirror symmetry maps polygon A onto polygon B in this image.")
     return best_H, best
