@@ -35,6 +35,12 @@ LAMBDA_MAX_DECREASE = 10.0
 #: the stall test's absolute floor (squared nominal pixels, summed over the last k steps): a
 #: cost lower by 0.01 moves the parameters by about 0.1 of their σ
 STALL_ABS = 1e-2
+#: the point-to-parameter coupling W is kept sparse (:class:`_CouplingPattern`) from this many
+#: global parameters (about 30 views) when the dense Schur product's p² per point row is over
+#: ``SPARSE_GAIN`` times the sparse one's (the columns a point touches, squared): BLAS on a
+#: dense (N d, p) W does some 25 multiply-adds in the time scipy.sparse does one
+SPARSE_FROM_PARAMS = 200
+SPARSE_GAIN = 25.0
 
 
 @dataclass(frozen=True)
@@ -297,13 +303,15 @@ class _Normal(NamedTuple):
     """Gauss-Newton normal equations split for the Schur complement: U (p, p), g_a (p,) of the
     global parameters, V (N, d, d), g_b (N, d) of the point blocks, and their coupling W
     (N, d, p) = (∂r/∂point)ᵀ ∂r/∂theta per block. That layout makes W.reshape(N d, p) a view,
-    so the Schur complement is one matrix product with no transposed copy."""
+    so the Schur complement is one matrix product with no transposed copy. With many global
+    parameters and points that each touch a few of them, W is the sparse (N d, p) matrix of the
+    same numbers instead (:class:`_CouplingPattern`)."""
 
     U: np.ndarray
     g_a: np.ndarray
     V: np.ndarray
     g_b: np.ndarray
-    W: np.ndarray
+    W: np.ndarray | csr_matrix
 
 
 @dataclass(frozen=True)
@@ -311,31 +319,43 @@ class _Layout:
     """Where each group's local Jacobian columns go among the p global parameters: ``idxs``
     the slot indices with p (a dummy column, dropped) for none, ``blocks`` their contiguous
     runs grouped by block type (:func:`_column_blocks`); ``by_obs`` per group None (dense) or
-    its :class:`_Observations`."""
+    its :class:`_Observations`; ``pattern`` the sparse coupling's, or None for a dense W."""
 
     p: int
     num_points: int
     idxs: list
     blocks: list
     by_obs: list
+    pattern: _CouplingPattern | None = None
 
     @classmethod
     def of(cls, problem: BundleProblem) -> _Layout:
         p, N = problem.num_params, len(problem.points)
         listed = problem.observations or [None] * len(problem.slot_index)
         by_obs = [None if o is None else _Observations.of(*o, len(si), N) for o, si in zip(listed, problem.slot_index)]
-        return cls(p, N, [np.where(si < 0, p, si) for si in problem.slot_index],
-                   [_column_blocks(_contiguous_runs(si)) for si in problem.slot_index], by_obs)
+        idxs = [np.where(si < 0, p, si) for si in problem.slot_index]
+        pattern = None
+        if p >= SPARSE_FROM_PARAMS and all(o is not None for o in by_obs):
+            pattern = _CouplingPattern.of(by_obs, idxs, N, problem.point_dim, p)
+            if pattern.mean_square_width * SPARSE_GAIN >= p * p:
+                pattern = None  # points that touch most parameters: the dense product is faster
+        return cls(p, N, idxs, [_column_blocks(_contiguous_runs(si)) for si in problem.slot_index], by_obs, pattern)
 
     def normal_equations(self, groups: list, weights: list) -> _Normal:
         """The groups' normal equations summed; a dense group's blocks are the first N_g
         points."""
         p, N, d = self.p, self.num_points, groups[0][2].shape[-1]
         Ug, gag = np.zeros((p, p)), np.zeros(p)
-        V, gb, Wt = np.zeros((N, d, d)), np.zeros((N, d)), np.zeros((N, p, d))
+        V, gb = np.zeros((N, d, d)), np.zeros((N, d))
+        Wt = np.zeros((N, p, d)) if self.pattern is None else None
+        couplings = []
         for (r_, A_, B_, _), w_, idx, blocks, obs in zip(groups, weights, self.idxs, self.blocks, self.by_obs):
             if obs is not None:
-                U1, g1, V1, gb1 = _listed_normal_equations(r_, A_, B_, w_, idx, blocks, obs, Wt)
+                U1, g1, V1, gb1, W1 = _listed_normal_equations(r_, A_, B_, w_, idx, obs, p)
+                if Wt is None:
+                    couplings.append(W1)
+                else:
+                    _scatter_listed(W1, blocks, obs, Wt)
                 n = N
             else:
                 n = B_.shape[1]
@@ -344,6 +364,8 @@ class _Layout:
             gag += g1
             V[:n] += V1
             gb[:n] += gb1
+        if Wt is None:
+            return _Normal(Ug, gag, V, gb, self.pattern.assembled(couplings))
         # assembled as (N, p, d), where a block type's columns are one run of length x d numbers
         # per point (the cheaper scatter), then laid out once as (N, d, p) for the solves
         return _Normal(Ug, gag, V, gb, np.ascontiguousarray(np.swapaxes(Wt, 1, 2)))
@@ -352,7 +374,7 @@ class _Layout:
 @dataclass(frozen=True)
 class _DampedSystem:
     """The normal equations of one linearisation, ready for damped solves: diagonals and their
-    means (the damping is λ (diag + 1e-9 mean)), and W as (N d, p) (a view)."""
+    means (the damping is λ (diag + 1e-9 mean)), and W as (N d, p) (a view, or the sparse W)."""
 
     eq: _Normal
     diagU: np.ndarray
@@ -363,24 +385,29 @@ class _DampedSystem:
 
     @classmethod
     def of(cls, eq: _Normal) -> _DampedSystem:
-        N, d, p = eq.W.shape
+        N, d, _ = eq.V.shape
         diagV = np.einsum("nii->ni", eq.V)
         diagU = np.diag(eq.U).copy()
         return cls(eq, diagU, max(float(diagU.mean()), 1e-12), diagV, max(float(diagV.mean()), 1e-12),
-                   eq.W.reshape(N * d, p))
+                   eq.W if isinstance(eq.W, csr_matrix) else eq.W.reshape(N * d, len(eq.U)))
 
     def solve(self, lam: float) -> tuple[np.ndarray, np.ndarray] | None:
         """The damped Gauss-Newton step (dtheta (p,), dpoints (N, d)) by the Schur complement of
         the point blocks, or None when a system is singular at this λ."""
         Ug, gag, V, gb, W = self.eq
-        N, d, p = W.shape
+        N, d, _ = V.shape
+        p = len(Ug)
         Vd = V + (lam * (self.diagV + 1e-9 * self.scaleV))[:, :, None] * np.eye(d)
         try:
             Vinv = np.linalg.inv(Vd)
         except np.linalg.LinAlgError:
             return None
-        Yf = (Vinv @ W).reshape(N * d, p)  # V⁻¹ W per block (V symmetric)
-        Sg = Ug - Yf.T @ self.Wf
+        if isinstance(W, csr_matrix):
+            Yf = _block_diagonal(Vinv) @ W  # sparse, W's pattern
+            Sg = Ug - (Yf.T @ W).toarray()
+        else:
+            Yf = (Vinv @ W).reshape(N * d, p)  # V⁻¹ W per block (V symmetric)
+            Sg = Ug - Yf.T @ self.Wf
         Sg[np.diag_indices(p)] += lam * (self.diagU + 1e-9 * self.scaleU)
         rhs = gag - Yf.T @ gb.reshape(N * d)
         dtheta = _solve_reduced(Sg, rhs)
@@ -424,8 +451,12 @@ def _covariance(problem: BundleProblem, layout: _Layout, theta, points, huber) -
     # positive semi-definite, so its eigen-decomposition gives the pseudo-inverse, faster)
     Vinv = np.linalg.pinv(V, hermitian=True)
     N, d = V.shape[0], V.shape[-1]
-    VinvW = Vinv @ W  # (N, d, p)
-    reduced = Ug - VinvW.reshape(N * d, p).T @ W.reshape(N * d, p)
+    if isinstance(W, csr_matrix):
+        VinvW = _block_diagonal(Vinv) @ W  # (N d, p) sparse
+        reduced = Ug - (VinvW.T @ W).toarray()
+    else:
+        VinvW = Vinv @ W  # (N, d, p)
+        reduced = Ug - VinvW.reshape(N * d, p).T @ W.reshape(N * d, p)
     dof = max(2 * sum(int(g[3].sum()) for g in groups) - p - d * N, 1)
     # Jacobi scaling first: pixels, radians and unit-sphere steps differ by orders of magnitude,
     # and the cut-off must only drop the gauge directions.
@@ -435,9 +466,15 @@ def _covariance(problem: BundleProblem, layout: _Layout, theta, points, huber) -
     # errors of one size, Σ_n s_n s_nᵀ estimates σ² S, and the sandwich equals σ̂² S⁺; when a
     # point's errors are alike in all its views (one feature found at a slightly different place
     # of a print in every photo) or differ in size from point to point, only the sandwich holds.
-    scores = _point_gradients(groups, w, layout) - np.einsum("ndp,nd->np", VinvW, gb)  # (N, p)
-    used = int(np.count_nonzero(np.any(scores != 0.0, axis=1)))
-    meat = (scores.T @ scores) * (used / max(used - 1, 1))
+    if isinstance(W, csr_matrix):  # (N, p) sparse: each point's own columns
+        scores = (_sparse_point_gradients(groups, w, layout) - _rows_of_points(gb) @ VinvW).tocsr()
+        scores.eliminate_zeros()
+        used = int(np.count_nonzero(np.diff(scores.indptr)))
+        meat = (scores.T @ scores).toarray() * (used / max(used - 1, 1))
+    else:
+        scores = _point_gradients(groups, w, layout) - np.einsum("ndp,nd->np", VinvW, gb)  # (N, p)
+        used = int(np.count_nonzero(np.any(scores != 0.0, axis=1)))
+        meat = (scores.T @ scores) * (used / max(used - 1, 1))
     return (cost / dof) * bread, bread @ meat @ bread, cost
 
 
@@ -455,6 +492,21 @@ def _point_gradients(groups: list, weights: list, layout: _Layout) -> np.ndarray
                 a, b = obs.starts[s], obs.starts[s + 1]
                 out[obs.point[a:b, None], idx[s][None]] += local[a:b]
     return out[:, :p]
+
+
+def _sparse_point_gradients(groups: list, weights: list, layout: _Layout) -> csr_matrix:
+    """:func:`_point_gradients` as a sparse (N, p) matrix (groups by observation only)."""
+    p = layout.p
+    rows, cols, vals = [], [], []
+    for (r, A, _, _), w, idx, obs in zip(groups, weights, layout.idxs, layout.by_obs):
+        local = np.einsum("kic,ki->kc", A, r * w[:, None])  # (K, q)
+        cols_g = idx[obs.slot]
+        has = cols_g < p
+        rows.append(np.broadcast_to(obs.point[:, None], cols_g.shape)[has])
+        cols.append(cols_g[has])
+        vals.append(local[has])
+    return csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(layout.num_points, p))
 
 
 def _contiguous_runs(slot_index: np.ndarray) -> list[tuple[int, int, int, int]]:
@@ -543,12 +595,88 @@ class _Observations:
         return cls(slot, point, starts, to_points)
 
 
-def _listed_normal_equations(r, A, B, w, idx, blocks, obs: _Observations, W_out):
+@dataclass(frozen=True)
+class _CouplingPattern:
+    """Where the coupling W of the point blocks to the p global parameters can be non-zero, to
+    hold it as a sparse (N d, p) CSR matrix: row n d + i (point n, its local parameter i) has
+    the point's columns, those of every slot that observes it (the shared intrinsics once,
+    each view's pose). With hundreds of views a point touches a few tens of the p columns, and
+    the dense (N, d, p) W would be gigabytes (200 views, 50 000 points: 1.5 GB a copy).
+
+    ``indptr`` (N d + 1,) and ``indices`` (nnz,) the CSR structure, ``maps`` per group the
+    position in the CSR data of each observation's (K_g, d, q_g) coupling entries (flattened,
+    only the columns that map to a parameter) and ``picks`` which of those entries they are;
+    ``mean_square_width`` the mean over points of the squared number of columns each touches.
+    """
+
+    shape: tuple
+    indptr: np.ndarray
+    indices: np.ndarray
+    maps: list
+    picks: list
+    mean_square_width: float
+
+    @classmethod
+    def of(cls, by_obs: list, idxs: list, N: int, d: int, p: int) -> _CouplingPattern:
+        """The pattern of groups by observation ``by_obs`` (:class:`_Observations`) whose slots
+        map local columns to global ones by ``idxs`` (S_g, q_g), p for none."""
+        keys = [(obs.point[:, None] * (p + 1) + idx[obs.slot]).reshape(-1) for obs, idx in zip(by_obs, idxs)]
+        cells = np.sort(np.concatenate(keys))  # a sort, then the runs' firsts: np.unique hashes, 5x slower
+        cells = cells[np.r_[True, cells[1:] != cells[:-1]]]
+        cells = cells[cells % (p + 1) < p]  # (point, column) touched, sorted by point then column
+        point, column = cells // (p + 1), cells % (p + 1)
+        width = np.bincount(point, minlength=N)
+        first = np.concatenate([[0], np.cumsum(width)])  # each point's first cell
+        pos = np.arange(len(cells)) - first[point]
+        row_start = d * first[:-1, None] + np.arange(d) * width[:, None]  # (N, d)
+        itype = np.int32 if d * len(cells) < 2**31 else np.int64
+        indices = np.empty(d * len(cells), itype)
+        for i in range(d):
+            indices[d * first[point] + i * width[point] + pos] = column
+        maps, picks = [], []
+        for obs, idx, key in zip(by_obs, idxs, keys):
+            key = key.reshape(len(obs.point), -1)  # (K, q)
+            has = idx[obs.slot] < p
+            cell = np.searchsorted(cells, key)
+            at = np.where(has, d * first[obs.point, None] + (cell - first[obs.point, None]), 0)
+            w = width[obs.point, None]
+            full = at[:, None, :] + np.arange(d)[None, :, None] * w[:, None, :]  # (K, d, q)
+            pick = np.broadcast_to(has[:, None, :], full.shape).reshape(-1)
+            maps.append(full.reshape(-1)[pick].astype(np.int64))
+            picks.append(np.flatnonzero(pick))
+        indptr = np.append(row_start.reshape(-1), d * len(cells)).astype(itype)
+        return cls((N * d, p), indptr, indices, maps, picks, float(np.mean(width.astype(float) ** 2)))
+
+    def assembled(self, couplings: list) -> csr_matrix:
+        """The sparse W (N d, p) of each group's couplings by observation (K_g, q_g, d)."""
+        data = np.zeros(len(self.indices))
+        for W, at, pick in zip(couplings, self.maps, self.picks):
+            data += np.bincount(at, weights=np.swapaxes(W, 1, 2).reshape(-1)[pick], minlength=len(data))
+        return csr_matrix((data, self.indices, self.indptr), shape=self.shape)
+
+
+def _block_diagonal(blocks: np.ndarray) -> csr_matrix:
+    """The (N d, N d) sparse block-diagonal matrix of ``blocks`` (N, d, d)."""
+    N, d, _ = blocks.shape
+    indices = (np.arange(N)[:, None, None] * d + np.arange(d)[None, None, :]).repeat(d, axis=1).reshape(-1)
+    return csr_matrix((blocks.reshape(-1), indices, np.arange(0, N * d * d + 1, d)), shape=(N * d, N * d))
+
+
+def _rows_of_points(g: np.ndarray) -> csr_matrix:
+    """The (N, N d) sparse matrix whose row n holds g[n] (N, d) at columns n d ... n d + d - 1:
+    it sums each point's d rows of a (N d, p) matrix, weighted by g."""
+    N, d = g.shape
+    return csr_matrix((g.reshape(-1), np.arange(N * d), np.arange(0, N * d + 1, d)), shape=(N, N * d))
+
+
+def _listed_normal_equations(r, A, B, w, idx, obs: _Observations, p: int):
     """:func:`_normal_equations` of a group by observation: r (K, 2), A (K, 2, q), B (K, 2, d),
-    IRLS weights w (K,), laid out by ``obs``. Returns Ug (p, p), gag (p,) and V (N, d, d), gb
-    (N, d) over all N point blocks; the coupling is added into ``W_out`` (N, p, d)."""
+    IRLS weights w (K,), laid out by ``obs``; ``idx`` (S, q) as there, p the global
+    parameters. Returns Ug (p, p), gag (p,) and V (N, d, d), gb (N, d) over all N point blocks,
+    and each observation's coupling W (K, q, d) in its slot's local columns
+    (:func:`_scatter_listed` adds them into a dense W, :class:`_CouplingPattern` a sparse one)."""
     q, d = A.shape[-1], B.shape[-1]
-    S, N = len(idx), W_out.shape[0]
+    S, N = len(idx), obs.to_points.shape[0]
     sw = np.sqrt(w)[:, None]
     rw = r * sw
     Aw = A * sw[..., None]
@@ -563,12 +691,17 @@ def _listed_normal_equations(r, A, B, w, idx, blocks, obs: _Observations, W_out)
         Af = Aw[a:b].reshape(-1, q)
         U[s] = Af.T @ Af
         ga[s] = Af.T @ rw[a:b].reshape(-1)
+    return (*_in_global_columns(U, ga, idx, p), V, gb, W)
+
+
+def _scatter_listed(W: np.ndarray, blocks: list, obs: _Observations, W_out: np.ndarray) -> None:
+    """Add a group's couplings by observation W (K, q, d) into the dense ``W_out`` (N, p, d),
+    one block type's columns at a time (``blocks`` from :func:`_column_blocks`)."""
     # a slot sees a point block at most once, so a fancy-indexed add does not lose repeats
     for slots, local, glob, length in blocks:
         for s in range(slots.start, slots.stop):
             a, b = obs.starts[s], obs.starts[s + 1]
             W_out[obs.point[a:b], glob : glob + length] += W[a:b, local : local + length]
-    return (*_in_global_columns(U, ga, idx, W_out.shape[1]), V, gb)
 
 
 def _in_global_columns(U: np.ndarray, ga: np.ndarray, idx: np.ndarray, p: int) -> tuple[np.ndarray, np.ndarray]:

@@ -200,6 +200,54 @@ def test_listed_and_dense_layouts_take_the_same_steps():
         np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-9 * np.abs(b).max())
 
 
+def _many_views_problem(views=60, points=600, missing=0.93, seed=6):
+    """A metric problem of many views whose points are each seen in a few of them (p = 6 M + 13
+    parameters): where the solver keeps the coupling sparse."""
+    scene = random_scene(points, views, rng=seed, scenario="similar", missing=missing)
+    obs = noisy(scene, 0.5, seed=seed)
+    K0 = scene.K + np.array([[8.0, 1.0, -6.0], [0.0, -5.0, 4.0], [0.0, 0.0, 0.0]])
+    model = MetricModel(K=K0, radial=0.0, rotations=scene.rotations, translations=scene.translations,
+                        affine=scene.affine, points=unit_rows(scene.points))
+    return metric_problem(model, obs, pairs=scene.correspondences,
+                          options=MetricOptions("general", True, "similarity")).problem
+
+
+def test_the_coupling_is_sparse_for_many_views_of_short_tracks_and_dense_for_few_views():
+    from recon.lm import _Layout
+
+    sparse = _Layout.of(_many_views_problem())
+    assert sparse.p >= 200 and sparse.pattern is not None
+    # each point's columns: the shared ones and the poses of the few views that see it
+    assert 20 < sparse.pattern.mean_square_width ** 0.5 < 0.25 * sparse.p
+    assert _Layout.of(_many_views_problem(missing=0.0)).pattern is None  # every point in every view
+    assert _Layout.of(_many_views_problem(views=10, missing=0.5)).pattern is None  # few parameters
+
+
+def test_sparse_and_dense_couplings_take_the_same_steps(monkeypatch):
+    """The same many-view problem solved with the sparse (N d, p) coupling and with the dense
+    (N, d, p) one: the same W entry for entry, the same steps, cost and covariances (rounding:
+    1e-9)."""
+    import recon.lm as lm
+
+    problem = _many_views_problem()
+    layout = lm._Layout.of(problem)
+    groups = problem.groups(problem.theta, problem.points, True)
+    w, _ = lm._robust_weights(groups, 1.0)
+    W_sparse = layout.normal_equations(groups, w).W
+    dense_layout = dataclasses.replace(layout, pattern=None)
+    W_dense = dense_layout.normal_equations(groups, w).W
+    np.testing.assert_allclose(W_sparse.toarray(), W_dense.reshape(-1, layout.p), rtol=1e-12, atol=0)
+    assert W_sparse.nnz < 0.3 * W_dense.size
+    sparse = schur_levenberg_marquardt(problem, huber=1.0, covariance=True)
+    monkeypatch.setattr(lm, "SPARSE_FROM_PARAMS", 10**9)
+    dense = schur_levenberg_marquardt(problem, huber=1.0, covariance=True)
+    assert sparse.iterations == dense.iterations
+    assert sparse.cost == pytest.approx(dense.cost, rel=1e-9) and sparse.cost < 0.5 * sparse.initial_cost
+    np.testing.assert_allclose(sparse.theta[0], dense.theta[0], rtol=1e-9)
+    for a, b in ((sparse.covariance, dense.covariance), (sparse.robust_covariance, dense.robust_covariance)):
+        np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-9 * np.abs(b).max())
+
+
 @pytest.mark.parametrize("intrinsics", ["general", "zero_skew", "square_pixels"])
 @pytest.mark.parametrize("refine_radial", [False, True])
 @pytest.mark.parametrize("affine_model", ["affine", "similarity", "rigid"])
