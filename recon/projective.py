@@ -355,9 +355,10 @@ def _registered_cameras(obs_n: np.ndarray, seen: np.ndarray, thr: float, rng: np
     X = np.full((N, 4), np.nan)
     two = np.flatnonzero(common)[inl]
     X[two] = triangulate(cams[[a, b]], obs_n[[a, b]][:, two])
+    seen_f = seen.astype(np.float32)  # the counts below as a product: integers, exact in float32
     while not registered.all():
         known = np.isfinite(X[:, 0])
-        counts = np.where(registered, -1, (seen & known[None]).sum(axis=1))
+        counts = np.where(registered, -1, (seen_f @ known.astype(np.float32)).astype(int))
         m = int(np.argmax(counts))
         if counts[m] < 6:
             raise ReconError(
@@ -373,11 +374,14 @@ def _registered_cameras(obs_n: np.ndarray, seen: np.ndarray, thr: float, rng: np
         # the points view m sees gain a view: triangulated again with all registered views, they
         # place the next view better than their first two-view estimates, whose depth error
         # along a short baseline shows as pixels of error in a new view
-        usable = seen & ~suspect
-        redo = seen[m] & ((usable & registered[:, None]).sum(axis=0) >= 2)
-        if redo.any():
+        # (only its columns: over all of them every view would cost O(M N), O(M² N) in all)
+        cols = np.flatnonzero(seen[m])
+        usable = seen[:, cols] & ~suspect[:, cols]
+        redo = cols[(usable & registered[:, None]).sum(axis=0) >= 2]
+        if len(redo):
             views = np.flatnonzero(registered)
-            X[redo] = triangulate(cams[views], np.where(usable[views][..., None], obs_n[views], np.nan)[:, redo])
+            sub = np.ix_(views, redo)
+            X[redo] = triangulate(cams[views], np.where((seen[sub] & ~suspect[sub])[..., None], obs_n[sub], np.nan))
     return cams, suspect
 
 
