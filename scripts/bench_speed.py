@@ -17,7 +17,8 @@ process (``ru_maxrss`` from ``wait4``); with ``--repeat N`` the median of N runs
   extraction (COLMAP's defaults, recon's features stage), whose seconds count in both.
 - ``--scaling`` (minutes): the seconds of each engine stage against views (3, 10, 30, 100 at
   2000 points) and points (1k to 100k at 10 views), as tables and a PNG plot
-  (``OUT/speed_scaling.png``).
+  (``OUT/speed_scaling.png``); then many views of short tracks (20k points in 50 views, 50k in
+  200, each point seen in about 10), with peak memory.
 
 The machine must be quiet for figures worth quoting: two machines of one kind differ by 1.5×,
 and other work inflates timings several times; a ratio is only meaningful within one run.
@@ -41,19 +42,21 @@ STAGES = ("projective", "quasi_affine", "affine", "metric")
 TARGETS = {"20k": "≤ 5 s", "100k": "≤ 30 s, ≤ 4 GB", "simulate": "≤ 30 s", "photos": "≤ 1.0×"}
 
 
-def engine_child(points: int, views: int, noise: float, seed: int) -> None:
-    """One stratified_reconstruction in this process: prints its seconds, stage timings and
-    the largest intrinsics error as one JSON line."""
+def engine_child(points: int, views: int, noise: float, seed: int, missing: float = 0.0) -> None:
+    """One stratified_reconstruction in this process (each observation dropped with
+    probability ``missing``): prints its seconds, stage timings, the largest intrinsics error
+    and the mean number of views that see a point as one JSON line."""
     from recon import stratified_reconstruction
     from recon.simulate import random_scene
 
-    scene = random_scene(points, views, rng=seed)
+    scene = random_scene(points, views, rng=seed, missing=missing)
     obs = scene.observations + np.random.default_rng(seed + 1).normal(0.0, noise, scene.observations.shape)
     t = time.perf_counter()
     res = stratified_reconstruction(obs, scene.correspondences, rng=seed)
     seconds = time.perf_counter() - t
     print(json.dumps({"seconds": seconds, "timings": res.diagnostics["timings"],
-                      "K_error_px": float(np.abs(res.K - scene.K).max())}))
+                      "K_error_px": float(np.abs(res.K - scene.K).max()),
+                      "views_a_point": float(np.isfinite(obs[..., 0]).sum(axis=0).mean())}))
 
 
 def measured(cmd: list[str], env: dict | None = None) -> tuple[float, float, str]:
@@ -79,15 +82,16 @@ def _env() -> dict:
     return env
 
 
-def engine_runs(points: int, views: int, repeat: int, noise: float = 0.5, seed: int = 0) -> dict:
+def engine_runs(points: int, views: int, repeat: int, noise: float = 0.5, seed: int = 0,
+                missing: float = 0.0) -> dict:
     """Median over ``repeat`` fresh processes of one stratified_reconstruction: seconds, stage
-    seconds, peak MB, K error."""
+    seconds, peak MB, K error, views a point."""
     runs = []
     for _ in range(repeat):
         _, peak, text = measured([sys.executable, __file__, "--child", str(points), str(views), str(noise),
-                                  str(seed)], _env())
+                                  str(seed), str(missing)], _env())
         runs.append(json.loads(text.strip().splitlines()[-1]) | {"peak_mb": peak})
-    med = {k: statistics.median(r[k] for r in runs) for k in ("seconds", "peak_mb", "K_error_px")}
+    med = {k: statistics.median(r[k] for r in runs) for k in ("seconds", "peak_mb", "K_error_px", "views_a_point")}
     med["timings"] = {s: statistics.median(r["timings"][s] for r in runs) for s in STAGES}
     med["runs"] = [r["seconds"] for r in runs]
     return med
@@ -154,6 +158,9 @@ def main_table(a) -> list[str]:
 #: the scaling measurements: (points, views)
 VIEW_CASES = [(2000, 3), (2000, 10), (2000, 30), (2000, 100)]
 POINT_CASES = [(1000, 10), (5000, 10), (20000, 10), (50000, 10), (100000, 10)]
+#: many views, each point seen in about 10 of them (a walk around a building): (points, views,
+#: the share of observations dropped)
+SHORT_TRACK_CASES = [(20000, 50, 0.8), (50000, 200, 0.95)]
 
 
 def scaling(a) -> list[str]:
@@ -169,6 +176,13 @@ def scaling(a) -> list[str]:
         rows.append(f"| {n} | {m} | {r['seconds']:.2f} | {_stage_cells(r)} | {r['peak_mb']:.0f} |")
         print(rows[-1], flush=True)
     plot_scaling(results, os.path.join(a.out, "speed_scaling.png"))
+    rows += ["", "| points | views | views a point | total s | projective | quasi-affine | affine | metric | "
+             "peak MB | max K error px |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for n, m, missing in SHORT_TRACK_CASES:
+        r = engine_runs(n, m, 1, missing=missing)
+        rows.append(f"| {n} | {m} | {r['views_a_point']:.1f} | {r['seconds']:.2f} | {_stage_cells(r)} | "
+                    f"{r['peak_mb']:.0f} | {r['K_error_px']:.2f} |")
+        print(rows[-1], flush=True)
     return rows
 
 
@@ -199,8 +213,8 @@ def plot_scaling(results: dict, path: str) -> None:
 
 def main():
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
-        n, m, noise, seed = sys.argv[2:6]
-        engine_child(int(n), int(m), float(noise), int(seed))
+        n, m, noise, seed, missing = sys.argv[2:7]
+        engine_child(int(n), int(m), float(noise), int(seed), float(missing))
         return
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="out/bench")
