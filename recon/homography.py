@@ -18,7 +18,14 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .errors import ReconError
-from .linalg import apply_homography, homogeneous, normalizing_transform_2d, null_vector, ransac_iterations
+from .linalg import (
+    apply_homography,
+    homogeneous,
+    normalizing_transform_2d,
+    null_vector,
+    projection_jacobian,
+    ransac_iterations,
+)
 from .plane_family import (
     common_normalization,
     fit_static_family,
@@ -231,7 +238,8 @@ def _unpack(x, k):
 
 
 def _fit_family(pairs_n, H0, e, a):
-    """Least-squares (H0, e, a) of the family on normalised pairs, from an initial value."""
+    """Least-squares (H0, e, a) of the family on normalised pairs, from an initial value
+    (Levenberg–Marquardt with the residuals' analytic Jacobian, :func:`_family_jacobian`)."""
     k = len(pairs_n)
     sizes = [len(p[0]) for p in pairs_n]
     x1s = np.vstack([p[0] for p in pairs_n])
@@ -239,18 +247,45 @@ def _fit_family(pairs_n, H0, e, a):
     plane = np.repeat(np.arange(k), sizes)
     h1, h2 = homogeneous(x1s), homogeneous(x2s)
 
-    def fun(x):
+    def transfers(x):
         H0_, e_, a_ = _unpack(x, k)
         Hs = H0_[None] + e_[None, :, None] * a_[:, None, :]  # (k, 3, 3)
-        f = np.einsum("nij,nj->ni", Hs[plane], h1)
-        b = np.einsum("nij,nj->ni", np.linalg.inv(Hs)[plane], h2)
+        G = np.linalg.inv(Hs)
+        return a_, e_, G, np.einsum("nij,nj->ni", Hs[plane], h1), np.einsum("nij,nj->ni", G[plane], h2)
+
+    def fun(x):
+        _, _, _, f, b = transfers(x)
         r1 = f[:, :2] / f[:, 2:] - x2s
         r2 = b[:, :2] / b[:, 2:] - x1s
         return np.concatenate([r1.reshape(-1), r2.reshape(-1)])
 
+    def jac(x):
+        a_, e_, G, f, b = transfers(x)
+        return _family_jacobian(plane, k, h1, f, b, G[plane], a_[plane], e_)
+
     x0 = _pack(H0 / np.linalg.norm(H0), e / np.linalg.norm(H0), a)
-    res = least_squares(fun, x0, method="lm", xtol=1e-12, ftol=1e-12)
+    res = least_squares(fun, x0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12)
     return _unpack(res.x, k)
+
+
+def _family_jacobian(plane, k, h1, f, b, G, a, e):
+    """d residuals / d (H0 (9), e (3), a (k, 3)) of :func:`_fit_family`'s symmetric transfer
+    residuals, (4 n, 12 + 3 k): the forward ones r1 = π(H h1) - x2 (n, 2) first, then the
+    backward r2 = π(H⁻¹ h2) - x1, with H = H0 + e a_pᵀ of each point's plane (``plane`` (n,)).
+    ``f`` = H h1 and ``b`` = H⁻¹ h2 (n, 3), ``G`` (n, 3, 3) each point's H⁻¹, ``a`` (n, 3) its
+    plane's a_p. dH = E_ij for H0[i, j], e_i a_pᵀ's row i for e_i, e's column j for a_p[j];
+    dH⁻¹ = -H⁻¹ dH H⁻¹, so d b = -H⁻¹ dH b."""
+    n = len(plane)
+    Jf = projection_jacobian(f)  # (n, 2, 3)
+    Jb = -projection_jacobian(b) @ G  # d r2 / d (dH b)
+    J = np.zeros((2, n, 2, 12 + 3 * k))
+    for side, (Jx, x) in enumerate(((Jf, h1), (Jb, b))):
+        J[side, :, :, :9] = (Jx[:, :, :, None] * x[:, None, None, :]).reshape(n, 2, 9)
+        J[side, :, :, 9:12] = Jx * np.einsum("nj,nj->n", a, x)[:, None, None]
+        cols = 12 + 3 * plane[:, None] + np.arange(3)  # (n, 3)
+        J[side, np.arange(n)[:, None, None], np.arange(2)[None, :, None], cols[:, None, :]] = \
+            (Jx @ e)[:, :, None] * x[:, None, :]
+    return J.reshape(4 * n, 12 + 3 * k)
 
 
 def refine_two_view_homographies(pairs) -> list[np.ndarray]:
