@@ -8,7 +8,9 @@ in most slots); or by observation as (K, 2), with each observation's slot and po
 (photos, where a point is seen in a few of many views: the dense layout would spend most of its
 work on unseen entries). The normal equations are reduced to the global parameters by the
 Schur complement (H&Z §A6.3), so the cost of an iteration is linear in the number of
-observations and the solve is a dense system of at most a few hundred unknowns. The models
+observations and the solve is a dense system of the global parameters (6 a view). Their
+coupling to the points is dense for tens of views and sparse for hundreds (a point seen in a
+few of them touches a few tens of columns: :class:`_CouplingPattern`). The models
 (the projective and metric adjustments, the gold-standard 3-D homography) are
 :class:`BundleProblem` s built elsewhere.
 """
