@@ -279,10 +279,10 @@ def _family_jacobian(plane, k, h1, f, b, G, a, e):
     Jf = projection_jacobian(f)  # (n, 2, 3)
     Jb = -projection_jacobian(b) @ G  # d r2 / d (dH b)
     J = np.zeros((2, n, 2, 12 + 3 * k))
+    cols = 12 + 3 * plane[:, None] + np.arange(3)  # (n, 3) each point's a_p columns
     for side, (Jx, x) in enumerate(((Jf, h1), (Jb, b))):
         J[side, :, :, :9] = (Jx[:, :, :, None] * x[:, None, None, :]).reshape(n, 2, 9)
         J[side, :, :, 9:12] = Jx * np.einsum("nj,nj->n", a, x)[:, None, None]
-        cols = 12 + 3 * plane[:, None] + np.arange(3)  # (n, 3)
         J[side, np.arange(n)[:, None, None], np.arange(2)[None, :, None], cols[:, None, :]] = \
             (Jx @ e)[:, :, None] * x[:, None, :]
     return J.reshape(4 * n, 12 + 3 * k)

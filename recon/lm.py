@@ -404,12 +404,7 @@ class _DampedSystem:
             Vinv = np.linalg.inv(Vd)
         except np.linalg.LinAlgError:
             return None
-        if isinstance(W, csr_matrix):
-            Yf = _block_diagonal(Vinv) @ W  # sparse, W's pattern
-            Sg = Ug - (Yf.T @ W).toarray()
-        else:
-            Yf = (Vinv @ W).reshape(N * d, p)  # V⁻¹ W per block (V symmetric)
-            Sg = Ug - Yf.T @ self.Wf
+        Yf, Sg = _reduced(Ug, Vinv, W)
         Sg[np.diag_indices(p)] += lam * (self.diagU + 1e-9 * self.scaleU)
         rhs = gag - Yf.T @ gb.reshape(N * d)
         dtheta = _solve_reduced(Sg, rhs)
@@ -423,6 +418,17 @@ class _DampedSystem:
         damping = lam * (dtheta @ ((self.diagU + 1e-9 * self.scaleU) * dtheta)
                          + np.sum((self.diagV + 1e-9 * self.scaleV) * dpoints**2))
         return -(dtheta @ self.eq.g_a + np.sum(dpoints * self.eq.g_b)) + damping
+
+
+def _reduced(U: np.ndarray, Vinv: np.ndarray, W: np.ndarray | csr_matrix) -> tuple:
+    """V⁻¹ W and the Schur complement U - Wᵀ V⁻¹ W (p, p) of the point blocks, from Vinv (N, d, d)
+    and W, dense (N, d, p) or sparse (N d, p): V⁻¹ W as (N d, p), dense or sparse like W."""
+    if isinstance(W, csr_matrix):
+        Y = _block_diagonal(Vinv) @ W  # W's pattern
+        return Y, U - (Y.T @ W).toarray()
+    N, d, p = W.shape
+    Y = (Vinv @ W).reshape(N * d, p)  # V⁻¹ W per block (V symmetric)
+    return Y, U - Y.T @ W.reshape(N * d, p)
 
 
 def _solve_reduced(S: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
@@ -453,12 +459,7 @@ def _covariance(problem: BundleProblem, layout: _Layout, theta, points, huber) -
     # positive semi-definite, so its eigen-decomposition gives the pseudo-inverse, faster)
     Vinv = np.linalg.pinv(V, hermitian=True)
     N, d = V.shape[0], V.shape[-1]
-    if isinstance(W, csr_matrix):
-        VinvW = _block_diagonal(Vinv) @ W  # (N d, p) sparse
-        reduced = Ug - (VinvW.T @ W).toarray()
-    else:
-        VinvW = Vinv @ W  # (N, d, p)
-        reduced = Ug - VinvW.reshape(N * d, p).T @ W.reshape(N * d, p)
+    VinvW, reduced = _reduced(Ug, Vinv, W)
     dof = max(2 * sum(int(g[3].sum()) for g in groups) - p - d * N, 1)
     # Jacobi scaling first: pixels, radians and unit-sphere steps differ by orders of magnitude,
     # and the cut-off must only drop the gauge directions.
@@ -474,7 +475,7 @@ def _covariance(problem: BundleProblem, layout: _Layout, theta, points, huber) -
         used = int(np.count_nonzero(np.diff(scores.indptr)))
         meat = (scores.T @ scores).toarray() * (used / max(used - 1, 1))
     else:
-        scores = _point_gradients(groups, w, layout) - np.einsum("ndp,nd->np", VinvW, gb)  # (N, p)
+        scores = _point_gradients(groups, w, layout) - np.einsum("ndp,nd->np", VinvW.reshape(N, d, p), gb)
         used = int(np.count_nonzero(np.any(scores != 0.0, axis=1)))
         meat = (scores.T @ scores) * (used / max(used - 1, 1))
     return (cost / dof) * bread, bread @ meat @ bread, cost

@@ -377,11 +377,11 @@ def _registered_cameras(obs_n: np.ndarray, seen: np.ndarray, thr: float, rng: np
         # (only its columns: over all of them every view would cost O(M N), O(M² N) in all)
         cols = np.flatnonzero(seen[m])
         usable = seen[:, cols] & ~suspect[:, cols]
-        redo = cols[(usable & registered[:, None]).sum(axis=0) >= 2]
-        if len(redo):
-            views = np.flatnonzero(registered)
-            sub = np.ix_(views, redo)
-            X[redo] = triangulate(cams[views], np.where((seen[sub] & ~suspect[sub])[..., None], obs_n[sub], np.nan))
+        again = np.flatnonzero((usable & registered[:, None]).sum(axis=0) >= 2)
+        if len(again):
+            views, redo = np.flatnonzero(registered), cols[again]
+            X[redo] = triangulate(cams[views], np.where(usable[np.ix_(views, again)][..., None],
+                                                        obs_n[np.ix_(views, redo)], np.nan))
     return cams, suspect
 
 
