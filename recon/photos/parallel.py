@@ -1,20 +1,33 @@
-"""Threads for the photo pipeline's per-view and per-pair work.
+"""Threads for the photo pipeline's per-view and per-pair work, and a process for work that
+may be needed later.
 
 OpenCV (SIFT, USAC, ECC) and NumPy's matrix products and loops on large arrays release the GIL,
 so threads share the cores without copying images or descriptors into other processes. Every
 task is independent of the others and the results come back in the order of the inputs, so a
 result does not depend on the number of threads.
+
+The engine's solves are Python holding the GIL: :class:`Ahead` runs one that may be needed
+later in a forked process on the other core while this one goes on, and hands over its result
+(or refusal, and the lines it printed) when asked; the same as computing it then.
 """
 
 from __future__ import annotations
 
+import io
+import logging
 import os
+import sys
+import traceback
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Iterable
 
 import numpy as np
 
-__all__ = ["thread_map", "chunked_thread_map"]
+from ..errors import ReconError
+
+__all__ = ["thread_map", "chunked_thread_map", "Ahead"]
+
+log = logging.getLogger(__name__)
 
 
 def cores() -> int:
@@ -47,3 +60,94 @@ def chunked_thread_map(task: Callable[[int], object], count: int, workers: int |
     chunks = np.array_split(np.arange(count), 4 * workers) if count else []
     parts = thread_map(lambda ks: [task(int(k)) for k in ks], chunks, workers)
     return [out for part in parts for out in part]
+
+
+class Ahead:
+    """``task()``, started now in a forked child process when this machine has a second core,
+    its result taken by :meth:`result`; computed there and then, in this process, otherwise
+    (or with ``fork=False``).
+
+    The child starts from a copy of this process's memory, so ``task`` reads what exists now
+    (a closure is not pickled); what it returns, or the :class:`~recon.errors.ReconError` it
+    raises, comes back pickled, with the lines it wrote to stderr, which :meth:`result` writes
+    when it hands them over: the log reads as if the task ran at that point. BLAS runs one
+    thread in the child, as the caller must in its own solves for the two to be the same
+    computation (:func:`recon.photos.solve.solve_scene` does). A child that fails otherwise
+    (an exception that is no refusal, a crash, a result that does not pickle) is logged and the
+    task computed here, so the result never depends on whether it ran ahead. Use as a context
+    manager: leaving it stops a child whose result was not taken."""
+
+    def __init__(self, task: Callable[[], object], *, fork: bool | None = None):
+        self._task = task
+        self._proc = self._conn = None
+        if fork is None:  # fork is the start method that copies the memory; Linux has it safely
+            fork = cores() >= 2 and sys.platform.startswith("linux")
+        self._forked = bool(fork)
+        if fork:
+            import multiprocessing
+
+            ctx = multiprocessing.get_context("fork")
+            self._conn, child_end = ctx.Pipe(duplex=False)
+            self._proc = ctx.Process(target=_run_child, args=(task, child_end), daemon=True)
+            self._proc.start()
+            child_end.close()
+
+    @property
+    def forked(self) -> bool:
+        """Whether the task was started in a child process."""
+        return self._forked
+
+    def result(self):
+        """The task's value (or its ReconError raised), from the child or computed here."""
+        got = None
+        if self._proc is not None:
+            try:
+                got = self._conn.recv()
+            except (EOFError, OSError):
+                got = None
+            self.close()
+        if got is None or got[0] == "failed":
+            if got is not None:
+                log.warning("the task run ahead failed in its process; computing it here:\n%s", got[1])
+            return self._task()
+        kind, value, printed = got
+        sys.stderr.write(printed)
+        sys.stderr.flush()
+        if kind == "refused":
+            raise value
+        return value
+
+    def close(self) -> None:
+        """Stop the child (if still running) and release it."""
+        if self._proc is not None:
+            if self._proc.is_alive():
+                self._proc.terminate()
+            self._proc.join()
+            self._conn.close()
+            self._proc = None
+
+    def __enter__(self) -> Ahead:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _run_child(task: Callable[[], object], conn) -> None:
+    """:class:`Ahead`'s child: ``task()`` with stderr captured and BLAS on one thread; sends
+    ("value", result, printed), ("refused", error, printed) or ("failed", traceback)."""
+    from threadpoolctl import threadpool_limits
+
+    printed = io.StringIO()
+    sys.stderr = printed
+    try:
+        try:
+            with threadpool_limits(1, user_api="blas"):
+                got = ("value", task(), printed.getvalue())
+        except ReconError as e:
+            got = ("refused", e, printed.getvalue())
+        conn.send(got)
+    except BaseException:  # anything else: the parent computes the task itself
+        conn.send(("failed", traceback.format_exc()))
+    finally:
+        conn.close()

@@ -14,9 +14,11 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ..errors import ReconError
 from ..stratify import stratified_reconstruction
+from .parallel import Ahead
 from .scenarios import RIGID_SCENARIOS, SIMILARITY_SCENARIOS, ScenarioInputs
 from .workspace import say
 
@@ -91,9 +93,29 @@ def solve_scene(sc: ScenarioInputs, labels, size: tuple, *, intrinsics: str | No
     say(f"reconstruct: {sc.observations.shape[1]} tracks, {len(inp.pairs)} A/B pairs, stratified ...")
     model = intrinsics or ("general" if len(sc.names) >= 3 else "square_pixels")
     strata = {}  # each random stream's strata, solved once for both models
-    res, corr, extra, model, hint = with_square_pixels_fallback(
-        lambda m: _solve_model(inp, sc, labels, size, m, principal_point, accept_implausible, strata), model,
-        chosen=intrinsics is not None)
+    ahead = {}  # the square-pixel first round, run ahead on the other core
+
+    def solve_model(m):
+        def after_first(first: FirstRound):
+            # the fallback's question, asked early: a general first round unlike a camera is
+            # most often still so after its guided round, when the square solve is needed
+            if intrinsics is None and intrinsics_hint(first.result.K, m):
+                ahead["square_pixels"] = Ahead(lambda: _first_round(
+                    inp, sc, labels, size, "square_pixels", principal_point, accept_implausible, strata))
+
+        pending = ahead.pop(m, None)
+        return _solve_model(inp, sc, labels, size, m, principal_point, accept_implausible, strata,
+                            first=pending.result if pending is not None else None, after_first=after_first)
+
+    # BLAS on one thread: the solves are small products that two threads do no faster, and the
+    # result is then the same on any machine, whether the square round ran ahead or not
+    try:
+        with threadpool_limits(1, user_api="blas"):
+            res, corr, extra, model, hint = with_square_pixels_fallback(solve_model, model,
+                                                                        chosen=intrinsics is not None)
+    finally:
+        for pending in ahead.values():
+            pending.close()
     check = _self_check(res, inp.observations, size, labels.scenario)
     extra["self_check"] = check.as_json()
     if not check.ok:  # kept only with accept_implausible: say so loudly
@@ -148,14 +170,23 @@ def with_square_pixels_fallback(solve_model, model: str, *, chosen: bool):
     return res, corr, extra, "square_pixels", None
 
 
-def _solve_model(inp: EngineInputs, sc: ScenarioInputs, labels, size: tuple, model: str, principal_point,
-                 accept_implausible: bool, strata: dict):
-    """One intrinsics model's solve of :func:`solve_scene`: the random streams, the rescue of a
-    result short only of agreeing pairs, and the guided second round; ``strata`` as in
-    :func:`_solver`. Returns (result, its correspondences (P, 2), diagnostics to add)."""
+@dataclass(frozen=True)
+class FirstRound:
+    """One intrinsics model's first round: the ``result`` of its random streams (or the rescue
+    through predicted pairs), ``attempts`` (the reason each stream was refused, then how it
+    ended), and the rescue's correspondences (P, 2) and diagnostics, None when not rescued."""
+
+    result: object
+    attempts: list
+    rescued_corr: np.ndarray | None = None
+    rescued_diag: dict | None = None
+
+
+def _first_round(inp: EngineInputs, sc: ScenarioInputs, labels, size: tuple, model: str, principal_point,
+                 accept_implausible: bool, strata: dict) -> FirstRound:
+    """The random streams of one intrinsics model and the rescue of a result short only of
+    agreeing pairs (:func:`solve_with_restarts`); ``strata`` as in :func:`_solver`."""
     solve = _solver(inp, sc.faces, labels.scenario, size, model, principal_point, strata)
-    extra = dict(sc.diagnostics)
-    guided = labels.scenario in GUIDED_SCENARIOS
     rescued = {}
 
     def rescue(first):
@@ -167,14 +198,31 @@ def _solve_model(inp: EngineInputs, sc: ScenarioInputs, labels, size: tuple, mod
         rescued.update(corr=corr, diag={**diag, "rescued_implausible": True})
         return second
 
-    res, extra["attempts"] = solve_with_restarts(solve, inp.pairs, accept_implausible=accept_implausible,
-                                                 rescue=rescue if guided else None)
-    corr = rescued.get("corr", inp.pairs)
-    if rescued:
-        extra["guided_pairs"] = rescued["diag"]
-    elif guided:
-        res, corr, extra["guided_pairs"] = guided_round(res, solve, inp.observations, corr, inp.num_manual,
-                                                        sc.names, labels)
+    res, attempts = solve_with_restarts(solve, inp.pairs, accept_implausible=accept_implausible,
+                                        rescue=rescue if labels.scenario in GUIDED_SCENARIOS else None)
+    return FirstRound(res, attempts, rescued.get("corr"), rescued.get("diag"))
+
+
+def _solve_model(inp: EngineInputs, sc: ScenarioInputs, labels, size: tuple, model: str, principal_point,
+                 accept_implausible: bool, strata: dict, *, first=None, after_first=None):
+    """One intrinsics model's solve of :func:`solve_scene`: its first round
+    (:func:`_first_round`, or ``first()`` when given: the same computed elsewhere), then
+    ``after_first(that FirstRound)``, then the guided second round; ``strata`` as in
+    :func:`_solver`. Returns (result, its correspondences (P, 2), diagnostics to add)."""
+    got = first() if first is not None else _first_round(inp, sc, labels, size, model, principal_point,
+                                                         accept_implausible, strata)
+    if after_first is not None:
+        after_first(got)
+    extra = dict(sc.diagnostics)
+    extra["attempts"] = got.attempts
+    if got.rescued_corr is not None:
+        extra["guided_pairs"] = got.rescued_diag
+        return got.result, got.rescued_corr, extra
+    if labels.scenario not in GUIDED_SCENARIOS:
+        return got.result, inp.pairs, extra
+    solve = _solver(inp, sc.faces, labels.scenario, size, model, principal_point, strata)
+    res, corr, extra["guided_pairs"] = guided_round(got.result, solve, inp.observations, inp.pairs, inp.num_manual,
+                                                    sc.names, labels)
     return res, corr, extra
 
 
