@@ -181,3 +181,40 @@ def test_symmetry_votes_pair_repeated_windows_the_ratio_test_rejects():
     assert right >= 0.9 * n
     assert len(votes) - right <= 0.05 * len(votes)
     assert diag["v.jpg"]["agreeing"] and diag["v.jpg"]["agreeing"][0] >= n // 2
+
+
+def test_mirror_pairs_take_the_symmetry_votes_searched_in_a_child_as_searched_in_turn(monkeypatch):
+    """mirror_pairs runs the symmetry search in a child process beside the face matches: the
+    pairs and diagnostics are those of the search run in this process, and hold its votes."""
+    from types import SimpleNamespace
+
+    import recon.photos.pairs as pairs_module
+    from recon.photos.parallel import Ahead
+
+    rng = np.random.default_rng(6)
+    xa, xb, _ = _facade(rng, 80)
+    n = len(xa)
+    da = rng.normal(size=(n, 128)).astype(np.float32)
+    da *= 512 / np.linalg.norm(da, axis=1, keepdims=True)
+    db = da + rng.normal(0, 20, da.shape).astype(np.float32)
+
+    def box(x):
+        lo, hi = x.min(0) - 80.0, x.max(0) + 80.0
+        return np.array([lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]]).tolist()
+
+    labels = SimpleNamespace(polygons={"v.jpg": {"A": box(xa), "B": box(xb)}}, excluded=[])
+    regions = {(0, "A"): (xa, da, np.arange(n)), (0, "B"): (xb, db, np.arange(n) + 1000)}
+    monkeypatch.setattr(pairs_module, "mirrored_regions", lambda *a, **k: regions)
+    tracks = SimpleNamespace(observations=np.full((1, 1000 + n, 2), np.nan))
+    got, started = {}, []
+    for fork in (True, False):
+        def make(task, fork=None, _mine=fork):
+            started.append(Ahead(task, fork=_mine if fork is None else fork))
+            return started[-1]
+        monkeypatch.setattr(pairs_module, "Ahead", make)
+        got[fork] = pairs_module.mirror_pairs([None], ["v.jpg"], tracks, labels)
+    assert [a.forked for a in started] == [True, False]
+    (forked, diag_f), (in_turn, diag_t) = got[True], got[False]
+    np.testing.assert_array_equal(forked.pairs, in_turn.pairs)
+    assert diag_f == diag_t and diag_f["symmetry_votes"] >= 0.9 * n
+    assert np.mean(forked.pairs[:, 1] == forked.pairs[:, 0] + 1000) >= 0.95

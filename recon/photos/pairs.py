@@ -12,7 +12,7 @@ from ..errors import ReconError
 from .colmap_db import Features
 from .descriptors import ratio_matches
 from .labels import Labels
-from .parallel import thread_map
+from .parallel import Ahead, thread_map
 from .symmetry import symmetry_votes
 from .tracks import Tracks
 
@@ -545,14 +545,17 @@ def mirror_pairs(images: list, names: list, tracks: Tracks, labels: Labels, *, r
                                track_px=track_px)
     votes: dict[tuple[int, int], int] = {}
     groups = []
-    _vote_face_matches(_a_against_b(regions), votes, groups, ratio=ratio, threshold=face_threshold,
-                       min_matches=min_face_matches, max_faces=max_faces, mirrored=True)
-    diag = {"cross_image_votes": int(sum(votes.values())), "symmetry_votes": 0, "symmetry": {}}
-    if symmetric:
-        sym, diag["symmetry"] = symmetry_votes(regions, labels, names, rng=rng)
-        diag["symmetry_votes"] = int(sum(sym.values()))
-        for key, n in sym.items():
-            votes[key] = votes.get(key, 0) + n
+    # the symmetry search is Python that holds the GIL: it runs in a child process while the
+    # face matches run on this one's threads (the same votes as one after the other)
+    with Ahead(lambda: symmetry_votes(regions, labels, names, rng=rng), fork=None if symmetric else False) as sym:
+        _vote_face_matches(_a_against_b(regions), votes, groups, ratio=ratio, threshold=face_threshold,
+                           min_matches=min_face_matches, max_faces=max_faces, mirrored=True)
+        diag = {"cross_image_votes": int(sum(votes.values())), "symmetry_votes": 0, "symmetry": {}}
+        if symmetric:
+            found, diag["symmetry"] = sym.result()
+            diag["symmetry_votes"] = int(sum(found.values()))
+            for key, n in found.items():
+                votes[key] = votes.get(key, 0) + n
     return AffinePairs(_one_to_one(votes), distinct_groups(groups)), diag
 
 
