@@ -192,7 +192,7 @@ def _minimal_resections(points: np.ndarray, image_points: np.ndarray) -> np.ndar
 def projective_reconstruction(
     observations: np.ndarray,
     *,
-    rng: np.random.Generator,
+    rng: np.random.Generator | int,
     at_infinity: np.ndarray | None = None,
     refine: bool = True,
     huber: float | None = None,
@@ -218,7 +218,9 @@ def projective_reconstruction(
     ----------
     observations : (M, N, 2)
         Pixels, NaN where not seen. A point needs two views to be reconstructed.
-    rng : numpy Generator
+    rng : numpy Generator or int seed
+        The random stream of the RANSACs and of the adjusted subset (a Generator is drawn
+        from, and so advanced).
     at_infinity : (N,) bool, optional
         Points at infinity (vanishing points), left out of the image normalisation.
     refine : bool
@@ -255,6 +257,7 @@ def projective_reconstruction(
         [I | 0] there. A point seen in one view only is left out (``single_view``), its
         observation among the ``outliers``.
     """
+    rng = np.random.default_rng(rng)  # a Generator is returned as it is
     M, N = observations.shape[:2]
     seen = np.all(np.isfinite(observations), axis=-1)
     # a point seen in one view cannot be placed (users' tracks and clicks have them): its

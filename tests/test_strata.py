@@ -99,6 +99,13 @@ class TestProjective:
         assert proj.rms < EXACT_RMS_TOL
         np.testing.assert_allclose(proj.cameras[0], np.eye(3, 4), atol=1e-12)
 
+    def test_an_int_seed_is_the_stream_of_its_generator(self, affine_scene):
+        """rng=0 draws what rng=np.random.default_rng(0) draws: the same cameras and points."""
+        seeded = projective_reconstruction(affine_scene.observations, rng=0)
+        stream = projective_reconstruction(affine_scene.observations, rng=np.random.default_rng(0))
+        np.testing.assert_array_equal(seeded.cameras, stream.cameras)
+        np.testing.assert_array_equal(seeded.points, stream.points)
+
     def test_missing_observations(self, multiview_scene):
         obs = multiview_scene.observations
         assert np.isnan(obs).any()
