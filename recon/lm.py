@@ -338,9 +338,7 @@ class _Layout:
         idxs = [np.where(si < 0, p, si) for si in problem.slot_index]
         pattern = None
         if p >= SPARSE_FROM_PARAMS and all(o is not None for o in by_obs):
-            pattern = _CouplingPattern.of(by_obs, idxs, N, problem.point_dim, p)
-            if pattern.mean_square_width * SPARSE_GAIN >= p * p:
-                pattern = None  # points that touch most parameters: the dense product is faster
+            pattern = _CouplingPattern.of(by_obs, idxs, N, problem.point_dim, p, SPARSE_GAIN)
         return cls(p, N, idxs, [_column_blocks(_contiguous_runs(si)) for si in problem.slot_index], by_obs, pattern)
 
     def normal_equations(self, groups: list, weights: list) -> _Normal:
@@ -620,15 +618,20 @@ class _CouplingPattern:
     mean_square_width: float
 
     @classmethod
-    def of(cls, by_obs: list, idxs: list, N: int, d: int, p: int) -> _CouplingPattern:
+    def of(cls, by_obs: list, idxs: list, N: int, d: int, p: int, gain: float = 0.0) -> _CouplingPattern | None:
         """The pattern of groups by observation ``by_obs`` (:class:`_Observations`) whose slots
-        map local columns to global ones by ``idxs`` (S_g, q_g), p for none."""
+        map local columns to global ones by ``idxs`` (S_g, q_g), p for none; None, before the
+        rest is built, when the points' mean squared width times ``gain`` reaches p² (points
+        that touch most parameters: the dense product is faster)."""
         keys = [(obs.point[:, None] * (p + 1) + idx[obs.slot]).reshape(-1) for obs, idx in zip(by_obs, idxs)]
         cells = np.sort(np.concatenate(keys))  # a sort, then the runs' firsts: np.unique hashes, 5x slower
         cells = cells[np.r_[True, cells[1:] != cells[:-1]]]
         cells = cells[cells % (p + 1) < p]  # (point, column) touched, sorted by point then column
         point, column = cells // (p + 1), cells % (p + 1)
         width = np.bincount(point, minlength=N)
+        mean_square_width = float(np.mean(width.astype(float) ** 2))
+        if mean_square_width * gain >= p * p:
+            return None
         first = np.concatenate([[0], np.cumsum(width)])  # each point's first cell
         pos = np.arange(len(cells)) - first[point]
         row_start = d * first[:-1, None] + np.arange(d) * width[:, None]  # (N, d)
@@ -648,7 +651,7 @@ class _CouplingPattern:
             maps.append(full.reshape(-1)[pick].astype(np.int64))
             picks.append(np.flatnonzero(pick))
         indptr = np.append(row_start.reshape(-1), d * len(cells)).astype(itype)
-        return cls((N * d, p), indptr, indices, maps, picks, float(np.mean(width.astype(float) ** 2)))
+        return cls((N * d, p), indptr, indices, maps, picks, mean_square_width)
 
     def assembled(self, couplings: list) -> csr_matrix:
         """The sparse W (N d, p) of each group's couplings by observation (K_g, q_g, d)."""
