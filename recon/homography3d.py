@@ -11,12 +11,12 @@ import functools
 import numpy as np
 
 from .linalg import (
-    normalizing_transform_3d, null_vector, orthogonal_complement, project, projection_jacobian, ransac,
+    listed_is_faster, normalizing_transform_3d, null_vector, orthogonal_complement, project, projection_jacobian, ransac,
     ransac_iterations, unit_rows,
 )
 from .errors import ReconError
 from .lm import BundleProblem, schur_levenberg_marquardt
-from .projective import triangulate
+from .projective import triangulate, triangulate_listed
 
 
 def homography3d_dlt(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
@@ -61,6 +61,14 @@ def _pair_cameras(H: np.ndarray, cameras: np.ndarray) -> np.ndarray:
     return np.concatenate([cameras, cameras @ H], axis=0)
 
 
+def _listed(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(view, pair) (K,) int of the finite observations (2M, P, 2) of many views sparsely seen
+    (:func:`recon.linalg.listed_is_faster`), else None: the pairs' points are then
+    triangulated and reprojected in the views that see them only."""
+    seen = np.all(np.isfinite(obs), axis=-1)
+    return np.nonzero(seen) if listed_is_faster(seen) else None
+
+
 def triangulate_pairs(H: np.ndarray, cameras: np.ndarray, obs_x: np.ndarray, obs_y: np.ndarray) -> np.ndarray:
     """One point X̂_p (P, 4) per pair, from its x observations and its y = H X observations."""
     return triangulate(_pair_cameras(H, cameras), np.concatenate([obs_x, obs_y], axis=0))
@@ -84,13 +92,24 @@ def pair_reprojection_errors(
     points : (P, 4), optional
         The pairs' points; triangulated when not given.
     """
+    cams, obs = _pair_cameras(H, cameras), np.concatenate([obs_x, obs_y], axis=0)
+    listed = _listed(obs)
+    if listed is None:
+        if points is None:
+            points = triangulate(cams, obs)
+        e2 = np.sum((project(cams, points) - obs) ** 2, axis=-1)
+        seen = np.isfinite(e2)
+        return np.sqrt(np.where(seen, e2, 0.0).sum(0) / np.maximum(seen.sum(0), 1))
+    view, pair = listed
     if points is None:
-        points = triangulate_pairs(H, cameras, obs_x, obs_y)
-    obs = np.concatenate([obs_x, obs_y], axis=0)
-    err = project(_pair_cameras(H, cameras), points) - obs
-    e2 = np.sum(err**2, axis=-1)
-    seen = np.isfinite(e2)
-    return np.sqrt(np.where(seen, e2, 0.0).sum(0) / np.maximum(seen.sum(0), 1))
+        points = triangulate_listed(cams, obs, view, pair)
+    x = np.einsum("kij,kj->ki", cams[view], points[pair])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e2 = np.sum((x[:, :2] / x[:, 2:3] - obs[view, pair]) ** 2, axis=-1)
+    seen = np.isfinite(e2)  # a point projected to infinity counts as unseen, as in the dense arrays
+    P = obs.shape[1]
+    total = np.bincount(pair[seen], weights=e2[seen], minlength=P)
+    return np.sqrt(total / np.maximum(np.bincount(pair[seen], minlength=P), 1))
 
 
 #: share of random 5-pair samples with four nearly coplanar above which the scene counts as

@@ -15,8 +15,9 @@ import numpy as np
 from .bundle import projective_bundle_adjustment
 from .errors import ReconError
 from .linalg import (
-    camera_centers, homogeneous, normalizing_transform_2d, null_vector, orthogonal_complement, project,
-    projection_jacobian, ransac, reprojection_rms, skew, undistort_radial, unit_rows, whitening_from_covariance,
+    camera_centers, homogeneous, listed_is_faster, normalizing_transform_2d, null_vector, orthogonal_complement,
+    project, projection_jacobian, ransac, reprojection_rms, skew, undistort_radial, unit_rows,
+    whitening_from_covariance,
 )
 from .types import ProjectiveReconstruction
 
@@ -115,6 +116,8 @@ def triangulate(cameras: np.ndarray, observations: np.ndarray) -> np.ndarray:
         Unit homogeneous points.
     """
     seen = np.all(np.isfinite(observations), axis=-1)
+    if listed_is_faster(seen):
+        return triangulate_listed(cameras, observations, *np.nonzero(seen))
     u, v = (np.where(seen, observations[..., k], 0.0) for k in (0, 1))  # (M, N)
     # Each view adds the rows u P2 - P0 and v P2 - P1 of the DLT system A X = 0; their Gram
     # matrix Aᵀ A (N, 4, 4) is (u² + v²) P2 P2ᵀ - u (P2 P0ᵀ + P0 P2ᵀ) - v (P2 P1ᵀ + P1 P2ᵀ) +
@@ -135,6 +138,30 @@ def triangulate(cameras: np.ndarray, observations: np.ndarray) -> np.ndarray:
     # smallest) is of the order of σ1 for a point that two distinct views see.
     X = np.linalg.eigh(gram)[1][..., 0].copy()  # a strided view into the (N, 4, 4) eigenvectors otherwise
     X[~seen.any(axis=0)] = (0.0, 0.0, 0.0, 1.0)  # seen nowhere: the SVD's choice (A = 0), not eigh's
+    return X
+
+
+def triangulate_listed(cameras: np.ndarray, observations: np.ndarray, view: np.ndarray,
+                       point: np.ndarray) -> np.ndarray:
+    """:func:`triangulate` from the observations listed by ``view`` and ``point`` (K,) int (the
+    finite ones of ``observations`` (M, N, 2)): the same Gram matrices, with the (N, 4M) weights
+    a sparse matrix of each point's own views, for many views of which each point is seen in
+    few. Cameras (M, 3, 4); returns unit points (N, 4), those seen nowhere (0, 0, 0, 1)."""
+    from scipy.sparse import csr_matrix
+
+    M, N = len(cameras), observations.shape[1]
+    P0, P1, P2 = cameras[:, 0], cameras[:, 1], cameras[:, 2]
+
+    def outer(a, b):
+        return a[:, :, None] * b[:, None, :]
+
+    products = np.concatenate([outer(P2, P2), -(outer(P2, P0) + outer(P0, P2)), -(outer(P2, P1) + outer(P1, P2)),
+                               outer(P0, P0) + outer(P1, P1)]).reshape(-1, 16)
+    u, v = observations[view, point, 0], observations[view, point, 1]
+    weights = csr_matrix((np.concatenate([u * u + v * v, u, v, np.ones(len(u))]),
+                          (np.tile(point, 4), (view[None] + M * np.arange(4)[:, None]).reshape(-1))), shape=(N, 4 * M))
+    X = np.linalg.eigh((weights @ products).reshape(-1, 4, 4))[1][..., 0].copy()
+    X[np.bincount(point, minlength=N) == 0] = (0.0, 0.0, 0.0, 1.0)
     return X
 
 
@@ -336,7 +363,10 @@ def _registered_cameras(obs_n: np.ndarray, seen: np.ndarray, thr: float, rng: np
     They are triangulated once the cameras are known, as in the bundle adjustment."""
     seen = seen & np.asarray(finite, bool)[None]
     M, N = seen.shape
-    shared = seen.astype(int) @ seen.T.astype(int)
+    # the counts as a BLAS product: integers under 2^24 are exact in float32 (NumPy's integer
+    # product has no BLAS: 2.7 s at 200 views of 50 000 points, against 0.3 s)
+    seen_f = seen.astype(np.float32 if N < 2**24 else float)
+    shared = (seen_f @ seen_f.T).astype(int)
     np.fill_diagonal(shared, -1)
     a, b = np.unravel_index(np.argmax(shared), shared.shape)
     common = seen[a] & seen[b]
@@ -358,10 +388,9 @@ def _registered_cameras(obs_n: np.ndarray, seen: np.ndarray, thr: float, rng: np
     X = np.full((N, 4), np.nan)
     two = np.flatnonzero(common)[inl]
     X[two] = triangulate(cams[[a, b]], obs_n[[a, b]][:, two])
-    seen_f = seen.astype(np.float32)  # the counts below as a product: integers, exact in float32
     while not registered.all():
         known = np.isfinite(X[:, 0])
-        counts = np.where(registered, -1, (seen_f @ known.astype(np.float32)).astype(int))
+        counts = np.where(registered, -1, (seen_f @ known.astype(seen_f.dtype)).astype(int))
         m = int(np.argmax(counts))
         if counts[m] < 6:
             raise ReconError(

@@ -60,6 +60,47 @@ class TestProjective:
         assert np.abs(exact - np.sign(np.sum(exact * truth, axis=1))[:, None] * truth).max() < 1e-11
         np.testing.assert_array_equal(X[-1], [0.0, 0.0, 0.0, 1.0])
 
+    def test_listed_triangulation_and_pair_errors_agree_with_the_dense_arrays(self, monkeypatch):
+        """For many views sparsely seen, points are triangulated, pairs scored and the RMS taken
+        from each point's own views: the same points (up to sign), per-pair RMS and RMS as the
+        dense (M, N) arrays, to rounding, for a right map and a wrong one, with pairs seen
+        nowhere on one side; a point seen nowhere is (0, 0, 0, 1)."""
+        import recon.homography3d as h3
+        import recon.linalg as la
+        from recon.projective import triangulate
+
+        scene = random_scene(600, 40, rng=9, missing=0.85)
+        cams = scene.cameras()
+        obs = noisy(scene, 0.5, seed=9)
+        obs[:, -1] = np.nan
+        i, j = scene.correspondences[:, 0], scene.correspondences[:, 1]
+        ox, oy = obs[:, i], obs[:, j]
+        oy[:, :5] = np.nan  # these pairs' B sides are seen nowhere
+        wrong = scene.affine.copy()
+        wrong[:3, 3] += 0.05
+        assert la.listed_is_faster(np.isfinite(obs[..., 0]))
+
+        def computed():
+            return (triangulate(cams, obs), la.reprojection_rms(cams, scene.points, obs),
+                    [(h3.triangulate_pairs(H, cams, ox, oy), h3.pair_reprojection_errors(H, cams, ox, oy))
+                     for H in (scene.affine, wrong)])
+
+        listed = computed()
+        monkeypatch.setattr(la, "LISTED_FROM_VIEWS", 10**9)  # the dense arrays
+        dense = computed()
+
+        def same_points(X, Y):
+            return np.abs(X - np.sign(np.sum(X * Y, axis=1))[:, None] * Y).max() < 1e-9
+
+        assert same_points(listed[0], dense[0])
+        np.testing.assert_array_equal(listed[0][-1], [0.0, 0.0, 0.0, 1.0])
+        assert abs(listed[1] - dense[1]) <= 1e-12 * dense[1] and 0.6 < dense[1] < 0.8  # 0.5 px a coordinate: 0.71
+        for (X, err), (Xd, err_d) in zip(listed[2], dense[2]):
+            assert same_points(X, Xd)
+            np.testing.assert_allclose(err, err_d, rtol=1e-8, atol=1e-9)
+        right, off = np.median(listed[2][0][1]), np.median(listed[2][1][1])
+        assert right < 1.0 and off > 4 * right
+
     def test_weighted_triangulation_of_a_vanishing_point_uses_its_covariance(self):
         """A point at infinity seen with 150 px of noise along the line to the image centre and
         1 px across: weighing by the covariance finds its direction several times better than
