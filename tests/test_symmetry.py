@@ -150,6 +150,21 @@ def test_similarity_prior_tells_a_similarity_from_a_general_affine_map_in_any_fr
         assert not _similarity_like(mu * np.linalg.inv(G) @ A @ G, 1.5)
 
 
+def _facade_descriptors(rng, n):
+    """:func:`_facade`'s points and mirrors (n, 2) with descriptors (n, 128) float32: A's random
+    unit-length x 512, B's those with noise of 20 (their un-mirrored texture)."""
+    xa, xb, _ = _facade(rng, n)
+    da = rng.normal(size=(len(xa), 128)).astype(np.float32)
+    da *= 512 / np.linalg.norm(da, axis=1, keepdims=True)
+    return xa, xb, da, da + rng.normal(0, 20, da.shape).astype(np.float32)
+
+
+def _box(x, pad=80.0):
+    """The polygon (4 corners) of the bounding box of pixels x (K, 2) widened by ``pad``."""
+    lo, hi = x.min(0) - pad, x.max(0) + pad
+    return np.array([lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]]).tolist()
+
+
 def test_symmetry_votes_pair_repeated_windows_the_ratio_test_rejects():
     """Half of A's keypoints look exactly like a second B keypoint 150 px from their mirror (a
     repeated window): the ratio test cannot pair those, the symmetry homology can. At least
@@ -159,22 +174,14 @@ def test_symmetry_votes_pair_repeated_windows_the_ratio_test_rejects():
     from recon.photos.symmetry import symmetry_votes
 
     rng = np.random.default_rng(6)
-    xa, xb, _ = _facade(rng, 80)
+    xa, xb, da, db = _facade_descriptors(rng, 80)
     n = len(xa)
-    da = rng.normal(size=(n, 128)).astype(np.float32)
-    da *= 512 / np.linalg.norm(da, axis=1, keepdims=True)
-    db = da + rng.normal(0, 20, da.shape).astype(np.float32)
     rep = np.arange(n // 2)  # these windows repeat 150 px to the right of their mirror
     xb_all = np.r_[xb + rng.normal(0, 0.3, xb.shape), xb[rep] + [150.0, 0.0]]
     db_all = np.r_[db, da[rep] + rng.normal(0, 20, (len(rep), 128)).astype(np.float32)]
     tb = np.r_[np.arange(n) + 1000, np.arange(len(rep)) + 5000]  # track ids: true mirrors 1000 + i
-    pad = 80.0
 
-    def box(x):
-        lo, hi = x.min(0) - pad, x.max(0) + pad
-        return np.array([lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]]).tolist()
-
-    labels = SimpleNamespace(polygons={"v.jpg": {"A": box(xa), "B": box(xb_all)}})
+    labels = SimpleNamespace(polygons={"v.jpg": {"A": _box(xa), "B": _box(xb_all)}})
     regions = {(0, "A"): (xa, da, np.arange(n)), (0, "B"): (xb_all, db_all, tb)}
     votes, diag = symmetry_votes(regions, labels, ["v.jpg"], rng=0)
     right = sum(1 for (a, b) in votes if b == 1000 + a)
@@ -192,17 +199,10 @@ def test_mirror_pairs_take_the_symmetry_votes_searched_in_a_child_as_searched_in
     from recon.photos.parallel import Ahead
 
     rng = np.random.default_rng(6)
-    xa, xb, _ = _facade(rng, 80)
+    xa, xb, da, db = _facade_descriptors(rng, 80)
     n = len(xa)
-    da = rng.normal(size=(n, 128)).astype(np.float32)
-    da *= 512 / np.linalg.norm(da, axis=1, keepdims=True)
-    db = da + rng.normal(0, 20, da.shape).astype(np.float32)
 
-    def box(x):
-        lo, hi = x.min(0) - 80.0, x.max(0) + 80.0
-        return np.array([lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]]).tolist()
-
-    labels = SimpleNamespace(polygons={"v.jpg": {"A": box(xa), "B": box(xb)}}, excluded=[])
+    labels = SimpleNamespace(polygons={"v.jpg": {"A": _box(xa), "B": _box(xb)}}, excluded=[])
     regions = {(0, "A"): (xa, da, np.arange(n)), (0, "B"): (xb, db, np.arange(n) + 1000)}
     monkeypatch.setattr(pairs_module, "mirrored_regions", lambda *a, **k: regions)
     tracks = SimpleNamespace(observations=np.full((1, 1000 + n, 2), np.nan))
