@@ -102,7 +102,8 @@ def fundamental_from_cameras(P1: np.ndarray, P2: np.ndarray) -> np.ndarray:
 
 
 def triangulate(cameras: np.ndarray, observations: np.ndarray) -> np.ndarray:
-    """Linear (DLT) triangulation of every point from the views that see it.
+    """Linear (DLT) triangulation of every point from the views that see it (for many views
+    sparsely seen, :func:`~recon.linalg.listed_is_faster`, by :func:`triangulate_listed`).
 
     Parameters
     ----------
