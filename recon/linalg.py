@@ -171,7 +171,7 @@ LISTED_FROM_VIEWS, LISTED_BELOW_DENSITY = 32, 0.25
 def listed_is_faster(seen: np.ndarray) -> bool:
     """Whether the (M, N) bool observations are many views sparsely seen (see
     :data:`LISTED_FROM_VIEWS`)."""
-    return len(seen) >= LISTED_FROM_VIEWS and float(seen.mean()) < LISTED_BELOW_DENSITY
+    return len(seen) >= LISTED_FROM_VIEWS and seen.size > 0 and float(seen.mean()) < LISTED_BELOW_DENSITY
 
 
 def reprojection_rms(cameras: np.ndarray, points: np.ndarray, observations: np.ndarray) -> float:

@@ -100,6 +100,11 @@ class TestProjective:
             np.testing.assert_allclose(err, err_d, rtol=1e-8, atol=1e-9)
         right, off = np.median(listed[2][0][1]), np.median(listed[2][1][1])
         assert right < 1.0 and off > 4 * right
+        import warnings
+
+        with warnings.catch_warnings():  # no columns: nothing to average, and no warning about it
+            warnings.simplefilter("error")
+            assert triangulate(cams, obs[:, :0]).shape == (0, 4) and not la.listed_is_faster(np.zeros((40, 0), bool))
 
     def test_weighted_triangulation_of_a_vanishing_point_uses_its_covariance(self):
         """A point at infinity seen with 150 px of noise along the line to the image centre and
