@@ -96,7 +96,8 @@ def test_ahead_runs_in_a_child_and_hands_over_its_value_its_refusal_and_its_line
         else:
             raise AssertionError("the refusal was not raised")
     with Ahead(lambda: _pid_and_blas("here"), fork=False) as ahead:
-        assert not ahead.forked and ahead.result()[0] == os.getpid()
+        pid, blas = ahead.result()
+        assert not ahead.forked and pid == os.getpid() and all(n == 1 for _, n in blas)
 
 
 def test_ahead_computes_the_task_here_when_the_child_fails_and_stops_an_unused_child():

@@ -70,9 +70,9 @@ class Ahead:
     The child starts from a copy of this process's memory, so ``task`` reads what exists now
     (a closure is not pickled); what it returns, or the :class:`~recon.errors.ReconError` it
     raises, comes back pickled, with the lines it wrote to stderr, which :meth:`result` writes
-    when it hands them over: the log reads as if the task ran at that point. BLAS runs one
-    thread in the child, as the caller must in its own solves for the two to be the same
-    computation (:func:`recon.photos.solve.solve_scene` does). A child that fails otherwise
+    when it hands them over: the log reads as if the task ran at that point. The task runs
+    with BLAS on one thread wherever it runs, in the child or here, so that the two are the
+    same computation. A child that fails otherwise
     (an exception that is no refusal, a crash, a result that does not pickle) is logged and the
     task computed here, so the result never depends on whether it ran ahead. Use as a context
     manager: leaving it stops a child whose result was not taken."""
@@ -109,7 +109,10 @@ class Ahead:
         if got is None or got[0] == "failed":
             if got is not None:
                 log.warning("the task run ahead failed in its process; computing it here:\n%s", got[1])
-            return self._task()
+            from threadpoolctl import threadpool_limits
+
+            with threadpool_limits(1, user_api="blas"):  # as in the child
+                return self._task()
         kind, value, printed = got
         sys.stderr.write(printed)
         sys.stderr.flush()
@@ -118,10 +121,11 @@ class Ahead:
         return value
 
     def close(self) -> None:
-        """Stop the child (if still running) and release it."""
+        """Stop the child (if still running: killed, it holds nothing to clean up) and release
+        it."""
         if self._proc is not None:
             if self._proc.is_alive():
-                self._proc.terminate()
+                self._proc.kill()
             self._proc.join()
             self._conn.close()
             self._proc = None
