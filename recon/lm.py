@@ -422,11 +422,40 @@ def _reduced(U: np.ndarray, Vinv: np.ndarray, W: np.ndarray | csr_matrix) -> tup
     """V⁻¹ W and the Schur complement U - Wᵀ V⁻¹ W (p, p) of the point blocks, from Vinv (N, d, d)
     and W, dense (N, d, p) or sparse (N d, p): V⁻¹ W as (N d, p), dense or sparse like W."""
     if isinstance(W, csr_matrix):
-        Y = _block_diagonal(Vinv) @ W  # W's pattern
-        return Y, U - (Y.T @ W).toarray()
+        return _sparse_reduced(U, Vinv, W)
     N, d, p = W.shape
     Y = (Vinv @ W).reshape(N * d, p)  # V⁻¹ W per block (V symmetric)
     return Y, U - Y.T @ W.reshape(N * d, p)
+
+
+#: entries of the points' (w, w) Schur blocks summed in one pass of :func:`_sparse_reduced`
+SCHUR_CHUNK = 1 << 23
+
+
+def _sparse_reduced(U: np.ndarray, Vinv: np.ndarray, W: csr_matrix) -> tuple:
+    """:func:`_reduced` of a sparse W (N d, p) laid out by :class:`_CouplingPattern`: point n's d
+    rows are one run of its w_n columns each, so V⁻¹ W is each point's (d, d) V⁻¹ times its
+    (d, w_n) block Wₙ, and Wᵀ V⁻¹ W the sum of the points' (w_n, w_n) blocks Yₙᵀ Wₙ scattered to
+    their columns, made in batches of points of one width. scipy's sparse-by-sparse product
+    made the same after a symbolic pass of its own: 1.4x the time."""
+    N, d, _ = Vinv.shape
+    p = W.shape[1]
+    start = W.indptr[0 : N * d : d].astype(np.int64)  # each point's first entry (its rows follow)
+    width = (W.indptr[1 : N * d : d] - W.indptr[0 : N * d : d]).astype(np.int64)
+    data, cols = W.data, W.indices
+    ydata = np.empty_like(data)
+    S = np.zeros(p * p)
+    for w in np.unique(width[width > 0]):
+        of_width = np.flatnonzero(width == w)
+        for pts in np.array_split(of_width, -(-len(of_width) * int(w) * int(w) // SCHUR_CHUNK)):
+            at = start[pts, None] + np.arange(d * w)  # (B, d w): the points' entries, row by row
+            Wb = data[at].reshape(-1, d, w)
+            Yb = Vinv[pts] @ Wb
+            ydata[at] = Yb.reshape(len(pts), -1)
+            c = cols[at[:, :w]].astype(np.int64)  # (B, w) the points' columns
+            S += np.bincount((c[:, :, None] * p + c[:, None, :]).reshape(-1),
+                             weights=(np.swapaxes(Yb, 1, 2) @ Wb).reshape(-1), minlength=p * p)
+    return csr_matrix((ydata, W.indices, W.indptr), shape=W.shape), U - S.reshape(p, p)
 
 
 def _solve_reduced(S: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
@@ -659,13 +688,6 @@ class _CouplingPattern:
         for W, at, pick in zip(couplings, self.maps, self.picks):
             data += np.bincount(at, weights=np.swapaxes(W, 1, 2).reshape(-1)[pick], minlength=len(data))
         return csr_matrix((data, self.indices, self.indptr), shape=self.shape)
-
-
-def _block_diagonal(blocks: np.ndarray) -> csr_matrix:
-    """The (N d, N d) sparse block-diagonal matrix of ``blocks`` (N, d, d)."""
-    N, d, _ = blocks.shape
-    indices = (np.arange(N)[:, None, None] * d + np.arange(d)[None, None, :]).repeat(d, axis=1).reshape(-1)
-    return csr_matrix((blocks.reshape(-1), indices, np.arange(0, N * d * d + 1, d)), shape=(N * d, N * d))
 
 
 def _rows_of_points(g: np.ndarray) -> csr_matrix:
