@@ -441,7 +441,7 @@ def _sparse_reduced(U: np.ndarray, Vinv: np.ndarray, W: csr_matrix) -> tuple:
     N, d, _ = Vinv.shape
     p = W.shape[1]
     start = W.indptr[0 : N * d : d].astype(np.int64)  # each point's first entry (its rows follow)
-    width = (W.indptr[1 : N * d : d] - W.indptr[0 : N * d : d]).astype(np.int64)
+    width = (W.indptr[1 : N * d + 1 : d] - W.indptr[0 : N * d : d]).astype(np.int64)  # its first row's
     data, cols = W.data, W.indices
     ydata = np.empty_like(data)
     S = np.zeros(p * p)

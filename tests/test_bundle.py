@@ -293,3 +293,31 @@ def test_projective_jacobians_are_the_derivatives_of_the_residuals(radial):
     scale = np.abs(numeric).max(axis=0)
     assert np.all(scale > 0)
     assert np.all(np.abs(J - numeric).max(axis=0) <= 1e-5 * scale)
+
+
+def test_the_sparse_schur_complement_is_the_dense_one():
+    """lm._sparse_reduced on couplings laid out as the pattern lays them (each point's d rows one
+    run of its columns, 0 to 8 of them): V⁻¹ W and U - Wᵀ V⁻¹ W as the dense products give them,
+    for point blocks of 1, 2 and 3."""
+    from scipy.sparse import csr_matrix
+
+    from recon import lm
+
+    rng = np.random.default_rng(1)
+    for d in (1, 2, 3):
+        N, p = 300, 40
+        indptr, indices = [0], []
+        for _ in range(N):
+            cols = np.sort(rng.choice(p, rng.integers(0, 9), replace=False))
+            for _ in range(d):
+                indices.append(cols)
+                indptr.append(indptr[-1] + len(cols))
+        W = csr_matrix((rng.normal(size=indptr[-1]), np.concatenate(indices).astype(np.int32),
+                        np.array(indptr, np.int32)), shape=(N * d, p))
+        A = rng.normal(size=(N, d, d))
+        Vinv = A @ np.swapaxes(A, 1, 2)
+        U = rng.normal(size=(p, p))
+        Y, S = lm._sparse_reduced(U, Vinv, W)
+        Yd = (Vinv @ W.toarray().reshape(N, d, p)).reshape(N * d, p)
+        np.testing.assert_allclose(Y.toarray(), Yd, atol=1e-12)
+        np.testing.assert_allclose(S, U - Yd.T @ W.toarray(), atol=1e-10)

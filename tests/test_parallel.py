@@ -181,3 +181,18 @@ def _without(x, keys):
     if isinstance(x, (list, tuple)):
         return [_without(v, keys) for v in x]
     return x.tolist() if isinstance(x, np.ndarray) else x
+
+
+def test_ahead_runs_the_task_in_turn_when_no_process_can_be_started(monkeypatch):
+    """A fork that fails (no memory for it, a process limit) leaves the task to this process."""
+    import multiprocessing
+    import os
+
+    from recon.photos.parallel import Ahead
+
+    def refuse(self):
+        raise OSError(12, "Cannot allocate memory")
+
+    monkeypatch.setattr(multiprocessing.get_context("fork").Process, "start", refuse)
+    with Ahead(lambda: os.getpid(), fork=True) as ahead:
+        assert not ahead.forked and ahead.result() == os.getpid()

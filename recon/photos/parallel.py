@@ -82,15 +82,20 @@ class Ahead:
         self._proc = self._conn = None
         if fork is None:  # fork is the start method that copies the memory; Linux has it safely
             fork = cores() >= 2 and sys.platform.startswith("linux")
-        self._forked = bool(fork)
         if fork:
             import multiprocessing
 
             ctx = multiprocessing.get_context("fork")
             self._conn, child_end = ctx.Pipe(duplex=False)
             self._proc = ctx.Process(target=_run_child, args=(task, child_end), daemon=True)
-            self._proc.start()
+            try:
+                self._proc.start()
+            except OSError as e:  # no process to be had (memory, a limit): the task runs here
+                log.warning("could not start a process for a task run ahead (%s); it runs in turn", e)
+                self._conn.close()
+                self._proc = self._conn = None
             child_end.close()
+        self._forked = self._proc is not None
 
     @property
     def forked(self) -> bool:
