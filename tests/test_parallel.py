@@ -4,6 +4,7 @@ The per-view and per-pair work of the photo pipeline runs on threads; what it re
 what one thread returns, in the same order, whatever the number of threads."""
 
 import dataclasses
+import sys
 import threading
 import time
 
@@ -58,10 +59,12 @@ def test_object_matches_do_not_depend_on_the_thread_count():
 
 
 def _pid_and_blas(tag):
+    import logging
     import os
     import sys
 
     print(f"line from {tag}", file=sys.stderr)
+    logging.getLogger("recon.test").warning("log from %s", tag)
     return os.getpid(), _blas_threads()
 
 
@@ -74,13 +77,20 @@ def test_ahead_runs_in_a_child_and_hands_over_its_value_its_refusal_and_its_line
     from recon.errors import ReconError
     from recon.photos.parallel import Ahead
 
-    with Ahead(lambda: _pid_and_blas("child")) as ahead:
-        assert ahead.forked
-        time.sleep(0.2)
-        assert "line from child" not in capsys.readouterr().err  # held until the result is taken
-        pid, blas = ahead.result()
+    import logging
+
+    handler = logging.StreamHandler(sys.stderr)  # as recon's command line logs (basicConfig)
+    logging.getLogger().addHandler(handler)
+    try:
+        with Ahead(lambda: _pid_and_blas("child")) as ahead:
+            assert ahead.forked
+            time.sleep(0.2)
+            assert "from child" not in capsys.readouterr().err  # held until the result is taken
+            pid, blas = ahead.result()
+    finally:
+        logging.getLogger().removeHandler(handler)
     assert pid != os.getpid() and all(n == 1 for _, n in blas)
-    assert capsys.readouterr().err == "line from child\n"
+    assert capsys.readouterr().err == "line from child\nlog from child\n"
 
     def refuse():
         error = ReconError("metric_upgrade_failed", "no metric upgrade")

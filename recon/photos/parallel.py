@@ -69,13 +69,13 @@ class Ahead:
 
     The child starts from a copy of this process's memory, so ``task`` reads what exists now
     (a closure is not pickled); what it returns, or the :class:`~recon.errors.ReconError` it
-    raises, comes back pickled, with the lines it wrote to stderr, which :meth:`result` writes
-    when it hands them over: the log reads as if the task ran at that point. The task runs
-    with BLAS on one thread wherever it runs, in the child or here, so that the two are the
-    same computation. A child that fails otherwise
-    (an exception that is no refusal, a crash, a result that does not pickle) is logged and the
-    task computed here, so the result never depends on whether it ran ahead. Use as a context
-    manager: leaving it stops a child whose result was not taken."""
+    raises, comes back pickled, with the lines it wrote to stderr (its log's too), which
+    :meth:`result` writes when it hands them over: the log reads as if the task ran at that
+    point. The task runs with BLAS on one thread wherever it runs, in the child or here, so
+    that the two are the same computation. A child that fails otherwise (an exception that is
+    no refusal, a crash, a result that does not pickle) is logged and the task computed here,
+    so the result never depends on whether it ran ahead. Use as a context manager: leaving it
+    stops a child whose result was not taken."""
 
     def __init__(self, task: Callable[[], object], *, fork: bool | None = None):
         self._task = task
@@ -143,12 +143,16 @@ class Ahead:
 
 
 def _run_child(task: Callable[[], object], conn) -> None:
-    """:class:`Ahead`'s child: ``task()`` with stderr captured and BLAS on one thread; sends
-    ("value", result, printed), ("refused", error, printed) or ("failed", traceback)."""
+    """:class:`Ahead`'s child: ``task()`` with stderr captured (the log's handlers on it too)
+    and BLAS on one thread; sends ("value", result, printed), ("refused", error, printed) or
+    ("failed", traceback)."""
     from threadpoolctl import threadpool_limits
 
     printed = io.StringIO()
-    sys.stderr = printed
+    original, sys.stderr = sys.stderr, printed
+    for handler in logging.getLogger().handlers:  # the log's lines on stderr are held with the rest
+        if isinstance(handler, logging.StreamHandler) and handler.stream in (original, sys.__stderr__):
+            handler.setStream(printed)
     try:
         try:
             with threadpool_limits(1, user_api="blas"):
