@@ -148,9 +148,15 @@ def triangulate_listed(cameras: np.ndarray, observations: np.ndarray, view: np.n
     finite ones of ``observations`` (M, N, 2)): the same Gram matrices, with the (N, 4M) weights
     a sparse matrix of each point's own views, for many views of which each point is seen in
     few. Cameras (M, 3, 4); returns unit points (N, 4), those seen nowhere (0, 0, 0, 1)."""
+    return _triangulate_list(cameras, observations[view, point], view, point, observations.shape[1])
+
+
+def _triangulate_list(cameras: np.ndarray, xy: np.ndarray, view: np.ndarray, point: np.ndarray, N: int) -> np.ndarray:
+    """:func:`triangulate_listed` of the pixels xy (K, 2) seen in ``view`` of ``point`` (K,),
+    N points."""
     from scipy.sparse import csr_matrix
 
-    M, N = len(cameras), observations.shape[1]
+    M = len(cameras)
     P0, P1, P2 = cameras[:, 0], cameras[:, 1], cameras[:, 2]
 
     def outer(a, b):
@@ -158,7 +164,7 @@ def triangulate_listed(cameras: np.ndarray, observations: np.ndarray, view: np.n
 
     products = np.concatenate([outer(P2, P2), -(outer(P2, P0) + outer(P0, P2)), -(outer(P2, P1) + outer(P1, P2)),
                                outer(P0, P0) + outer(P1, P1)]).reshape(-1, 16)
-    u, v = observations[view, point, 0], observations[view, point, 1]
+    u, v = xy[:, 0], xy[:, 1]
     weights = csr_matrix((np.concatenate([u * u + v * v, u, v, np.ones(len(u))]),
                           (np.tile(point, 4), (view[None] + M * np.arange(4)[:, None]).reshape(-1))), shape=(N, 4 * M))
     X = np.linalg.eigh((weights @ products).reshape(-1, 4, 4))[1][..., 0].copy()
@@ -413,8 +419,12 @@ def _registered_cameras(obs_n: np.ndarray, seen: np.ndarray, thr: float, rng: np
         again = np.flatnonzero((usable & registered[:, None]).sum(axis=0) >= 2)
         if len(again):
             views, redo = np.flatnonzero(registered), cols[again]
-            X[redo] = triangulate(cams[views], np.where(usable[np.ix_(views, again)][..., None],
-                                                        obs_n[np.ix_(views, redo)], np.nan))
+            use = usable[np.ix_(views, again)]
+            if listed_is_faster(use):  # what triangulate would do, without the dense (views, redo) pixels
+                vi, pi = np.nonzero(use)
+                X[redo] = _triangulate_list(cams[views], obs_n[views[vi], redo[pi]], vi, pi, len(redo))
+            else:
+                X[redo] = triangulate(cams[views], np.where(use[..., None], obs_n[np.ix_(views, redo)], np.nan))
     return cams, suspect
 
 
