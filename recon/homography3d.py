@@ -11,7 +11,8 @@ import functools
 import numpy as np
 
 from .linalg import (
-    listed_is_faster, normalizing_transform_3d, null_vector, orthogonal_complement, project, projection_jacobian, ransac,
+    listed_is_faster, normalizing_transform_3d, null_vector, orthogonal_complement, project, project_listed,
+    projection_jacobian, ransac,
     ransac_iterations, unit_rows,
 )
 from .errors import ReconError
@@ -103,9 +104,8 @@ def pair_reprojection_errors(
     view, pair = listed
     if points is None:
         points = triangulate_listed(cams, obs, view, pair)
-    x = np.einsum("kij,kj->ki", cams[view], points[pair])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        e2 = np.sum((x[:, :2] / x[:, 2:3] - obs[view, pair]) ** 2, axis=-1)
+    with np.errstate(invalid="ignore"):  # inf - inf where a point projects to infinity
+        e2 = np.sum((project_listed(cams, points, view, pair) - obs[view, pair]) ** 2, axis=-1)
     seen = np.isfinite(e2)  # a point projected to infinity counts as unseen, as in the dense arrays
     P = obs.shape[1]
     total = np.bincount(pair[seen], weights=e2[seen], minlength=P)

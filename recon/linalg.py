@@ -134,6 +134,13 @@ def project(cameras: np.ndarray, points: np.ndarray) -> np.ndarray:
         return x[..., :2] / x[..., 2:3]
 
 
+def project_listed(cameras: np.ndarray, points: np.ndarray, view: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """:func:`project` of the (view, point) cells listed (K,) only -> pixels (K, 2)."""
+    x = np.einsum("kij,kj->ki", cameras[view], points[point])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return x[:, :2] / x[:, 2:3]
+
+
 def projection_jacobian(x: np.ndarray) -> np.ndarray:
     """d pi(x) / d x for pi(x) = x[:2] / x[2]: x (..., 3) -> (..., 2, 3)."""
     inv = 1.0 / x[..., 2]
@@ -180,9 +187,7 @@ def reprojection_rms(cameras: np.ndarray, points: np.ndarray, observations: np.n
     if not listed_is_faster(seen):
         return rms_px(project(cameras, points), observations)
     view, point = np.nonzero(seen)
-    x = np.einsum("kij,kj->ki", cameras[view], points[point])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        err = x[:, :2] / x[:, 2:3] - observations[view, point]
+    err = project_listed(cameras, points, view, point) - observations[view, point]
     return float(np.sqrt(np.mean(np.sum(err**2, axis=-1))))
 
 

@@ -120,25 +120,35 @@ def triangulate(cameras: np.ndarray, observations: np.ndarray) -> np.ndarray:
     if listed_is_faster(seen):
         return triangulate_listed(cameras, observations, *np.nonzero(seen))
     u, v = (np.where(seen, observations[..., k], 0.0) for k in (0, 1))  # (M, N)
-    # Each view adds the rows u P2 - P0 and v P2 - P1 of the DLT system A X = 0; their Gram
-    # matrix Aᵀ A (N, 4, 4) is (u² + v²) P2 P2ᵀ - u (P2 P0ᵀ + P0 P2ᵀ) - v (P2 P1ᵀ + P1 P2ᵀ) +
-    # P0 P0ᵀ + P1 P1ᵀ summed over the views that see the point: one matrix product of these
-    # (N, 4M) weights with the (4M, 16) outer products, not an (N, 2M, 4) system.
+    weights = np.concatenate([u * u + v * v, u, v, seen.astype(float)]).T
+    return _points_of_gram(weights @ _dlt_products(cameras), ~seen.any(axis=0))
+
+
+def _dlt_products(cameras: np.ndarray) -> np.ndarray:
+    """(4M, 16) per view of cameras (M, 3, 4): P2 P2ᵀ, -(P2 P0ᵀ + P0 P2ᵀ), -(P2 P1ᵀ + P1 P2ᵀ),
+    P0 P0ᵀ + P1 P1ᵀ. Each view adds the rows u P2 - P0 and v P2 - P1 of the DLT system A X = 0;
+    their Gram matrix Aᵀ A (N, 4, 4) is these weighted by (u² + v², u, v, 1) summed over the
+    views that see the point: one product of (N, 4M) weights with them, not an (N, 2M, 4)
+    system."""
     P0, P1, P2 = cameras[:, 0], cameras[:, 1], cameras[:, 2]
 
     def outer(a, b):
         return a[:, :, None] * b[:, None, :]
 
-    products = np.concatenate([outer(P2, P2), -(outer(P2, P0) + outer(P0, P2)), -(outer(P2, P1) + outer(P1, P2)),
-                               outer(P0, P0) + outer(P1, P1)]).reshape(-1, 16)
-    weights = np.concatenate([u * u + v * v, u, v, seen.astype(float)]).T
-    gram = (weights @ products).reshape(-1, 4, 4)
-    # A's last right singular vector is the eigenvector of the smallest eigenvalue of Aᵀ A: one
-    # 4 x 4 symmetric eigenproblem per point costs a third of an SVD of (2M, 4). Squaring A
-    # squares its condition, but the vector's error is eps (σ1 / σ3)², and σ3 (the second
-    # smallest) is of the order of σ1 for a point that two distinct views see.
-    X = np.linalg.eigh(gram)[1][..., 0].copy()  # a strided view into the (N, 4, 4) eigenvectors otherwise
-    X[~seen.any(axis=0)] = (0.0, 0.0, 0.0, 1.0)  # seen nowhere: the SVD's choice (A = 0), not eigh's
+    return np.concatenate([outer(P2, P2), -(outer(P2, P0) + outer(P0, P2)), -(outer(P2, P1) + outer(P1, P2)),
+                           outer(P0, P0) + outer(P1, P1)]).reshape(-1, 16)
+
+
+def _points_of_gram(gram: np.ndarray, nowhere: np.ndarray) -> np.ndarray:
+    """Unit points (N, 4) from the DLT Gram matrices (N, 16) (:func:`_dlt_products`); the points
+    seen ``nowhere`` (N,) bool are (0, 0, 0, 1).
+
+    A's last right singular vector is the eigenvector of the smallest eigenvalue of Aᵀ A: one
+    4 x 4 symmetric eigenproblem per point costs a third of an SVD of (2M, 4). Squaring A
+    squares its condition, but the vector's error is eps (σ1 / σ3)², and σ3 (the second
+    smallest) is of the order of σ1 for a point that two distinct views see."""
+    X = np.linalg.eigh(gram.reshape(-1, 4, 4))[1][..., 0].copy()  # a strided view otherwise
+    X[nowhere] = (0.0, 0.0, 0.0, 1.0)  # seen nowhere: the SVD's choice (A = 0), not eigh's
     return X
 
 
@@ -157,19 +167,10 @@ def _triangulate_list(cameras: np.ndarray, xy: np.ndarray, view: np.ndarray, poi
     from scipy.sparse import csr_matrix
 
     M = len(cameras)
-    P0, P1, P2 = cameras[:, 0], cameras[:, 1], cameras[:, 2]
-
-    def outer(a, b):
-        return a[:, :, None] * b[:, None, :]
-
-    products = np.concatenate([outer(P2, P2), -(outer(P2, P0) + outer(P0, P2)), -(outer(P2, P1) + outer(P1, P2)),
-                               outer(P0, P0) + outer(P1, P1)]).reshape(-1, 16)
     u, v = xy[:, 0], xy[:, 1]
     weights = csr_matrix((np.concatenate([u * u + v * v, u, v, np.ones(len(u))]),
                           (np.tile(point, 4), (view[None] + M * np.arange(4)[:, None]).reshape(-1))), shape=(N, 4 * M))
-    X = np.linalg.eigh((weights @ products).reshape(-1, 4, 4))[1][..., 0].copy()
-    X[np.bincount(point, minlength=N) == 0] = (0.0, 0.0, 0.0, 1.0)
-    return X
+    return _points_of_gram(weights @ _dlt_products(cameras), np.bincount(point, minlength=N) == 0)
 
 
 def weighted_triangulation(cameras: np.ndarray, observations: np.ndarray, covariance: np.ndarray,
