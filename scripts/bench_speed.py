@@ -18,7 +18,7 @@ process (``ru_maxrss`` from ``wait4``); with ``--repeat N`` the median of N runs
 - ``--scaling`` (minutes): the seconds of each engine stage against views (3, 10, 30, 100 at
   2000 points) and points (1k to 100k at 10 views), as tables and a PNG plot
   (``OUT/speed_scaling.png``); then many views of short tracks (20k points in 50 views, 50k in
-  200, each point seen in about 10), with peak memory.
+  200, each point seen in about 12), with peak memory.
 
 The machine must be quiet for figures worth quoting: two machines of one kind differ by 1.5×,
 and other work inflates timings several times; a ratio is only meaningful within one run.
@@ -158,7 +158,7 @@ def main_table(a) -> list[str]:
 #: the scaling measurements: (points, views)
 VIEW_CASES = [(2000, 3), (2000, 10), (2000, 30), (2000, 100)]
 POINT_CASES = [(1000, 10), (5000, 10), (20000, 10), (50000, 10), (100000, 10)]
-#: many views, each point seen in about 10 of them (a walk around a building): (points, views,
+#: many views, each point seen in about 12 of them (a walk around a building): (points, views,
 #: the share of observations dropped)
 SHORT_TRACK_CASES = [(20000, 50, 0.8), (50000, 200, 0.95)]
 
