@@ -118,6 +118,33 @@ def test_a_long_child_call_is_polled_for_progress(monkeypatch):
     assert interrupts.in_child(_sleep, 0.0) == 0.0  # no poll: waits as before
 
 
+def test_a_script_without_a_main_guard_gets_a_reason_not_a_pipe_error(tmp_path):
+    """A script that calls the photo pipeline at its top level (no ``if __name__ ==
+    "__main__":``) makes each child process run it again on import, and the child dies before
+    its work: the caller gets a RuntimeError that says what to change, not an EOFError from
+    the pipe, and a guarded script gets its result."""
+    import subprocess
+    import sys
+
+    import recon
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(recon.__file__)))
+    body = "from recon.photos.interrupts import in_child\nfrom os import getpid\n"
+    for guarded in (False, True):
+        script = tmp_path / f"script_{guarded}.py"
+        call = "print('result', in_child(getpid) > 0)"
+        script.write_text(body + ("if __name__ == '__main__':\n    " + call if guarded else call) + "\n")
+        run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120,
+                             env={**os.environ, "PYTHONPATH": root})
+        if guarded:
+            assert run.returncode == 0 and "result True" in run.stdout, run.stderr
+        else:
+            assert run.returncode != 0
+            last = run.stderr.strip().splitlines()[-1]
+            assert last.startswith("RuntimeError: getpid ended its process without a result"), last
+            assert "__main__" in last and "EOFError" not in run.stderr
+
+
 def test_progress_counts_what_colmap_has_written(report, tmp_path):
     """The features and match stages' progress counts rows of the database as COLMAP writes
     them: every photo's keypoints and every verified pair when done, 0 before the database or

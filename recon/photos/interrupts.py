@@ -139,7 +139,10 @@ def in_child(fn, /, *args, poll=None, **kwargs):
         send.close()
         while not wait([receive, child.sentinel], timeout=None if poll is None else POLL_EVERY_S):
             poll()
-        message = receive.recv() if receive.poll() else None
+        try:
+            message = receive.recv() if receive.poll() else None
+        except EOFError:  # it ended without sending: it died, or never reached fn
+            message = None
     except BaseException:  # a signal, or this process failing: the child's work has no one to go to
         if child.pid is not None:
             child.kill()
@@ -149,7 +152,11 @@ def in_child(fn, /, *args, poll=None, **kwargs):
         receive.close()
     child.join()
     if message is None:
-        raise RuntimeError(f"{fn.__name__} ended its process without a result (exit code {child.exitcode})")
+        code = child.exitcode
+        why = ("it was killed (out of memory?)" if code is not None and code < 0 else
+               "a script that calls recon must run its own code under `if __name__ == \"__main__\":`, since "
+               "each child process imports the script first (multiprocessing's forkserver)")
+        raise RuntimeError(f"{fn.__name__} ended its process without a result (exit code {code}): {why}")
     status, value, trace = message
     if status == "ok":
         return value
