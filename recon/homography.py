@@ -237,34 +237,49 @@ def _unpack(x, k):
     return x[:9].reshape(3, 3), x[9:12], x[12:].reshape(k, 3)
 
 
-def _fit_family(pairs_n, H0, e, a):
-    """Least-squares (H0, e, a) of the family on normalised pairs, from an initial value
-    (Levenberg–Marquardt with the residuals' analytic Jacobian, :func:`_family_jacobian`)."""
-    k = len(pairs_n)
-    sizes = [len(p[0]) for p in pairs_n]
-    x1s = np.vstack([p[0] for p in pairs_n])
-    x2s = np.vstack([p[1] for p in pairs_n])
-    plane = np.repeat(np.arange(k), sizes)
-    h1, h2 = homogeneous(x1s), homogeneous(x2s)
+class _FamilyResiduals:
+    """The symmetric transfer residuals of the family H_p = H0 + e a_pᵀ on normalised point
+    pairs x1, x2 (n, 2) of the planes ``plane`` (n,) (k planes), as functions of the packed
+    parameters x (:func:`_pack`): ``residuals(x)`` (4 n,), the forward π(H h1) - x2 then the
+    backward π(H⁻¹ h2) - x1, and ``jacobian(x)`` (4 n, 12 + 3 k) (:func:`_family_jacobian`).
+    The transfers of the last x are kept: the solver asks for the Jacobian where it has just
+    evaluated the residuals."""
 
-    def transfers(x):
-        H0_, e_, a_ = _unpack(x, k)
-        Hs = H0_[None] + e_[None, :, None] * a_[:, None, :]  # (k, 3, 3)
-        G = np.linalg.inv(Hs)
-        return a_, e_, G, np.einsum("nij,nj->ni", Hs[plane], h1), np.einsum("nij,nj->ni", G[plane], h2)
+    def __init__(self, plane: np.ndarray, k: int, x1: np.ndarray, x2: np.ndarray):
+        self.plane, self.k, self.x1, self.x2 = plane, k, x1, x2
+        self.h1, self.h2 = homogeneous(x1), homogeneous(x2)
+        self._at = self._transfers = None
 
-    def fun(x):
-        _, _, _, f, b = transfers(x)
-        r1 = f[:, :2] / f[:, 2:] - x2s
-        r2 = b[:, :2] / b[:, 2:] - x1s
+    def transfers(self, x: np.ndarray) -> tuple:
+        """a (k, 3), e (3,), the planes' H⁻¹ (k, 3, 3), H h1 and H⁻¹ h2 (n, 3) at x."""
+        if self._at is None or not np.array_equal(x, self._at):
+            H0_, e_, a_ = _unpack(x, self.k)
+            Hs = H0_[None] + e_[None, :, None] * a_[:, None, :]  # (k, 3, 3)
+            G = np.linalg.inv(Hs)
+            self._transfers = (a_, e_, G, np.einsum("nij,nj->ni", Hs[self.plane], self.h1),
+                               np.einsum("nij,nj->ni", G[self.plane], self.h2))
+            self._at = np.array(x, copy=True)
+        return self._transfers
+
+    def residuals(self, x: np.ndarray) -> np.ndarray:
+        _, _, _, f, b = self.transfers(x)
+        r1 = f[:, :2] / f[:, 2:] - self.x2
+        r2 = b[:, :2] / b[:, 2:] - self.x1
         return np.concatenate([r1.reshape(-1), r2.reshape(-1)])
 
-    def jac(x):
-        a_, e_, G, f, b = transfers(x)
-        return _family_jacobian(plane, k, h1, f, b, G[plane], a_[plane], e_)
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        a_, e_, G, f, b = self.transfers(x)
+        return _family_jacobian(self.plane, self.k, self.h1, f, b, G[self.plane], a_[self.plane], e_)
 
+
+def _fit_family(pairs_n, H0, e, a):
+    """Least-squares (H0, e, a) of the family on normalised pairs, from an initial value
+    (Levenberg–Marquardt with the residuals' analytic Jacobian, :class:`_FamilyResiduals`)."""
+    k = len(pairs_n)
+    plane = np.repeat(np.arange(k), [len(p[0]) for p in pairs_n])
+    family = _FamilyResiduals(plane, k, np.vstack([p[0] for p in pairs_n]), np.vstack([p[1] for p in pairs_n]))
     x0 = _pack(H0 / np.linalg.norm(H0), e / np.linalg.norm(H0), a)
-    res = least_squares(fun, x0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12)
+    res = least_squares(family.residuals, x0, jac=family.jacobian, method="lm", xtol=1e-12, ftol=1e-12)
     return _unpack(res.x, k)
 
 

@@ -352,21 +352,9 @@ def test_the_family_fit_s_jacobian_is_the_derivative_of_its_residuals():
     H0 = np.eye(3) + 0.1 * rng.normal(size=(3, 3))
     e, a = 0.3 * rng.normal(size=3), 0.3 * rng.normal(size=(k, 3))
     x1, x2 = rng.normal(size=(len(plane), 2)), rng.normal(size=(len(plane), 2))
-    h1, h2 = hg.homogeneous(x1), hg.homogeneous(x2)
-
-    def parts(x):
-        H0_, e_, a_ = hg._unpack(x, k)
-        Hs = H0_[None] + e_[None, :, None] * a_[:, None, :]
-        G = np.linalg.inv(Hs)
-        return a_, e_, G, np.einsum("nij,nj->ni", Hs[plane], h1), np.einsum("nij,nj->ni", G[plane], h2)
-
-    def residuals(x):
-        *_, f, b = parts(x)
-        return np.concatenate([(f[:, :2] / f[:, 2:] - x2).reshape(-1), (b[:, :2] / b[:, 2:] - x1).reshape(-1)])
-
+    family = hg._FamilyResiduals(plane, k, x1, x2)
     x = hg._pack(H0, e, a)
-    a_, e_, G, f, b = parts(x)
-    J = hg._family_jacobian(plane, k, h1, f, b, G[plane], a_[plane], e_)
-    numeric = approx_derivative(residuals, x, method="3-point")
+    J = family.jacobian(x)
+    numeric = approx_derivative(family.residuals, x, method="3-point")  # each call a new x: none cached
     assert J.shape == numeric.shape == (4 * len(plane), 12 + 3 * k)
     np.testing.assert_allclose(J, numeric, rtol=0, atol=1e-7 * np.abs(numeric).max())
