@@ -163,7 +163,8 @@ def whitening_from_covariance(cov: np.ndarray) -> np.ndarray:
 
 
 def rms_px(predicted: np.ndarray, observations: np.ndarray) -> float:
-    """RMS of the 2-D error between (M, N, 2) arrays over the observed (finite) entries."""
+    """RMS of the 2-D error between (..., 2) arrays (M, N, 2, or K listed cells) over the observed
+    (finite) entries."""
     seen = np.all(np.isfinite(observations), axis=-1)
     return float(np.sqrt(np.mean(np.sum((predicted[seen] - observations[seen]) ** 2, axis=-1))))
 
@@ -187,8 +188,7 @@ def reprojection_rms(cameras: np.ndarray, points: np.ndarray, observations: np.n
     if not listed_is_faster(seen):
         return rms_px(project(cameras, points), observations)
     view, point = np.nonzero(seen)
-    err = project_listed(cameras, points, view, point) - observations[view, point]
-    return float(np.sqrt(np.mean(np.sum(err**2, axis=-1))))
+    return rms_px(project_listed(cameras, points, view, point), observations[view, point])
 
 
 def ransac_iterations(inlier_fraction: float, sample_size: int, confidence: float) -> int:

@@ -61,7 +61,6 @@ def test_object_matches_do_not_depend_on_the_thread_count():
 def _pid_and_blas(tag):
     import logging
     import os
-    import sys
 
     print(f"line from {tag}", file=sys.stderr)
     logging.getLogger("recon.test").warning("log from %s", tag)
