@@ -117,8 +117,10 @@ def _print_summary(report: dict, out: str) -> None:
           f"({report['num_points']} points, {report['num_correspondences_used']} pairs used)")
     std = report.get("K_std")
     if std:
-        print(f"  1 σ from the adjustment: fu ± {std['fu']:.1f}, fv ± {std['fv']:.1f}, u0 ± {std['u0']:.1f}, "
-              f"v0 ± {std['v0']:.1f}, skew ± {std['skew']:.2f}" + (f", k1 ± {std['k1']:.4f}" if "k1" in std else ""))
+        factor = report.get("K_std_factor", 1.0)
+        print(f"  1 σ (the adjustment's × {factor:g}, for errors the photos share): fu ± {std['fu']:.1f}, "
+              f"fv ± {std['fv']:.1f}, u0 ± {std['u0']:.1f}, v0 ± {std['v0']:.1f}, skew ± {std['skew']:.2f}"
+              + (f", k1 ± {std['k1']:.4f}" if "k1" in std else ""))
     if report.get("principal_point_fixed"):
         u, v = report["principal_point_fixed"]
         print(f"  principal point held at ({u:.1f}, {v:.1f}) (--principal-point), not estimated")

@@ -6,7 +6,7 @@ moving-block scene (fixed cameras, before/after) with 2 and 3 cameras, the build
 (5 views), all with k1 = -0.06, runs
 the full pipeline (with COLMAP's reference) and prints a Markdown table: focal, principal point
 and distortion errors of recon and COLMAP against the truth (recon's principal point error also
-in units of its own 1 σ, from the metric adjustment's covariance), camera centre errors, and the time
+in units of its own 1 σ, report.json's ``K_std``: the metric adjustment's times ``K_std_factor``), camera centre errors, and the time
 of recon's own stages against COLMAP's whole pipeline (extraction, matching, mapping) in the
 same run.
 

@@ -279,7 +279,9 @@ def table(records: list[dict]) -> list[str]:
         # |z| of a Gaussian: median 0.674, 95 % below 1.96: a σ that is right gives about those
         rows.append(f"recon's σ of K on the {len(z)} correct results: |error| / σ over fu, fv, u0, v0 has median "
                     f"{np.median(z):.2f} (0.67 if σ were exact), {100 * np.mean(z <= 1.96):.0f} % within 1.96 σ "
-                    f"(95 %), {100 * np.mean(z <= 3):.0f} % within 3 σ, largest {z.max():.1f}.")
+                    f"(95 %), {100 * np.mean(z <= 3):.0f} % within 3 σ, largest {z.max():.1f}; their RMS "
+                    f"{np.sqrt(np.mean(z**2)):.2f} (1 if σ were exact: report.json's K_std_factor times this "
+                    "would make it so).")
     rows.append(f"recon's CPU time over all scenes: {sum(r['cpu_seconds'] for r in records) / 60:.0f} min (all "
                 "threads; on N idle cores the set takes about that over N).")
     return rows

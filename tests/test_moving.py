@@ -11,6 +11,7 @@ from recon import ReconError
 from recon.photos.photoset import list_images
 from recon.photos.pipeline import run
 from recon.photos.render import make_moving
+from recon.photos.report import PHOTO_SIGMA_FACTOR
 
 from .conftest import render_scene, run_scene
 
@@ -19,6 +20,7 @@ from .conftest import render_scene, run_scene
 #: affine A it was 3.1 % and 27 px, and these bounds were 4 % and 30 px)
 FOCAL_REL_TOL = 0.02
 PRINCIPAL_POINT_TOL_PX = 8.0
+#: bounds in σ are of the metric adjustment's σ (report.json's K_std over its factor)
 PRINCIPAL_POINT_MAX_SIGMA = 4.0
 K1_REL_TOL = 0.15
 CAMERA_CENTER_REL_TOL = 0.01
@@ -47,7 +49,7 @@ def test_moving_against_ground_truth(moving_report):
     g = rep["ground_truth"]["recon"]
     assert g["focal_rel_error"] < FOCAL_REL_TOL
     assert g["principal_point_error_px"] < PRINCIPAL_POINT_TOL_PX
-    assert g["principal_point_error_sigma"] < PRINCIPAL_POINT_MAX_SIGMA
+    assert g["principal_point_error_sigma"] < PRINCIPAL_POINT_MAX_SIGMA / PHOTO_SIGMA_FACTOR  # in K_std's σ
     assert g["k1_rel_error"] < K1_REL_TOL
     assert max(g["camera_center_rel_error"]) < CAMERA_CENTER_REL_TOL
     # a rigid motion: Ĥ has the defective double eigenvalue of DESIGN.md's lemma (noise splits it

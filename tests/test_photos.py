@@ -11,6 +11,7 @@ from recon import ReconError
 from recon.cli import main
 from recon.photos.labels import load_labels, parse_labels, schema
 from recon.photos.pipeline import run
+from recon.photos.report import PHOTO_SIGMA_FACTOR
 
 #: rendered 800×600 scene (half the sample's resolution): what recon must reach
 FOCAL_REL_TOL = 0.01
@@ -175,6 +176,11 @@ def test_report_gives_k_with_its_uncertainty(report):
     g = rep["ground_truth"]["recon"]
     pp = np.array(rep["K"])[:2, 2] - np.array(rep["ground_truth"]["K"])[:2, 2]
     assert g["principal_point_error_sigma"] == pytest.approx(np.hypot(pp[0] / std["u0"], pp[1] / std["v0"]))
+    # the reported σ is the adjustment's times the factor fitted on the robustness scenes
+    raw = rep["K_std_adjustment"]
+    assert raw == rep["diagnostics"]["metric"]["intrinsics_std"]
+    assert rep["K_std_factor"] == PHOTO_SIGMA_FACTOR > 1
+    assert std == pytest.approx({k: PHOTO_SIGMA_FACTOR * v for k, v in raw.items()}, rel=1e-12)
 
 
 def test_exports_open_in_their_tools(report):

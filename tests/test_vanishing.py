@@ -11,16 +11,18 @@ import pytest
 
 from recon import ReconError
 from recon.photos.pipeline import run
+from recon.photos.report import PHOTO_SIGMA_FACTOR
 from recon.photos.render import make_vanishing
 from recon.photos.vanishing import (direction_covariance, direction_of_segments, nominal_frame, pixel_from_direction,
                                     segment_frame, vanishing_point, vanishing_point_covariance)
 
 from .conftest import real_data, render_scene
 
-#: 800×600, three views, general K (skew free) and k1: what recon must reach (recon's own 1 σ
-#: of the principal point is about 4.5 px here)
+#: 800×600, three views, general K (skew free) and k1: what recon must reach (the adjustment's own
+#: 1 σ of the principal point is about 4.5 px here, report.json's K_std 1.4 times that)
 FOCAL_REL_TOL = 0.02
 PRINCIPAL_POINT_TOL_PX = 9.0
+#: bounds in σ are of the metric adjustment's σ (report.json's K_std over its factor)
 PRINCIPAL_POINT_TOL_SIGMA = 3.0
 SKEW_TOL_SIGMA = 4.0
 CAMERA_CENTER_REL_TOL = 0.05
@@ -193,11 +195,12 @@ def test_vanishing_against_ground_truth(building):
     g = rep["ground_truth"]["recon"]
     assert g["focal_rel_error"] < FOCAL_REL_TOL
     assert g["principal_point_error_px"] < PRINCIPAL_POINT_TOL_PX
-    assert g["principal_point_error_sigma"] < PRINCIPAL_POINT_TOL_SIGMA
-    assert abs(rep["K"][0][1]) < SKEW_TOL_SIGMA * rep["K_std"]["skew"]  # the truth has none
+    assert g["principal_point_error_sigma"] < PRINCIPAL_POINT_TOL_SIGMA / PHOTO_SIGMA_FACTOR  # in K_std's σ
+    adjustment_std = rep["K_std_adjustment"]  # the other bounds in σ are of the adjustment's σ
+    assert abs(rep["K"][0][1]) < SKEW_TOL_SIGMA * adjustment_std["skew"]  # the truth has none
     assert max(g["camera_center_rel_error"]) < CAMERA_CENTER_REL_TOL
     # the lens is modelled: k1 from the tracks, the lines undistorted with the tracks' λ
-    k1, k1_std = rep["distortion"]["k1"], rep["K_std"]["k1"]
+    k1, k1_std = rep["distortion"]["k1"], adjustment_std["k1"]
     assert abs(k1 - K1) < K1_TOL_SIGMA * k1_std and abs(k1 / K1 - 1) < K1_REL_CAP
     assert k1_std < 0.25 * abs(K1)  # the σ itself is not a free pass
     assert rep["diagnostics"]["lines_undistorted_with"]["lambda"] > 0  # barrel: λ > 0 undistorts outwards

@@ -12,6 +12,15 @@ import numpy as np
 
 from .export import ExportedModel
 
+#: report.json's ``K_std`` is the metric adjustment's 1 σ of K times this. The adjustment's σ
+#: (kept as ``K_std_adjustment``) assumes that the keypoints' errors are independent from point
+#: to point; in photos they are not quite (one print rendered, filtered and compressed the same
+#: way on every face), and on rendered scenes with a known K its errors over that σ have an RMS
+#: of 1.39 (the 44 correct scenes of seeds 0-63 of ``scripts/bench_robustness.py``: 81 % of
+#: |error| / σ within 1.96, not 95 %). Over 1.4 times it they have an RMS of 0.99 there (98 %
+#: within 1.96), and 0.90 (98 %) on the 39 correct scenes of four holdout ranges (README).
+PHOTO_SIGMA_FACTOR = 1.4
+
 
 def report_json(rec, model: ExportedModel, comparison: dict | None = None) -> dict:
     """report.json of ``rec`` (the arrays of ``.work/reconstruction.npz``) as exported in
@@ -40,7 +49,9 @@ def report_json(rec, model: ExportedModel, comparison: dict | None = None) -> di
         "diagnostics": diagnostics,
     }
     if "intrinsics_std" in diagnostics["metric"]:  # the precision the images allow (1 σ)
-        report["K_std"] = diagnostics["metric"]["intrinsics_std"]
+        report["K_std"] = calibrated_std(diagnostics["metric"]["intrinsics_std"])
+        report["K_std_adjustment"] = diagnostics["metric"]["intrinsics_std"]
+        report["K_std_factor"] = PHOTO_SIGMA_FACTOR
     if "self_check" in diagnostics:  # every check, passed or not (recon.selfcheck)
         report["self_check"] = diagnostics["self_check"]
     if diagnostics.get("warnings"):
@@ -48,6 +59,12 @@ def report_json(rec, model: ExportedModel, comparison: dict | None = None) -> di
     if comparison:
         report.update(comparison)
     return report
+
+
+def calibrated_std(adjustment_std: dict) -> dict:
+    """report.json's ``K_std`` from the metric adjustment's 1 σ {parameter: σ} of K
+    (``diagnostics.metric.intrinsics_std``): each times ``PHOTO_SIGMA_FACTOR``."""
+    return {k: PHOTO_SIGMA_FACTOR * float(v) for k, v in adjustment_std.items()}
 
 
 def against_ground_truth(path: str, report: dict, names, rotations, translations) -> dict:
