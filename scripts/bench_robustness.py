@@ -74,7 +74,7 @@ from recon.photos.random_scenes import (  # noqa: E402
 #: was run twice (README: before and after one session's changes, no scene looked at), its
 #: outcomes known: spent; 4 000 016-031 and 4 000 032-047 were each run once (README), no scene
 #: looked at: spent.
-HOLDOUT_START = 4_000_096
+HOLDOUT_START = 4_000_160
 #: bounds of a correct K: focal error (relative) and principal point error (px), issue 17
 FOCAL_BOUND = 0.01
 PRINCIPAL_POINT_BOUND_PX = 12.0
