@@ -290,8 +290,10 @@ def _refuse_coplanar_group(cams: np.ndarray, points: np.ndarray, obs_n: np.ndarr
                 "coplanar_group",
                 f"The {int(use.sum())} pairs' points of the {name} group lie on one plane (one homography "
                 "maps them between the images): a planar object such as a chessboard or a wall does not "
-                "determine the 3-D map between the groups. Photograph an object with depth, or add pairs on "
-                "another face of it.",
+                "determine the 3-D map between the groups, and neither does one face of an object with "
+                "depth when its other faces gave no pairs. Photograph an object with depth, and show a "
+                "second face of both objects in two or more images, not far from face-on (or add 4 or "
+                "more pairs on another face of it: manual pairs in recon label).",
             )
 
 

@@ -298,7 +298,7 @@ def test_a_planar_object_is_refused_with_the_reason(tmp_path, capsys):
     (d / "labels.json").write_text(json.dumps(labels))
     assert main(["run", str(d), "--no-colmap"]) == 2
     err = capsys.readouterr().err
-    assert "[coplanar_group]" in err and "planar object" in err
+    assert "[coplanar_group]" in err and "planar object" in err and "second face of both objects" in err
     assert not (d / "out" / "report.json").exists() and not (d / "out" / "points.ply").exists()
 
 
