@@ -72,8 +72,8 @@ from recon.photos.random_scenes import (  # noqa: E402
 #: 2 000 000 was run once (6e77916) and one of its refusals is of the kind fixed since: spent;
 #: 3 000 000 was run in four parts of 16 (README), 3 000 000-063 all seen: spent; 4 000 000-015
 #: was run twice (README: before and after one session's changes, no scene looked at), its
-#: outcomes known: spent; 4 000 016-031 and 4 000 032-047 were each run once (README), no scene
-#: looked at: spent.
+#: outcomes known: spent; 4 000 016-031 up to 4 000 080-095 (16 each) and 4 000 096-159 (64)
+#: were each run once (README), no scene looked at before: spent.
 HOLDOUT_START = 4_000_160
 #: bounds of a correct K: focal error (relative) and principal point error (px), issue 17
 FOCAL_BOUND = 0.01

@@ -11,8 +11,8 @@ import pytest
 
 from recon import ReconError
 from recon.photos.pipeline import run
-from recon.photos.report import PHOTO_SIGMA_FACTOR
 from recon.photos.render import make_vanishing
+from recon.photos.report import PHOTO_SIGMA_FACTOR
 from recon.photos.vanishing import (direction_covariance, direction_of_segments, nominal_frame, pixel_from_direction,
                                     segment_frame, vanishing_point, vanishing_point_covariance)
 

@@ -18,7 +18,8 @@ from .export import ExportedModel
 #: way on every face), and on rendered scenes with a known K its errors over that σ have an RMS
 #: of 1.39 (the 44 correct scenes of seeds 0-63 of ``scripts/bench_robustness.py``: 81 % of
 #: |error| / σ within 1.96, not 95 %). Over 1.4 times it they have an RMS of 0.99 there (98 %
-#: within 1.96), and 0.90 (98 %) on the 39 correct scenes of four holdout ranges (README).
+#: within 1.96), 0.90 (98 %) on the 39 correct scenes of four holdout ranges run before, and
+#: 0.98 (95 %) on the 39 of a new holdout of 64 scenes run with it (README).
 PHOTO_SIGMA_FACTOR = 1.4
 
 
