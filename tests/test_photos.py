@@ -168,7 +168,7 @@ def test_progress_counts_what_colmap_has_written(report, tmp_path):
 
 
 def test_report_gives_k_with_its_uncertainty(report):
-    rep, _ = report
+    rep, out = report
     std = rep["K_std"]
     assert set(std) == {"fu", "fv", "u0", "v0", "skew", "k1"}
     # 5 views of 800×600: f to a fraction of a percent, the principal point to a few pixels
@@ -181,6 +181,7 @@ def test_report_gives_k_with_its_uncertainty(report):
     assert raw == rep["diagnostics"]["metric"]["intrinsics_std"]
     assert rep["K_std_factor"] == PHOTO_SIGMA_FACTOR > 1
     assert std == pytest.approx({k: PHOTO_SIGMA_FACTOR * v for k, v in raw.items()}, rel=1e-12)
+    assert f"recon, 1 σ (the adjustment&#x27;s × {PHOTO_SIGMA_FACTOR:g})" in (out / "report.html").read_text()
 
 
 def test_exports_open_in_their_tools(report):

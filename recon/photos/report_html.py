@@ -205,7 +205,9 @@ def _camera_table(report: dict) -> str:
              _fmt(report["distortion"]["k1"], 4)]]
     std = report.get("K_std")
     if std:
-        rows.append(["recon, 1 σ", *(_fmt(std[k], 1) for k in ("fu", "fv", "u0", "v0")), _fmt(std["skew"], 3),
+        factor = report.get("K_std_factor")
+        label = "recon, 1 σ" + (f" (the adjustment's × {factor:g})" if factor and factor != 1 else "")
+        rows.append([label, *(_fmt(std[k], 1) for k in ("fu", "fv", "u0", "v0")), _fmt(std["skew"], 3),
                      _fmt(std.get("k1"), 4)])
     for key in ("colmap", "colmap_pp_refined"):
         if "K" in report.get(key, {}):
