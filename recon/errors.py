@@ -13,12 +13,16 @@ class ReconError(ValueError):
         tests and tools match on it.
     message : str
         One or two sentences saying what went wrong and what to change.
+    views : tuple of int
+        The views (indices into the observations' first axis) the message names as "view k",
+        for a caller that knows them by another name (the photo pipeline: image files).
     """
 
-    def __init__(self, reason: str, message: str):
+    def __init__(self, reason: str, message: str, *, views: tuple = ()):
         super().__init__(f"{message} [{reason}]")
         self.reason = reason
         self.message = message
+        self.views = tuple(int(v) for v in views)
 
     def __reduce__(self):  # pickled by its fields (a child process's error is raised in recon's)
         return _restore, (type(self), self.reason, self.message, dict(self.__dict__))

@@ -381,8 +381,8 @@ def _registered_cameras(obs_n: np.ndarray, seen: np.ndarray, thr: float, rng: np
     if common.sum() < 8:
         raise ReconError(
             "too_few_points",
-            f"No two views share 8 points (the best pair shares {int(common.sum())}); the projective "
-            "reconstruction cannot start. Add overlapping photos.",
+            f"No two views share 8 points (the best pair, views {a} and {b}, shares {int(common.sum())}); the "
+            "projective reconstruction cannot start. Add overlapping photos.", views=(a, b),
         )
     F, inl = robust_fundamental(obs_n[a, common], obs_n[b, common], thr, rng)
     pair = cameras_from_fundamental(F)
@@ -404,7 +404,8 @@ def _registered_cameras(obs_n: np.ndarray, seen: np.ndarray, thr: float, rng: np
             raise ReconError(
                 "too_few_points",
                 f"View {m} sees only {int(counts[m])} points that other views reconstruct; at least 6 "
-                "are needed to place it.",
+                "are needed to place it: leave it out, or add views that share more of what it and the "
+                "others see.", views=(m,),
             )
         sel = np.flatnonzero(seen[m] & known)
         cams[m] = _robust_resection(X[sel], obs_n[m, sel], thr, rng)

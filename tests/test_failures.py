@@ -157,3 +157,23 @@ def test_restarts_return_an_implausible_result_only_when_accepted():
     assert e.value.reason == "implausible_calibration"
     res, attempts = solve_with_restarts(implausible, None, accept_implausible=True)
     assert res == "result 2" and attempts == ["implausible_calibration"] * 3 + ["accepted_implausible"]
+
+
+def test_a_photo_that_cannot_be_placed_is_named_by_its_file():
+    """The engine refuses a view it cannot place by index; the photo solve's refusal names the
+    image file, which is what the user can leave out."""
+    from recon.photos.scenarios import ScenarioInputs
+    from recon.photos.solve import solve_scene
+    from recon.simulate import random_scene
+
+    scene = random_scene(300, 4, rng=5, scenario="affine", K=np.array([[1500.0, 0, 800], [0, 1500, 600], [0, 0, 1]]))
+    obs = scene.observations.copy()
+    obs[2, 5:] = np.nan  # the third photo sees 5 of the points
+    names = ["left.jpg", "centre.jpg", "far.jpg", "right.jpg"]
+    sc = ScenarioInputs(names, {n: m for m, n in enumerate(names)}, obs, scene.correspondences, [],
+                        -np.ones(obs.shape[:2], int), scene.at_infinity, {})
+    labels = type("Labels", (), {"scenario": "affine", "pairs": [], "polygons": {}, "excluded": []})()
+    with pytest.raises(ReconError) as e:
+        solve_scene(sc, labels, (1600, 1200))
+    assert e.value.reason == "too_few_points" and e.value.views == (2,)
+    assert e.value.message.startswith("View 2 sees only 5 points") and e.value.message.endswith("(View 2 is far.jpg.)")

@@ -1,8 +1,11 @@
 """Properties of each stratum on seeded synthetic scenes (exact data unless stated)."""
 
+import pickle
+
 import numpy as np
 import pytest
 
+from recon import ReconError
 from recon.affine import affine_from_quasi_affine
 from recon.homography3d import homography3d_dlt
 from recon.linalg import reprojection_rms, unit_rows
@@ -157,6 +160,16 @@ class TestProjective:
         assert np.isnan(obs).any()
         proj = projective_reconstruction(obs, rng=np.random.default_rng(0))
         assert proj.rms < 1e-5
+
+    def test_a_view_that_cannot_be_placed_is_named(self, affine_scene):
+        """A view that sees only 5 of the points the others reconstruct is refused by index
+        (``ReconError.views``), so that the photo pipeline can name its image."""
+        obs = affine_scene.observations.copy()
+        obs[2, 5:] = np.nan  # view 2 keeps 5 points
+        with pytest.raises(ReconError, match="View 2 sees only 5 points") as e:
+            projective_reconstruction(obs, rng=np.random.default_rng(0))
+        assert e.value.reason == "too_few_points" and e.value.views == (2,)
+        assert pickle.loads(pickle.dumps(e.value)).views == (2,)  # as from a child process
 
     def test_consistent_triangulation_leaves_out_the_view_that_disagrees(self):
         """Tracks (0.5 px noise) whose fourth view sees another point: that observation alone is

@@ -113,6 +113,10 @@ def solve_scene(sc: ScenarioInputs, labels, size: tuple, *, intrinsics: str | No
         with threadpool_limits(1, user_api="blas"):
             res, corr, extra, model, hint = with_square_pixels_fallback(solve_model, model,
                                                                         chosen=intrinsics is not None)
+    except ReconError as e:
+        if not e.views:
+            raise
+        raise with_view_names(e, sc.names) from None
     finally:
         for pending in ahead.values():
             pending.close()
@@ -168,6 +172,14 @@ def with_square_pixels_fallback(solve_model, model: str, *, chosen: bool):
     res, corr, extra = square
     extra["intrinsics_fallback"] = {**fallback, "used": True, "square_rms_px": square_rms}
     return res, corr, extra, "square_pixels", None
+
+
+def with_view_names(error: ReconError, names: list) -> ReconError:
+    """``error`` (a refusal naming its ``views`` by index) with the image each is appended to its
+    message: "view k" means nothing to a user who gave a folder of photos."""
+    named = "; ".join(f"view {k} is {names[k]}" for k in error.views if 0 <= k < len(names))
+    message = f"{error.message} ({named[0].upper()}{named[1:]}.)" if named else error.message
+    return ReconError(error.reason, message, views=error.views)
 
 
 @dataclass(frozen=True)
