@@ -177,3 +177,48 @@ def test_a_photo_that_cannot_be_placed_is_named_by_its_file():
         solve_scene(sc, labels, (1600, 1200))
     assert e.value.reason == "too_few_points" and e.value.views == (2,)
     assert e.value.message.startswith("View 2 sees only 5 points") and e.value.message.endswith("(View 2 is far.jpg.)")
+
+
+def test_a_photo_the_others_cannot_place_is_left_out_with_a_warning(report, tmp_path, monkeypatch, capsys):
+    """When the registration cannot place one photo (too_few_points naming its view), the run
+    leaves that photo out, solves with the others and says so in its warnings; the solution is
+    the one the other photos give. The session scene's five photos all register, so the first
+    solve is made to refuse its fourth view as the registration would."""
+    import recon.photos.pipeline as pipeline
+
+    real, calls = pipeline._solve, []
+
+    def refusing(ws, sc, labels, names, size, pp):
+        calls.append(list(sc.names))
+        if len(calls) == 1:
+            raise ReconError("too_few_points", "View 3 sees only 5 points that other views reconstruct. (View 3 is "
+                             f"{sc.names[3]}.)", views=(3,))
+        return real(ws, sc, labels, names, size, pp)
+
+    monkeypatch.setattr(pipeline, "_solve", refusing)
+    d = _copy_run(report, tmp_path)
+    assert main(["reconstruct", str(d), "--force"]) == 0
+    left = calls[0][3]
+    assert calls[1] == [n for n in calls[0] if n != left]
+    assert f"WARNING: {left} cannot be placed among the other photos" in capsys.readouterr().err
+    assert main(["export", str(d)]) == 0
+    rep = json.loads((d / "out" / "report.json").read_text())
+    assert rep["num_images_used"] == 4 and os.path.basename(left) not in (d / "out" / "model_text" / "images.txt").read_text()
+    assert list(rep["diagnostics"]["unplaced_photos"]) == [left]
+    assert any(w.startswith(f"{left} was left out") for w in rep["warnings"])
+    full = np.array(report[0]["K"])  # all five photos' K: the other four give nearly the same
+    assert abs(rep["K"][0][0] / full[0, 0] - 1) < 0.01
+    # when the others are refused too, the refusal is the photo's, and names the second reason
+    calls.clear()
+
+    def refusing_all(ws, sc, *args):
+        calls.append(sc.names)
+        if len(calls) == 1:
+            raise ReconError("too_few_points", "View 3 sees only 5 points.", views=(3,))
+        raise ReconError("pairs_not_verified", "The features inside A and B do not look alike.")
+
+    monkeypatch.setattr(pipeline, "_solve", refusing_all)
+    assert main(["reconstruct", str(d), "--force"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("recon: error: View 3 sees only 5 points.") and err.endswith("[too_few_points]")
+    assert f"Without {left} the other 4 photos were refused too (pairs_not_verified)" in err

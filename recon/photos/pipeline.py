@@ -171,12 +171,33 @@ def stage_reconstruct(ws: Workspace, force: bool = False) -> str:
     labels = restricted(labels, names)
     check_scenario(labels, names)
     t = time.perf_counter()
-    sc = scenario_inputs(ws, labels, names)
-    if labels.scenario not in UNREFINED_SCENARIOS:  # (whose pairs are constructed, not matched)
-        sc = refined_inputs(ws, sc, names) if ws.refine else compared_inputs(ws, sc, names)
-    solution = _solve(ws, sc, labels, names, size, principal_point)
+    unplaced = {}  # photos the projective registration could not place, left out: why
+    while True:
+        sc = scenario_inputs(ws, labels, names)
+        if labels.scenario not in UNREFINED_SCENARIOS:  # (whose pairs are constructed, not matched)
+            sc = refined_inputs(ws, sc, names) if ws.refine else compared_inputs(ws, sc, names)
+        try:
+            solution = _solve(ws, sc, labels, names, size, principal_point)
+            break
+        except ReconError as e:
+            name = _unplaced_photo(e, labels, sc.names, ws.intrinsics)
+            if name is None and unplaced:  # the photo left out is the first reason: say both
+                first, why = next(iter(unplaced.items()))
+                raise ReconError("too_few_points", f"{why} Without {first} the other {len(names)} photos were "
+                                 f"refused too ({e.reason}): {e.message}") from None
+            if name is None:
+                raise
+            unplaced[name] = e.message
+            names = [n for n in names if n != name]
+            labels = restricted(labels, names)
+            say(f"reconstruct: WARNING: {name} cannot be placed among the other photos ({e.message}); solving "
+                f"again without it ({len(names)} photos) ...")
     if left_out:
         solution.diagnostics["near_duplicates"] = left_out
+    if unplaced:
+        solution.diagnostics["unplaced_photos"] = unplaced
+        solution.diagnostics.setdefault("warnings", []).extend(
+            f"{n} was left out: it could not be placed among the other photos ({why})" for n, why in unplaced.items())
     tmp = out + ".tmp.npz"
     save_solution(tmp, solution, refined=ws.refine, settings=ws.reconstruction_settings())
     commit(ws, "reconstruct", inputs, [(tmp, out)])
@@ -205,6 +226,17 @@ def _solve(ws: Workspace, sc, labels, photos: list, size: tuple, principal_point
         if wide is None:
             raise
     return attempt(wide)
+
+
+def _unplaced_photo(error: ReconError, labels, names: list, intrinsics: str | None) -> str | None:
+    """The photo of ``names`` (the views the refused solve had) that the projective registration
+    could not place (``too_few_points`` naming one view), when leaving it out keeps enough photos
+    to solve; else None. Not in the moving scenario, whose views are fixed cameras."""
+    if error.reason != "too_few_points" or len(error.views) != 1 or labels.scenario == "moving":
+        return None
+    need = 3 if intrinsics == "general" else 2  # the views a general K needs; any other model 2
+    m = error.views[0]
+    return names[m] if 0 <= m < len(names) and len(names) - 1 >= need else None
 
 
 def _distinct_views(ws: Workspace, photos: list) -> tuple[list, dict]:
