@@ -12,8 +12,7 @@ import numpy as np
 
 from .linalg import (
     listed_is_faster, normalizing_transform_3d, null_vector, orthogonal_complement, project, project_listed,
-    projection_jacobian, ransac,
-    ransac_iterations, unit_rows,
+    projection_jacobian, ransac, ransac_iterations, unit_rows,
 )
 from .errors import ReconError
 from .lm import BundleProblem, schur_levenberg_marquardt

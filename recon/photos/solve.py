@@ -116,7 +116,7 @@ def solve_scene(sc: ScenarioInputs, labels, size: tuple, *, intrinsics: str | No
     except ReconError as e:
         if not e.views:
             raise
-        raise with_view_names(e, sc.names) from None
+        raise _with_view_names(e, sc.names) from None
     finally:
         for pending in ahead.values():
             pending.close()
@@ -174,7 +174,7 @@ def with_square_pixels_fallback(solve_model, model: str, *, chosen: bool):
     return res, corr, extra, "square_pixels", None
 
 
-def with_view_names(error: ReconError, names: list) -> ReconError:
+def _with_view_names(error: ReconError, names: list) -> ReconError:
     """``error`` (a refusal naming its ``views`` by index) with the image each is appended to its
     message: "view k" means nothing to a user who gave a folder of photos."""
     named = "; ".join(f"view {k} is {names[k]}" for k in error.views if 0 <= k < len(names))
